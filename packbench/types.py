@@ -1,0 +1,301 @@
+"""Frozen value types passed between pipeline stages.
+
+Data flows one way::
+
+    raw mesh -> Shape -> (watertight) -> StablePose list -> PreparedObject
+             -> PreparedDataset -> ItemSequence -> Observation -> Placement -> EpisodeResult
+
+Conventions (everywhere outside :mod:`packbench.env.sim`):
+
+* lengths in metres, angles in radians, volumes in cubic metres;
+* a *pose* is a 4x4 homogeneous transform applied to the object's mesh (in the mesh's own
+  frame) that puts it resting on the plane ``z = 0``, canonically rotated about ``z`` and with
+  the front-left-bottom (FLB) corner of its axis-aligned bounding box at the origin;
+* containers span ``[0, Sx] x [0, Sy] x [0, Sz]``.
+
+Numpy arrays inside frozen dataclasses are not hashed or compared (``eq=False``); treat them
+as read-only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "Container",
+    "Shape",
+    "PoseEvidence",
+    "StablePose",
+    "PreparedObject",
+    "Item",
+    "ItemSequence",
+    "Candidates",
+    "Observation",
+    "Placement",
+    "EpisodeResult",
+]
+
+
+@dataclass(frozen=True)
+class Container:
+    """An open-top box ``[0, sx] x [0, sy] x [0, sz]`` in metres (SPEC §1 default 0.32x0.32x0.30)."""
+
+    sx: float = 0.32
+    sy: float = 0.32
+    sz: float = 0.30
+
+    @property
+    def size(self) -> tuple[float, float, float]:
+        return (self.sx, self.sy, self.sz)
+
+    @property
+    def volume(self) -> float:
+        """Volume in m^3."""
+        return self.sx * self.sy * self.sz
+
+    def grid_shape(self, dh: float) -> tuple[int, int]:
+        """Heightmap shape ``(nx, ny)`` at cell size ``dh`` metres (rounded to the nearest cell)."""
+        return (int(round(self.sx / dh)), int(round(self.sy / dh)))
+
+    def to_list(self) -> list[float]:
+        return [float(self.sx), float(self.sy), float(self.sz)]
+
+    @classmethod
+    def from_list(cls, values: Any) -> "Container":
+        sx, sy, sz = (float(v) for v in values)
+        return cls(sx, sy, sz)
+
+
+@dataclass(frozen=True, eq=False)
+class Shape:
+    """A raw or cleaned triangle mesh with where it came from.
+
+    Attributes:
+        name: unique, filesystem-safe object id within a dataset.
+        vertices: (n, 3) float64, metres.
+        faces: (m, 3) int64 indices into ``vertices``.
+        provenance: where the mesh came from (``{"kind": "file", "path": ...}`` or a generator
+            spec such as ``{"kind": "procedural", "generator": "polycube", ...}``).
+        licence: licence string of the source data (SPDX id where one exists).
+        parts: optional convex parts shipped by the source, each ``(vertices, faces)``; when
+            present and validated convex they replace CoACD.
+        category: optional label (Kitchen: ``bowl``, ``board``, ``fruit``).
+        scale: the uniform scale factor already applied to reach ``vertices`` from the source.
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    provenance: dict = field(default_factory=dict)
+    licence: str = "unknown"
+    parts: tuple[tuple[np.ndarray, np.ndarray], ...] | None = None
+    category: str | None = None
+    scale: float = 1.0
+
+    def to_trimesh(self):
+        """Return a :class:`trimesh.Trimesh` (no processing beyond trimesh's defaults)."""
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+
+@dataclass(frozen=True)
+class PoseEvidence:
+    """What the simulator measured when a pose was dropped on a plane (SPEC §6.4).
+
+    Attributes:
+        drift_m: horizontal displacement of the centre of mass after settling, metres.
+        rotation_rad: angle of the relative rotation between the initial and the final pose.
+        settle_time_s: simulated seconds until at rest (or the cap).
+        stable: True when both are under the verification tolerances.
+    """
+
+    drift_m: float
+    rotation_rad: float
+    settle_time_s: float
+    stable: bool
+
+
+@dataclass(frozen=True, eq=False)
+class StablePose:
+    """One planar-stable resting pose of an object.
+
+    Attributes:
+        transform: (4, 4) float64, mesh frame -> resting frame (object on ``z = 0``; after
+            canonicalisation also min-AABB yaw and FLB corner at the origin).
+        probability: quasi-static probability of landing in this pose (Goldberg et al. 1999);
+            probabilities of an object's raw poses sum to 1.
+        evidence: simulator verification result, or None before verification.
+        merged: indices (into the raw pose list) of the poses this one represents after dedup.
+    """
+
+    transform: np.ndarray
+    probability: float
+    evidence: PoseEvidence | None = None
+    merged: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedObject:
+    """A simulation-ready object of a :class:`~packbench.datasets.store.PreparedDataset`.
+
+    Attributes:
+        name: object id, unique in the dataset.
+        volume: m^3 (of the watertight mesh).
+        extents: (3,) AABB size of the watertight mesh in its own frame, metres.
+        poses: the surviving (verified, deduplicated) poses.
+        mesh_file / parts_file / points_file: paths relative to the dataset root.
+        n_hulls: number of convex collision parts.
+        category: optional label.
+        source: provenance dict.
+        licence: licence string.
+        qa: quality-assurance record (volumes before/after, watertightness, ...).
+    """
+
+    name: str
+    volume: float
+    extents: tuple[float, float, float]
+    poses: tuple[StablePose, ...]
+    mesh_file: str
+    parts_file: str
+    points_file: str
+    n_hulls: int
+    category: str | None = None
+    source: dict = field(default_factory=dict)
+    licence: str = "unknown"
+    qa: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Item:
+    """One arrival of an online sequence: which object, in which stable pose, at which yaw.
+
+    ``yaw`` (radians) is the in-plane rotation on the conveyor (SPEC §7). The observation's
+    point cloud is canonicalised (SPEC §2), so yaw changes what the sensor sees (noise,
+    sampling) but not the set of reachable placements.
+    """
+
+    object: str
+    pose: int
+    yaw: float = 0.0
+
+
+@dataclass(frozen=True)
+class ItemSequence:
+    """An online problem instance: items in arrival order.
+
+    Attributes:
+        items: the arrivals.
+        seed: the integer entropy that generated it (or -1 when read from a file without one).
+        sequence_id: position in its test set.
+        dataset: name of the dataset the objects refer to.
+    """
+
+    items: tuple[Item, ...]
+    seed: int = -1
+    sequence_id: int = 0
+    dataset: str = ""
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def to_json(self) -> dict:
+        return {
+            "sequence_id": self.sequence_id,
+            "seed": self.seed,
+            "dataset": self.dataset,
+            "items": [[it.object, it.pose, round(float(it.yaw), 12)] for it in self.items],
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> "ItemSequence":
+        items = tuple(Item(str(o), int(p), float(y)) for o, p, y in d["items"])
+        return cls(items, int(d.get("seed", -1)), int(d.get("sequence_id", 0)), str(d.get("dataset", "")))
+
+
+@dataclass(frozen=True, eq=False)
+class Candidates:
+    """Candidate placements for one object (SPEC §3).
+
+    Attributes:
+        actions: (N, 4) float32 rows ``(theta, lx, ly, lz)`` — radians and metres; ``lx, ly`` is
+            the FLB corner of the rotated object's AABB, ``lz`` the landing height. Padding
+            rows are all zero.
+        mask: (N,) bool, True for real candidates.
+        rot_index: (N,) int16 index into the rotation grid (-1 for padding).
+        cell: (N, 2) int16 heightmap cell of the FLB corner (-1 for padding).
+        n_valid: number of real rows (they come first, sorted by ``lz``).
+    """
+
+    actions: np.ndarray
+    mask: np.ndarray
+    rot_index: np.ndarray
+    cell: np.ndarray
+    n_valid: int
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """What a method sees before choosing (SPEC §2).
+
+    Attributes:
+        heightmap: (nx, ny) float32, metres above the container floor.
+        points: (P, 3) float32 canonical surface cloud of the incoming object (FLB at origin).
+        candidates: candidate set of the incoming object (or of each buffered object).
+        buffer: for K > 1, the buffered items; ``candidates_per_item`` then holds one
+            :class:`Candidates` per buffer slot and ``points_per_item`` one cloud per slot.
+        info: extra, method-visible facts (object volume, AABB extents, ...).
+    """
+
+    heightmap: np.ndarray
+    points: np.ndarray
+    candidates: Candidates
+    buffer: tuple[Item, ...] = ()
+    candidates_per_item: tuple[Candidates, ...] = ()
+    points_per_item: tuple[np.ndarray, ...] = ()
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """A committed placement: object, pose, in-plane rotation and FLB position (metres)."""
+
+    object: str
+    pose: int
+    theta: float
+    x: float
+    y: float
+    z: float
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Outcome of one episode.
+
+    Attributes:
+        method: method id.
+        sequence_id: index in the test set.
+        utility: packed volume / container volume.
+        n_packed: number of objects successfully placed.
+        product_utility: sum of packed objects' initial AABB volumes / container volume.
+        decision_times: seconds per decision (candidate generation + method inference).
+        termination: why the episode ended (``"no_candidate"``, ``"out_of_bounds"``,
+            ``"sequence_end"``, ``"unstable"``, ``"timeout"``, ``"error: ..."``).
+        placements: the committed placements in order.
+        sim_mode: ``"full"``, ``"partial"`` or ``"kinematic"``.
+        seed: the sequence seed.
+    """
+
+    method: str
+    sequence_id: int
+    utility: float
+    n_packed: int
+    product_utility: float
+    decision_times: tuple[float, ...]
+    termination: str
+    placements: tuple[Placement, ...] = ()
+    sim_mode: str = "full"
+    seed: int = -1
