@@ -1,15 +1,163 @@
-"""Command-line interface (thin): builds configs and calls the library. Imports inside commands."""
+"""Command-line interface: a thin click group. Each command builds configs and calls the library;
+heavy modules are imported inside the commands so ``packbench --help`` is instant."""
 
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+
 import click
+
+from packbench.cli_util import fail, parse_sets
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="packbench")
 def main() -> None:
-    """packbench: packing datasets and benchmarks for online 3D packing."""
+    """packbench: packing datasets and benchmarks for online 3D packing (Zhao et al., TOG 2023)."""
 
 
-if __name__ == "__main__":
+# --------------------------------------------------------------------------- prepare
+@main.command()
+@click.argument("name")
+@click.option("--source", "sources", multiple=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="Folder of meshes to use instead of the recipe's default source (repeatable).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Dataset folder (default: <data root>/datasets/NAME-vN).")
+@click.option("--workers", type=int, default=1, show_default=True,
+              help="Supervised worker processes (0 = in-process, no crash isolation).")
+@click.option("--limit", type=int, default=None, help="Prepare only the first N shapes (smoke tests).")
+@click.option("--strict", is_flag=True, help="Exit non-zero if any input is rejected.")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Override a prepare config field, e.g. --set dedup.c=0.05 (repeatable).")
+@click.option("--timeout", type=float, default=600.0, show_default=True, help="Per-object time limit, seconds.")
+@click.option("--no-cache", is_flag=True, help="Recompute every stage.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
+def prepare(name, sources, out, workers, limit, strict, sets, timeout, no_cache, no_progress, as_json):
+    """Build the dataset NAME (blockout, general, kitchen, abc) through the full pipeline:
+    watertight -> stable poses -> convex parts -> simulator check -> dedup -> points."""
+    from packbench.config import ConfigError
+    from packbench.datasets.catalog import get_recipe
+    from packbench.datasets.prepare import PrepareError, prepare_dataset
+    from packbench.paths import datasets_root
+    from packbench.registry import RegistryError
+
+    try:
+        recipe = get_recipe(name)
+        cfg = recipe.prepare_config(parse_sets(sets))
+        shapes, source_desc = recipe.shapes(list(sources), limit, cfg.seed)
+    except (RegistryError, ConfigError, ValueError) as exc:
+        fail(str(exc))
+    out = out or datasets_root() / recipe.id
+    try:
+        report = prepare_dataset(
+            shapes, out, cfg, name=recipe.name, sources=source_desc, env_hints=recipe.env_hints,
+            workers=workers, timeout_s=timeout, strict=strict, progress=not no_progress and not as_json,
+            use_cache=not no_cache,
+        )
+    except PrepareError as exc:
+        fail(str(exc))
+    summary = {
+        "dataset": recipe.id, "path": str(report.path), "n_shapes": report.n_shapes,
+        "n_raw_poses": report.n_raw_poses, "n_verified_poses": report.n_verified_poses,
+        "n_poses": report.n_poses, "n_rejected": len(report.rejected), "n_reused": report.n_reused,
+        "seconds": round(report.seconds, 3), "stage_seconds": {k: round(v, 3) for k, v in report.stage_seconds.items()},
+    }
+    if as_json:
+        click.echo(json.dumps(summary))
+        return
+    click.echo(f"prepared {recipe.id} -> {report.path}")
+    click.echo(f"  shapes          {report.n_shapes}  (reused from a previous run: {report.n_reused})")
+    click.echo(f"  raw poses       {report.n_raw_poses}")
+    click.echo(f"  verified poses  {report.n_verified_poses}")
+    click.echo(f"  kept poses      {report.n_poses}")
+    click.echo(f"  rejected        {len(report.rejected)}")
+    for r in report.rejected[:20]:
+        click.echo(f"    - {r['name']}: {r['reason']}")
+    click.echo(f"  time            {report.seconds:.1f} s  " + ", ".join(
+        f"{k} {v:.1f}s" for k, v in summary["stage_seconds"].items()))
+
+
+# --------------------------------------------------------------------------- datasets
+@main.group()
+def datasets() -> None:
+    """Inspect prepared datasets."""
+
+
+@datasets.command("info")
+@click.argument("name_or_path")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def datasets_info(name_or_path, as_json):
+    """Summary of a prepared dataset (by name under the data root, or by folder)."""
+    from packbench.datasets.store import DatasetError, load_dataset
+
+    try:
+        ds = load_dataset(name_or_path)
+    except DatasetError as exc:
+        fail(str(exc))
+    s = ds.summary()
+    if as_json:
+        click.echo(json.dumps(s))
+        return
+    for key in ("name", "path", "schema_version", "packbench_version", "created", "container_m", "config_hash",
+                "n_shapes", "n_raw_poses", "n_verified_poses", "n_poses", "n_rejected", "categories"):
+        click.echo(f"{key:18s} {s[key]}")
+    click.echo(f"{'sources':18s} " + "; ".join(json.dumps(x) for x in s["sources"]))
+    click.echo("")
+    click.echo(f"{'object':24s} {'category':10s} {'volume cm3':>10s} {'extents cm':>20s} {'hulls':>5s} {'poses':>5s}")
+    for o in ds.objects:
+        ext = "x".join(f"{e * 100:.1f}" for e in o.extents)
+        click.echo(f"{o.name[:24]:24s} {str(o.category or '-'):10s} {o.volume * 1e6:10.1f} {ext:>20s} "
+                   f"{o.n_hulls:5d} {len(o.poses):5d}")
+    for r in ds.manifest.get("rejected", []):
+        click.echo(f"rejected: {r['name']}: {r['reason']}")
+
+
+@datasets.command("list")
+def datasets_list():
+    """Built-in recipes and the datasets prepared under the data root."""
+    from packbench.paths import datasets_root
+    from packbench.registry import datasets as registry
+
+    click.echo("recipes:")
+    for spec in registry:
+        click.echo(f"  {spec.id:14s} {spec.description}")
+    root = datasets_root()
+    found = sorted(p for p in root.glob("*") if (p / "manifest.json").exists()) if root.exists() else []
+    click.echo(f"prepared under {root}:")
+    for p in found:
+        click.echo(f"  {p.name}")
+    if not found:
+        click.echo("  (none)")
+
+
+# --------------------------------------------------------------------------- sequences
+@main.command()
+@click.argument("name_or_path")
+@click.option("--n", "n", type=int, default=2000, show_default=True, help="Number of sequences.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Master seed.")
+@click.option("--split", type=click.Choice(["test", "train", "validation"]), default="test", show_default=True)
+@click.option("--generator", default=None, help="uniform or category (default: category for datasets with categories).")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="JSON-lines file.")
+def sequences(name_or_path, n, seed, split, generator, out):
+    """Generate N online sequences of a prepared dataset and write them with their SHA-256."""
+    from packbench.datasets.sequences import generate_sequences, write_sequences
+    from packbench.datasets.store import DatasetError, load_dataset
+    from packbench.env.factory import make_generator
+
+    try:
+        ds = load_dataset(name_or_path)
+        gen, gen_id = make_generator(ds, generator)
+    except (DatasetError, ValueError, KeyError) as exc:
+        fail(str(exc))
+    seqs = generate_sequences(gen, n, seed, split)
+    sha = write_sequences(out, seqs, {"dataset": ds.name, "dataset_config_hash": ds.config_hash,
+                                      "generator": gen_id, "seed": seed, "split": split})
+    mean_len = sum(len(s) for s in seqs) / max(1, len(seqs))
+    click.echo(f"wrote {len(seqs)} {split} sequences ({mean_len:.1f} items each) to {out}  sha256 {sha}")
+
+
+if __name__ == "__main__":  # pragma: no cover
     main()

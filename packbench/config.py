@@ -111,6 +111,7 @@ class DecomposeConfig:
             convex and not decomposed.
         timeout_s: per-object time limit for CoACD (in a worker process).
         preprocess: CoACD ``preprocess_mode`` (``off`` is right for watertight input).
+        seed: CoACD's random seed; fixed so a decomposition is reproducible.
     """
 
     preset: str = "default"
@@ -119,6 +120,7 @@ class DecomposeConfig:
     convex_tol: float = 0.01
     timeout_s: float = 120.0
     preprocess: str = "off"
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -179,11 +181,21 @@ class SimConfig:
         time_step_s: physics step, seconds.
         friction: lateral friction, objects and container.
         restitution: 0 (no bounce).
+        density_kg_m3: uniform object density; mass = density * volume.
+        world_scale: lengths inside PyBullet are metres times this (gravity scaled alike, so
+            time stays real); outside :mod:`packbench.env.sim` everything is metres.
+        collision_margin_m: Bullet collision margin of object hulls, in real metres.
+        solver_iterations: constraint-solver iterations per step.
         release_clearance_m: gap between the object's bottom and the landing height at release.
         linear_speed_tol: an object is at rest below this speed (m/s) ...
         angular_speed_tol: ... and below this angular speed (rad/s).
         check_every: test the rest condition every this many steps.
+        rest_checks: consecutive calm checks needed to call the scene settled.
+        min_sim_time_s: never call a placement settled before this much simulated time.
         max_sim_time_s: hard cap of simulated seconds per placement.
+        unstable_speed: any object faster than this (m/s) marks the simulation unstable.
+        unstable_energy_factor: kinetic energy above this multiple of the potential energy
+            released since the drop (plus a small floor) marks the simulation unstable.
         bounds_tol_m: an object may exceed the container by this much before it counts as out.
     """
 
@@ -191,11 +203,19 @@ class SimConfig:
     time_step_s: float = 1.0 / 240.0
     friction: float = 0.7
     restitution: float = 0.0
+    density_kg_m3: float = 500.0
+    world_scale: float = 10.0
+    collision_margin_m: float = 1e-4
+    solver_iterations: int = 50
     release_clearance_m: float = 0.002
     linear_speed_tol: float = 0.01
     angular_speed_tol: float = 0.2
     check_every: int = 6
+    rest_checks: int = 2
+    min_sim_time_s: float = 0.05
     max_sim_time_s: float = 2.0
+    unstable_speed: float = 5.0
+    unstable_energy_factor: float = 3.0
     bounds_tol_m: float = 0.01
 
 

@@ -65,6 +65,11 @@ class Registry:
         self.kind = kind
         self._specs: dict[tuple[str, int], Spec] = {}
 
+    @staticmethod
+    def _builtins() -> None:
+        # The built-in entries are registered on first lookup, not at ``import packbench``.
+        import packbench._builtins  # noqa: F401
+
     def register(
         self,
         id_: str,
@@ -85,6 +90,7 @@ class Registry:
 
     def spec(self, id_: str) -> Spec:
         """Find a spec; a bare name resolves to its highest version."""
+        self._builtins()
         name, version = parse_id(id_)
         if version is None:
             versions = [v for (n, v) in self._specs if n == name]
@@ -101,9 +107,11 @@ class Registry:
         return spec.load()(**{**spec.kwargs, **kwargs})
 
     def ids(self) -> list[str]:
+        self._builtins()
         return sorted(s.id for s in self._specs.values())
 
     def names(self) -> list[str]:
+        self._builtins()
         return sorted({s.name for s in self._specs.values()})
 
     def __contains__(self, id_: str) -> bool:
@@ -114,6 +122,7 @@ class Registry:
         return True
 
     def __iter__(self):
+        self._builtins()
         return iter(sorted(self._specs.values(), key=lambda s: (s.name, s.version)))
 
 

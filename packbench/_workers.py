@@ -1,0 +1,149 @@
+"""A small supervised process pool: crash isolation and per-task time limits.
+
+Why not ``concurrent.futures``: one segfault in a native library (CoACD, PyBullet) breaks a
+``ProcessPoolExecutor`` for every task, and a hung task blocks it forever. Here each worker is a
+``spawn``-started process (a ``fork``-started pool hangs once the parent has run CoACD) that runs
+one task at a time; the parent knows which task each worker holds, kills a worker whose task
+exceeds its limit, replaces a worker that died, and reports that task as failed with the reason.
+
+``workers=0`` runs tasks in the calling process (no isolation; handy in tests and debuggers).
+"""
+
+from __future__ import annotations
+
+import importlib
+import multiprocessing as mp
+import time
+import traceback
+from dataclasses import dataclass
+from multiprocessing.connection import wait
+from typing import Any, Callable, Iterable
+
+__all__ = ["TaskFailure", "run_tasks"]
+
+
+@dataclass(frozen=True)
+class TaskFailure:
+    """A task that raised, crashed its worker, or ran past its time limit."""
+
+    key: Any
+    reason: str
+    kind: str  # "error" | "crash" | "timeout"
+
+
+def _resolve(fn_path: str) -> Callable:
+    module, _, attr = fn_path.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def _worker_main(fn_path: str, conn, init_path: str | None, init_args: tuple) -> None:
+    if init_path:
+        _resolve(init_path)(*init_args)
+    fn = _resolve(fn_path)
+    while True:
+        msg = conn.recv()
+        if msg is None:
+            return
+        key, args = msg
+        try:
+            conn.send(("ok", key, fn(*args)))
+        except Exception as exc:  # report, keep serving
+            conn.send(("error", key, f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=4)}"))
+
+
+class _Worker:
+    def __init__(self, ctx, fn_path: str, init_path: str | None, init_args: tuple):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(fn_path, child, init_path, init_args), daemon=True)
+        self.proc.start()
+        child.close()
+        self.task: Any = None
+        self.started = 0.0
+
+    def give(self, key: Any, args: tuple) -> None:
+        self.task, self.started = key, time.monotonic()
+        self.conn.send((key, args))
+
+    def kill(self) -> None:
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(timeout=5)
+        self.conn.close()
+
+
+def run_tasks(
+    fn_path: str,
+    tasks: Iterable[tuple[Any, tuple]],
+    on_result: Callable[[Any, Any], None],
+    workers: int = 1,
+    timeout_s: float | None = None,
+    init_path: str | None = None,
+    init_args: tuple = (),
+) -> None:
+    """Run ``fn(*args)`` for each ``(key, args)`` and call ``on_result(key, result_or_failure)``.
+
+    Args:
+        fn_path: ``"module:function"`` importable in a fresh interpreter.
+        tasks: ``(key, args)`` pairs; args must be picklable.
+        on_result: called in the parent, in completion order, with the result or a
+            :class:`TaskFailure`.
+        workers: number of worker processes (0 = in-process, no isolation or time limit).
+        timeout_s: per-task wall-clock limit in seconds (None = no limit).
+        init_path: optional ``"module:function"`` run once in each worker before tasks.
+    """
+    tasks = list(tasks)
+    if workers <= 0:
+        if init_path:
+            _resolve(init_path)(*init_args)
+        fn = _resolve(fn_path)
+        for key, args in tasks:
+            try:
+                on_result(key, fn(*args))
+            except Exception as exc:
+                on_result(key, TaskFailure(key, f"{type(exc).__name__}: {exc}", "error"))
+        return
+    ctx = mp.get_context("spawn")
+    pending = list(reversed(tasks))
+    pool = [_Worker(ctx, fn_path, init_path, init_args) for _ in range(min(workers, max(1, len(tasks))))]
+    try:
+        for w in pool:
+            if pending:
+                w.give(*pending.pop())
+        while any(w.task is not None for w in pool):
+            busy = [w for w in pool if w.task is not None]
+            ready = wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=0.5)
+            now = time.monotonic()
+            for i, w in enumerate(pool):
+                if w.task is None:
+                    continue
+                result = None
+                if w.conn in ready:
+                    try:
+                        status, key, payload = w.conn.recv()
+                        result = payload if status == "ok" else TaskFailure(key, payload.splitlines()[0], "error")
+                    except (EOFError, OSError):
+                        result = None
+                if result is None and (not w.proc.is_alive() or w.proc.sentinel in ready):
+                    code = w.proc.exitcode
+                    result = TaskFailure(w.task, f"worker process died (exit code {code})", "crash")
+                elif result is None and timeout_s is not None and now - w.started > timeout_s:
+                    result = TaskFailure(w.task, f"time limit of {timeout_s:g} s exceeded", "timeout")
+                if result is None:
+                    continue
+                key = w.task
+                w.task = None
+                if isinstance(result, TaskFailure) and result.kind in ("crash", "timeout"):
+                    w.kill()
+                    pool[i] = w = _Worker(ctx, fn_path, init_path, init_args)
+                on_result(key, result)
+                if pending:
+                    w.give(*pending.pop())
+    finally:
+        for w in pool:
+            try:
+                if w.proc.is_alive() and w.task is None:
+                    w.conn.send(None)
+                    w.proc.join(timeout=2)
+            except (OSError, BrokenPipeError):
+                pass
+            w.kill()

@@ -1,0 +1,262 @@
+"""Benchmark metrics over tables of episode results (SPEC §9).
+
+The input of every function here is a per-episode table (one row per ``(method, sequence)``)
+with the columns of :data:`EPISODE_COLUMNS`, as produced by :func:`episodes_to_frame` from
+:class:`~packbench.types.EpisodeResult` objects or read back from a run's episode file.
+:func:`summarize` reduces it to one row per method with the paper's columns (mean utility,
+gap to the best, variance in units of 10^-3, mean number packed, decision time per object)
+plus product utility, a 95% confidence interval of the mean utility and termination counts.
+
+pandas is imported at module level: this module is only imported by the benchmark commands,
+never from ``packbench/__init__.py``.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+import pandas as pd
+
+from packbench.types import EpisodeResult
+
+__all__ = [
+    "EPISODE_COLUMNS",
+    "SUMMARY_COLUMNS",
+    "MetricsError",
+    "episodes_to_frame",
+    "check_same_sequences",
+    "summarize",
+    "method_order",
+]
+
+#: Per-episode columns (and their dtypes) that :func:`summarize` reads.
+EPISODE_COLUMNS: dict[str, str] = {
+    "method": "object",
+    "sequence_id": "int64",
+    "utility": "float64",
+    "n_packed": "int64",
+    "product_utility": "float64",
+    "decision_time_mean_s": "float64",
+    "n_decisions": "int64",
+    "termination": "object",
+    "seed": "int64",
+    "sim_mode": "object",
+}
+
+#: Columns of the table returned by :func:`summarize`, in order.
+SUMMARY_COLUMNS: tuple[str, ...] = (
+    "method",
+    "utility_mean",
+    "gap",
+    "utility_var_1e3",
+    "n_packed_mean",
+    "decision_time_s",
+    "product_utility_mean",
+    "utility_std",
+    "utility_ci95",
+    "utility_ci95_low",
+    "utility_ci95_high",
+    "n_episodes",
+    "n_decisions",
+    "terminations",
+    "sim_mode",
+)
+
+# Two-sided 95% quantile of the standard normal: the CI is a normal approximation of the mean.
+_Z95 = 1.96
+# Mean utilities closer than this (a fraction of the container volume) are ties when ranking:
+# far below any meaningful difference, it only absorbs floating-point summation order.
+_TIE_DECIMALS = 12
+_TIE_TOL = 10.0 ** -_TIE_DECIMALS
+
+
+class MetricsError(ValueError):
+    """An episode table that cannot be summarised (missing columns, mismatched sequences...)."""
+
+
+def episodes_to_frame(results: Iterable[EpisodeResult]) -> pd.DataFrame:
+    """Flatten episode results into the per-episode table.
+
+    Args:
+        results: episode outcomes, any order.
+
+    Returns:
+        DataFrame with the columns of :data:`EPISODE_COLUMNS`, one row per result, in input
+        order. ``decision_time_mean_s`` is the mean of ``decision_times`` in seconds (NaN for
+        an episode without decisions) and ``n_decisions`` their count, so that
+        ``decision_time_mean_s * n_decisions`` recovers the episode's total decision seconds.
+    """
+    rows = []
+    for r in results:
+        times = np.asarray(r.decision_times, dtype=np.float64)
+        rows.append(
+            {
+                "method": str(r.method),
+                "sequence_id": int(r.sequence_id),
+                "utility": float(r.utility),
+                "n_packed": int(r.n_packed),
+                "product_utility": float(r.product_utility),
+                "decision_time_mean_s": float(times.mean()) if times.size else float("nan"),
+                "n_decisions": int(times.size),
+                "termination": str(r.termination),
+                "seed": int(r.seed),
+                "sim_mode": str(r.sim_mode),
+            }
+        )
+    frame = pd.DataFrame(rows, columns=list(EPISODE_COLUMNS))
+    return frame.astype(EPISODE_COLUMNS)
+
+
+def _validate(df: pd.DataFrame) -> None:
+    """Raise :class:`MetricsError` unless ``df`` is a non-empty, well-formed episode table."""
+    if not isinstance(df, pd.DataFrame):
+        raise MetricsError(f"episode table: expected a pandas DataFrame, got {type(df).__name__}")
+    needed = [c for c in EPISODE_COLUMNS if c not in ("seed", "sim_mode")]
+    missing = [c for c in needed if c not in df.columns]
+    if missing:
+        raise MetricsError(
+            f"episode table: missing column(s) {', '.join(missing)}; has {', '.join(map(str, df.columns))}"
+        )
+    if df.empty:
+        raise MetricsError("episode table: no episodes to summarise")
+    bad = df.index[~np.isfinite(df["utility"].to_numpy(dtype=np.float64))]
+    if len(bad):
+        raise MetricsError(f"episode table: non-finite utility in row(s) {list(bad[:10])}")
+
+
+def check_same_sequences(df: pd.DataFrame) -> None:
+    """Check that every method was run exactly once on the same set of sequences.
+
+    Comparing means over different sequence sets (a crashed worker, a partial resume) would
+    silently bias the gap column, so this is checked before any summary.
+
+    Args:
+        df: per-episode table with ``method`` and ``sequence_id`` columns.
+
+    Raises:
+        MetricsError: a ``(method, sequence_id)`` pair occurs twice, or two methods' sets of
+            sequence ids differ (the message names the methods and example missing ids).
+    """
+    dup = df.duplicated(subset=["method", "sequence_id"], keep=False)
+    if dup.any():
+        pairs = df.loc[dup, ["method", "sequence_id"]].drop_duplicates().head(5)
+        shown = ", ".join(f"{m}#{s}" for m, s in pairs.itertuples(index=False))
+        raise MetricsError(f"episode table: duplicate episodes for (method, sequence_id): {shown}")
+    sets = {m: frozenset(g["sequence_id"].tolist()) for m, g in df.groupby("method", sort=True)}
+    union = frozenset().union(*sets.values())
+    short = {m: sorted(union - s) for m, s in sets.items() if s != union}
+    if short:
+        detail = "; ".join(
+            f"{m} lacks {len(ids)} (e.g. {', '.join(map(str, ids[:5]))})" for m, ids in short.items()
+        )
+        raise MetricsError(
+            f"methods were not run on the same sequences ({len(union)} sequence ids in all): {detail}. "
+            "Pass same_sequences=False to summarise anyway."
+        )
+
+
+def _terminations(reasons: pd.Series) -> str:
+    """Compact ``"reason=count"`` string, most frequent first, ties by name.
+
+    ``"error: <message>"`` reasons are counted together as ``error``: the message stays in
+    the episode table, and free text would make the summary unreadable.
+    """
+    norm = reasons.astype(str).map(lambda r: "error" if r.startswith("error") else r)
+    counts = norm.value_counts()
+    ordered = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
+    return ", ".join(f"{k}={int(v)}" for k, v in ordered)
+
+
+def _method_row(method: str, g: pd.DataFrame) -> dict:
+    """Per-method statistics except the gap (which needs every method)."""
+    u = g["utility"].to_numpy(dtype=np.float64)
+    n = u.size
+    mean = float(u.mean())
+    # Sample std (n - 1) for the CI of the mean; undefined with a single episode.
+    std = float(u.std(ddof=1)) if n > 1 else float("nan")
+    ci = _Z95 * std / np.sqrt(n) if n > 1 else float("nan")
+    n_dec = g["n_decisions"].to_numpy(dtype=np.int64)
+    t_mean = g["decision_time_mean_s"].to_numpy(dtype=np.float64)
+    # Total decision seconds over total decisions ("per object"): long episodes weigh more,
+    # exactly as if every decision's time had been pooled. Episodes without decisions add 0.
+    total_s = float(np.where(n_dec > 0, t_mean * n_dec, 0.0).sum())
+    total_n = int(n_dec.sum())
+    modes = sorted(set(g["sim_mode"].astype(str))) if "sim_mode" in g else []
+    return {
+        "method": method,
+        "utility_mean": mean,
+        # Population variance, as the paper defines it: sum (u_i - u_bar)^2 / n.
+        "utility_var_1e3": float(np.mean((u - mean) ** 2)) * 1e3,
+        "n_packed_mean": float(g["n_packed"].to_numpy(dtype=np.float64).mean()),
+        "decision_time_s": total_s / total_n if total_n else float("nan"),
+        "product_utility_mean": float(g["product_utility"].to_numpy(dtype=np.float64).mean()),
+        "utility_std": std,
+        "utility_ci95": ci,
+        "utility_ci95_low": mean - ci,
+        "utility_ci95_high": mean + ci,
+        "n_episodes": int(n),
+        "n_decisions": total_n,
+        "terminations": _terminations(g["termination"]),
+        "sim_mode": "+".join(modes),
+    }
+
+
+def summarize(df: pd.DataFrame, *, same_sequences: bool = True) -> pd.DataFrame:
+    """Summarise a per-episode table into one row per method (SPEC §9).
+
+    Args:
+        df: per-episode table (:data:`EPISODE_COLUMNS`; ``seed`` and ``sim_mode`` optional).
+        same_sequences: when True (default), require every method to have been run once on
+            the same set of sequence ids (see :func:`check_same_sequences`).
+
+    Returns:
+        DataFrame with :data:`SUMMARY_COLUMNS`, sorted by mean utility descending (means within
+        1e-12 tie), ties by method name, index ``0..m-1``:
+
+        * ``utility_mean``: mean utility ū (fraction of the container volume);
+        * ``gap``: (ū* − ū) / ū* with ū* the best method's mean, as a fraction (exactly 0
+          for the best and for means within 1e-12 of it; 0 for all when ū* = 0);
+        * ``utility_var_1e3``: population variance Σ(u_i − ū)²/n multiplied by 10³, i.e.
+          expressed in units of 10⁻³;
+        * ``n_packed_mean``: mean number of packed objects per episode;
+        * ``decision_time_s``: seconds per decision = total decision seconds / total decisions
+          over the method's episodes (one decision per object offered), NaN without decisions;
+        * ``product_utility_mean``: mean product utility (fraction);
+        * ``utility_std``: sample standard deviation (n − 1) of the utility;
+        * ``utility_ci95``: half-width 1.96·s/√n of the normal-approximation 95% confidence
+          interval of ū, with ``utility_ci95_low`` / ``_high`` its ends (NaN when n = 1);
+        * ``n_episodes``, ``n_decisions``: counts;
+        * ``terminations``: ``"reason=count, ..."``, most frequent first;
+        * ``sim_mode``: the simulation mode(s) seen, joined by ``+``.
+
+    Raises:
+        MetricsError: malformed table, or mismatched sequence sets with ``same_sequences``.
+    """
+    _validate(df)
+    if same_sequences:
+        check_same_sequences(df)
+    rows = [_method_row(str(m), g) for m, g in df.groupby(df["method"].astype(str), sort=True)]
+    out = pd.DataFrame(rows)
+    best = float(out["utility_mean"].max())
+    # Means that differ only by float summation order (0.4 + 0.2 vs 0.3 + 0.3) are ties.
+    tied = (best - out["utility_mean"]) <= _TIE_TOL
+    gap = (best - out["utility_mean"]) / best if best > 0 else 0.0
+    out["gap"] = np.where(tied, 0.0, gap)
+    key = out["utility_mean"].round(_TIE_DECIMALS)
+    out = out.assign(_key=key).sort_values(["_key", "method"], ascending=[False, True], kind="mergesort")
+    return out.reset_index(drop=True)[list(SUMMARY_COLUMNS)]
+
+
+def method_order(df: pd.DataFrame) -> list[str]:
+    """Methods of an episode table ordered as in :func:`summarize` (best mean utility first).
+
+    Args:
+        df: per-episode table with ``method`` and ``utility`` columns.
+
+    Returns:
+        Method names; plots use this so colours and positions match the summary tables.
+    """
+    means = df.groupby(df["method"].astype(str))["utility"].mean()
+    return sorted(means.index, key=lambda m: (-round(float(means[m]), _TIE_DECIMALS), m))
+

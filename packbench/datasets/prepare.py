@@ -1,0 +1,405 @@
+"""The per-mesh preparation pipeline (SPEC §6) and the dataset build around it.
+
+Per object::
+
+    check -> watertight -> rescale -> centre of mass to origin -> stable poses
+          -> convex parts -> simulator check of each pose -> dedup (Alg. 2) -> surface points
+
+Each stage's result is cached under ``<data root>/cache/stages/<stage>/`` keyed by a hash of
+its inputs and of only the config fields it reads, so changing one tolerance recomputes only
+the stages it affects. A finished object leaves a record in ``<out>/.work/objects/``; a re-run
+with unchanged inputs and config reuses it and does no work, and a run killed mid-way resumes
+from the records (files are written atomically, the manifest last).
+
+Objects run in supervised ``spawn`` worker processes (:mod:`packbench._workers`): a crash in a
+native library or a time-out rejects that object with the reason and the batch continues.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+import packbench
+from packbench._io import atomic_save_npz, atomic_write_json, canonical_json
+from packbench.config import PrepareConfig, config_hash, from_dict, to_dict
+from packbench.types import PreparedObject, Shape, StablePose
+
+__all__ = ["PrepareReport", "prepare_dataset", "prepare_object", "shape_hash", "PrepareError"]
+
+
+class PrepareError(RuntimeError):
+    """Nothing could be prepared (or ``strict`` and something was rejected)."""
+
+
+@dataclass
+class PrepareReport:
+    """What a :func:`prepare_dataset` run did."""
+
+    path: Path
+    n_shapes: int = 0
+    n_raw_poses: int = 0
+    n_verified_poses: int = 0
+    n_poses: int = 0
+    rejected: list[dict] = field(default_factory=list)
+    n_reused: int = 0
+    seconds: float = 0.0
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+
+
+def shape_hash(shape: Shape) -> str:
+    """Content hash of a shape's geometry (vertices rounded to 1e-9 m, faces, parts, scale)."""
+    h = hashlib.sha256()
+    h.update(np.round(np.asarray(shape.vertices, np.float64), 9).tobytes())
+    h.update(np.asarray(shape.faces, np.int64).tobytes())
+    for v, f in shape.parts or ():
+        h.update(np.round(np.asarray(v, np.float64), 9).tobytes())
+        h.update(np.asarray(f, np.int64).tobytes())
+    h.update(repr(float(shape.scale)).encode())
+    return h.hexdigest()
+
+
+def _key(*parts: Any) -> str:
+    return hashlib.sha256(canonical_json(list(parts)).encode()).hexdigest()[:32]
+
+
+class _StageCache:
+    """JSON cache of one stage's results (atomic writes, tolerant of corrupt entries)."""
+
+    def __init__(self, root: Path | None):
+        self.root = root
+
+    def get_or_compute(self, stage: str, key: str, compute: Callable[[], Any]) -> tuple[Any, bool]:
+        if self.root is None:
+            return compute(), False
+        path = self.root / stage / f"{key}.json"
+        if path.exists():
+            try:
+                return json.loads(path.read_text()), True
+            except json.JSONDecodeError:
+                pass  # a torn write from an old version; recompute
+        value = compute()
+        atomic_write_json(path, value, indent=None)
+        return value, False
+
+
+def _check_shape(shape: Shape) -> None:
+    v, f = np.asarray(shape.vertices), np.asarray(shape.faces)
+    if v.ndim != 2 or v.shape[1:] != (3,) or len(v) == 0 or f.ndim != 2 or len(f) == 0:
+        raise ValueError("empty mesh (no vertices or no faces)")
+    if not np.isfinite(v).all():
+        raise ValueError("non-finite (NaN or inf) vertex coordinates")
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError("faces index missing vertices")
+
+
+def _sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator):
+    """Area-weighted uniform surface samples: points and face normals, (n, 3) float32 each."""
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    idx = rng.choice(len(faces), size=n, p=area / area.sum())
+    u, w = rng.random((2, n))
+    flip = u + w > 1.0
+    u[flip], w[flip] = 1.0 - u[flip], 1.0 - w[flip]
+    t = tri[idx]
+    pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + w[:, None] * (t[:, 2] - t[:, 0])
+    normals = cross[idx] / np.maximum(area[idx], 1e-300)[:, None]
+    return pts.astype(np.float32), normals.astype(np.float32)
+
+
+def _poses_to_json(poses: list[StablePose]) -> list[dict]:
+    from packbench.datasets.store import pose_to_entry
+
+    return [pose_to_entry(p) for p in poses]
+
+
+def _poses_from_json(data: list[dict]) -> list[StablePose]:
+    from packbench.datasets.store import pose_from_entry
+
+    return [pose_from_entry(d) for d in data]
+
+
+def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | None) -> dict:
+    """Run the whole pipeline on one shape and write its files under ``out_dir``.
+
+    Returns ``{"entry": manifest entry, "n_raw_poses", "n_verified_poses", "times": {stage: s}}``.
+    Raises an exception whose message is the rejection reason (the caller records it).
+    """
+    import trimesh
+
+    from packbench.datasets.decompose import decompose, use_source_parts
+    from packbench.datasets.meshio import write_mesh_obj, write_parts_obj
+    from packbench.datasets.watertight import make_watertight
+    from packbench.poses.dedup import dedup_poses
+    from packbench.poses.stable import compute_stable_poses
+    from packbench.poses.verify import keep_verified, verify_poses
+
+    cfg: PrepareConfig = from_dict(PrepareConfig, cfg_dict)
+    cache = _StageCache(Path(cache_dir) / "stages" if cache_dir else None)
+    times: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        times[stage] = times.get(stage, 0.0) + now - clock
+        clock = now
+
+    _check_shape(shape)
+    wt = make_watertight(shape, cfg.watertight)
+    lap("watertight")
+    mesh = trimesh.Trimesh(wt.vertices, wt.faces, process=False)
+    scale = 1.0
+    if cfg.target_extent_m > 0:
+        scale = cfg.target_extent_m / float(mesh.extents.max())
+    com = np.asarray(mesh.center_mass) * scale
+    verts = np.asarray(mesh.vertices) * scale - com  # object frame: centre of mass at the origin
+    mesh = trimesh.Trimesh(verts, mesh.faces, process=False)
+    geo = hashlib.sha256(np.round(verts, 9).tobytes() + np.asarray(mesh.faces, np.int64).tobytes()).hexdigest()
+
+    raw_json, _ = cache.get_or_compute(
+        "stable", _key(geo, to_dict(cfg.stable)), lambda: _poses_to_json(compute_stable_poses(mesh, cfg.stable))
+    )
+    raw = _poses_from_json(raw_json)
+    if not raw:
+        raise ValueError("no planar-stable pose found")
+    lap("stable")
+
+    if shape.parts:
+        src_parts = [(np.asarray(v) * scale - com, np.asarray(f)) for v, f in shape.parts]
+        parts = use_source_parts(src_parts, cfg.decompose)
+        decomp_method = "source-parts"
+    else:
+        res = decompose(verts, mesh.faces, cfg.decompose, cache_dir=Path(cache_dir) / "coacd" if cache_dir else None,
+                        name=shape.name)
+        parts, decomp_method = list(res.parts), res.method
+    lap("decompose")
+
+    parts_hash = hashlib.sha256(b"".join(np.round(v, 9).tobytes() + f.tobytes() for v, f in parts)).hexdigest()
+    ver_json, _ = cache.get_or_compute(
+        "verify",
+        _key(parts_hash, raw_json, float(mesh.volume), to_dict(cfg.verify)),
+        lambda: _poses_to_json(verify_poses(parts, float(mesh.volume), raw, cfg.verify)),
+    )
+    verified_all = _poses_from_json(ver_json)
+    verified = keep_verified(verified_all) if cfg.verify.enabled else verified_all
+    if not verified:
+        raise ValueError(f"none of {len(raw)} stable pose(s) survived the simulator check")
+    lap("verify")
+
+    kept_json, _ = cache.get_or_compute(
+        "dedup", _key(geo, ver_json, to_dict(cfg.dedup)),
+        lambda: _poses_to_json(dedup_poses(mesh, verified, cfg.dedup)),
+    )
+    kept = _poses_from_json(kept_json)
+    lap("dedup")
+
+    name = shape.name
+    out = Path(out_dir)
+    seed = int.from_bytes(hashlib.sha256(f"{cfg.seed}:{name}".encode()).digest()[:8], "little")
+    pts, normals = _sample_surface(verts, np.asarray(mesh.faces), cfg.n_points, np.random.default_rng(seed))
+    write_mesh_obj(out / "meshes" / f"{name}.obj", verts, mesh.faces)
+    write_parts_obj(out / "parts" / f"{name}.obj", parts)
+    atomic_save_npz(out / "points" / f"{name}.npz", points=pts, normals=normals)
+    lap("write")
+
+    qa = dict(wt.qa)
+    qa.update({"watertight_method": wt.method, "decomposition": decomp_method,
+               "parts_volume_ratio": float(sum(trimesh.Trimesh(v, f).volume for v, f in parts) / mesh.volume)})
+    obj = PreparedObject(
+        name=name, volume=float(mesh.volume), extents=tuple(float(e) for e in mesh.extents), poses=tuple(kept),
+        mesh_file=f"meshes/{name}.obj", parts_file=f"parts/{name}.obj", points_file=f"points/{name}.npz",
+        n_hulls=len(parts), category=shape.category, source=dict(shape.provenance), licence=shape.licence, qa=qa,
+    )
+    from packbench.datasets.store import object_to_entry
+
+    entry = object_to_entry(obj, {"scale": float(shape.scale * scale), "n_raw_poses": len(raw),
+                                  "n_verified_poses": len(verified)})
+    return {"entry": json.loads(canonical_json(entry)), "times": times}
+
+
+_SAFE = re.compile(r"[^A-Za-z0-9_.\-]+")
+
+
+def _safe_name(name: str) -> str:
+    return _SAFE.sub("_", name).strip("._") or "object"
+
+
+def prepare_dataset(
+    shapes: Iterable[Any],
+    out_dir: str | Path,
+    cfg: PrepareConfig = PrepareConfig(),
+    *,
+    name: str = "",
+    sources: list[dict] | None = None,
+    env_hints: dict | None = None,
+    workers: int = 1,
+    timeout_s: float = 600.0,
+    strict: bool = False,
+    progress: bool = True,
+    use_cache: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> PrepareReport:
+    """Prepare every shape into a dataset folder and write its manifest (see :mod:`.store`).
+
+    Args:
+        shapes: :class:`Shape` objects, or records with ``name``, ``source`` and ``reason``
+            attributes for inputs a source could not read (recorded as rejected).
+        out_dir: the dataset folder (created).
+        cfg: the resolved prepare config (its hash is recorded).
+        name: dataset name recorded in the manifest.
+        sources: descriptions of the sources the shapes came from.
+        env_hints: recipe hints for the environment (e.g. ``{"dtheta": 1.5708}``).
+        workers: supervised worker processes (0 = in this process, no isolation).
+        timeout_s: per-object time limit, seconds (needs ``workers >= 1``).
+        strict: raise :class:`PrepareError` if any input was rejected.
+        progress: show a progress bar with ETA on stderr.
+        use_cache: reuse stage caches and finished-object records.
+        log: called with one line per rejected input (default: print to stderr).
+
+    Returns:
+        a :class:`PrepareReport`.
+
+    Raises:
+        PrepareError: when nothing could be prepared, or ``strict`` and something was rejected.
+    """
+    from packbench._workers import TaskFailure, run_tasks
+    from packbench.paths import cache_root
+
+    t0 = time.perf_counter()
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    out = Path(out_dir).expanduser().resolve()
+    work = out / ".work" / "objects"
+    cfg_d = to_dict(cfg)
+    chash = config_hash(cfg)
+    cache_dir = str(cache_root()) if use_cache else None
+
+    order: list[str] = []
+    rejected: dict[str, dict] = {}
+    records: dict[str, dict] = {}
+    todo: list[tuple[str, tuple]] = []
+    seen: set[str] = set()
+    for item in shapes:
+        if not isinstance(item, Shape):
+            nm = _safe_name(str(getattr(item, "name", "input")))
+            rejected[nm] = {"name": nm, "source": getattr(item, "source", {}), "stage": "read",
+                            "reason": str(getattr(item, "reason", "unreadable input"))}
+            order.append(nm)
+            continue
+        nm = _safe_name(item.name)
+        base, k = nm, 1
+        while nm in seen:
+            k += 1
+            nm = f"{base}_{k}"
+        seen.add(nm)
+        if nm != item.name:
+            item = Shape(nm, item.vertices, item.faces, item.provenance, item.licence, item.parts, item.category, item.scale)
+        order.append(nm)
+        okey = _key(shape_hash(item), chash, item.category, item.provenance, item.licence, packbench.__version__)
+        rec_path = work / f"{nm}.json"
+        if use_cache and rec_path.exists():
+            try:
+                rec = json.loads(rec_path.read_text())
+                if rec.get("key") == okey and _files_present(out, rec):
+                    records[nm] = rec
+                    continue
+            except json.JSONDecodeError:
+                pass
+        todo.append((nm, (item, cfg_d, str(out), cache_dir, okey)))
+
+    report = PrepareReport(path=out, n_reused=len(records))
+    bar = _progress(len(todo), progress, name)
+
+    def on_result(nm: str, result: Any) -> None:
+        if isinstance(result, TaskFailure):
+            src = next((a[0].provenance for k, a in todo if k == nm), {})
+            rejected[nm] = {"name": nm, "source": src, "stage": "prepare", "reason": result.reason}
+            atomic_write_json(work / f"{nm}.rejected.json", rejected[nm])
+            log(f"rejected {nm}: {result.reason}")
+        else:
+            records[nm] = result
+            atomic_write_json(work / f"{nm}.json", result)
+        bar.update(1)
+
+    run_tasks("packbench.datasets.prepare:_prepare_task", todo, on_result, workers=workers,
+              timeout_s=timeout_s if workers > 0 else None)
+    bar.close()
+
+    entries = [records[n]["entry"] for n in order if n in records]
+    rej = [rejected[n] for n in order if n in rejected]
+    for rec in records.values():
+        for stage, s in rec.get("times", {}).items():
+            report.stage_seconds[stage] = report.stage_seconds.get(stage, 0.0) + s
+    report.n_shapes = len(entries)
+    report.n_raw_poses = sum(e["n_raw_poses"] for e in entries)
+    report.n_verified_poses = sum(e["n_verified_poses"] for e in entries)
+    report.n_poses = sum(len(e["poses"]) for e in entries)
+    report.rejected = rej
+    _write_manifest(out, name, cfg_d, chash, sources or [], env_hints or {}, entries, rej, report)
+    atomic_write_json(out / "timings.json", {n: records[n].get("times", {}) for n in order if n in records})
+    report.seconds = time.perf_counter() - t0
+    if not entries:
+        raise PrepareError(f"{out}: nothing could be prepared ({len(rej)} input(s) rejected)")
+    if strict and rej:
+        raise PrepareError(f"{out}: {len(rej)} input(s) rejected (--strict): " + "; ".join(
+            f"{r['name']}: {r['reason']}" for r in rej[:5]))
+    return report
+
+
+def _prepare_task(shape: Shape, cfg_d: dict, out: str, cache_dir: str | None, okey: str) -> dict:
+    result = prepare_object(shape, cfg_d, out, cache_dir)
+    result["key"] = okey
+    return result
+
+
+def _files_present(out: Path, rec: dict) -> bool:
+    e = rec.get("entry", {})
+    return all((out / e.get(k, "\0")).exists() for k in ("mesh", "parts", "points"))
+
+
+def _write_manifest(out: Path, name: str, cfg_d: dict, chash: str, sources: list, env_hints: dict,
+                    entries: list, rejected: list, report: PrepareReport) -> None:
+    from packbench.datasets.store import SCHEMA_VERSION
+
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "packbench_version": packbench.__version__,
+        "name": name,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "units": "metres",
+        "container_m": cfg_d["container"] if isinstance(cfg_d["container"], list) else
+        [cfg_d["container"][k] for k in ("sx", "sy", "sz")],
+        "config": cfg_d,
+        "config_hash": chash,
+        "sources": sources,
+        "env_hints": env_hints,
+        "stats": {"n_shapes": report.n_shapes, "n_raw_poses": report.n_raw_poses,
+                  "n_verified_poses": report.n_verified_poses, "n_poses": report.n_poses,
+                  "n_rejected": len(rejected)},
+        "objects": entries,
+        "rejected": rejected,
+    }
+    atomic_write_json(out / "manifest.json", manifest)
+
+
+class _NoBar:
+    def update(self, n: int) -> None: ...
+    def close(self) -> None: ...
+
+
+def _progress(total: int, enabled: bool, name: str):
+    if not enabled or total == 0:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=f"prepare {name}".strip(), unit="obj", file=sys.stderr, dynamic_ncols=True)

@@ -1,0 +1,286 @@
+"""Online problem instances: sequence generators (SPEC §7), after Jumanji's ``bin_pack/generator.py``.
+
+A :class:`SequenceGenerator` maps a ``numpy.random.Generator`` to an :class:`ItemSequence`.
+Concrete generators:
+
+* :class:`UniformGenerator` — a shape uniformly, then one of its kept stable poses uniformly
+  (bootstrap sampling, with replacement), then a uniform yaw; the paper's default emitter.
+* :class:`CategoryGenerator` — Kitchen: a category uniformly, then an object of it uniformly, in
+  its *most stable* pose (highest quasi-static probability).
+* :class:`FileGenerator` — replays sequences from a JSON-lines file.
+
+Each generator draws until the summed object volume exceeds ``margin`` times the container
+volume plus ``extra_items`` more objects, so an episode (even with a buffer of K) never runs out
+of objects before the bin is full.
+
+Seeds: sequence ``i`` of split ``s`` uses ``SeedSequence(seed, spawn_key=(SPLITS[s], i))``, so
+train and test streams are disjoint by construction (:func:`assert_disjoint` checks it) and a
+sequence does not depend on how many others are drawn. This module needs numpy only — no
+PyBullet, no torch.
+"""
+
+from __future__ import annotations
+
+import abc
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from packbench._io import atomic_write_text, canonical_json
+from packbench.types import Container, Item, ItemSequence, PreparedObject
+
+__all__ = [
+    "SPLITS",
+    "SequenceGenerator",
+    "UniformGenerator",
+    "CategoryGenerator",
+    "FileGenerator",
+    "generate_sequences",
+    "sequence_rng",
+    "sequences_sha256",
+    "write_sequences",
+    "read_sequences",
+    "assert_disjoint",
+    "SequenceFileError",
+]
+
+#: Seed-stream keys of the splits; never reuse a key for another split.
+SPLITS = {"test": 0, "train": 1, "validation": 2}
+
+_FORMAT = "packbench-sequences"
+_FORMAT_VERSION = 1
+
+
+class SequenceFileError(ValueError):
+    """A sequence file is malformed or its content does not match its recorded hash."""
+
+
+def sequence_rng(seed: int, index: int, split: str = "test") -> np.random.Generator:
+    """The generator for sequence ``index`` of ``split`` under master ``seed``."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; known: {', '.join(SPLITS)}")
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(SPLITS[split], int(index))))
+
+
+class SequenceGenerator(abc.ABC):
+    """Abstract emitter of online packing problems."""
+
+    #: dataset name recorded in the emitted sequences
+    dataset: str = ""
+
+    @abc.abstractmethod
+    def __call__(self, rng: np.random.Generator) -> ItemSequence:
+        """Draw one sequence using only ``rng``."""
+
+
+@dataclass
+class _VolumeBudget:
+    """Stop rule shared by the generators: Σ volume > margin · V(C), then ``extra_items`` more."""
+
+    container: Container
+    margin: float = 1.25
+    extra_items: int = 10
+
+    def draw(self, rng: np.random.Generator, pick, volume_of) -> tuple[Item, ...]:
+        items: list[Item] = []
+        total, extra = 0.0, 0
+        target = self.margin * self.container.volume
+        while extra < self.extra_items:
+            item = pick(rng)
+            items.append(item)
+            total += volume_of(item.object)
+            if total > target:
+                extra += 1
+            if len(items) > 100_000:  # tiny objects in a huge bin: refuse rather than hang
+                raise ValueError("sequence exceeds 100000 items; objects too small for the container")
+        return tuple(items)
+
+
+def _yaw(rng: np.random.Generator) -> float:
+    return float(rng.uniform(0.0, 2.0 * math.pi))
+
+
+class UniformGenerator(SequenceGenerator):
+    """Shape uniform, then pose uniform (bootstrap, with replacement), then yaw uniform (SPEC §7).
+
+    Args:
+        objects: the dataset's prepared objects (each with at least one pose).
+        container: the bin the sequences are meant for (sets the volume budget).
+        margin: stop once Σ volume exceeds ``margin`` times the bin volume ...
+        extra_items: ... and then draw this many more (covers a buffer of that size).
+        dataset: dataset name recorded in each sequence.
+    """
+
+    def __init__(
+        self,
+        objects: Sequence[PreparedObject],
+        container: Container = Container(),
+        margin: float = 1.25,
+        extra_items: int = 10,
+        dataset: str = "",
+    ):
+        if not objects:
+            raise ValueError("UniformGenerator needs at least one object")
+        self.objects = list(objects)
+        self._volume = {o.name: o.volume for o in self.objects}
+        self.budget = _VolumeBudget(container, margin, extra_items)
+        self.dataset = dataset
+
+    def _pick(self, rng: np.random.Generator) -> Item:
+        obj = self.objects[int(rng.integers(len(self.objects)))]
+        pose = int(rng.integers(len(obj.poses)))
+        return Item(obj.name, pose, _yaw(rng))
+
+    def __call__(self, rng: np.random.Generator) -> ItemSequence:
+        return ItemSequence(self.budget.draw(rng, self._pick, self._volume.__getitem__), dataset=self.dataset)
+
+
+class CategoryGenerator(SequenceGenerator):
+    """Kitchen emitter: category uniform, object of it uniform, its most stable pose (SPEC §7).
+
+    Objects without a category are ignored; at least one category is required. ``categories``
+    restricts and orders the categories (default: all, sorted).
+    """
+
+    def __init__(
+        self,
+        objects: Sequence[PreparedObject],
+        container: Container = Container(),
+        categories: Sequence[str] | None = None,
+        margin: float = 1.25,
+        extra_items: int = 10,
+        dataset: str = "",
+    ):
+        by_cat: dict[str, list[PreparedObject]] = {}
+        for o in objects:
+            if o.category:
+                by_cat.setdefault(o.category, []).append(o)
+        cats = sorted(by_cat) if categories is None else list(categories)
+        missing = [c for c in cats if c not in by_cat]
+        if not cats or missing:
+            raise ValueError(
+                f"CategoryGenerator: categories {missing or cats} have no object; "
+                f"dataset categories: {sorted(by_cat) or 'none'}"
+            )
+        self.categories = cats
+        self.by_cat = {c: by_cat[c] for c in cats}
+        # Most stable pose = highest probability; ties -> lowest index (deterministic).
+        self._best_pose = {
+            o.name: int(np.argmax([p.probability for p in o.poses])) for c in cats for o in by_cat[c]
+        }
+        self._volume = {o.name: o.volume for c in cats for o in by_cat[c]}
+        self.budget = _VolumeBudget(container, margin, extra_items)
+        self.dataset = dataset
+
+    def _pick(self, rng: np.random.Generator) -> Item:
+        cat = self.categories[int(rng.integers(len(self.categories)))]
+        members = self.by_cat[cat]
+        obj = members[int(rng.integers(len(members)))]
+        return Item(obj.name, self._best_pose[obj.name], _yaw(rng))
+
+    def __call__(self, rng: np.random.Generator) -> ItemSequence:
+        return ItemSequence(self.budget.draw(rng, self._pick, self._volume.__getitem__), dataset=self.dataset)
+
+
+class FileGenerator(SequenceGenerator):
+    """Replays the sequences of a JSON-lines file in order (cycling), ignoring ``rng``.
+
+    Use :func:`read_sequences` directly to get the whole list and its hash.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.sequences, self.sha256, _ = read_sequences(self.path)
+        if not self.sequences:
+            raise SequenceFileError(f"{self.path}: holds no sequence")
+        self.dataset = self.sequences[0].dataset
+        self._next = 0
+
+    def __call__(self, rng: np.random.Generator | None = None) -> ItemSequence:
+        seq = self.sequences[self._next % len(self.sequences)]
+        self._next += 1
+        return seq
+
+
+def generate_sequences(gen: SequenceGenerator, n: int, seed: int, split: str = "test") -> list[ItemSequence]:
+    """Draw ``n`` sequences of ``split``; sequence ``i`` depends only on (seed, split, i)."""
+    out = []
+    for i in range(int(n)):
+        seq = gen(sequence_rng(seed, i, split))
+        out.append(ItemSequence(seq.items, seed=int(seed), sequence_id=i, dataset=seq.dataset))
+    return out
+
+
+def _canonical_lines(sequences: Iterable[ItemSequence]) -> list[str]:
+    return [canonical_json(s.to_json()) for s in sequences]
+
+
+def sequences_sha256(sequences: Iterable[ItemSequence]) -> str:
+    """SHA-256 (hex) of the canonical JSON lines of the sequences, in order."""
+    h = hashlib.sha256()
+    for line in _canonical_lines(sequences):
+        h.update(line.encode())
+        h.update(b"\n")
+    return h.hexdigest()
+
+
+def write_sequences(path: str | Path, sequences: Sequence[ItemSequence], meta: dict | None = None) -> str:
+    """Write a test set as JSON lines: a header line, then one sequence per line. Returns the hash.
+
+    The header holds the format, the SHA-256 of the canonical content lines, the count and
+    ``meta`` (dataset, generator, seed, split). Written atomically.
+    """
+    lines = _canonical_lines(sequences)
+    sha = sequences_sha256(sequences)
+    header = {"format": _FORMAT, "version": _FORMAT_VERSION, "sha256": sha, "n": len(lines), **(meta or {})}
+    atomic_write_text(path, "\n".join([canonical_json(header), *lines]) + "\n")
+    return sha
+
+
+def read_sequences(path: str | Path) -> tuple[list[ItemSequence], str, dict]:
+    """Read a file written by :func:`write_sequences`; returns ``(sequences, sha256, header)``.
+
+    A file without a header (plain JSON lines of sequences) is accepted; its hash is computed.
+
+    Raises:
+        SequenceFileError: naming the file and line, for malformed JSON, a bad record, or a
+            content hash that differs from the header's.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_text().splitlines()
+    except OSError as exc:
+        raise SequenceFileError(f"{path}: cannot read ({exc})") from exc
+    header: dict = {}
+    seqs: list[ItemSequence] = []
+    for lineno, line in enumerate(raw, 1):
+        if not line.strip():
+            continue
+        try:
+            d = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise SequenceFileError(f"{path}:{lineno}: not JSON ({exc.msg})") from exc
+        if lineno == 1 and isinstance(d, dict) and d.get("format") == _FORMAT:
+            header = d
+            continue
+        try:
+            seqs.append(ItemSequence.from_json(d))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SequenceFileError(f"{path}:{lineno}: not a sequence record ({exc!r})") from exc
+    sha = sequences_sha256(seqs)
+    if header and header.get("sha256") != sha:
+        raise SequenceFileError(f"{path}: content hash {sha[:12]}… differs from header {str(header.get('sha256'))[:12]}…")
+    return seqs, sha, header
+
+
+def assert_disjoint(a: Iterable[ItemSequence], b: Iterable[ItemSequence]) -> None:
+    """Raise ``ValueError`` if any sequence (by item content) occurs in both collections."""
+    key = lambda s: canonical_json([[i.object, i.pose, round(i.yaw, 12)] for i in s.items])  # noqa: E731
+    shared = {key(s) for s in a} & {key(s) for s in b}
+    if shared:
+        raise ValueError(f"{len(shared)} sequence(s) occur in both sets; train and test must be disjoint")

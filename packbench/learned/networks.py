@@ -1,0 +1,293 @@
+"""The candidate-Q network of the placement policy (SPEC §4): CNN + PointNet + candidate MLP,
+with a dueling, distributional (C51), noisy head.
+
+Inputs (one batch of observations, all ``float32`` unless noted)::
+
+    heightmap  (B, nx, ny)  metres above the floor (any nx, ny)
+    points     (B, P, 3)    canonical surface cloud of the incoming object, metres, FLB at 0
+    candidates (B, N, 4)    rows (theta [rad], lx, ly, lz [m]); padding rows are zeros
+    mask       (B, N) bool  True for real, valid candidates
+
+Outputs: ``log_probs`` (B, N, atoms) over the return support ``linspace(v_min, v_max, atoms)``
+and ``q`` (B, N) = expected return, ``-inf`` on masked rows.
+
+Design decisions (why, not what):
+
+* The dueling combination is taken over *valid* candidates only:
+  ``logits_i = V + A_i - mean_{j valid} A_j``. Masked rows are zeroed at the input and their
+  outputs replaced by a uniform distribution / ``-inf``, so nothing a padding row carries can
+  leak into valid rows, the value stream, the argmax or a bootstrap target.
+* Besides the raw ``(cos θ, sin θ, lx/Sx, ly/Sy, lz/Sz)``, each candidate gets cheap derived
+  geometry: the rotated footprint ``(wx, wy)`` estimated from the cloud's AABB extents
+  ``(ex, ey, ez)`` (exact for boxes), the far corner ``lx + wx``, ``ly + wy`` and the object's
+  top after placement ``lz + ez`` — plus CNN features bilinearly sampled under the footprint
+  centre. These local features give the per-candidate advantage a direct view of the gaps it
+  would fill, which is what makes learning efficient on a CPU budget. They assume ``theta`` is
+  the in-plane rotation applied to the canonical cloud; a wrong assumption only makes a
+  feature less informative, never breaks masking or equivariance.
+* The heightmap CNN ends in an adaptive pool, so any map size works; the head widths were
+  chosen to keep batch-1, N = 500 inference under 5 ms on one CPU core (measured in
+  ``tests/learned/test_networks.py`` and reported in ``benchmarks``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from packbench.types import Container
+
+__all__ = ["NetConfig", "NoisyLinear", "CandidateQNet", "init_parameters"]
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Architecture and input normalisation of :class:`CandidateQNet`.
+
+    Attributes:
+        container: the bin (metres); heights are divided by ``sz``, positions by ``sx, sy``.
+        dh: heightmap cell size, metres (recorded so a checkpoint can be checked; the network
+            itself accepts any map size).
+        n_points: points per cloud P (the network accepts any P; recorded for checkpoints).
+        n_candidates: candidate rows N (any N works; recorded for checkpoints).
+        atoms: C51 support size.
+        v_min / v_max: support bounds of the return distribution. Rewards are
+            ``reward_scale * volume / volume(C)`` >= 0 and an episode's sum is at most
+            ``reward_scale * utility`` (10 by default), so ``[0, 10]`` covers every return.
+        cnn_channels: channels of the three 3x3 conv layers (strides 1, 2, 2).
+        pool: the CNN output is adaptively average-pooled to ``pool x pool``.
+        point_channels: widths of the PointNet shared MLP (max-pooled at the end).
+        state_dim: width of the fused state feature ``s = MLP(f_h, f_p)``.
+        cand_dim: width of the per-candidate feature ``f_a^i``.
+        head_hidden: hidden width of the value and advantage streams (noisy layers).
+        noisy_std: initial sigma scale of the factorised-Gaussian noisy layers (Fortunato 2018).
+        local_features: sample CNN features under each candidate's footprint centre.
+        seed: seed of parameter initialisation and of the noise generator.
+    """
+
+    container: Container = field(default_factory=Container)
+    dh: float = 0.01
+    n_points: int = 1024
+    n_candidates: int = 500
+    atoms: int = 51
+    v_min: float = 0.0
+    v_max: float = 10.0
+    cnn_channels: tuple[int, int, int] = (16, 32, 32)
+    pool: int = 4
+    point_channels: tuple[int, int] = (64, 128)
+    state_dim: int = 256
+    cand_dim: int = 64
+    head_hidden: int = 128
+    noisy_std: float = 0.5
+    local_features: bool = True
+    seed: int = 0
+
+    def support(self) -> torch.Tensor:
+        """(atoms,) float32 return support ``linspace(v_min, v_max, atoms)``."""
+        return torch.linspace(self.v_min, self.v_max, self.atoms)
+
+
+class NoisyLinear(nn.Module):
+    """Linear layer with factorised Gaussian parameter noise (Fortunato et al., 2018).
+
+    ``y = (mu_w + sigma_w * eps_w) x + mu_b + sigma_b * eps_b`` with ``eps_w = f(eps_out)
+    f(eps_in)^T``, ``f(x) = sign(x) sqrt(|x|)``. In ``eval()`` mode the noise is off (mean
+    weights only), which is the greedy policy used for evaluation.
+    """
+
+    def __init__(self, in_features: int, out_features: int, std_init: float = 0.5, bias: bool = True):
+        super().__init__()
+        self.in_features, self.out_features, self.std_init = in_features, out_features, std_init
+        self.weight_mu = nn.Parameter(torch.empty(out_features, in_features))
+        self.weight_sigma = nn.Parameter(torch.empty(out_features, in_features))
+        self.register_buffer("eps_in", torch.zeros(in_features))
+        self.register_buffer("eps_out", torch.zeros(out_features))
+        if bias:
+            self.bias_mu = nn.Parameter(torch.empty(out_features))
+            self.bias_sigma = nn.Parameter(torch.empty(out_features))
+        else:
+            self.register_parameter("bias_mu", None)
+            self.register_parameter("bias_sigma", None)
+
+    def reset_parameters(self, gen: torch.Generator | None = None) -> None:
+        """Initialise mu ~ U(±1/sqrt(in)) and sigma = std_init / sqrt(in) (the paper's choice)."""
+        bound = 1.0 / math.sqrt(self.in_features)
+        with torch.no_grad():
+            self.weight_mu.uniform_(-bound, bound, generator=gen)
+            self.weight_sigma.fill_(self.std_init * bound)
+            if self.bias_mu is not None:
+                self.bias_mu.uniform_(-bound, bound, generator=gen)
+                self.bias_sigma.fill_(self.std_init / math.sqrt(self.out_features))
+
+    @staticmethod
+    def _f(x: torch.Tensor) -> torch.Tensor:
+        return x.sign() * x.abs().sqrt()
+
+    def reset_noise(self, gen: torch.Generator | None = None) -> None:
+        """Draw fresh factorised noise from ``gen`` (an explicit generator; never global RNG)."""
+        with torch.no_grad():
+            self.eps_in.copy_(self._f(torch.randn(self.in_features, generator=gen)))
+            self.eps_out.copy_(self._f(torch.randn(self.out_features, generator=gen)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training:
+            return F.linear(x, self.weight_mu, self.bias_mu)
+        # Factorised noise applied to the input and output sides avoids materialising the
+        # (out, in) noise matrix for the noisy part: (W_sigma ∘ eps_out eps_in^T) x
+        # = eps_out ∘ (W_sigma (eps_in ∘ x)).
+        y = F.linear(x, self.weight_mu, self.bias_mu)
+        y = y + self.eps_out * F.linear(x * self.eps_in, self.weight_sigma)
+        if self.bias_sigma is not None:
+            y = y + self.bias_sigma * self.eps_out
+        return y
+
+
+def init_parameters(module: nn.Module, gen: torch.Generator) -> None:
+    """Re-initialise every conv/linear/noisy layer of ``module`` from the explicit ``gen``.
+
+    Conv and linear layers get PyTorch's default (Kaiming-uniform with a = sqrt(5)) scheme, so
+    results match stock init but are reproducible without touching the global RNG.
+    """
+    for m in module.modules():
+        if isinstance(m, NoisyLinear):
+            m.reset_parameters(gen)
+            m.reset_noise(gen)
+        elif isinstance(m, (nn.Linear, nn.Conv2d)):
+            fan_in = nn.init._calculate_correct_fan(m.weight, "fan_in")
+            bound = 1.0 / math.sqrt(fan_in) if fan_in > 0 else 0.0
+            with torch.no_grad():
+                # kaiming_uniform(a=sqrt(5)) reduces to U(±1/sqrt(fan_in)), as is the bias.
+                m.weight.uniform_(-bound, bound, generator=gen)
+                if m.bias is not None:
+                    m.bias.uniform_(-bound, bound, generator=gen)
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers)
+
+
+N_GEOM = 10  # per-candidate input features, see CandidateQNet._candidate_features
+
+
+class CandidateQNet(nn.Module):
+    """Q(s, a_i) = V(f_h, f_p) + A(f_h, f_p, f_a^i) as a C51 distribution per candidate."""
+
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        self.cfg = cfg
+        c1, c2, c3 = cfg.cnn_channels
+        self.conv1 = nn.Conv2d(1, c1, 3, stride=1, padding=1)
+        self.conv2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
+        self.conv3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1)
+        self.map_fc = nn.Linear(c3 * cfg.pool * cfg.pool, cfg.state_dim)
+        p1, p2 = cfg.point_channels
+        self.pointnet = _mlp([3, p1, p2])
+        self.state_fc = _mlp([cfg.state_dim + p2, cfg.state_dim])
+        local = c2 if cfg.local_features else 0
+        self.cand_mlp = _mlp([N_GEOM + local, cfg.cand_dim, cfg.cand_dim])
+        h, std = cfg.head_hidden, cfg.noisy_std
+        self.value1 = NoisyLinear(cfg.state_dim, h, std)
+        self.value2 = NoisyLinear(h, cfg.atoms, std)
+        # The advantage's first layer acts on concat(s, f_a^i); it is split into a state part
+        # (computed once per state) and a candidate part so the N-fold work stays small.
+        self.adv1_state = NoisyLinear(cfg.state_dim, h, std)
+        self.adv1_cand = NoisyLinear(cfg.cand_dim, h, std, bias=False)
+        self.adv2 = NoisyLinear(h, cfg.atoms, std)
+        self.register_buffer("support", cfg.support())
+        self.register_buffer("scale", torch.tensor(cfg.container.size, dtype=torch.float32))
+        self.noise_gen = torch.Generator().manual_seed(int(cfg.seed))
+        init_parameters(self, self.noise_gen)
+
+    # ------------------------------------------------------------------ noise
+    def reset_noise(self) -> None:
+        """Resample the noise of every noisy layer (call once per acting/learning step)."""
+        for m in self.modules():
+            if isinstance(m, NoisyLinear):
+                m.reset_noise(self.noise_gen)
+
+    # ------------------------------------------------------------------ encoders
+    def _encode_map(self, heightmap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, nx, ny) metres -> f_h (B, state_dim) and the stride-2 feature map."""
+        x = (heightmap / self.scale[2]).unsqueeze(1)
+        x = F.relu(self.conv1(x), inplace=True)
+        mid = F.relu(self.conv2(x), inplace=True)
+        x = F.relu(self.conv3(mid), inplace=True)
+        x = F.adaptive_avg_pool2d(x, self.cfg.pool).flatten(1)
+        return F.relu(self.map_fc(x), inplace=True), mid
+
+    def _encode_points(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) metres -> f_p (B, p2): shared MLP then max pool (PointNet)."""
+        return self.pointnet(points / self.scale).amax(dim=1)
+
+    def _candidate_features(self, cand: torch.Tensor, extents: torch.Tensor) -> torch.Tensor:
+        """(B, N, 4) rows + (B, 3) object extents -> (B, N, N_GEOM) normalised geometry."""
+        sx, sy, sz = self.scale
+        theta, lx, ly, lz = cand.unbind(-1)
+        c, s = torch.cos(theta), torch.sin(theta)
+        ex, ey, ez = (e.unsqueeze(1) for e in extents.unbind(-1))
+        wx = c.abs() * ex + s.abs() * ey  # rotated AABB footprint (exact for boxes)
+        wy = s.abs() * ex + c.abs() * ey
+        feats = [c, s, lx / sx, ly / sy, lz / sz, wx / sx, wy / sy, (lx + wx) / sx, (ly + wy) / sy,
+                 (lz + ez) / sz]
+        return torch.stack(feats, dim=-1)
+
+    def _local(self, fmap: torch.Tensor, geom: torch.Tensor) -> torch.Tensor:
+        """Bilinear samples of ``fmap`` (B, C, h, w) at the footprint centres -> (B, N, C)."""
+        cx = geom[..., 2] + 0.5 * geom[..., 5]  # (lx + wx/2) / Sx in [0, 1]
+        cy = geom[..., 3] + 0.5 * geom[..., 6]
+        # grid_sample's last coordinate indexes width (the map's y axis), the first height (x);
+        # with align_corners=False, -1 and +1 are the outer edges of the border cells.
+        grid = torch.stack([2.0 * cy - 1.0, 2.0 * cx - 1.0], dim=-1).unsqueeze(2)
+        out = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        return out.squeeze(3).transpose(1, 2)
+
+    # ------------------------------------------------------------------ forward
+    def forward(
+        self, heightmap: torch.Tensor, points: torch.Tensor, candidates: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return distribution and expectation over candidates.
+
+        Args:
+            heightmap: (B, nx, ny) float32, metres.
+            points: (B, P, 3) float32, metres, canonical frame.
+            candidates: (B, N, 4) float32 rows (theta rad, lx, ly, lz metres).
+            mask: (B, N) bool, True for valid candidates.
+
+        Returns:
+            log_probs: (B, N, atoms) log-probabilities over ``self.support``; masked rows are
+                uniform (they carry no information).
+            q: (B, N) expected return, ``-inf`` on masked rows.
+        """
+        mask = mask.bool()
+        # Zero padded rows at the input: huge or non-finite padding values then cannot reach
+        # any computation (not even as NaN * 0 in a masked sum or its gradient).
+        cand = torch.where(mask.unsqueeze(-1), candidates, torch.zeros((), dtype=candidates.dtype))
+        f_h, fmap = self._encode_map(heightmap)
+        f_p = self._encode_points(points)
+        state = self.state_fc(torch.cat([f_h, f_p], dim=1))
+        extents = points.amax(dim=1) - points.amin(dim=1)
+        geom = self._candidate_features(cand, extents)
+        if self.cfg.local_features:
+            geom = torch.cat([geom, self._local(fmap, geom)], dim=-1)
+        f_a = self.cand_mlp(geom)
+
+        value = self.value2(F.relu(self.value1(state)))  # (B, atoms)
+        hidden = F.relu(self.adv1_state(state).unsqueeze(1) + self.adv1_cand(f_a))
+        adv = self.adv2(hidden)  # (B, N, atoms)
+        m = mask.unsqueeze(-1)
+        n_valid = mask.sum(dim=1).clamp(min=1).view(-1, 1, 1)
+        adv_mean = torch.where(m, adv, torch.zeros(())).sum(dim=1, keepdim=True) / n_valid
+        logits = value.unsqueeze(1) + adv - adv_mean
+        log_probs = F.log_softmax(logits, dim=-1)
+        uniform = torch.full((), -math.log(self.cfg.atoms))
+        log_probs = torch.where(m, log_probs, uniform)
+        q = (log_probs.exp() * self.support).sum(-1)
+        q = q.masked_fill(~mask, float("-inf"))
+        return log_probs, q

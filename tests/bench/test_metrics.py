@@ -1,0 +1,152 @@
+"""Summary metrics checked against numbers computed by hand (SPEC §9)."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from packbench.bench.metrics import (
+    EPISODE_COLUMNS,
+    SUMMARY_COLUMNS,
+    MetricsError,
+    check_same_sequences,
+    episodes_to_frame,
+    method_order,
+    summarize,
+)
+from packbench.types import EpisodeResult
+
+
+def _episodes() -> list[EpisodeResult]:
+    """2 methods x 3 sequences with round numbers (hand-computed values in the tests below)."""
+    a = [  # utility, n_packed, product utility, decision times, termination
+        (0.5, 10, 0.55, (0.01,) * 10, "sequence_end"),
+        (0.6, 12, 0.65, (0.02,) * 20, "out_of_bounds"),
+        (0.7, 14, 0.75, (0.03,) * 30, "sequence_end"),
+    ]
+    b = [
+        (0.3, 5, 0.40, (0.5,), "timeout"),
+        (0.3, 6, 0.35, (1.0, 1.0), "error: boom"),
+        (0.6, 7, 0.70, (), "error: bang"),
+    ]
+    out = []
+    for name, rows in (("blbf_k3", b), ("random-candidate", a)):
+        for sid, (u, n, pu, times, term) in enumerate(rows):
+            out.append(EpisodeResult(name, sid, u, n, pu, times, term, seed=100 + sid, sim_mode="full"))
+    return out
+
+
+def test_episodes_to_frame__columns_and_decision_time_reduction():
+    df = episodes_to_frame(_episodes())
+    assert list(df.columns) == list(EPISODE_COLUMNS)
+    assert len(df) == 6
+    row = df[(df.method == "blbf_k3") & (df.sequence_id == 1)].iloc[0]
+    assert row.n_decisions == 2 and row.decision_time_mean_s == pytest.approx(1.0)
+    empty = df[(df.method == "blbf_k3") & (df.sequence_id == 2)].iloc[0]
+    assert empty.n_decisions == 0 and math.isnan(empty.decision_time_mean_s)
+    assert df.sequence_id.dtype == np.int64 and df.seed.tolist()[:3] == [100, 101, 102]
+
+
+def test_episodes_to_frame__empty_list_gives_typed_empty_frame():
+    df = episodes_to_frame([])
+    assert df.empty and list(df.columns) == list(EPISODE_COLUMNS)
+
+
+def test_summarize__matches_hand_computed_values():
+    s = summarize(episodes_to_frame(_episodes()))
+    assert list(s.columns) == list(SUMMARY_COLUMNS)
+    assert s.method.tolist() == ["random-candidate", "blbf_k3"]  # best mean utility first
+    a, b = s.iloc[0], s.iloc[1]
+    # Method A: u = 0.5, 0.6, 0.7.
+    assert a.utility_mean == pytest.approx(0.6)
+    assert a.gap == 0.0
+    assert a.utility_var_1e3 == pytest.approx((0.01 + 0 + 0.01) / 3 * 1e3)  # 6.667
+    assert a.n_packed_mean == pytest.approx(12.0)
+    assert a.decision_time_s == pytest.approx((0.1 + 0.4 + 0.9) / 60)  # total s / total decisions
+    assert a.product_utility_mean == pytest.approx(0.65)
+    assert a.utility_std == pytest.approx(0.1)
+    assert a.utility_ci95 == pytest.approx(1.96 * 0.1 / math.sqrt(3))
+    assert (a.utility_ci95_low, a.utility_ci95_high) == pytest.approx((0.6 - a.utility_ci95, 0.6 + a.utility_ci95))
+    assert (a.n_episodes, a.n_decisions) == (3, 60)
+    assert a.terminations == "sequence_end=2, out_of_bounds=1"
+    assert a.sim_mode == "full"
+    # Method B: u = 0.3, 0.3, 0.6; the episode without decisions adds nothing to the time.
+    assert b.utility_mean == pytest.approx(0.4)
+    assert b.gap == pytest.approx((0.6 - 0.4) / 0.6)
+    assert b.utility_var_1e3 == pytest.approx(20.0)
+    assert b.n_packed_mean == pytest.approx(6.0)
+    assert b.decision_time_s == pytest.approx(2.5 / 3)
+    assert b.product_utility_mean == pytest.approx(1.45 / 3)
+    assert b.utility_ci95 == pytest.approx(0.196)  # 1.96 * sqrt(0.03) / sqrt(3)
+    assert b.terminations == "error=2, timeout=1"
+
+
+def test_summarize__input_row_order_does_not_matter():
+    df = episodes_to_frame(_episodes())
+    shuffled = df.sample(frac=1.0, random_state=np.random.default_rng(3).integers(1 << 31))
+    pd.testing.assert_frame_equal(summarize(df), summarize(shuffled))
+
+
+def test_summarize__ties_sorted_by_method_name():
+    df = pd.DataFrame(
+        {
+            "method": ["zeta", "alpha", "zeta", "alpha"],
+            "sequence_id": [0, 0, 1, 1],
+            "utility": [0.4, 0.3, 0.2, 0.3],
+            "n_packed": [1, 1, 1, 1],
+            "product_utility": [0.5] * 4,
+            "decision_time_mean_s": [0.1] * 4,
+            "n_decisions": [1] * 4,
+            "termination": ["sequence_end"] * 4,
+        }
+    )
+    s = summarize(df)
+    assert s.method.tolist() == ["alpha", "zeta"]
+    assert s.gap.tolist() == [0.0, 0.0]
+    assert s.sim_mode.tolist() == ["", ""]  # optional column absent
+
+
+def test_summarize__single_episode_has_undefined_ci_and_zero_variance():
+    df = episodes_to_frame(_episodes()[:1])
+    s = summarize(df)
+    assert s.utility_var_1e3.iloc[0] == 0.0
+    assert math.isnan(s.utility_ci95.iloc[0]) and math.isnan(s.utility_std.iloc[0])
+
+
+def test_summarize__all_zero_utility_has_zero_gap():
+    df = episodes_to_frame(_episodes())
+    df["utility"] = 0.0
+    assert summarize(df).gap.tolist() == [0.0, 0.0]
+
+
+def test_summarize__mismatched_sequence_sets_raise_unless_allowed():
+    df = episodes_to_frame(_episodes())
+    df = df.drop(df[(df.method == "blbf_k3") & (df.sequence_id == 2)].index)
+    with pytest.raises(MetricsError, match=r"blbf_k3 lacks 1 \(e\.g\. 2\)"):
+        summarize(df)
+    s = summarize(df, same_sequences=False)
+    assert s.set_index("method").n_episodes.to_dict() == {"random-candidate": 3, "blbf_k3": 2}
+
+
+def test_check_same_sequences__duplicate_episode_raises():
+    df = episodes_to_frame(_episodes())
+    with pytest.raises(MetricsError, match="duplicate episodes.*random-candidate#0"):
+        check_same_sequences(pd.concat([df, df.iloc[[3]]]))
+
+
+def test_summarize__missing_column_and_bad_values_are_named():
+    df = episodes_to_frame(_episodes())
+    with pytest.raises(MetricsError, match="missing column.*n_decisions"):
+        summarize(df.drop(columns=["n_decisions"]))
+    with pytest.raises(MetricsError, match="no episodes"):
+        summarize(df.iloc[:0])
+    bad = df.copy()
+    bad.loc[4, "utility"] = float("nan")
+    with pytest.raises(MetricsError, match=r"non-finite utility in row\(s\) \[4\]"):
+        summarize(bad)
+
+
+def test_method_order__matches_summary_order():
+    df = episodes_to_frame(_episodes())
+    assert method_order(df) == summarize(df).method.tolist()
