@@ -10,3 +10,22 @@ datasets.register("abc-v1", "packbench.datasets.catalog:abc_recipe", "mechanical
 generators.register("uniform-v0", "packbench.datasets.sequences:UniformGenerator", "shape, pose, yaw uniform")
 generators.register("category-v0", "packbench.datasets.sequences:CategoryGenerator", "Kitchen category emitter")
 generators.register("from-file-v0", "packbench.datasets.sequences:FileGenerator", "replay a JSON-lines file")
+
+# Placement methods (SPEC §5); the learned policy ``ours`` lives in packbench.learned.policy.
+from packbench.registry import methods  # noqa: E402
+
+_H = "packbench.baselines.heuristics"
+methods.register("random-v0", f"{_H}:RandomMethod", "uniform over the resolution-complete set",
+                 action_set="complete", name="random")
+methods.register("random-candidate-v0", f"{_H}:RandomMethod", "uniform over the SPEC §3 candidates",
+                 action_set="candidates", name="random-candidate")
+for _name, _cls, _desc in (
+    ("ff", "FirstFit", "first fit in (θ, x, y) scan order"),
+    ("mtpe", "MTPE", "lowest resulting centre of mass"),
+    ("hm", "HeightmapMin", "least increase of the summed heightmap"),
+    ("blbf", "BLBF", "bottom-most, left-most, back-most"),
+):
+    methods.register(f"{_name}-v0", f"{_H}:{_cls}", f"{_desc} (resolution-complete set)", action_set="complete")
+    methods.register(f"{_name}-candidates-v0", f"{_H}:{_cls}", f"{_desc} (SPEC §3 candidates)",
+                     action_set="candidates")
+methods.register("ours-v0", "packbench.learned.policy:LearnedPolicy", "candidate-Q policy (SPEC §4)")

@@ -136,6 +136,15 @@ class WatertightConfig:
             input volume is meaningful).
         max_surface_dist_rel: reject when the mean sampled surface distance to the input,
             relative to the largest extent, exceeds this.
+        min_input_coverage: reject when less than this fraction of the input surface lies
+            within two voxels of the result (stray triangles, soups that enclose nothing).
+        max_dropped_volume_frac: bodies other than the largest are dropped as specks when
+            together they hold at most this fraction of the volume; otherwise the object is
+            rejected as several disconnected bodies (one rigid object must be one piece).
+        max_input_faces: larger inputs are vertex-clustered at half a voxel before fusion.
+        max_pass_faces: pass-through meshes above this are simplified (manifold3d) to
+            ``face_budget``; smaller ones pass unchanged.
+        qa_samples: surface points sampled for the QA distances.
     """
 
     backend: str = "auto"
@@ -144,6 +153,11 @@ class WatertightConfig:
     face_budget: int = 4000
     max_volume_drift: float = 0.25
     max_surface_dist_rel: float = 0.05
+    min_input_coverage: float = 0.5
+    max_dropped_volume_frac: float = 0.05
+    max_input_faces: int = 200_000
+    max_pass_faces: int = 50_000
+    qa_samples: int = 2000
 
 
 @dataclass(frozen=True)

@@ -210,15 +210,22 @@ def write_tables(summary: pd.DataFrame, out_dir: str | Path) -> dict[str, Path]:
 def read_summary(path: str | Path) -> pd.DataFrame:
     """Read a ``summary.csv`` written by :func:`write_tables` back into a summary table.
 
-    Text columns keep their literal values (a method called ``NA`` stays ``"NA"``); empty
-    numeric cells (an undefined CI) become NaN.
+    Args:
+        path: the ``summary.csv`` file.
+
+    Returns:
+        The summary table, equal to the one written (floats round-trip exactly). Text columns
+        keep their literal values (a method called ``NA`` stays ``"NA"``); empty numeric cells
+        (an undefined CI) become NaN.
+
+    Raises:
+        MetricsError: the file cannot be read or parsed (the message names it).
     """
     path = Path(path)
     text_cols = ("method", "terminations", "sim_mode")
+    numeric_na = {c: [""] for c in SUMMARY_COLUMNS if c not in text_cols}
     try:
-        df = pd.read_csv(path, dtype={c: str for c in text_cols}, keep_default_na=False, na_values={
-            c: [""] for c in SUMMARY_COLUMNS if c not in text_cols
-        })
+        df = pd.read_csv(path, dtype={c: str for c in text_cols}, keep_default_na=False, na_values=numeric_na)
     except (OSError, pd.errors.ParserError) as exc:
         raise MetricsError(f"{path}: cannot read summary table: {exc}") from exc
     return df
@@ -269,7 +276,9 @@ def _plot_utility(df: pd.DataFrame, methods: list[str], path: Path) -> Path:
                edgecolor="black", zorder=3, label="mean")
     _method_axis(ax, methods)
     ax.set_ylabel("utility (% of container volume)")
-    ax.set_title(f"Utility per method ({len(df)} episodes)")
+    sizes = {v.size for v in data}
+    each = f" ({sizes.pop()} episodes each)" if len(sizes) == 1 else ""
+    ax.set_title(f"Utility per method{each}")
     ax.grid(axis="y", alpha=0.3)
     ax.legend(loc="best")
     return _save(fig, path)

@@ -102,7 +102,9 @@ class _VolumeBudget:
 
 
 def _yaw(rng: np.random.Generator) -> float:
-    return float(rng.uniform(0.0, 2.0 * math.pi))
+    # Rounded to the precision of the JSON-lines format, so a written and re-read test set is
+    # bit-identical to the generated one.
+    return round(float(rng.uniform(0.0, 2.0 * math.pi)), 12)
 
 
 class UniformGenerator(SequenceGenerator):

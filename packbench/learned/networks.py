@@ -76,7 +76,7 @@ class NetConfig:
     atoms: int = 51
     v_min: float = 0.0
     v_max: float = 10.0
-    cnn_channels: tuple[int, int, int] = (16, 32, 32)
+    cnn_channels: tuple[int, int, int] = (32, 64, 64)
     pool: int = 4
     point_channels: tuple[int, int] = (64, 128)
     state_dim: int = 256
@@ -85,6 +85,20 @@ class NetConfig:
     noisy_std: float = 0.5
     local_features: bool = True
     seed: int = 0
+
+    def __post_init__(self):
+        # JSON / YAML round trips give lists and lists of floats; normalise so that equal
+        # configs compare equal and the container is a Container.
+        if not isinstance(self.container, Container):
+            object.__setattr__(self, "container", Container.from_list(self.container))
+        object.__setattr__(self, "cnn_channels", tuple(int(c) for c in self.cnn_channels))
+        object.__setattr__(self, "point_channels", tuple(int(c) for c in self.point_channels))
+        if len(self.cnn_channels) != 3 or len(self.point_channels) != 2:
+            raise ValueError(f"NetConfig: cnn_channels needs 3 widths and point_channels 2, got "
+                             f"{self.cnn_channels} and {self.point_channels}")
+        if not self.v_max > self.v_min or self.atoms < 2:
+            raise ValueError(f"NetConfig: need v_max > v_min and atoms >= 2, got "
+                             f"[{self.v_min}, {self.v_max}] with {self.atoms} atoms")
 
     def support(self) -> torch.Tensor:
         """(atoms,) float32 return support ``linspace(v_min, v_max, atoms)``."""

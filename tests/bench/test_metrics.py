@@ -67,7 +67,8 @@ def test_summarize__matches_hand_computed_values():
     assert a.product_utility_mean == pytest.approx(0.65)
     assert a.utility_std == pytest.approx(0.1)
     assert a.utility_ci95 == pytest.approx(1.96 * 0.1 / math.sqrt(3))
-    assert (a.utility_ci95_low, a.utility_ci95_high) == pytest.approx((0.6 - a.utility_ci95, 0.6 + a.utility_ci95))
+    ci = (a.utility_ci95_low, a.utility_ci95_high)
+    assert ci == pytest.approx((0.6 - a.utility_ci95, 0.6 + a.utility_ci95))
     assert (a.n_episodes, a.n_decisions) == (3, 60)
     assert a.terminations == "sequence_end=2, out_of_bounds=1"
     assert a.sim_mode == "full"

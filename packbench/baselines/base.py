@@ -1,0 +1,120 @@
+"""The one ``Method`` protocol shared by heuristics and learned policies, and the scoring base.
+
+A method sees an :class:`~packbench.types.Observation` and returns an action: ``(slot, row)`` —
+the buffer slot of the object to pack (0 when K = 1) and the row of that slot's candidate set
+(``observation.candidates_per_item[slot]``). Which candidate set the environment computes is
+the method's ``action_set``: ``"candidates"`` (SPEC §3 convex-vertex candidates, N = 500, padded
+and masked) or ``"complete"`` (every feasible (θ, x, y) on the grid; SPEC §5's resolution-complete
+set).
+
+Heuristics are small score functions over a candidate set (lower is better); masking,
+tie-breaking and the argmin are written once here, in :class:`ScoredMethod`.
+
+Observation ``info`` keys the environment provides per buffer slot ``k``:
+
+* ``maps[k]``: list of :class:`~packbench.env.heightmap.ObjectMaps`, indexed by rotation index;
+* ``com_z[k]``: the object's centre-of-mass height above its AABB bottom, metres;
+* ``volume[k]``: the object's volume, m^3;
+* ``container``: the :class:`~packbench.types.Container`; ``dh``: cell size, metres.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from packbench.types import Candidates, Observation
+
+__all__ = ["Action", "Method", "ScoredMethod", "OrderPolicy", "lexsort_argmin"]
+
+Action = tuple[int, int]
+
+
+@runtime_checkable
+class Method(Protocol):
+    """Anything that packs: ``reset`` once per episode, ``select`` once per decision."""
+
+    #: registry id, e.g. ``"blbf-v0"``
+    name: str
+    #: which candidate set the environment must compute: "candidates" or "complete"
+    action_set: str
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+    def select(self, observation: Observation) -> Action: ...
+
+
+class OrderPolicy(abc.ABC):
+    """Buffered ordering π_s (SPEC §4): which buffer slot to pack next."""
+
+    name: str = "order"
+
+    def reset(self, seed: int | None = None) -> None:
+        """Called at the start of every episode."""
+
+    @abc.abstractmethod
+    def choose(self, observation: Observation) -> int | None:
+        """A slot index, or None to let the placement method score all slots jointly."""
+
+
+def lexsort_argmin(keys: list[np.ndarray], valid: np.ndarray) -> int:
+    """Index of the lexicographically smallest valid row; ``keys[0]`` is the primary key.
+
+    Returns -1 when no row is valid.
+    """
+    idx = np.flatnonzero(valid)
+    if len(idx) == 0:
+        return -1
+    order = np.lexsort([np.asarray(k)[idx] for k in reversed(keys)])
+    return int(idx[order[0]])
+
+
+class ScoredMethod(abc.ABC):
+    """A heuristic = a score per candidate (lower is better) + a deterministic tie-break.
+
+    Subclasses implement :meth:`score`. The base class masks invalid rows, breaks ties by
+    landing height, then rotation index, then x, then y (so the choice never depends on array
+    order), takes the argmin, and handles buffers: with an :class:`OrderPolicy` the policy picks
+    the slot; without one (or when it returns None) all slots are scored jointly.
+    """
+
+    name = "scored"
+    action_set = "complete"
+
+    def __init__(self, action_set: str | None = None, order: OrderPolicy | None = None):
+        if action_set is not None:
+            if action_set not in ("candidates", "complete"):
+                raise ValueError(f"action_set must be 'candidates' or 'complete', got {action_set!r}")
+            self.action_set = action_set
+        self.order = order
+
+    def reset(self, seed: int | None = None) -> None:
+        if self.order is not None:
+            self.order.reset(seed)
+
+    @abc.abstractmethod
+    def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        """(N,) float scores for the rows of ``cands`` (lower is better; masked rows ignored)."""
+
+    def tie_keys(self, obs: Observation, slot: int, cands: Candidates) -> list[np.ndarray]:
+        a = cands.actions
+        return [a[:, 3], cands.rot_index, cands.cell[:, 0], cands.cell[:, 1]]
+
+    def _best(self, obs: Observation, slot: int) -> tuple[float, int]:
+        cands = obs.candidates_per_item[slot] if obs.candidates_per_item else obs.candidates
+        if not cands.mask.any():
+            return np.inf, -1
+        s = np.asarray(self.score(obs, slot, cands), dtype=np.float64)
+        row = lexsort_argmin([s, *self.tie_keys(obs, slot, cands)], cands.mask)
+        return float(s[row]), row
+
+    def select(self, obs: Observation) -> Action:
+        n_slots = max(1, len(obs.candidates_per_item))
+        slot = self.order.choose(obs) if self.order is not None and n_slots > 1 else None
+        if slot is not None:
+            return slot, self._best(obs, slot)[1]
+        best = min(((self._best(obs, k), k) for k in range(n_slots)), key=lambda t: (t[0][0], t[1]))
+        (score, row), k = best
+        return k, row

@@ -1,0 +1,139 @@
+"""Heuristic placement baselines (SPEC §5), each a score over a candidate set.
+
+Frame: x grows left -> right, y grows front -> back, z up; a candidate's (lx, ly) is the FLB
+(front-left-bottom) corner of the rotated object's AABB. Every method here is deterministic
+given the observation, except the two random ones, which draw from a ``numpy.random.Generator``
+seeded in :meth:`reset`.
+
+Which set they score (``action_set``): the ``*-v0`` ids score the resolution-complete set — every
+feasible (θ, x, y) at grid stride 1, as the classic heuristics search all positions — and the
+``*-candidates-v0`` ids score SPEC §3's convex-vertex candidates, which is the comparison
+"same candidates" in the paper's action-space study needs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from packbench.baselines.base import Action, ScoredMethod
+from packbench.types import Candidates, Observation
+
+__all__ = ["RandomMethod", "FirstFit", "MTPE", "HeightmapMin", "BLBF", "heightmap_increase"]
+
+
+class RandomMethod:
+    """Uniform random choice among the valid rows of a candidate set.
+
+    ``random-v0`` draws over the resolution-complete action set (all feasible θ x grid
+    positions, SPEC §5 "Random"); ``random-candidate-v0`` over the generated candidates
+    ("Random π"). With a buffer, the slot is drawn uniformly among slots with a valid row (or
+    chosen by ``order``).
+    """
+
+    def __init__(self, action_set: str = "complete", order=None, name: str = "random"):
+        self.action_set = action_set
+        self.order = order
+        self.name = name
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, seed: int | None = None) -> None:
+        self._rng = np.random.default_rng(seed)
+        if self.order is not None:
+            self.order.reset(seed)
+
+    def select(self, obs: Observation) -> Action:
+        sets = obs.candidates_per_item or (obs.candidates,)
+        slot = self.order.choose(obs) if self.order is not None and len(sets) > 1 else None
+        if slot is None:
+            live = [k for k, c in enumerate(sets) if c.mask.any()]
+            if not live:
+                return 0, -1
+            slot = live[int(self._rng.integers(len(live)))]
+        rows = np.flatnonzero(sets[slot].mask)
+        if len(rows) == 0:
+            return slot, -1
+        return slot, int(rows[self._rng.integers(len(rows))])
+
+
+class FirstFit(ScoredMethod):
+    """First Fit: the first feasible placement in a fixed scan order.
+
+    Scan order: rotation index ascending (θ = 0 first), then x ascending (left to right), then
+    y ascending (front to back) — i.e. the first grid position, in row-major order of the
+    smallest rotation, at which the object fits (lands inside the bin, top below Sz).
+    """
+
+    name = "ff"
+
+    def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        nx = obs.heightmap.shape[0] + 1
+        ny = obs.heightmap.shape[1] + 1
+        return (cands.rot_index.astype(np.float64) * nx + cands.cell[:, 0]) * ny + cands.cell[:, 1]
+
+
+class MTPE(ScoredMethod):
+    """Minimum total potential energy: the placement whose resulting centre of mass is lowest.
+
+    The objects already packed do not move under the placement model, so the total potential
+    energy after placement is minimised by the lowest centre-of-mass height of the new object,
+    ``lz + com_z`` (com_z: the centre of mass above the AABB bottom in the arrival pose; a
+    rotation about z does not change it, but it differs between buffered objects).
+    """
+
+    name = "mtpe"
+
+    def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        return cands.actions[:, 3].astype(np.float64) + float(obs.info["com_z"][slot])
+
+
+def heightmap_increase(H: np.ndarray, maps: list, cands: Candidates) -> np.ndarray:
+    """Increase of the summed container heightmap (m x cells) for every candidate row.
+
+    The map after placement is ``max(H, lz + top)`` over the footprint and H elsewhere; the
+    increase of the whole map's sum is therefore the footprint sum of ``max(0, lz + top - H)``.
+    Vectorised per rotation with a loop over footprint cells only.
+    """
+    out = np.full(len(cands.mask), np.inf)
+    H = H.astype(np.float64)
+    for r in np.unique(cands.rot_index[cands.mask]):
+        rows = np.flatnonzero(cands.mask & (cands.rot_index == r))
+        top = maps[int(r)].top
+        x, y = cands.cell[rows, 0].astype(np.int64), cands.cell[rows, 1].astype(np.int64)
+        lz = cands.actions[rows, 3].astype(np.float64)
+        acc = np.zeros(len(rows))
+        for i, j in zip(*np.nonzero(np.isfinite(top))):
+            acc += np.maximum(0.0, lz + float(top[i, j]) - H[x + i, y + j])
+        out[rows] = acc
+    return out
+
+
+class HeightmapMin(ScoredMethod):
+    """HM, heightmap minimisation: the placement that least increases Σ H (the volume seen
+    from the top), computed on the whole map after placement minus before (see
+    :func:`heightmap_increase`)."""
+
+    name = "hm"
+
+    def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        return heightmap_increase(obs.heightmap, obs.info["maps"][slot], cands)
+
+
+class BLBF(ScoredMethod):
+    """Bottom-left-back fill: the bottom-most, then left-most, then back-most placement.
+
+    Bottom-most compares landing heights in bands of ``height_tol`` metres (default 1 cm =
+    Δz, so sub-centimetre differences do not override left/back); within a band, the smallest x
+    wins, then the largest y (back wall), then the exact lz.
+    """
+
+    name = "blbf"
+
+    def __init__(self, height_tol: float = 0.01, **kwargs):
+        super().__init__(**kwargs)
+        self.height_tol = float(height_tol)
+
+    def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        return np.floor(cands.actions[:, 3].astype(np.float64) / self.height_tol + 1e-9)
+
+    def tie_keys(self, obs: Observation, slot: int, cands: Candidates) -> list[np.ndarray]:
+        return [cands.cell[:, 0], -cands.cell[:, 1].astype(np.int64), cands.actions[:, 3], cands.rot_index]

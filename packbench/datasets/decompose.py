@@ -1,0 +1,543 @@
+"""Convex decomposition of watertight meshes into collision hulls (SPEC §6.3).
+
+One entry point, :func:`decompose`, picks the cheapest route that is right for a mesh:
+
+1. ``source-parts``: the source ships convex parts (pybullet ``random_urdfs``, BlockOut cubes);
+   they are validated convex and used as they are (each replaced by its own hull).
+2. ``convex-skip``: the mesh is already convex (volume within ``convex_tol`` of its hull's);
+   the single part is the hull.
+3. ``cache``: a decomposition of the same geometry with the same settings is on disk.
+4. ``coacd``: CoACD (Wei et al. 2022) with a preset, a fixed seed and ``max_convex_hull``.
+
+Whatever the route, every part is a convex hull with at most ``max_hull_vertices`` vertices and
+there are at most ``max_hulls`` parts. Part coordinates are rounded to the 9 significant digits of
+the parts OBJ format, so a fresh result and a cache hit are bit-identical.
+
+CoACD costs seconds per object and is native code that can crash or run away on odd input, so
+:func:`decompose_with_timeout` runs it in a ``spawn``-started child process (a ``fork``-started
+worker hangs forever once its parent has run CoACD, whose OpenMP pool does not survive a fork)
+and kills the child at the time limit. The child cannot be started from a daemonic process
+(``multiprocessing.Pool`` workers); use ``concurrent.futures.ProcessPoolExecutor``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import multiprocessing
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from packbench._io import canonical_json
+from packbench.config import DecomposeConfig
+from packbench.datasets.meshio import read_parts_obj, write_parts_obj
+
+__all__ = [
+    "PRESETS",
+    "DecompositionError",
+    "DecompositionResult",
+    "decompose",
+    "decompose_with_timeout",
+    "validate_convex_parts",
+    "use_source_parts",
+    "content_hash",
+]
+
+Part = tuple[np.ndarray, np.ndarray]
+
+# CoACD effort per preset. ``default`` is CoACD's own default; ``fast`` halves the search and
+# accepts twice the concavity (about 3x faster on our fixtures), ``fine`` the opposite.
+PRESETS: dict[str, dict] = {
+    "fast": dict(threshold=0.10, resolution=1000, mcts_nodes=10, mcts_iterations=60, mcts_max_depth=2),
+    "default": dict(threshold=0.05, resolution=2000, mcts_nodes=20, mcts_iterations=150, mcts_max_depth=3),
+    "fine": dict(threshold=0.03, resolution=3000, mcts_nodes=25, mcts_iterations=250, mcts_max_depth=4),
+}
+_PREPROCESS = ("off", "on", "auto")
+# Bump when post-processing changes, so stale cache files are not reused.
+_CACHE_FORMAT = 1
+# Start-up (interpreter + numpy + coacd import) is not CoACD time; it gets its own, generous cap
+# so a loaded machine does not turn a slow start into a spurious CoACD timeout.
+_STARTUP_TIMEOUT_S = 120.0
+# A part whose hull is smaller than this fraction of the largest part is a sliver: dropped.
+_SLIVER_REL = 1e-6
+
+
+class DecompositionError(RuntimeError):
+    """Decomposition of one object failed; the message names the object and the reason.
+
+    Attributes:
+        name: the object's name ("" when the caller gave none).
+        reason: what went wrong.
+        worker_pid: pid of the child process that ran CoACD, when there was one.
+    """
+
+    def __init__(self, name: str, reason: str, worker_pid: int | None = None):
+        super().__init__(f"{name or '<unnamed mesh>'}: {reason}")
+        self.name, self.reason, self.worker_pid = name, reason, worker_pid
+
+
+@dataclass(frozen=True, eq=False)
+class DecompositionResult:
+    """Convex collision parts of one object.
+
+    Attributes:
+        parts: each ``(vertices (n, 3) float64 metres, faces (m, 3) int64)``, a closed convex
+            hull with outward faces, in the mesh's frame.
+        method: ``convex-skip``, ``coacd``, ``source-parts`` or ``cache``.
+        seconds: wall-clock time of the call.
+        hull_volume_ratio: sum of part volumes / mesh volume (>= ~1; overlaps count twice).
+        n_hulls: ``len(parts)``.
+        content_hash: cache key of the mesh and the decomposition settings (:func:`content_hash`).
+        notes: what happened on the way (dropped slivers, merged hulls, rejected source parts).
+    """
+
+    parts: tuple[Part, ...]
+    method: str
+    seconds: float
+    hull_volume_ratio: float
+    n_hulls: int
+    content_hash: str
+    notes: tuple[str, ...] = ()
+
+
+# --------------------------------------------------------------------------- geometry helpers
+def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Signed volume (m^3) enclosed by a closed triangle mesh; negative when faces point inward."""
+    tri = vertices[faces]
+    return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
+
+
+def _hull(points: np.ndarray):
+    """scipy ConvexHull of ``points``, or None when they span no volume (flat, too few)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if len(points) < 4:
+        return None
+    try:
+        hull = ConvexHull(points)
+    except (QhullError, ValueError):
+        return None
+    return hull if hull.volume > 0 else None
+
+
+def _hull_mesh(points: np.ndarray) -> Part:
+    """Closed, outward-oriented hull mesh of ``points``: only hull vertices are kept."""
+    hull = _hull(points)
+    if hull is None:
+        raise ValueError("points span no volume")
+    keep = np.sort(hull.vertices)
+    remap = np.full(len(points), -1, dtype=np.int64)
+    remap[keep] = np.arange(len(keep))
+    faces = remap[hull.simplices]
+    v = points[keep]
+    # qhull's simplex winding is arbitrary; orient each triangle along its facet's outward normal.
+    tri = v[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    flip = np.einsum("ij,ij->i", normal, hull.equations[:, :3]) < 0
+    faces[flip] = faces[flip][:, ::-1]
+    return v.copy(), faces
+
+
+def _cap_vertices(points: np.ndarray, k: int) -> np.ndarray:
+    """At most ``k`` points whose hull stands in for the hull of ``points`` (metres).
+
+    Greedy farthest-from-hull insertion (quickhull's order): from an extreme tetrahedron, keep
+    adding the point farthest outside the current hull. That inner hull loses volume on round
+    parts (a 64-vertex sphere keeps 91%), so it is then scaled about its vertex centroid to the
+    full hull's volume: measured, this covers 98.5% of a sphere's hull and protrudes by at most
+    1.7% of its diameter (32 vertices: 96%, 3.6%); a cylinder or box is barely changed.
+    """
+    hull = _hull(points)
+    verts = points[hull.vertices]
+    if len(verts) <= k:
+        return verts
+    c = verts.mean(axis=0)
+    i0 = int(np.argmax(np.linalg.norm(verts - c, axis=1)))
+    i1 = int(np.argmax(np.linalg.norm(verts - verts[i0], axis=1)))
+    line = verts[i1] - verts[i0]
+    i2 = int(np.argmax(np.linalg.norm(np.cross(verts - verts[i0], line), axis=1)))
+    normal = np.cross(line, verts[i2] - verts[i0])
+    i3 = int(np.argmax(np.abs((verts - verts[i0]) @ normal)))
+    chosen = list(dict.fromkeys([i0, i1, i2, i3]))
+    while len(chosen) < k:
+        sub = _hull(verts[chosen])
+        if sub is None:  # degenerate seed; fall back to adding the farthest remaining point
+            rest = np.setdiff1d(np.arange(len(verts)), chosen)
+            chosen.append(int(rest[np.argmax(np.linalg.norm(verts[rest] - c, axis=1))]))
+            continue
+        dist = (verts @ sub.equations[:, :3].T + sub.equations[:, 3]).max(axis=1)
+        j = int(np.argmax(dist))
+        if dist[j] <= 1e-12:
+            break
+        chosen.append(j)
+    sub = verts[chosen]
+    centre = sub.mean(axis=0)
+    return centre + (sub - centre) * (hull.volume / _hull(sub).volume) ** (1.0 / 3.0)
+
+
+def _merge_to_cap(clouds: list[np.ndarray], max_hulls: int) -> list[np.ndarray]:
+    """Greedily merge hulls until at most ``max_hulls`` remain.
+
+    Each step merges the pair whose joint hull adds the least volume over the two parts (the
+    V-HACD merge cost). Pair costs are computed once and refreshed only for the merged part.
+    """
+    clouds = list(clouds)
+    vols = [_hull(c).volume for c in clouds]
+    n = len(clouds)
+    cost = np.full((n, n), np.inf)
+
+    def pair_cost(i: int, j: int) -> float:
+        h = _hull(np.vstack([clouds[i], clouds[j]]))
+        return (h.volume if h is not None else 0.0) - vols[i] - vols[j]
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            cost[i, j] = pair_cost(i, j)
+    alive = n
+    while alive > max_hulls:
+        i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
+        merged = np.vstack([clouds[i], clouds[j]])
+        h = _hull(merged)
+        clouds[i], vols[i] = merged[h.vertices], h.volume
+        clouds[j] = None
+        cost[j, :] = cost[:, j] = np.inf
+        for m in range(n):
+            if m != i and clouds[m] is not None:
+                a, b = min(i, m), max(i, m)
+                cost[a, b] = pair_cost(a, b)
+        alive -= 1
+    return [c for c in clouds if c is not None]
+
+
+def _quantize(v: np.ndarray) -> np.ndarray:
+    """Round to the parts OBJ format's 9 significant digits (so cache hits are bit-identical)."""
+    return np.array([float(f"{x:.9g}") for x in np.asarray(v, np.float64).ravel()]).reshape(-1, 3)
+
+
+def _finish_parts(raw: list[Part], cfg: DecomposeConfig, notes: list[str]) -> tuple[Part, ...]:
+    """Hull every part, drop slivers, merge down to ``max_hulls``, cap vertices per hull."""
+    clouds, vols = [], []
+    for v, _ in raw:
+        h = _hull(np.asarray(v, np.float64))
+        if h is not None:
+            clouds.append(np.asarray(v, np.float64)[h.vertices])
+            vols.append(h.volume)
+    if not clouds:
+        raise ValueError("no part spans any volume")
+    big = max(vols)
+    kept = [c for c, vol in zip(clouds, vols) if vol >= _SLIVER_REL * big]
+    if len(kept) < len(raw):
+        notes.append(f"dropped {len(raw) - len(kept)} flat or sliver part(s)")
+    if len(kept) > cfg.max_hulls:
+        notes.append(f"merged {len(kept)} hulls down to max_hulls={cfg.max_hulls}")
+        kept = _merge_to_cap(kept, cfg.max_hulls)
+    parts = []
+    for c in kept:
+        if len(c) > cfg.max_hull_vertices:
+            c = _cap_vertices(c, cfg.max_hull_vertices)
+        v, f = _hull_mesh(_quantize(c))
+        parts.append((v, f))
+    return tuple(parts)
+
+
+# --------------------------------------------------------------------------- validation
+def _as_part(v, f, k: int, name: str) -> Part:
+    """``(float64, int64)`` arrays of source part ``k``, or an error saying what is malformed."""
+    v, f = np.asarray(v, np.float64), np.asarray(f, np.int64)
+    if v.ndim != 2 or v.shape[1:] != (3,) or f.ndim != 2 or f.shape[1:] != (3,) or len(f) == 0:
+        raise DecompositionError(name, f"source part {k}: expected (n,3) vertices and (m,3) faces")
+    if not np.isfinite(v).all():
+        raise DecompositionError(name, f"source part {k} has NaN or infinite vertices")
+    if f.min() < 0 or f.max() >= len(v):
+        raise DecompositionError(name, f"source part {k} has a face indexing a missing vertex")
+    return v, f
+
+
+def validate_convex_parts(parts, tol: float, name: str = "") -> tuple[Part, ...]:
+    """Check that every part is a closed convex solid (its volume equals its hull's).
+
+    Args:
+        parts: sequence of ``(vertices (n, 3) float, faces (m, 3) int)``, metres.
+        tol: allowed relative gap ``(V_hull - V_part) / V_hull``.
+        name: object name for error messages.
+
+    Returns:
+        The parts as ``(float64, int64)`` arrays, unchanged otherwise.
+
+    Raises:
+        DecompositionError: naming the first part that is malformed, flat or not convex.
+    """
+    out = []
+    for k, (v, f) in enumerate(parts):
+        v, f = _as_part(v, f, k, name)
+        hull = _hull(v)
+        if hull is None:
+            raise DecompositionError(name, f"source part {k} is flat (zero hull volume)")
+        vol = _signed_volume(v, f)
+        gap = (hull.volume - vol) / hull.volume
+        if abs(gap) > tol:
+            hint = " (open or inward-facing surface?)" if vol <= 0 else ""
+            raise DecompositionError(
+                name,
+                f"source part {k} is not convex: volume {vol:.4g} m^3 vs hull {hull.volume:.4g} m^3 "
+                f"(gap {gap:.1%} > tol {tol:.1%}){hint}",
+            )
+        out.append((v, f))
+    return tuple(out)
+
+
+def use_source_parts(shape_parts, cfg: DecomposeConfig, name: str = "",
+                     notes: list[str] | None = None) -> tuple[Part, ...]:
+    """Take a source's own convex parts as collision geometry.
+
+    Flat or sliver parts (hull volume under 1e-6 of the largest part; e.g. a degenerate hull in
+    ``random_urdfs/168``) are dropped first; the rest must pass :func:`validate_convex_parts` with
+    ``cfg.convex_tol``, and are then replaced by their hulls, merged down to ``cfg.max_hulls`` and
+    capped to ``cfg.max_hull_vertices`` like CoACD output.
+
+    Args:
+        shape_parts: sequence of ``(vertices (n, 3), faces (m, 3))`` in the mesh's frame, metres.
+        cfg: decomposition settings.
+        name: object name for error messages.
+        notes: when given, receives what was dropped or merged.
+
+    Raises:
+        DecompositionError: no usable part, or a part that is not convex (named).
+    """
+    notes = [] if notes is None else notes
+    if not shape_parts:
+        raise DecompositionError(name, "the source gave an empty list of parts")
+    shape_parts = [_as_part(v, f, k, name) for k, (v, f) in enumerate(shape_parts)]
+    hulls = [_hull(v) for v, _ in shape_parts]
+    sizes = [h.volume if h is not None else 0.0 for h in hulls]
+    if max(sizes) <= 0:
+        raise DecompositionError(name, "every source part is flat (zero hull volume)")
+    solid = [p for p, s in zip(shape_parts, sizes) if s >= _SLIVER_REL * max(sizes)]
+    if len(solid) < len(shape_parts):
+        notes.append(f"dropped {len(shape_parts) - len(solid)} flat source part(s)")
+    valid = validate_convex_parts(solid, cfg.convex_tol, name)
+    return _finish_parts(list(valid), cfg, notes)
+
+
+def _check_cfg(cfg: DecomposeConfig, name: str) -> None:
+    if cfg.preset not in PRESETS:
+        raise DecompositionError(name, f"unknown preset {cfg.preset!r}; known: {', '.join(PRESETS)}")
+    if cfg.preprocess not in _PREPROCESS:
+        raise DecompositionError(name, f"unknown preprocess {cfg.preprocess!r}; known: {', '.join(_PREPROCESS)}")
+    if cfg.max_hulls < 1 or cfg.max_hull_vertices < 4:
+        raise DecompositionError(name, "max_hulls must be >= 1 and max_hull_vertices >= 4")
+
+
+def _check_mesh(vertices, faces, cfg: DecomposeConfig, name: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """Validate input arrays; return (vertices, faces, volume m^3) ready for CoACD."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1:] != (3,) or f.ndim != 2 or f.shape[1:] != (3,) or len(f) == 0:
+        raise DecompositionError(name, f"expected (n,3) vertices and (m,3) faces, got {v.shape} and {f.shape}")
+    if not np.isfinite(v).all():
+        raise DecompositionError(name, "vertices contain NaN or infinity")
+    if f.min() < 0 or f.max() >= len(v):
+        raise DecompositionError(name, "a face indexes a vertex that does not exist")
+    volume = _signed_volume(v, f)
+    if volume <= 0:
+        raise DecompositionError(name, f"mesh volume is {volume:.3g} m^3; need a closed, outward-facing mesh")
+    if cfg.preprocess == "off":
+        import trimesh
+
+        mesh = trimesh.Trimesh(v, f, process=False)
+        if not mesh.is_watertight:  # duplicated vertices (STL-style) are fine once merged
+            mesh = trimesh.Trimesh(v, f, process=True)
+            if not mesh.is_watertight:
+                raise DecompositionError(
+                    name, "mesh is not watertight; run the watertight stage first or set preprocess='on'"
+                )
+            v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    return v, f, volume
+
+
+# --------------------------------------------------------------------------- cache
+def content_hash(vertices: np.ndarray, faces: np.ndarray, cfg: DecomposeConfig) -> str:
+    """Cache key: sha256 (hex) of geometry rounded to 1e-9 m, CoACD-relevant settings, versions.
+
+    ``convex_tol`` and ``timeout_s`` are left out: they decide *whether* CoACD runs or how long
+    it may take, never what it returns.
+    """
+    v = np.round(np.asarray(vertices, np.float64), 9) + 0.0  # + 0.0 turns -0.0 into 0.0
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(v, "<f8").tobytes())
+    h.update(np.ascontiguousarray(faces, "<i8").tobytes())
+    settings = {k: getattr(cfg, k) for k in ("preset", "max_hulls", "max_hull_vertices", "preprocess", "seed")}
+    settings.update(coacd=importlib.metadata.version("coacd"), format=_CACHE_FORMAT)
+    h.update(canonical_json(settings).encode())
+    return h.hexdigest()
+
+
+def _read_cache(path: Path | None) -> tuple[Part, ...] | None:
+    if path is None or not path.is_file():
+        return None
+    try:
+        return tuple(read_parts_obj(path))
+    except (OSError, ValueError):  # unreadable cache entry: recompute and overwrite it
+        return None
+
+
+# --------------------------------------------------------------------------- CoACD
+def _coacd_kwargs(cfg: DecomposeConfig) -> dict:
+    return dict(PRESETS[cfg.preset], max_convex_hull=cfg.max_hulls, preprocess_mode=cfg.preprocess,
+                max_ch_vertex=cfg.max_hull_vertices, decimate=True, seed=cfg.seed)
+
+
+def _coacd_raw(vertices: np.ndarray, faces: np.ndarray, kwargs: dict) -> list[Part]:
+    """Run CoACD in this process (module-level so a spawned child can unpickle it)."""
+    import coacd
+
+    coacd.set_log_level("error")
+    out = coacd.run_coacd(coacd.Mesh(vertices, faces.astype(np.int32)), **kwargs)
+    return [(np.asarray(v, np.float64), np.asarray(f, np.int64)) for v, f in out]
+
+
+def _child_main(conn, fn, args) -> None:
+    try:
+        conn.send(("started", os.getpid()))
+        conn.send(("ok", fn(*args)))
+    except BaseException as exc:  # report, don't die silently: the parent names the reason
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
+
+
+def _recv(conn, timeout_s: float):
+    """Next message, ``"eof"`` when the child died, or None at the time limit."""
+    if not conn.poll(max(timeout_s, 0.0)):
+        return None
+    try:
+        return conn.recv()
+    except EOFError:
+        return "eof"
+
+
+def _run_in_child(fn, args: tuple, timeout_s: float, name: str, what: str = "CoACD"):
+    """Run ``fn(*args)`` in a spawn-started child; kill it after ``timeout_s`` of running ``fn``.
+
+    Raises:
+        DecompositionError: on time-out, crash (with the signal) or an exception in the child.
+    """
+    if multiprocessing.current_process().daemon:
+        raise DecompositionError(name, "cannot start a worker from a daemonic process "
+                                       "(use concurrent.futures.ProcessPoolExecutor, not multiprocessing.Pool)")
+    ctx = multiprocessing.get_context("spawn")
+    reader, writer = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child_main, args=(writer, fn, args), name=f"packbench-decompose:{name}", daemon=True)
+    proc.start()
+    writer.close()  # so the reader sees EOF when the child dies
+    try:
+        msg = _recv(reader, _STARTUP_TIMEOUT_S)
+        started = msg not in (None, "eof")
+        if msg is None:
+            reason = f"worker did not start within {_STARTUP_TIMEOUT_S:.0f} s; killed"
+        elif msg != "eof":
+            msg = _recv(reader, timeout_s)
+            reason = f"{what} exceeded the time limit of {timeout_s:g} s; worker killed" if msg is None else ""
+        if msg == "eof":
+            proc.join(10.0)
+            code = proc.exitcode
+            how = f"signal {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
+            stage = f"while running {what}" if started else "during start-up"
+            reason = f"worker crashed {stage} ({how})"
+        elif msg is not None and msg[0] == "error":
+            reason = f"{what} failed: {msg[1]}"
+        elif msg is not None:
+            return msg[1]
+        raise DecompositionError(name, reason, worker_pid=proc.pid)
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join(10.0)
+        reader.close()
+
+
+# --------------------------------------------------------------------------- public API
+def decompose(vertices: np.ndarray, faces: np.ndarray, cfg: DecomposeConfig, cache_dir: Path | None = None,
+              name: str = "", source_parts=None) -> DecompositionResult:
+    """Convex collision parts of a watertight mesh (see the module docstring for the routes).
+
+    Args:
+        vertices: (n, 3) float64, metres; closed, outward-facing surface.
+        faces: (m, 3) int64.
+        cfg: preset, caps and tolerances.
+        cache_dir: folder of ``<content_hash>.obj`` files; None disables the cache. Only CoACD
+            results are cached (the other routes cost milliseconds).
+        name: object name for error messages.
+        source_parts: the source's own convex parts, if any; tried first. When they fail
+            validation the mesh is decomposed with CoACD and the reason is kept in ``notes``.
+
+    Returns:
+        A :class:`DecompositionResult`.
+
+    Raises:
+        DecompositionError: invalid mesh or settings, or CoACD failure (naming the object).
+    """
+    return _decompose(vertices, faces, cfg, cache_dir, name, source_parts, None)
+
+
+def _decompose(vertices, faces, cfg: DecomposeConfig, cache_dir, name: str, source_parts,
+               timeout_s: float | None) -> DecompositionResult:
+    """:func:`decompose`; CoACD runs in this process when ``timeout_s`` is None, else in a child."""
+    t0 = time.perf_counter()
+    _check_cfg(cfg, name)
+    v, f, volume = _check_mesh(vertices, faces, cfg, name)
+    key = content_hash(vertices, faces, cfg)
+    notes: list[str] = []
+
+    def result(parts: tuple[Part, ...], method: str) -> DecompositionResult:
+        ratio = sum(_signed_volume(pv, pf) for pv, pf in parts) / volume
+        return DecompositionResult(parts, method, time.perf_counter() - t0, ratio, len(parts), key, tuple(notes))
+
+    if source_parts is not None:
+        try:
+            return result(use_source_parts(source_parts, cfg, name, notes), "source-parts")
+        except DecompositionError as exc:
+            notes.append(f"source parts rejected: {exc.reason}")
+    hull = _hull(v)
+    if hull is None:
+        raise DecompositionError(name, "mesh spans no volume")
+    if (hull.volume - volume) / hull.volume <= cfg.convex_tol:
+        return result(_finish_parts([(v[hull.vertices], None)], cfg, notes), "convex-skip")
+    path = Path(cache_dir) / f"{key}.obj" if cache_dir is not None else None
+    cached = _read_cache(path)
+    if cached is not None:
+        return result(cached, "cache")
+    if timeout_s is None:
+        raw = _coacd_raw(v, f, _coacd_kwargs(cfg))
+    else:
+        raw = _run_in_child(_coacd_raw, (v, f, _coacd_kwargs(cfg)), timeout_s, name)
+    if not raw:
+        raise DecompositionError(name, "CoACD returned no parts")
+    try:
+        parts = _finish_parts(raw, cfg, notes)
+    except ValueError as exc:
+        raise DecompositionError(name, f"CoACD output unusable: {exc}") from exc
+    if path is not None:
+        write_parts_obj(path, parts)
+    return result(parts, "coacd")
+
+
+def decompose_with_timeout(vertices: np.ndarray, faces: np.ndarray, cfg: DecomposeConfig,
+                           cache_dir: Path | None = None, name: str = "", timeout_s: float | None = None,
+                           source_parts=None) -> DecompositionResult:
+    """:func:`decompose`, with CoACD run in a ``spawn``-started child killed after ``timeout_s``.
+
+    The routes that need no CoACD (source parts, convex skip, cache hit) run in this process.
+    ``timeout_s`` (default ``cfg.timeout_s``) counts CoACD's run time only; interpreter start-up
+    of the child has its own cap of 120 s.
+
+    Raises:
+        DecompositionError: on time-out, worker crash or CoACD error, naming the object; its
+            ``worker_pid`` is the (already killed and reaped) child.
+    """
+    limit = cfg.timeout_s if timeout_s is None else float(timeout_s)
+    return _decompose(vertices, faces, cfg, cache_dir, name, source_parts, limit)

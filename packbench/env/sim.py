@@ -1,0 +1,569 @@
+"""PyBullet physics of the packing bin: bodies from convex parts, settling, heightmaps, images.
+
+Everything that enters or leaves :class:`PackingSim` is in metres, seconds and radians; a pose is
+the 4x4 transform of an object's mesh frame (centre of mass at its origin) in the world, whose
+container spans ``[0, Sx] x [0, Sy] x [0, Sz]`` with the floor's top face at ``z = 0``.
+
+Choices, and the measurements behind them (``benchmarks/sim.py``; one core of the dev box):
+
+* **World scale 10.** Bullet's absolute tolerances are tuned for objects of ~1 unit: a convex hull
+  is inflated by its collision margin (default 0.001 units), contacts are kept up to 0.02 units
+  away, and the split-impulse threshold is 0.04 units. In metres a 6 cm cube therefore rests
+  1.0 mm *above* the floor and a 2-cube stack 3.0 mm high, errors that accumulate up a pile and
+  show in the heightmap. Inside PyBullet lengths are multiplied by ``world_scale`` = 10 and
+  gravity likewise (-98.1 units/s^2), so time, masses and friction stay real; the same cube
+  then rests 0.1 mm high (0.3 mm for the stack), the collision margin is ``collision_margin_m``
+  = 0.1 mm real, and rest is reached without jitter (residual speed < 1e-4 m/s). (The reference
+  code scales by 100 and keeps g = 10, i.e. gravity 98x too weak: things fall in slow motion.)
+* **Time step 1/240 s, 50 solver iterations** (Bullet defaults): see the module's measured
+  numbers in ``benchmarks/RESULTS.md``.
+* **Bodies** are single rigid bodies in maximal coordinates (cheaper than a Featherstone
+  multibody with one link). The collision shape is the compound of the object's convex parts,
+  loaded from one OBJ file with one ``o`` group per hull (PyBullet makes a hull per group) and
+  cached per object name. The body frame is the object's principal inertia frame at its centre of
+  mass, so the inertia tensor of the uniform-density parts is exact, not Bullet's AABB estimate.
+* **Settle rule**: step ``check_every`` steps at a time; the scene is at rest once every checked
+  body's linear speed is below ``linear_speed_tol`` and its angular speed below
+  ``angular_speed_tol`` for ``rest_checks`` consecutive checks, after at least
+  ``min_sim_time_s``; ``max_sim_time_s`` caps it. Checked bodies: all dynamic ones in ``full``
+  mode, only the new one in ``partial`` mode (the others are frozen), none in ``kinematic``.
+* **Instability**: a speed above ``unstable_speed`` or a kinetic energy above
+  ``unstable_energy_factor`` x (potential energy released since the drop + the energy of a 5 mm
+  drop of the new body) means Bullet is injecting energy (deep penetration, solver blow-up).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from packbench.config import SimConfig
+from packbench.types import Container
+
+__all__ = ["PackingSim", "SettleResult", "ObjectState", "import_pybullet", "mass_properties"]
+
+Part = tuple[np.ndarray, np.ndarray]
+_GRAVITY = 9.81
+_RAY_CHUNK = 8192  # PyBullet returns nothing for a batch of exactly 16384 rays (its maximum)
+_MODES = ("full", "partial", "kinematic")
+_pybullet = None
+
+
+def import_pybullet():
+    """Import pybullet once with its "pybullet build time" banner kept off stdout (fd 1)."""
+    global _pybullet
+    if _pybullet is None:
+        with _quiet_stdout():
+            import pybullet
+
+        _pybullet = pybullet
+    return _pybullet
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Redirect file descriptor 1 to /dev/null: the banner is printed by C code, not Python."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        _libc_fflush()  # C stdio buffers the banner; flush it while fd 1 still points nowhere
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _libc_fflush() -> None:
+    import ctypes
+
+    with contextlib.suppress(Exception):
+        ctypes.CDLL(None).fflush(None)
+
+
+def mass_properties(parts: Sequence[Part]) -> tuple[float, np.ndarray]:
+    """Volume and inertia of a union of convex parts with unit density, about the origin.
+
+    Each part is replaced by the convex hull of its vertices (the shape Bullet simulates);
+    overlaps between parts are counted twice, as CoACD parts barely overlap.
+
+    Args:
+        parts: ``[(vertices (n, 3) metres, faces (m, 3)), ...]``.
+
+    Returns:
+        ``(volume m^3, inertia (3, 3) m^5)``: multiply the inertia by a density for kg m^2.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    volume, second = 0.0, np.zeros((3, 3))
+    for v, _ in parts:
+        v = np.asarray(v, dtype=np.float64)
+        try:
+            hull = ConvexHull(v)
+        except (QhullError, ValueError):
+            continue  # a flat or degenerate part has no volume to contribute
+        c = v[hull.vertices].mean(axis=0)
+        tri = v[hull.simplices]  # (t, 3, 3); tetrahedra (c, a, b, d) cover the hull
+        a, b, d = tri[:, 0] - c, tri[:, 1] - c, tri[:, 2] - c
+        vol = np.abs(np.einsum("ij,ij->i", a, np.cross(b, d))) / 6.0
+        corners = np.stack([np.broadcast_to(c, a.shape), tri[:, 0], tri[:, 1], tri[:, 2]], axis=1)
+        s = corners.sum(axis=1)
+        # integral of x x^T over a tetrahedron = V/20 (sum_i v_i v_i^T + (sum_i v_i)(sum_i v_i)^T)
+        cov = np.einsum("tki,tkj->tij", corners, corners) + np.einsum("ti,tj->tij", s, s)
+        second += np.einsum("t,tij->ij", vol / 20.0, cov)
+        volume += float(vol.sum())
+    inertia = np.trace(second) * np.eye(3) - second
+    return volume, inertia
+
+
+@dataclass(frozen=True)
+class SettleResult:
+    """Outcome of :meth:`PackingSim.settle`.
+
+    Attributes:
+        steps: physics steps taken.
+        sim_time_s: simulated seconds (steps x time step).
+        settled: every checked body came to rest before the cap.
+        unstable: the simulation blew up (see ``reason``); positions are then meaningless.
+        max_speed: largest linear speed of a checked body at the last check, m/s.
+        reason: ``""``, or why it is unstable (``"speed"``, ``"energy"``, ``"nan"``).
+    """
+
+    steps: int
+    sim_time_s: float
+    settled: bool
+    unstable: bool
+    max_speed: float
+    reason: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectState:
+    """Where an object is: ``transform`` (4, 4) of its mesh frame in the world (metres);
+    ``position`` (3,) its centre of mass; ``quaternion`` (4,) ``(x, y, z, w)`` of that frame."""
+
+    name: str
+    body: int
+    position: np.ndarray
+    quaternion: np.ndarray
+    transform: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _Shape:
+    """Cached per object name: Bullet shape id and the mass properties in the body frame."""
+
+    shape_id: int
+    mass: float  # kg
+    inertia: np.ndarray  # (3,) principal moments, kg m^2 (real units)
+    rot: np.ndarray  # (3, 3) body axes in the mesh frame: x_mesh = rot @ x_body
+    points: np.ndarray  # (n, 3) hull vertices in the body frame, metres
+    volume: float
+
+
+@dataclass
+class _Body:
+    name: str
+    shape: _Shape
+    dynamic: bool
+
+
+class PackingSim:
+    """One PyBullet DIRECT world holding a container and the objects packed into it.
+
+    Args:
+        container: bin size in metres.
+        cfg: physics settings; ``cfg.mode`` selects full / partial / kinematic simulation.
+        walls: build the four walls (False: a bare floor, as for pose verification).
+    """
+
+    def __init__(self, container: Container = Container(), cfg: SimConfig = SimConfig(), walls: bool = True):
+        if cfg.mode not in _MODES:
+            raise ValueError(f"SimConfig.mode: unknown mode {cfg.mode!r}; known: {', '.join(_MODES)}")
+        self._cid = -1
+        self.container, self.cfg, self.s = container, cfg, float(cfg.world_scale)
+        self._p = p = import_pybullet()
+        self._cid = p.connect(p.DIRECT)
+        if self._cid < 0:
+            raise RuntimeError("PackingSim: cannot open a PyBullet DIRECT client")
+        self._tmp = Path(tempfile.mkdtemp(prefix="packbench_sim_"))
+        self._shapes: dict[str, _Shape] = {}
+        self._bodies: dict[int, _Body] = {}
+        p.setGravity(0, 0, -_GRAVITY * self.s, physicsClientId=self._cid)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=cfg.time_step_s,
+            numSolverIterations=cfg.solver_iterations,
+            deterministicOverlappingPairs=1,
+            physicsClientId=self._cid,
+        )
+        self._static = self._build_container(walls)
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        """Disconnect the client and delete the temporary shape files (idempotent)."""
+        if self._cid >= 0:
+            try:
+                self._p.disconnect(physicsClientId=self._cid)
+            finally:
+                self._cid = -1
+                shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def __enter__(self) -> "PackingSim":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
+
+    def reset(self) -> None:
+        """Remove every object (the container and the cached shapes stay)."""
+        for body in list(self._bodies):
+            self.remove_object(body)
+
+    # ------------------------------------------------------------------ scene
+    def _build_container(self, walls: bool) -> list[int]:
+        p, cid, s = self._p, self._cid, self.s
+        sx, sy, sz = self.container.size
+        t, h = 0.05, 1.5 * sz  # wall thickness and height (taller than the bin), metres
+        boxes = [((sx / 2, sy / 2, -t / 2), (1.5 * sx + t, 1.5 * sy + t, t / 2))]  # floor beyond the walls
+        if walls:
+            boxes += [
+                ((-t / 2, sy / 2, h / 2), (t / 2, sy / 2 + t, h / 2)),
+                ((sx + t / 2, sy / 2, h / 2), (t / 2, sy / 2 + t, h / 2)),
+                ((sx / 2, -t / 2, h / 2), (sx / 2 + t, t / 2, h / 2)),
+                ((sx / 2, sy + t / 2, h / 2), (sx / 2 + t, t / 2, h / 2)),
+            ]
+        ids = []
+        for centre, half in boxes:
+            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[e * s for e in half], physicsClientId=cid)
+            body = p.createMultiBody(0, shape, basePosition=[c * s for c in centre], physicsClientId=cid)
+            p.changeDynamics(body, -1, lateralFriction=self.cfg.friction, restitution=self.cfg.restitution,
+                             physicsClientId=cid)
+            p.changeVisualShape(body, -1, rgbaColor=[0.75, 0.75, 0.78, 1.0 if not ids else 0.35], physicsClientId=cid)
+            ids.append(body)
+        return ids
+
+    def _shape(self, name: str, parts: Sequence[Part] | str | os.PathLike, volume: float) -> _Shape:
+        """Build (once per name) the compound collision shape and the mass properties."""
+        cached = self._shapes.get(name)
+        if cached is not None:
+            return cached
+        if isinstance(parts, (str, os.PathLike)):
+            from packbench.datasets.meshio import read_parts_obj
+
+            parts = read_parts_obj(parts)
+        if not parts:
+            raise ValueError(f"PackingSim.add_object({name!r}): no convex parts given")
+        if not volume > 0:
+            raise ValueError(f"PackingSim.add_object({name!r}): volume must be > 0, got {volume}")
+        part_volume, inertia = mass_properties(parts)
+        if part_volume <= 0:
+            raise ValueError(f"PackingSim.add_object({name!r}): the convex parts enclose no volume")
+        mass = self.cfg.density_kg_m3 * volume
+        moments, rot = np.linalg.eigh(inertia * (mass / part_volume))
+        if np.linalg.det(rot) < 0:
+            rot[:, 2] *= -1.0
+        body_parts = [(np.asarray(v, dtype=np.float64) @ rot, np.asarray(f)) for v, f in parts]
+        from packbench.datasets.meshio import write_parts_obj
+
+        # A unique file per shape: PyBullet caches meshes by file name.
+        path = write_parts_obj(self._tmp / f"shape_{len(self._shapes)}.obj", body_parts)
+        p = self._p
+        with _quiet_stdout():
+            shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=[self.s] * 3,
+                                              physicsClientId=self._cid)
+        if shape_id < 0:
+            raise RuntimeError(f"PackingSim.add_object({name!r}): PyBullet rejected the parts file {path}")
+        points = np.concatenate([v for v, _ in body_parts])
+        entry = _Shape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume))
+        self._shapes[name] = entry
+        return entry
+
+    def add_object(
+        self,
+        parts: Sequence[Part] | str | os.PathLike,
+        volume: float,
+        transform_world: np.ndarray,
+        name: str,
+        clearance_m: float | None = None,
+    ) -> int:
+        """Put an object into the world.
+
+        Args:
+            parts: convex parts ``[(vertices (n, 3), faces (m, 3)), ...]`` in the object's mesh
+                frame (metres, centre of mass at the origin), or a parts OBJ file with one ``o``
+                group per hull. Ignored after the first call for ``name`` (shapes are cached).
+            volume: object volume, m^3; mass = ``cfg.density_kg_m3 * volume``.
+            transform_world: (4, 4) pose of the mesh frame in the world, metres.
+            name: object id; bodies of one name share one collision shape.
+            clearance_m: lift above ``transform_world`` at release; None means
+                ``cfg.release_clearance_m`` in full/partial mode and 0 in kinematic mode.
+
+        Returns:
+            The body id (use it with :meth:`settle`, :meth:`remove_object`, ...).
+        """
+        shape = self._shape(name, parts, volume)
+        T = np.asarray(transform_world, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"PackingSim.add_object({name!r}): transform_world must be a finite 4x4 matrix")
+        dynamic = self.cfg.mode != "kinematic"
+        if clearance_m is None:
+            clearance_m = self.cfg.release_clearance_m if dynamic else 0.0
+        pos = T[:3, 3] + np.array([0.0, 0.0, clearance_m])
+        quat = _quat_from_matrix(T[:3, :3] @ shape.rot)
+        p, cid = self._p, self._cid
+        body = p.createMultiBody(
+            shape.mass if dynamic else 0.0, shape.shape_id, basePosition=(pos * self.s).tolist(),
+            baseOrientation=quat.tolist(), useMaximalCoordinates=True, physicsClientId=cid,
+        )
+        kw = dict(lateralFriction=self.cfg.friction, restitution=self.cfg.restitution,
+                  collisionMargin=self.cfg.collision_margin_m * self.s, physicsClientId=cid)
+        if dynamic:  # the mass must come along: an inertia alone resets a rigid body's mass to 0
+            kw.update(mass=shape.mass, localInertiaDiagonal=(shape.inertia * self.s**2).tolist())
+        p.changeDynamics(body, -1, **kw)
+        p.changeVisualShape(body, -1, rgbaColor=_colour(name), physicsClientId=cid)
+        self._bodies[body] = _Body(name, shape, dynamic)
+        return body
+
+    def remove_object(self, body: int) -> None:
+        """Delete a body from the world (its cached shape stays)."""
+        if body not in self._bodies:
+            raise KeyError(f"PackingSim.remove_object: no object with body id {body}")
+        self._p.removeBody(body, physicsClientId=self._cid)
+        del self._bodies[body]
+
+    def freeze(self, body: int) -> None:
+        """Make a body static (mass 0): it never moves again (partial simulation)."""
+        b = self._bodies[body]
+        if b.dynamic:
+            self._p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self._cid)
+            self._p.changeDynamics(body, -1, mass=0.0, physicsClientId=self._cid)
+            b.dynamic = False
+
+    @property
+    def bodies(self) -> list[int]:
+        """Body ids of the objects, in insertion order."""
+        return list(self._bodies)
+
+    # ------------------------------------------------------------------ dynamics
+    def step(self, n: int = 1) -> None:
+        """Advance the world by ``n`` fixed time steps."""
+        for _ in range(n):
+            self._p.stepSimulation(physicsClientId=self._cid)
+
+    def settle(self, new_body: int | None = None) -> SettleResult:
+        """Simulate until the scene is at rest (see the module docstring for the rule).
+
+        Args:
+            new_body: the body just released. In partial mode only it is simulated and it is
+                frozen afterwards; its mass sets the energy floor of the instability test.
+
+        Returns:
+            A :class:`SettleResult`; kinematic mode returns at once with zero steps.
+        """
+        cfg = self.cfg
+        if cfg.mode == "kinematic":
+            return SettleResult(0, 0.0, True, False, 0.0)
+        dyn = [b for b, o in self._bodies.items() if o.dynamic]
+        watch = [new_body] if cfg.mode == "partial" and new_body in dyn else dyn
+        if not watch:
+            return SettleResult(0, 0.0, True, False, 0.0)
+        try:
+            return self._settle(watch, new_body)
+        finally:
+            if cfg.mode == "partial":
+                for body in watch:
+                    self.freeze(body)
+
+    def _settle(self, watch: list[int], new_body: int | None) -> SettleResult:
+        cfg = self.cfg
+        mass = np.array([self._bodies[b].shape.mass for b in watch])
+        moments = np.array([self._bodies[b].shape.inertia for b in watch])
+        m_new = self._bodies[new_body].shape.mass if new_body in self._bodies else float(mass.min())
+        z0 = self._kinematics(watch)[0][:, 2]
+        energy_floor = m_new * _GRAVITY * 0.005  # a 5 mm drop: sub-millimetre jitter stays below it
+        dt = cfg.time_step_s
+        max_steps = max(1, int(math.ceil(cfg.max_sim_time_s / dt - 1e-9)))
+        min_steps = int(math.ceil(cfg.min_sim_time_s / dt - 1e-9))
+        steps, calm, vmax = 0, 0, 0.0
+        while steps < max_steps:
+            n = min(cfg.check_every, max_steps - steps)
+            self.step(n)
+            steps += n
+            pos, rot, lin, ang = self._kinematics(watch)
+            if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(lin)) and np.all(np.isfinite(ang))):
+                return SettleResult(steps, steps * dt, False, True, math.inf, "nan")
+            v = np.linalg.norm(lin, axis=1)
+            w = np.linalg.norm(ang, axis=1)
+            vmax = float(v.max())
+            if vmax > cfg.unstable_speed:
+                return SettleResult(steps, steps * dt, False, True, vmax, "speed")
+            w_body = np.einsum("nji,nj->ni", rot, ang)  # angular velocity in the principal frame
+            kinetic = 0.5 * float(mass @ v**2 + np.sum(moments * w_body**2))
+            released = max(0.0, float(mass @ (z0 - pos[:, 2])) * _GRAVITY)
+            if kinetic > cfg.unstable_energy_factor * (released + energy_floor):
+                return SettleResult(steps, steps * dt, False, True, vmax, "energy")
+            calm = calm + 1 if vmax < cfg.linear_speed_tol and float(w.max()) < cfg.angular_speed_tol else 0
+            if calm >= cfg.rest_checks and steps >= min_steps:
+                return SettleResult(steps, steps * dt, True, False, vmax)
+        return SettleResult(steps, steps * dt, False, False, vmax)
+
+    def _kinematics(self, bodies: Sequence[int]) -> tuple[np.ndarray, ...]:
+        """Body-frame poses and velocities in real units: pos (n,3) m, rot (n,3,3), lin (n,3)
+        m/s, ang (n,3) rad/s."""
+        p, cid = self._p, self._cid
+        pos, quat, lin, ang = [], [], [], []
+        for b in bodies:
+            x, q = p.getBasePositionAndOrientation(b, physicsClientId=cid)
+            v, w = p.getBaseVelocity(b, physicsClientId=cid)
+            pos.append(x), quat.append(q), lin.append(v), ang.append(w)
+        s = self.s
+        return (np.array(pos).reshape(-1, 3) / s, _matrix_from_quat(np.array(quat).reshape(-1, 4)),
+                np.array(lin).reshape(-1, 3) / s, np.array(ang).reshape(-1, 3))
+
+    # ------------------------------------------------------------------ queries
+    def object_transform(self, body: int) -> np.ndarray:
+        """(4, 4) pose of the body's mesh frame in the world, metres."""
+        pos, rot = self._kinematics([body])[:2]
+        T = np.eye(4)
+        T[:3, :3] = rot[0] @ self._bodies[body].shape.rot.T
+        T[:3, 3] = pos[0]
+        return T
+
+    def object_states(self) -> list[ObjectState]:
+        """Every object's name, body id, centre of mass and mesh-frame pose (metres)."""
+        states = []
+        for body, b in self._bodies.items():
+            T = self.object_transform(body)
+            states.append(ObjectState(b.name, body, T[:3, 3].copy(), _quat_from_matrix(T[:3, :3]), T))
+        return states
+
+    def aabb(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        """Exact world AABB ``(lo (3,), hi (3,))`` of a body's hull vertices, metres."""
+        pos, rot = self._kinematics([body])[:2]
+        pts = self._bodies[body].shape.points @ rot[0].T + pos[0]
+        return pts.min(axis=0), pts.max(axis=0)
+
+    def out_of_bounds(self, container: Container | None = None, tol: float | None = None) -> list[int]:
+        """Bodies whose AABB leaves the bin by more than ``tol`` metres (sides, floor, or top).
+
+        Args:
+            container: the bin to test against (default: this world's).
+            tol: tolerance in metres (default ``cfg.bounds_tol_m``).
+        """
+        c = container or self.container
+        tol = self.cfg.bounds_tol_m if tol is None else tol
+        lo_ok, hi_ok = np.full(3, -tol), np.array(c.size) + tol
+        out = []
+        for body in self._bodies:
+            lo, hi = self.aabb(body)
+            if np.any(lo < lo_ok) or np.any(hi > hi_ok):
+                out.append(body)
+        return out
+
+    def cell_rect(self, body: int, dh: float) -> tuple[int, int, int, int]:
+        """Heightmap cells ``(i0, i1, j0, j1)`` (half-open, clipped) under a body's AABB."""
+        lo, hi = self.aabb(body)
+        nx, ny = self.container.grid_shape(dh)
+        i0, j0 = (max(0, int(math.floor(v / dh))) for v in lo[:2])
+        i1, j1 = min(nx, int(math.ceil(hi[0] / dh))), min(ny, int(math.ceil(hi[1] / dh)))
+        return i0, max(i0, i1), j0, max(j0, j1)
+
+    def heightmap(self, dh: float, rect: tuple[int, int, int, int] | None = None,
+                  base: np.ndarray | None = None) -> np.ndarray:
+        """Container heightmap from top-down ray casts through the cell centres.
+
+        Args:
+            dh: cell size, metres.
+            rect: ``(i0, i1, j0, j1)`` half-open cell block to rescan (e.g. from
+                :meth:`cell_rect`); other cells are copied from ``base``. None: the whole bin.
+            base: (nx, ny) previous heightmap (required with ``rect``; not modified).
+
+        Returns:
+            (nx, ny) float32, metres above the floor; 0 where a ray reaches the floor.
+        """
+        nx, ny = self.container.grid_shape(dh)
+        if rect is None:
+            out, (i0, i1, j0, j1) = np.zeros((nx, ny), np.float32), (0, nx, 0, ny)
+        else:
+            if base is None or np.shape(base) != (nx, ny):
+                raise ValueError(f"PackingSim.heightmap: rect needs a base map of shape {(nx, ny)}")
+            out, (i0, i1, j0, j1) = np.array(base, dtype=np.float32), rect
+        if i1 <= i0 or j1 <= j0:
+            return out
+        x, y = np.meshgrid((np.arange(i0, i1) + 0.5) * dh, (np.arange(j0, j1) + 0.5) * dh, indexing="ij")
+        xy = np.stack([x.ravel(), y.ravel()], axis=1) * self.s
+        top, bottom = (2.0 * self.container.sz + 1.0) * self.s, -0.01 * self.s
+        heights = np.zeros(len(xy))
+        p, cid, floor = self._p, self._cid, self._static[0]
+        for k in range(0, len(xy), _RAY_CHUNK):
+            chunk = xy[k:k + _RAY_CHUNK]
+            src = np.column_stack([chunk, np.full(len(chunk), top)])
+            dst = np.column_stack([chunk, np.full(len(chunk), bottom)])
+            hits = p.rayTestBatch(src.tolist(), dst.tolist(), numThreads=1, physicsClientId=cid)
+            if len(hits) != len(chunk):
+                raise RuntimeError(f"PackingSim.heightmap: PyBullet answered {len(hits)} of {len(chunk)} rays")
+            heights[k:k + len(chunk)] = [h[3][2] if h[0] not in (-1, floor) else 0.0 for h in hits]
+        out[i0:i1, j0:j1] = np.maximum(heights / self.s, 0.0).reshape(i1 - i0, j1 - j0)
+        return out
+
+    def render(self, width: int = 320, height: int = 240) -> np.ndarray:
+        """Headless RGB image (TinyRenderer) from a camera above the front wall.
+
+        Returns:
+            (height, width, 3) uint8.
+        """
+        p, s = self._p, self.s
+        sx, sy, sz = self.container.size
+        target = [sx / 2 * s, sy / 2 * s, 0.25 * sz * s]
+        eye = [sx / 2 * s, -0.75 * sy * s, 2.2 * sz * s]
+        view = p.computeViewMatrix(eye, target, [0, 0, 1])
+        proj = p.computeProjectionMatrixFOV(50.0, width / height, 0.01 * s, 10.0 * s)
+        rgba = p.getCameraImage(int(width), int(height), view, proj, renderer=p.ER_TINY_RENDERER,
+                                physicsClientId=self._cid)[2]
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
+
+
+def _colour(name: str) -> list[float]:
+    """A stable, saturated colour per object name (for renders)."""
+    import colorsys
+    import zlib
+
+    hue = (zlib.crc32(name.encode()) % 997) / 997.0
+    return [*colorsys.hsv_to_rgb(hue, 0.65, 0.9), 1.0]
+
+
+def _matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    """(n, 4) unit quaternions ``(x, y, z, w)`` -> (n, 3, 3) rotation matrices."""
+    x, y, z, w = q.T
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], axis=1).reshape(-1, 3, 3)
+
+
+def _quat_from_matrix(m: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation (re-orthonormalised) -> unit quaternion ``(x, y, z, w)``."""
+    from scipy.spatial.transform import Rotation
+
+    u, _, vt = np.linalg.svd(np.asarray(m, dtype=np.float64))
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        raise ValueError("PackingSim: transform rotation is a reflection (det < 0)")
+    return Rotation.from_matrix(r).as_quat()

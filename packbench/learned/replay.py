@@ -1,0 +1,426 @@
+"""Compact, prioritised, n-step replay memory for the candidate-Q learner (SPEC §4, issue 6).
+
+Layout (why it is small): every environment step is stored **once**, in a ring of slots; the
+n-step transition of slot ``t`` points at slot ``t + n`` of the same worker as its next state,
+so no observation is duplicated. Per slot:
+
+* heightmap ``float16`` (nx, ny) — 0.24 mm resolution at 0.3 m, far below Δh;
+* the cloud as an integer key ``(object, pose, rotation)`` when a *points provider* is given
+  (the cloud is looked up per key at sampling time), else the cloud in ``float16`` (P, 3);
+* only the candidate rows up to the last valid one, ``float16`` (theta, lx, ly, lz) + a bool
+  mask, in a shared row pool: padding (usually most of the N = 500 rows) is never stored;
+* action ``int16``, reward ``float32``, plus the n-step return, γ^m and done flag.
+
+The row pool holds ``rows_per_slot * capacity`` rows. If the observed mean candidate count is
+larger, the oldest slots are evicted early (``len()`` then stays below ``capacity``).
+
+Transitions of different workers are never mixed: each worker has its own stream of pending
+steps, completed when n later steps of *that* worker arrived or when its episode ended.
+
+Prioritised replay (Schaul et al., 2016): a numpy sum-tree over ``p_i^α``; new transitions
+get the maximum priority seen so far; stratified sampling; importance weights
+``w_i = (M P(i))^-β / max_batch w`` with M the number of sampleable transitions (normalised by
+the batch maximum, as in Kaixhin's Rainbow that the reference code derives from).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["SumTree", "ReplayBuffer", "TransitionBatch", "linear_beta"]
+
+PointsProvider = Callable[[np.ndarray], np.ndarray]
+
+
+def linear_beta(step: int, beta0: float = 0.4, steps: int = 100_000) -> float:
+    """Importance-sampling exponent annealed linearly from ``beta0`` to 1 over ``steps``."""
+    return float(min(1.0, beta0 + (1.0 - beta0) * max(step, 0) / max(steps, 1)))
+
+
+class SumTree:
+    """Binary sum-tree over ``capacity`` non-negative leaf values (numpy, float64)."""
+
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError(f"SumTree: capacity must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self.size = 1 << max(0, (self.capacity - 1).bit_length())
+        self.tree = np.zeros(2 * self.size, dtype=np.float64)
+
+    @property
+    def total(self) -> float:
+        """Sum of all leaves."""
+        return float(self.tree[1])
+
+    def get(self, idx: np.ndarray) -> np.ndarray:
+        """Leaf values at ``idx`` (any int array)."""
+        return self.tree[np.asarray(idx, dtype=np.int64) + self.size]
+
+    def update(self, idx: np.ndarray, values: np.ndarray) -> None:
+        """Set leaves ``idx`` to ``values`` (for repeated indices the last one wins)."""
+        idx = np.atleast_1d(np.asarray(idx, dtype=np.int64))
+        values = np.broadcast_to(np.asarray(values, dtype=np.float64), idx.shape)
+        if idx.size == 0:
+            return
+        if np.any(values < 0) or not np.all(np.isfinite(values)):
+            raise ValueError("SumTree.update: values must be finite and non-negative")
+        # Keep the last occurrence of each index so the result does not depend on numpy's
+        # unspecified order of repeated fancy assignment.
+        _, last = np.unique(idx[::-1], return_index=True)
+        keep = idx.size - 1 - last
+        nodes = idx[keep] + self.size
+        self.tree[nodes] = values[keep]
+        nodes = np.unique(nodes >> 1)
+        while nodes[0] >= 1:
+            self.tree[nodes] = self.tree[2 * nodes] + self.tree[2 * nodes + 1]
+            if nodes[0] == 1:
+                break
+            nodes = np.unique(nodes >> 1)
+
+    def find(self, mass: np.ndarray) -> np.ndarray:
+        """Leaf index whose cumulative-sum interval contains each ``mass`` in [0, total).
+
+        Never returns a zero-valued leaf while the total is positive (float drift at interval
+        boundaries is steered towards the side that has mass).
+        """
+        mass = np.asarray(mass, dtype=np.float64).copy()
+        node = np.ones(mass.shape, dtype=np.int64)
+        while node.size and node[0] < self.size:  # all nodes descend one level per pass
+            left = 2 * node
+            lm, rm = self.tree[left], self.tree[left + 1]
+            right = ((mass >= lm) & (rm > 0)) | (lm <= 0)
+            mass = np.where(right, np.maximum(mass - lm, 0.0), mass)
+            node = np.where(right, left + 1, left)
+        return node - self.size
+
+
+@dataclass
+class TransitionBatch:
+    """A sampled batch of n-step transitions (numpy, float32 unless noted).
+
+    Attributes:
+        heightmap / next_heightmap: (B, nx, ny) metres.
+        points / next_points: (B, P, 3) metres, canonical.
+        candidates / next_candidates: (B, N, 4) rows (theta, lx, ly, lz); padding zeros.
+        mask / next_mask: (B, N) bool; ``next_mask`` is all False where ``done``.
+        action: (B,) int64 index of the chosen candidate.
+        reward: (B,) n-step discounted return ``sum_k γ^k r_{t+k}`` (k < m).
+        gamma_n: (B,) γ^m, m = steps summed (n, or fewer when the episode ended).
+        done: (B,) bool, the episode ended within the window (bootstrap 0).
+        weights: (B,) importance-sampling weights, max 1.
+        indices: (B,) int64 slots, for :meth:`ReplayBuffer.update_priorities`.
+    """
+
+    heightmap: np.ndarray
+    points: np.ndarray
+    candidates: np.ndarray
+    mask: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    gamma_n: np.ndarray
+    done: np.ndarray
+    next_heightmap: np.ndarray
+    next_points: np.ndarray
+    next_candidates: np.ndarray
+    next_mask: np.ndarray
+    weights: np.ndarray
+    indices: np.ndarray
+
+
+class ReplayBuffer:
+    """Prioritised n-step replay with per-worker streams (see the module docstring).
+
+    Args:
+        capacity: number of stored steps (slots).
+        map_shape: heightmap shape (nx, ny).
+        n_candidates: candidate rows N per observation.
+        n_points: cloud size P.
+        n_step: return horizon n.
+        gamma: discount γ.
+        alpha: priority exponent α (0 = uniform).
+        priority_eps: added to |priority| so no transition becomes unreachable.
+        rows_per_slot: mean candidate rows budgeted per slot in the row pool.
+        points_provider: ``keys (B, key_size) int64 -> (B, P, 3) float32``; when given,
+            :meth:`add` takes a key instead of a cloud.
+        key_size: length of a points key (object index, pose index, rotation index).
+        seed: seed of the sampling generator.
+    """
+
+    def __init__(self, capacity: int, map_shape: tuple[int, int], n_candidates: int = 500,
+                 n_points: int = 1024, *, n_step: int = 3, gamma: float = 0.99, alpha: float = 0.5,
+                 priority_eps: float = 1e-6, rows_per_slot: int = 256,
+                 points_provider: PointsProvider | None = None, key_size: int = 3, seed: int = 0):
+        if capacity < 2 or n_step < 1:
+            raise ValueError(f"ReplayBuffer: need capacity >= 2 and n_step >= 1, got {capacity}, {n_step}")
+        self.capacity, self.n_candidates, self.n_points = int(capacity), int(n_candidates), int(n_points)
+        self.map_shape = tuple(int(s) for s in map_shape)
+        self.n_step, self.gamma, self.alpha, self.priority_eps = int(n_step), float(gamma), float(alpha), float(priority_eps)
+        self.points_provider, self.key_size = points_provider, int(key_size)
+        self.rng = np.random.default_rng(seed)
+        cap, self.row_capacity = self.capacity, max(int(rows_per_slot) * self.capacity, self.n_candidates)
+        self.heightmap = np.zeros((cap, *self.map_shape), np.float16)
+        if points_provider is None:
+            self.points = np.zeros((cap, self.n_points, 3), np.float16)
+        else:
+            self.keys = np.zeros((cap, self.key_size), np.int32)
+        self.rows = np.zeros((self.row_capacity, 4), np.float16)
+        self.row_mask = np.zeros(self.row_capacity, bool)
+        self.row_start = np.zeros(cap, np.int64)
+        self.row_count = np.zeros(cap, np.int16)
+        self.action = np.zeros(cap, np.int16)
+        self.step_reward = np.zeros(cap, np.float32)
+        self.ret = np.zeros(cap, np.float32)
+        self.gamma_n = np.zeros(cap, np.float32)
+        self.done = np.zeros(cap, bool)
+        self.next_slot = np.full(cap, -1, np.int64)
+        self.live = np.zeros(cap, bool)
+        self.ready = np.zeros(cap, bool)
+        self.pending_owner = np.full(cap, -1, np.int64)
+        self.tree = SumTree(cap)
+        self.max_priority = 1.0
+        self.pos = 0
+        self.row_head = 0
+        self.n_ready = 0
+        self.steps_added = 0
+        self._pending: dict[int, deque] = {}
+        self._row_queue: deque = deque()  # (slot, start, end) of live slots, insertion order
+
+    # ------------------------------------------------------------------ size
+    def __len__(self) -> int:
+        """Number of sampleable (completed, live) transitions."""
+        return self.n_ready
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the storage arrays (the buffer's memory at full capacity)."""
+        return sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray)) + self.tree.tree.nbytes
+
+    # ------------------------------------------------------------------ adding
+    def add(self, worker: int, heightmap: np.ndarray, points: np.ndarray, candidates: np.ndarray,
+            mask: np.ndarray, action: int, reward: float, done: bool) -> int:
+        """Store one environment step of ``worker``; returns its slot.
+
+        Args:
+            worker: id of the environment stream the step belongs to.
+            heightmap: (nx, ny) metres, the state *before* the action.
+            points: (P, 3) cloud, or a (key_size,) int key when a provider is configured.
+            candidates: (N, 4) rows; mask: (N,) bool.
+            action: index of the chosen candidate (must be valid under ``mask``).
+            reward: reward of this step; done: the episode ended with this step.
+        """
+        mask = np.asarray(mask, bool)
+        candidates = np.asarray(candidates)
+        self._check_step(heightmap, candidates, mask, action)
+        count = int(np.flatnonzero(mask)[-1]) + 1  # rows after the last valid one are padding
+        slot = self.pos
+        self._evict_oldest_if(slot)
+        start = self._alloc_rows(count)
+        self.heightmap[slot] = heightmap
+        if self.points_provider is None:
+            self.points[slot] = np.asarray(points).reshape(self.n_points, 3)
+        else:
+            self.keys[slot] = np.asarray(points, dtype=np.int64).reshape(self.key_size)
+        self.rows[start:start + count] = candidates[:count]
+        self.row_mask[start:start + count] = mask[:count]
+        self.row_start[slot], self.row_count[slot] = start, count
+        self._row_queue.append((slot, start, start + count))
+        self.action[slot], self.step_reward[slot] = int(action), float(reward)
+        self.live[slot], self.ready[slot], self.next_slot[slot] = True, False, -1
+        self.pos = (self.pos + 1) % self.capacity
+        self.steps_added += 1
+        self._advance_stream(int(worker), slot, bool(done))
+        return slot
+
+    def _check_step(self, heightmap, candidates, mask, action) -> None:
+        n = self.n_candidates
+        if np.shape(heightmap) != self.map_shape:
+            raise ValueError(f"ReplayBuffer.add: heightmap shape {np.shape(heightmap)} != {self.map_shape}")
+        if candidates.shape != (n, 4) or mask.shape != (n,):
+            raise ValueError(f"ReplayBuffer.add: candidates {candidates.shape} / mask {mask.shape}, "
+                             f"expected ({n}, 4) / ({n},)")
+        if not (0 <= int(action) < n and mask[int(action)]):
+            raise ValueError(f"ReplayBuffer.add: action {action} is not a valid candidate")
+
+    def _advance_stream(self, worker: int, slot: int, done: bool) -> None:
+        """n-step bookkeeping of one worker's stream after ``slot`` was written."""
+        queue = self._pending.setdefault(worker, deque())
+        if len(queue) == self.n_step:
+            # ``slot`` is n steps after the oldest pending one: its window is complete.
+            self._complete(list(queue), next_slot=slot, done=False)
+            self.pending_owner[queue.popleft()] = -1
+        queue.append(slot)
+        self.pending_owner[slot] = worker
+        if done:
+            chain = list(queue)
+            for k in range(len(chain)):
+                self._complete(chain[k:], next_slot=-1, done=True)
+            for s in chain:
+                self.pending_owner[s] = -1
+            queue.clear()
+
+    def _complete(self, chain: list[int], next_slot: int, done: bool) -> None:
+        """Mark ``chain[0]`` sampleable with the return over the rewards of ``chain``."""
+        first = chain[0]
+        rewards = self.step_reward[chain].astype(np.float64)
+        self.ret[first] = float(np.sum(rewards * self.gamma ** np.arange(len(chain))))
+        self.gamma_n[first] = self.gamma ** len(chain)
+        self.done[first], self.next_slot[first] = done, next_slot
+        self.ready[first] = True
+        self.n_ready += 1
+        self.tree.update([first], [self.max_priority ** self.alpha])
+
+    # ------------------------------------------------------------------ eviction
+    def _evict(self, slot: int) -> None:
+        """Drop a live slot: not sampleable any more, and out of its worker's pending stream."""
+        if self.ready[slot]:
+            self.n_ready -= 1
+        self.live[slot] = self.ready[slot] = False
+        self.tree.update([slot], [0.0])
+        owner = int(self.pending_owner[slot])
+        if owner >= 0:
+            # Slots die in insertion order, so a pending slot is the oldest of its stream.
+            queue = self._pending[owner]
+            assert queue[0] == slot, "replay invariant: eviction out of stream order"
+            queue.popleft()
+            self.pending_owner[slot] = -1
+
+    def _evict_oldest_if(self, slot: int) -> None:
+        if self.live[slot]:
+            # The ring overwrites the oldest slot, which heads the row queue.
+            assert self._row_queue[0][0] == slot, "replay invariant: ring and row pool out of order"
+            self._row_queue.popleft()
+            self._evict(slot)
+
+    def _alloc_rows(self, count: int) -> int:
+        """Contiguous rows for a new slot, evicting the oldest slots whose rows it reuses."""
+        head = self.row_head
+        if head + count > self.row_capacity:
+            # Wrap: rows in [head, end) belong to the oldest slots of the previous lap.
+            while self._row_queue and self._row_queue[0][1] >= head:
+                self._evict(self._row_queue.popleft()[0])
+            head = 0
+        while self._row_queue and self._row_queue[0][1] < head + count and self._row_queue[0][2] > head:
+            self._evict(self._row_queue.popleft()[0])
+        self.row_head = head + count
+        return head
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, batch_size: int, beta: float) -> TransitionBatch:
+        """Draw ``batch_size`` transitions with probability ∝ p^α (stratified over the tree).
+
+        Args:
+            batch_size: B.
+            beta: importance-sampling exponent in [0, 1] (see :func:`linear_beta`).
+        """
+        if self.n_ready == 0:
+            raise ValueError("ReplayBuffer.sample: no completed transition stored yet")
+        total = self.tree.total
+        mass = (np.arange(batch_size) + self.rng.random(batch_size)) * (total / batch_size)
+        idx = self.tree.find(np.minimum(mass, np.nextafter(total, 0)))
+        prob = self.tree.get(idx) / total
+        weights = (self.n_ready * prob) ** (-float(beta))
+        weights = (weights / weights.max()).astype(np.float32)
+        cur = self._gather(idx, np.ones(batch_size, bool))
+        nxt_slots = np.where(self.done[idx], idx, self.next_slot[idx])
+        nxt = self._gather(nxt_slots, ~self.done[idx])
+        return TransitionBatch(
+            *cur, action=self.action[idx].astype(np.int64), reward=self.ret[idx].copy(),
+            gamma_n=self.gamma_n[idx].copy(), done=self.done[idx].copy(), next_heightmap=nxt[0],
+            next_points=nxt[1], next_candidates=nxt[2], next_mask=nxt[3], weights=weights,
+            indices=idx.astype(np.int64))
+
+    def _gather(self, slots: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Decode slots into float32 (heightmap, points, candidates, mask); rows with
+        ``use`` False come back as zeros with an all-False mask."""
+        b, n = len(slots), self.n_candidates
+        hmap = self.heightmap[slots].astype(np.float32)
+        hmap[~use] = 0.0
+        cand = np.zeros((b, n, 4), np.float32)
+        mask = np.zeros((b, n), bool)
+        for k in np.flatnonzero(use):
+            s, c = self.row_start[slots[k]], self.row_count[slots[k]]
+            cand[k, :c] = self.rows[s:s + c]
+            mask[k, :c] = self.row_mask[s:s + c]
+        pts = np.zeros((b, self.n_points, 3), np.float32)
+        if self.points_provider is None:
+            pts[use] = self.points[slots[use]]
+        elif use.any():
+            pts[use] = self.points_provider(self.keys[slots[use]].astype(np.int64))
+        return hmap, pts, cand, mask
+
+    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
+        """Set the priorities of sampled transitions to ``(|priority| + eps)^α``.
+
+        Transitions evicted since they were sampled (asynchronous training) are skipped.
+        """
+        indices = np.asarray(indices, dtype=np.int64)
+        raw = np.abs(np.asarray(priorities, dtype=np.float64)) + self.priority_eps
+        if raw.shape != indices.shape or not np.all(np.isfinite(raw)):
+            raise ValueError("ReplayBuffer.update_priorities: need finite priorities, one per index")
+        keep = self.ready[indices]
+        self.tree.update(indices[keep], raw[keep] ** self.alpha)
+        if keep.any():
+            self.max_priority = max(self.max_priority, float(raw[keep].max()))
+
+    # ------------------------------------------------------------------ persistence
+    _SCALARS = ("max_priority", "pos", "row_head", "n_ready", "steps_added")
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """All storage as plain numpy arrays (no pickles), for :meth:`save` / resuming."""
+        state = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
+        state["tree"] = self.tree.tree
+        state["scalars"] = np.array([float(getattr(self, k)) for k in self._SCALARS])
+        state["rng_state"] = np.array(json.dumps(self.rng.bit_generator.state))
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`state_dict` output into a buffer built with the same arguments."""
+        for key, value in state.items():
+            if key in ("scalars", "rng_state"):
+                continue
+            target = self.tree.tree if key == "tree" else getattr(self, key, None)
+            if not isinstance(target, np.ndarray) or target.shape != value.shape:
+                got = None if target is None else getattr(target, "shape", None)
+                raise ValueError(f"ReplayBuffer.load_state_dict: array {key!r} has shape {value.shape}, "
+                                 f"this buffer expects {got} (built with other arguments?)")
+            target[...] = value
+        for key, value in zip(self._SCALARS, state["scalars"]):
+            setattr(self, key, float(value) if key == "max_priority" else int(value))
+        self.rng.bit_generator.state = json.loads(str(state["rng_state"]))
+        # Streams and the row queue are implied by the arrays: rebuild them in insertion order
+        # (the ring's oldest slot is ``pos``).
+        order = (self.pos + np.arange(self.capacity)) % self.capacity
+        self._row_queue = deque((int(s), int(self.row_start[s]), int(self.row_start[s] + self.row_count[s]))
+                                for s in order if self.live[s])
+        self._pending = {}
+        for s in order[self.pending_owner[order] >= 0]:
+            self._pending.setdefault(int(self.pending_owner[s]), deque()).append(int(s))
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the buffer atomically to an uncompressed ``.npz`` (fast for 100s of MB)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, **self.state_dict())
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    def load(self, path: str | os.PathLike) -> None:
+        """Restore a buffer written by :meth:`save` (``allow_pickle=False``)."""
+        with np.load(path, allow_pickle=False) as data:
+            self.load_state_dict({k: data[k] for k in data.files})
