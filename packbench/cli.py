@@ -159,5 +159,88 @@ def sequences(name_or_path, n, seed, split, generator, out):
     click.echo(f"wrote {len(seqs)} {split} sequences ({mean_len:.1f} items each) to {out}  sha256 {sha}")
 
 
+# --------------------------------------------------------------------------- eval
+@main.command("eval")
+@click.option("--dataset", default="blockout", show_default=True, help="Prepared dataset name or folder.")
+@click.option("--method", "methods", multiple=True, required=True,
+              help="Method id (repeatable): random, random-candidate, ff, mtpe, hm, blbf, *-candidates, ours.")
+@click.option("--order", type=click.Choice(["lfss", "random", "joint"]), default=None,
+              help="Buffer ordering for heuristics when --buffer > 1 (default: joint scoring).")
+@click.option("--buffer", type=int, default=1, show_default=True, help="Buffer size K (1 = strictly online).")
+@click.option("-n", "n", type=int, default=2000, show_default=True, help="Number of test sequences.")
+@click.option("--sequences", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="JSON-lines test set (from `packbench sequences`) instead of generating one.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Master seed of the test set.")
+@click.option("--workers", type=int, default=2, show_default=True, help="Worker processes (0 = in-process).")
+@click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--ray-address", default=None, help="Ray cluster address (default: a local Ray instance).")
+@click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Checkpoint for `ours` (default: the shipped weights for the dataset).")
+@click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default="full", show_default=True,
+              help="Physics mode; only `full` is the test protocol.")
+@click.option("--episode-timeout", type=float, default=600.0, show_default=True, help="Seconds per episode.")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override an EnvConfig field, e.g. --set dg=1.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Run folder (default: ./runs/<dataset>-<hash>). Re-running into it resumes.")
+@click.option("--no-progress", is_flag=True)
+def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backend, ray_address, checkpoint, sim_mode,
+             episode_timeout, sets, out, no_progress):
+    """Benchmark methods on the same test sequences and write the paper's tables."""
+    from packbench.bench.report import format_table
+    from packbench.bench.runner import EvalConfig, evaluate
+    from packbench.config import ConfigError, config_hash
+    from packbench.datasets.sequences import SequenceFileError
+    from packbench.datasets.store import DatasetError
+    from packbench.registry import RegistryError
+
+    env = parse_sets(sets)
+    env.setdefault("sim", {})["mode"] = sim_mode
+    cfg = EvalConfig(dataset=dataset, methods=tuple(methods), order=order, buffer=buffer, n=n, seed=seed,
+                     sequences=sequences, workers=workers, backend=backend, ray_address=ray_address,
+                     episode_timeout_s=episode_timeout, env=env, checkpoint=checkpoint)
+    out = out or Path("runs") / f"{Path(dataset).name}-{config_hash(cfg, exclude=('workers', 'backend', 'ray_address'))[:8]}"
+    try:
+        _, summary = evaluate(cfg, out, progress=not no_progress)
+    except (DatasetError, RegistryError, ConfigError, SequenceFileError, ValueError, ImportError) as exc:
+        fail(str(exc))
+    click.echo(format_table(summary))
+    click.echo(f"results in {out}")
+
+
+# --------------------------------------------------------------------------- report / render
+@main.command()
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+def report(run_dir):
+    """Tables and PNG plots (utility distribution, utility vs objects, decision time) of a run."""
+    import pandas as pd
+
+    from packbench.bench.report import format_table, write_report
+
+    path = run_dir / "episodes.csv"
+    if not path.exists():
+        fail(f"{path}: no episode table; run packbench eval first")
+    summary, paths = write_report(pd.read_csv(path), run_dir)
+    click.echo(format_table(summary))
+    for p in paths if isinstance(paths, list) else list(paths.values()) if isinstance(paths, dict) else [paths]:
+        click.echo(f"wrote {p}")
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--episode", "episode", type=int, default=0, show_default=True, help="Sequence id to render.")
+@click.option("--method", default=None, help="Method id (default: the first in the run).")
+@click.option("--size", default="480x360", show_default=True, help="Image size WxH.")
+def render(run_dir, episode, method, size):
+    """PNG of the final packing and an animated GIF of the placement sequence (headless)."""
+    from packbench.bench.render import render_episode
+
+    w, h = (int(v) for v in size.lower().split("x"))
+    try:
+        png, gif = render_episode(run_dir, episode, method, (w, h))
+    except (ValueError, FileNotFoundError) as exc:
+        fail(str(exc))
+    click.echo(f"wrote {png}\nwrote {gif}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -93,10 +93,13 @@ class DedupConfig:
         c: a pose whose voxel XOR with an already kept pose, divided by its own occupied voxel
             count, is at most ``c`` is dropped as a duplicate.
         voxel_pitch_m: voxel edge length of the shared grid, metres.
+        max_yaw_ties: at most this many equally canonical yaws (ties of the min-AABB criteria
+            caused by a symmetric footprint) are tried per pose when matching.
     """
 
     c: float = 0.1
     voxel_pitch_m: float = 0.004
+    max_yaw_ties: int = 24
 
 
 @dataclass(frozen=True)

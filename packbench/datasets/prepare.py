@@ -30,6 +30,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 import packbench
+from packbench._progress import progress_bar
 from packbench._io import atomic_save_npz, atomic_write_json, canonical_json
 from packbench.config import PrepareConfig, config_hash, from_dict, to_dict
 from packbench.types import PreparedObject, Shape, StablePose
@@ -318,7 +319,7 @@ def prepare_dataset(
         todo.append((nm, (item, cfg_d, str(out), cache_dir, okey)))
 
     report = PrepareReport(path=out, n_reused=len(records))
-    bar = _progress(len(todo), progress, name)
+    bar = progress_bar(len(todo), progress, f"prepare {name}".strip(), "obj")
 
     def on_result(nm: str, result: Any) -> None:
         if isinstance(result, TaskFailure):
@@ -390,16 +391,3 @@ def _write_manifest(out: Path, name: str, cfg_d: dict, chash: str, sources: list
         "rejected": rejected,
     }
     atomic_write_json(out / "manifest.json", manifest)
-
-
-class _NoBar:
-    def update(self, n: int) -> None: ...
-    def close(self) -> None: ...
-
-
-def _progress(total: int, enabled: bool, name: str):
-    if not enabled or total == 0:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=f"prepare {name}".strip(), unit="obj", file=sys.stderr, dynamic_ncols=True)

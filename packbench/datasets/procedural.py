@@ -38,6 +38,9 @@ __all__ = [
     "boards",
     "mechanical_parts",
     "as_generator",
+    "draw_seeds",
+    "q",
+    "check_solid",
     "manifold_to_arrays",
     "shape_from_manifold",
 ]

@@ -320,16 +320,19 @@ def _build_washer(p: dict) -> M:
 def _sample_shaft(rng) -> dict:
     n = int(rng.integers(1, 4))
     radii = sorted((_u(rng, 0.005, 0.02) for _ in range(n)), reverse=True)
-    return {"length": _u(rng, 0.06, 0.15), "radii": [q(r) for r in radii],
-            "fractions": [q((0.25 + f) / (1 + 0.25 * n), 0.01) for f in rng.dirichlet(np.full(n, 3.0))], "key_frac": _u(rng, 0.3, 0.7)}
+    # section length fractions: at least 0.25 / (1 + 0.25 n) each, so no step degenerates
+    fractions = [q((0.25 + f) / (1 + 0.25 * n), 0.01) for f in rng.dirichlet(np.full(n, 3.0))]
+    return {"length": _u(rng, 0.06, 0.15), "radii": [q(r) for r in radii], "fractions": fractions,
+            "key_frac": _u(rng, 0.3, 0.7)}
 
 
 def _build_shaft(p: dict) -> M:
     L, radii, fr = p["length"], p["radii"], p["fractions"]
     fr = np.asarray(fr) / np.sum(fr)
     bounds = np.r_[0.0, np.cumsum(fr)] * L
-    steps = [_cyl(bounds[k + 1] - bounds[k] + (EPS if k + 1 < len(radii) else 0.0), r).translate((0, 0, bounds[k]))
-             for k, r in enumerate(radii)]
+    # each step overlaps the next by EPS so the union is one body without coplanar contact faces
+    overlap = [EPS] * (len(radii) - 1) + [0.0]
+    steps = [_cyl(bounds[k + 1] - bounds[k] + overlap[k], r).translate((0, 0, bounds[k])) for k, r in enumerate(radii)]
     body = _union(steps)
     r, z0, z1 = radii[0], bounds[0], bounds[1]  # keyway on the thickest section
     kl = p["key_frac"] * (z1 - z0)
@@ -338,8 +341,11 @@ def _build_shaft(p: dict) -> M:
 
 
 # --------------------------------------------------------------------------- registry and API
+_PROFILES = ("l_profile", "t_profile", "u_profile", "c_channel", "i_beam")
+
+#: family name -> (sample(rng) -> params, build(params) -> Manifold); parts cycle in this order.
 FAMILIES: dict[str, tuple[Callable, Callable[[dict], M]]] = {
-    **{k: (_sample_profile, _profile_builder(k)) for k in ("l_profile", "t_profile", "u_profile", "c_channel", "i_beam")},
+    **{k: (_sample_profile, _profile_builder(k)) for k in _PROFILES},
     "angle_bracket": (_sample_bracket, _build_bracket),
     "slotted_plate": (_sample_plate, _build_plate),
     "hinge_leaf": (_sample_hinge, _build_hinge),

@@ -59,10 +59,15 @@ _pybullet = None
 
 
 def import_pybullet():
-    """Import pybullet once with its "pybullet build time" banner kept off stdout (fd 1)."""
+    """Import pybullet once, keeping its "pybullet build time" banner out of stdout and stderr.
+
+    The banner is printed by C code (to fd 1 or fd 2 depending on the build), so redirecting
+    ``sys.stdout`` is not enough: the file descriptors themselves are pointed at /dev/null.
+    An import failure still raises normally.
+    """
     global _pybullet
     if _pybullet is None:
-        with _quiet_stdout():
+        with _quiet_fds(1, 2):
             import pybullet
 
         _pybullet = pybullet
@@ -70,19 +75,21 @@ def import_pybullet():
 
 
 @contextlib.contextmanager
-def _quiet_stdout():
-    """Redirect file descriptor 1 to /dev/null: the banner is printed by C code, not Python."""
+def _quiet_fds(*fds: int):
+    """Point the given file descriptors at /dev/null for the duration of the block."""
     sys.stdout.flush()
-    saved = os.dup(1)
+    sys.stderr.flush()
+    saved = [os.dup(fd) for fd in fds]
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(devnull, 1)
+        for fd in fds:
+            os.dup2(devnull, fd)
         yield
     finally:
-        sys.stdout.flush()
-        _libc_fflush()  # C stdio buffers the banner; flush it while fd 1 still points nowhere
-        os.dup2(saved, 1)
-        os.close(saved)
+        _libc_fflush()  # C stdio may buffer what it printed; flush it while it still goes nowhere
+        for fd, old in zip(fds, saved):
+            os.dup2(old, fd)
+            os.close(old)
         os.close(devnull)
 
 
@@ -284,7 +291,7 @@ class PackingSim:
         # A unique file per shape: PyBullet caches meshes by file name.
         path = write_parts_obj(self._tmp / f"shape_{len(self._shapes)}.obj", body_parts)
         p = self._p
-        with _quiet_stdout():
+        with _quiet_fds(1):
             shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=[self.s] * 3,
                                               physicsClientId=self._cid)
         if shape_id < 0:

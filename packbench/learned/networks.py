@@ -196,6 +196,17 @@ class CandidateQNet(nn.Module):
     def __init__(self, cfg: NetConfig):
         super().__init__()
         self.cfg = cfg
+        # torch's layer constructors draw their default init from the global RNG; fork it so
+        # building a network never changes global state (all weights are then re-drawn from
+        # the explicit, seeded generator).
+        with torch.random.fork_rng(devices=[]):
+            self._build(cfg)
+        self.register_buffer("support", cfg.support())
+        self.register_buffer("scale", torch.tensor(cfg.container.size, dtype=torch.float32))
+        self.noise_gen = torch.Generator().manual_seed(int(cfg.seed))
+        init_parameters(self, self.noise_gen)
+
+    def _build(self, cfg: NetConfig) -> None:
         c1, c2, c3 = cfg.cnn_channels
         self.conv1 = nn.Conv2d(1, c1, 3, stride=1, padding=1)
         self.conv2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
@@ -214,10 +225,6 @@ class CandidateQNet(nn.Module):
         self.adv1_state = NoisyLinear(cfg.state_dim, h, std)
         self.adv1_cand = NoisyLinear(cfg.cand_dim, h, std, bias=False)
         self.adv2 = NoisyLinear(h, cfg.atoms, std)
-        self.register_buffer("support", cfg.support())
-        self.register_buffer("scale", torch.tensor(cfg.container.size, dtype=torch.float32))
-        self.noise_gen = torch.Generator().manual_seed(int(cfg.seed))
-        init_parameters(self, self.noise_gen)
 
     # ------------------------------------------------------------------ noise
     def reset_noise(self) -> None:

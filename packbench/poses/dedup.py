@@ -22,7 +22,7 @@ from packbench.config import DedupConfig
 from packbench.poses.stable import convex_hull_2d
 from packbench.types import StablePose
 
-__all__ = ["canonicalize", "canonical_yaw", "voxelize_solid", "dedup_poses"]
+__all__ = ["canonicalize", "canonical_transforms", "canonical_yaws", "voxelize_solid", "dedup_poses"]
 
 _REL_TOL = 1e-7  # ties in areas / lengths, relative to the object's size (round-off, not geometry)
 
@@ -42,23 +42,26 @@ def _argmin_tol(values: np.ndarray, idx: list[int], tol: float) -> list[int]:
     return [i for i in idx if values[i] <= best + tol]
 
 
-def canonical_yaw(xy: np.ndarray, com_xy: np.ndarray) -> float:
-    """Yaw (radians) of Algorithm 2's canonical frame for a posed object.
+def canonical_yaws(xy: np.ndarray, com_xy: np.ndarray) -> list[float]:
+    """Yaws (radians) of Algorithm 2's canonical frame for a posed object, all equally canonical.
 
     The minimum-area enclosing rectangle of a convex polygon has a side collinear with one of
     its edges, so every hull-edge direction is tested exactly (no angle grid). Among the four
     yaws ``a + k·π/2`` of each minimal rectangle we keep those with ``s_x <= s_y``, prefer
     ``m_x <= m_y`` (``m`` = COM measured from the AABB's FLB corner), then the smallest ``m_x``,
-    then ``m_y``, then the smallest yaw. All but the last criterion are intrinsic to the shape, so
-    two poses related by a yaw get the same frame; a remaining tie is an exact symmetry of the
-    footprint, for which every choice gives the same occupancy.
+    then ``m_y``. These criteria are intrinsic to the posed shape, so the *set* of yaws that tie
+    on all of them is too: two poses related by a yaw have tie sets that differ by that yaw.
+    A tie with more than one member comes from a symmetry of footprint and COM that the 3D body
+    need not share (an icosahedron on a face has a hexagonal outline but only 3-fold symmetry;
+    a Z-tetromino on its side has a centred COM in a rectangle), which is why dedup compares
+    against every member, not only the first.
 
     Args:
         xy: (n, 2) horizontal coordinates of the posed vertices, metres.
         com_xy: (2,) horizontal centre of mass, metres.
 
     Returns:
-        The yaw in ``[0, 2π)``.
+        The tied yaws in ``[0, 2π)``, ascending (at least one).
     """
     hull = convex_hull_2d(xy)
     if len(hull) < 3:
@@ -83,7 +86,31 @@ def canonical_yaw(xy: np.ndarray, com_xy: np.ndarray) -> float:
     idx = [i for i in idx if mx[i] <= my[i] + tol] or idx
     idx = _argmin_tol(mx, idx, tol)
     idx = _argmin_tol(my, idx, tol)
-    return float(min(yaws[i] for i in idx))
+    return sorted(float(yaws[i]) for i in idx)
+
+
+def canonical_transforms(mesh, transform: np.ndarray) -> list[np.ndarray]:
+    """Every canonical version of a resting pose, one per tied yaw of :func:`canonical_yaws`.
+
+    Args:
+        mesh: watertight ``trimesh.Trimesh``, metres, in its own frame.
+        transform: (4, 4) resting transform (object on ``z = 0``).
+
+    Returns:
+        List of (4, 4) float64 ``translate(-FLB) @ rot_z(yaw) @ transform``, ascending yaw.
+    """
+    tf = np.asarray(transform, dtype=np.float64)
+    hull_v = np.asarray(mesh.convex_hull.vertices)
+    verts = _apply(tf, hull_v)
+    com = _apply(tf, np.asarray(mesh.center_mass)[None])[0]
+    out = []
+    for yaw in canonical_yaws(verts[:, :2], com[:2]):
+        rz = np.eye(4)
+        rz[:2, :2] = _rot_z(yaw)
+        c = rz @ tf
+        c[:3, 3] -= _apply(c, hull_v).min(axis=0)
+        out.append(c)
+    return out
 
 
 def canonicalize(mesh, transform: np.ndarray) -> np.ndarray:
@@ -95,18 +122,11 @@ def canonicalize(mesh, transform: np.ndarray) -> np.ndarray:
             :func:`packbench.poses.stable.compute_stable_poses`.
 
     Returns:
-        (4, 4) float64: ``translate(-FLB) @ rot_z(yaw) @ transform``; the posed AABB spans
-        ``[0, s_x] x [0, s_y] x [0, s_z]`` with ``s_x <= s_y``.
+        (4, 4) float64: ``translate(-FLB) @ rot_z(yaw) @ transform`` for the smallest tied yaw of
+        :func:`canonical_yaws`; the posed AABB spans ``[0, s_x] x [0, s_y] x [0, s_z]`` with
+        ``s_x <= s_y``.
     """
-    tf = np.asarray(transform, dtype=np.float64)
-    verts = _apply(tf, mesh.convex_hull.vertices)
-    com = _apply(tf, np.asarray(mesh.center_mass)[None])[0]
-    yaw = canonical_yaw(verts[:, :2], com[:2])
-    rz = np.eye(4)
-    rz[:2, :2] = _rot_z(yaw)
-    out = rz @ tf
-    out[:3, 3] -= _apply(out, mesh.convex_hull.vertices).min(axis=0)
-    return out
+    return canonical_transforms(mesh, transform)[0]
 
 
 def voxelize_solid(vertices: np.ndarray, faces: np.ndarray, shape: tuple[int, int, int], pitch: float) -> np.ndarray:
@@ -183,13 +203,15 @@ def dedup_poses(mesh, poses: list[StablePose], cfg: DedupConfig = DedupConfig())
     """Algorithm 2: keep one representative per group of yaw-equivalent poses.
 
     Poses are visited in order of decreasing probability (ties by index). A pose is dropped when
-    ``|occ XOR occ_kept| / |occ| <= cfg.c`` for some kept pose; it then joins the kept pose with
-    the smallest such ratio (ties: the earlier kept pose), which receives its probability.
+    ``|occ XOR occ_kept| / |occ| <= cfg.c`` for some kept pose, where ``occ`` ranges over the
+    pose's equally canonical frames (:func:`canonical_transforms`, at most ``cfg.max_yaw_ties``)
+    and ``occ_kept`` is the kept pose's first frame; it joins the kept pose with the smallest
+    ratio (ties: the earlier kept pose), which receives its probability.
 
     Args:
         mesh: watertight ``trimesh.Trimesh``, metres, in its own frame.
         poses: resting poses of ``mesh`` (raw or verified).
-        cfg: ``c`` and ``voxel_pitch_m``.
+        cfg: ``c``, ``voxel_pitch_m``, ``max_yaw_ties``.
 
     Returns:
         The kept poses with canonical transforms (:func:`canonicalize`), summed probabilities
@@ -202,27 +224,40 @@ def dedup_poses(mesh, poses: list[StablePose], cfg: DedupConfig = DedupConfig())
     if not poses:
         return []
     pitch = float(cfg.voxel_pitch_m)
-    canon = [canonicalize(mesh, p.transform) for p in poses]
+    frames = [canonical_transforms(mesh, p.transform)[: max(1, cfg.max_yaw_ties)] for p in poses]
     hull_v = np.asarray(mesh.convex_hull.vertices)
-    size = np.max([_apply(tf, hull_v).max(axis=0) for tf in canon], axis=0)
+    size = np.max([_apply(tf, hull_v).max(axis=0) for fr in frames for tf in fr], axis=0)
     shape = tuple(int(max(1, math.ceil(s / pitch - 1e-9))) for s in size)
-    faces = np.asarray(mesh.faces)
-    occ = [voxelize_solid(_apply(tf, mesh.vertices), faces, shape, pitch) for tf in canon]
-    own = [int(o.sum()) for o in occ]
-    for i, n in enumerate(own):
-        if n == 0:
-            raise ValueError(f"pose {i}: the posed mesh occupies no voxel at pitch {pitch} m; lower voxel_pitch_m")
+    verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    cache: dict[tuple[int, int], np.ndarray] = {}
+
+    def occ(i: int, v: int) -> np.ndarray:
+        # voxelised lazily: extra tied frames are needed only while no match has been found
+        if (i, v) not in cache:
+            grid = voxelize_solid(_apply(frames[i][v], verts), faces, shape, pitch)
+            if v == 0 and not grid.any():
+                raise ValueError(f"pose {i}: the posed mesh occupies no voxel at pitch {pitch} m; lower voxel_pitch_m")
+            cache[(i, v)] = grid
+        return cache[(i, v)]
+
     kept: list[int] = []
     members: dict[int, list[int]] = {}
     prob: dict[int, float] = {}
     for i in sorted(range(len(poses)), key=lambda k: (-poses[k].probability, k)):
-        ratios = [np.count_nonzero(occ[i] ^ occ[k]) / own[i] for k in kept]
-        j = int(np.argmin(ratios)) if ratios else -1
-        if j >= 0 and ratios[j] <= cfg.c:
-            members[kept[j]].append(i)
-            prob[kept[j]] += poses[i].probability
+        own = np.count_nonzero(occ(i, 0))
+        best, best_ratio = -1, math.inf
+        for k in kept:
+            for v in range(len(frames[i])):
+                ratio = np.count_nonzero(occ(i, v) ^ occ(k, 0)) / own
+                if ratio < best_ratio:
+                    best, best_ratio = k, ratio
+                if ratio <= cfg.c:
+                    break
+        if best >= 0 and best_ratio <= cfg.c:
+            members[best].append(i)
+            prob[best] += poses[i].probability
         else:
             kept.append(i)
             members[i], prob[i] = [i], poses[i].probability
     kept.sort(key=lambda k: (-prob[k], k))
-    return [StablePose(canon[k], prob[k], poses[k].evidence, tuple(sorted(members[k]))) for k in kept]
+    return [StablePose(frames[k][0], prob[k], poses[k].evidence, tuple(sorted(members[k]))) for k in kept]

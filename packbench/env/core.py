@@ -1,0 +1,258 @@
+"""The packing episode logic (SPEC §1-§3), independent of gymnasium.
+
+:class:`PackingCore` owns one PyBullet world (:class:`~packbench.env.sim.PackingSim`), the
+container heightmap, the object-map cache and the buffer. A decision is::
+
+    obs = core.observe(action_set)        # heightmap, canonical clouds, candidates per slot
+    outcome = core.commit(slot, row)      # place, simulate to rest, test bounds, rescan
+
+The gymnasium wrapper (:mod:`packbench.env.packing_env`), the benchmark runner and the training
+actors all drive this class, so every method is scored by exactly the same rules.
+
+Placement model: candidate row ``(θ, lx, ly, lz)`` puts the object (in its arrival pose,
+canonical frame, then rotated by θ about z) with the FLB corner of its rotated AABB at
+``(lx, ly, lz)``; the simulator releases it ``release_clearance_m`` higher and lets it settle.
+Success requires every object to be inside the bin (walls, floor, top Sz, with
+``bounds_tol_m``) once at rest; otherwise the episode ends with reward 0 for that step.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from packbench.config import EnvConfig
+from packbench.datasets.store import PreparedDataset
+from packbench.types import Candidates, Item, ItemSequence, Observation, Placement
+
+__all__ = ["PackingCore", "StepOutcome"]
+
+
+@dataclass
+class StepOutcome:
+    """Result of :meth:`PackingCore.commit`.
+
+    Attributes:
+        reward: ``reward_scale * volume / V(C)`` on success, 0 on failure.
+        terminated: the episode is over.
+        reason: ``""`` while running, else the termination reason.
+        placement: what was committed (None when the action was invalid).
+        sim_seconds: wall seconds spent in physics + heightmap rescan.
+        settle_steps: physics steps of this placement.
+    """
+
+    reward: float
+    terminated: bool
+    reason: str
+    placement: Placement | None
+    sim_seconds: float = 0.0
+    settle_steps: int = 0
+
+
+@dataclass
+class _EpisodeState:
+    sequence: ItemSequence
+    next_index: int = 0
+    buffer: list[Item] = field(default_factory=list)
+    packed_volume: float = 0.0
+    packed_aabb_volume: float = 0.0
+    placements: list[Placement] = field(default_factory=list)
+    done: bool = False
+    reason: str = ""
+
+
+class PackingCore:
+    """One bin, one episode at a time.
+
+    Args:
+        dataset: the prepared dataset the sequences refer to.
+        cfg: environment config (its container must match the dataset's).
+    """
+
+    def __init__(self, dataset: PreparedDataset, cfg: EnvConfig = EnvConfig()):
+        from packbench.env.heightmap import ObjectMapCache, rotation_grid
+        from packbench.env.sim import PackingSim
+
+        if tuple(round(v, 6) for v in dataset.container.size) != tuple(round(v, 6) for v in cfg.container.size):
+            raise ValueError(
+                f"dataset {dataset.name!r} was prepared for container {dataset.container.size} m "
+                f"but the environment uses {cfg.container.size} m"
+            )
+        self.dataset = dataset
+        self.cfg = cfg
+        self.container = cfg.container
+        self.thetas = rotation_grid(cfg.dtheta)
+        self.sim = PackingSim(cfg.container, cfg.sim)
+        self.maps = ObjectMapCache(self._mesh_provider, cfg.dh)
+        self._meshes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._points: dict[str, np.ndarray] = {}
+        self.heightmap = np.zeros(cfg.container.grid_shape(cfg.dh), np.float32)
+        self.state: _EpisodeState | None = None
+        self._rng = np.random.default_rng(0)
+        self.timings = {"candidates_s": 0.0, "physics_s": 0.0}
+
+    # ------------------------------------------------------------------ data access
+    def _mesh_provider(self, name: str, pose: int):
+        if name not in self._meshes:
+            self._meshes[name] = self.dataset.load_mesh(name)
+        v, f = self._meshes[name]
+        return v, f, self.dataset.object(name).poses[pose].transform
+
+    def object_points(self, name: str) -> np.ndarray:
+        if name not in self._points:
+            self._points[name] = self.dataset.load_points(name).astype(np.float64)
+        return self._points[name]
+
+    def canonical_cloud(self, item: Item, n: int, rng: np.random.Generator) -> np.ndarray:
+        """(n, 3) float32 surface cloud in the canonical frame (SPEC §2), resampled each call.
+
+        The pose transform already is the canonical frame (min-AABB yaw, FLB at origin), so
+        the conveyor yaw cancels. With ``noise_sigma`` > 0, Gaussian noise of standard
+        deviation ``noise_sigma * AABB diagonal`` is added.
+        """
+        pts = self.object_points(item.object)
+        T = self.dataset.object(item.object).poses[item.pose].transform
+        idx = rng.choice(len(pts), size=n, replace=len(pts) < n)
+        p = pts[idx] @ T[:3, :3].T + T[:3, 3]
+        if self.cfg.noise_sigma > 0:
+            diag = float(np.linalg.norm(np.ptp(p, axis=0)))
+            p = p + rng.normal(0.0, self.cfg.noise_sigma * diag, size=p.shape)
+        return p.astype(np.float32)
+
+    def com_height(self, item: Item) -> float:
+        """Centre-of-mass height above the AABB bottom in the arrival pose, metres."""
+        return float(self.dataset.object(item.object).poses[item.pose].transform[2, 3])
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, sequence: ItemSequence, seed: int | None = None) -> None:
+        """Start an episode on ``sequence`` (``seed`` drives point resampling and noise)."""
+        self.sim.reset()
+        self.heightmap = np.zeros(self.container.grid_shape(self.cfg.dh), np.float32)
+        self.state = _EpisodeState(sequence)
+        self._rng = np.random.default_rng(seed)
+        self.timings = {"candidates_s": 0.0, "physics_s": 0.0}
+        self._refill()
+        if not self.state.buffer:
+            self.state.done, self.state.reason = True, "sequence_end"
+
+    def _refill(self) -> None:
+        st = self.state
+        while len(st.buffer) < self.cfg.buffer_size and st.next_index < len(st.sequence.items):
+            st.buffer.append(st.sequence.items[st.next_index])
+            st.next_index += 1
+
+    @property
+    def utility(self) -> float:
+        return 0.0 if self.state is None else self.state.packed_volume / self.container.volume
+
+    @property
+    def product_utility(self) -> float:
+        return 0.0 if self.state is None else self.state.packed_aabb_volume / self.container.volume
+
+    def candidates_for(self, item: Item, action_set: str = "candidates") -> tuple[Candidates, list]:
+        """The candidate set of one item on the current heightmap, and its object maps."""
+        from packbench.env.candidates import generate_candidates, resolution_complete
+
+        maps = self.maps.get_all(item.object, item.pose, self.thetas)
+        fn = generate_candidates if action_set == "candidates" else resolution_complete
+        return fn(self.heightmap, maps, self.thetas, self.cfg), maps
+
+    def observe(self, action_set: str = "candidates", with_points: bool = True) -> Observation:
+        """Observation of the current decision (SPEC §2), one candidate set per buffer slot."""
+        st = self.state
+        if st is None:
+            raise RuntimeError("PackingCore.observe before reset")
+        t0 = time.perf_counter()
+        cands, maps = [], []
+        for item in st.buffer:
+            c, m = self.candidates_for(item, action_set)
+            cands.append(c)
+            maps.append(m)
+        self.timings["candidates_s"] += time.perf_counter() - t0
+        clouds = tuple(self.canonical_cloud(it, self.cfg.n_points, self._rng) for it in st.buffer) if with_points else ()
+        info = {
+            "maps": maps,
+            "com_z": [self.com_height(it) for it in st.buffer],
+            "volume": [self.dataset.object(it.object).volume for it in st.buffer],
+            "container": self.container,
+            "dh": self.cfg.dh,
+            "thetas": self.thetas,
+            "candidate_seconds": time.perf_counter() - t0,
+        }
+        empty = _empty_candidates(self.cfg.n_candidates)
+        return Observation(
+            heightmap=self.heightmap.copy(),
+            points=clouds[0] if clouds else np.zeros((0, 3), np.float32),
+            candidates=cands[0] if cands else empty,
+            buffer=tuple(st.buffer),
+            candidates_per_item=tuple(cands),
+            points_per_item=clouds,
+            info=info,
+        )
+
+    def commit(self, slot: int, row: int, obs: Observation) -> StepOutcome:
+        """Place buffer slot ``slot`` at row ``row`` of ``obs.candidates_per_item[slot]``."""
+        st = self.state
+        if st is None or st.done:
+            raise RuntimeError("PackingCore.commit on a finished episode; call reset")
+        sets = obs.candidates_per_item or (obs.candidates,)
+        if row < 0 or not (0 <= slot < len(st.buffer)) or row >= len(sets[slot].mask) or not sets[slot].mask[row]:
+            return self._end("no_candidate", None)
+        item = st.buffer[slot]
+        cands = sets[slot]
+        theta, lx, ly, lz = (float(v) for v in cands.actions[row])
+        rot = int(cands.rot_index[row])
+        maps = obs.info["maps"][slot][rot]
+        obj = self.dataset.object(item.object)
+        T = maps.transform.copy()
+        T[:3, 3] += (lx, ly, lz)
+        placement = Placement(item.object, item.pose, theta, lx, ly, lz)
+        t0 = time.perf_counter()
+        body = self.sim.add_object(self.dataset.path(obj.parts_file), obj.volume, T, item.object)
+        res = self.sim.settle(body)
+        out = self.sim.out_of_bounds(self.container, self.cfg.sim.bounds_tol_m)
+        if res.unstable:
+            return self._end("unstable", placement, t0, res.steps)
+        if out:
+            return self._end("out_of_bounds", placement, t0, res.steps)
+        self._update_heightmap(body, maps, (int(cands.cell[row, 0]), int(cands.cell[row, 1])), lz)
+        dt = time.perf_counter() - t0
+        self.timings["physics_s"] += dt
+        st.buffer.pop(slot)
+        st.packed_volume += obj.volume
+        st.packed_aabb_volume += float(np.prod(maps.size))
+        st.placements.append(placement)
+        self._refill()
+        reward = self.cfg.reward_scale * obj.volume / self.container.volume
+        if not st.buffer:
+            st.done, st.reason = True, "sequence_end"
+        return StepOutcome(reward, st.done, st.reason, placement, dt, res.steps)
+
+    def _update_heightmap(self, body: int, maps, cell: tuple[int, int], lz: float) -> None:
+        mode = self.cfg.sim.mode
+        if mode == "kinematic":  # the object is exactly where the candidate put it
+            w, l = maps.shape
+            i, j = cell
+            sub = self.heightmap[i:i + w, j:j + l]
+            np.maximum(sub, (lz + maps.top).astype(np.float32), out=sub)
+        elif mode == "partial":  # settled objects are frozen: only the new one's footprint changes
+            self.heightmap = self.sim.heightmap(self.cfg.dh, self.sim.cell_rect(body, self.cfg.dh), self.heightmap)
+        else:  # test protocol: rescan the whole bin, anything may have moved
+            self.heightmap = self.sim.heightmap(self.cfg.dh)
+
+    def _end(self, reason: str, placement: Placement | None, t0: float | None = None, steps: int = 0) -> StepOutcome:
+        st = self.state
+        st.done, st.reason = True, reason
+        dt = 0.0 if t0 is None else time.perf_counter() - t0
+        self.timings["physics_s"] += dt
+        return StepOutcome(0.0, True, reason, placement, dt, steps)
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+def _empty_candidates(n: int) -> Candidates:
+    return Candidates(np.zeros((n, 4), np.float32), np.zeros(n, bool), np.full(n, -1, np.int16),
+                      np.full((n, 2), -1, np.int16), 0)

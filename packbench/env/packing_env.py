@@ -1,0 +1,149 @@
+"""Gymnasium environment ``packbench/Packing-v0`` over :class:`~packbench.env.core.PackingCore`.
+
+Observation (a ``Dict``), with P points, N candidates and, for K > 1, a leading buffer axis:
+
+* ``heightmap`` (nx, ny) float32, metres;
+* ``points`` (P, 3) or (K, P, 3) float32, canonical clouds (SPEC §2);
+* ``candidates`` (N, 4) or (K, N, 4) float32 rows (θ, lx, ly, lz), zero padded;
+* ``mask`` (N,) or (K, N) int8, 1 for real candidates.
+
+Action: a candidate index (K = 1, ``Discrete(N)``) or ``(buffer slot, candidate index)``
+(``MultiDiscrete([K, N])``). Reward: ``reward_scale * volume / V(C)`` per successful placement, 0
+and termination on failure (SPEC §1). ``info`` carries the placement, the utility so far, the
+termination reason and the timings of candidate generation and physics.
+
+Example::
+
+    import gymnasium as gym, packbench.env
+    env = gym.make("packbench/Packing-v0", dataset="blockout")
+    obs, info = env.reset(seed=0)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from packbench.config import EnvConfig
+from packbench.datasets.sequences import SequenceGenerator
+from packbench.datasets.store import PreparedDataset, load_dataset
+from packbench.env.core import PackingCore
+from packbench.env.factory import env_config_for, make_generator
+from packbench.types import ItemSequence, Observation
+
+__all__ = ["PackingEnv"]
+
+
+class PackingEnv(gym.Env):
+    """Online 3D packing of a prepared dataset in a PyBullet bin.
+
+    Args:
+        dataset: a :class:`PreparedDataset`, a dataset folder, or a prepared dataset's name.
+        config: environment config (default: the dataset's container and Δθ hint).
+        generator: sequence generator used when ``reset`` gets no ``options["sequence"]``.
+        render_mode: None or ``"rgb_array"``.
+        **overrides: EnvConfig fields to override (e.g. ``buffer_size=3``, ``sim={"mode": "partial"}``).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        dataset: PreparedDataset | str = "blockout",
+        config: EnvConfig | None = None,
+        generator: SequenceGenerator | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ):
+        self.dataset = dataset if isinstance(dataset, PreparedDataset) else load_dataset(dataset)
+        self.config = config or env_config_for(self.dataset, overrides)
+        self.core = PackingCore(self.dataset, self.config)
+        self.generator = generator or make_generator(self.dataset)[0]
+        self.render_mode = render_mode
+        cfg = self.config
+        nx, ny = cfg.container.grid_shape(cfg.dh)
+        k = cfg.buffer_size
+        lead = () if k == 1 else (k,)
+        self.observation_space = spaces.Dict({
+            "heightmap": spaces.Box(0.0, np.inf, (nx, ny), np.float32),
+            "points": spaces.Box(-np.inf, np.inf, lead + (cfg.n_points, 3), np.float32),
+            "candidates": spaces.Box(-np.inf, np.inf, lead + (cfg.n_candidates, 4), np.float32),
+            "mask": spaces.MultiBinary(lead + (cfg.n_candidates,)),
+        })
+        self.action_space = spaces.Discrete(cfg.n_candidates) if k == 1 else spaces.MultiDiscrete([k, cfg.n_candidates])
+        self._obs: Observation | None = None
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        seq = (options or {}).get("sequence")
+        if seq is None:
+            seq = self.generator(self.np_random)
+        if not isinstance(seq, ItemSequence):
+            raise TypeError("options['sequence'] must be an ItemSequence")
+        self.core.reset(seq, seed=int(self.np_random.integers(2**63 - 1)))
+        self._obs = self.core.observe("candidates")
+        return self._pack(self._obs), self._info(None)
+
+    def step(self, action):
+        if self._obs is None:
+            raise RuntimeError("PackingEnv.step before reset")
+        if self.config.buffer_size == 1:
+            slot, row = 0, int(np.asarray(action).reshape(-1)[0])
+        else:
+            slot, row = (int(v) for v in np.asarray(action).reshape(-1)[:2])
+        if self.core.state.done:
+            raise RuntimeError("PackingEnv.step after the episode ended; call reset")
+        outcome = self.core.commit(slot, row, self._obs)
+        if not outcome.terminated:
+            self._obs = self.core.observe("candidates")
+            if not any(c.mask.any() for c in self._obs.candidates_per_item):
+                self.core.state.done, self.core.state.reason = True, "no_candidate"
+                outcome.terminated, outcome.reason = True, "no_candidate"
+        obs = self._pack(self._obs)
+        return obs, float(outcome.reward), bool(outcome.terminated), False, self._info(outcome)
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self.core.sim.render()
+        return None
+
+    def close(self):
+        self.core.close()
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def observation(self) -> Observation:
+        """The last :class:`Observation` (with object maps etc. for heuristics)."""
+        return self._obs
+
+    def _pack(self, obs: Observation) -> dict:
+        cfg = self.config
+        k = cfg.buffer_size
+        pts = np.zeros((k, cfg.n_points, 3), np.float32)
+        cand = np.zeros((k, cfg.n_candidates, 4), np.float32)
+        mask = np.zeros((k, cfg.n_candidates), np.int8)
+        for s, c in enumerate(obs.candidates_per_item):
+            cand[s], mask[s] = c.actions, c.mask
+            pts[s] = obs.points_per_item[s]
+        if self.core.state.done:
+            mask[:] = 0
+        out = {"heightmap": obs.heightmap.astype(np.float32), "points": pts, "candidates": cand, "mask": mask}
+        if k == 1:
+            out.update(points=pts[0], candidates=cand[0], mask=mask[0])
+        return out
+
+    def _info(self, outcome) -> dict:
+        st = self.core.state
+        info = {
+            "utility": self.core.utility,
+            "n_packed": len(st.placements),
+            "candidate_seconds": self._obs.info["candidate_seconds"] if self._obs else 0.0,
+            "sim_mode": self.config.sim.mode,
+        }
+        if outcome is not None:
+            info.update(placement=outcome.placement, reason=outcome.reason, physics_seconds=outcome.sim_seconds)
+        return info
