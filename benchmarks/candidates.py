@@ -1,6 +1,8 @@
 """Benchmark candidate generation (SPEC §3) on random half-full box scenes.
 
-Prints median / p90 milliseconds of the landing-height stage, the regions + contours stage,
+Each scene is timed ``--repeats`` times after a warm-up and its minimum kept, so that other
+processes preempting this one on a shared machine do not masquerade as slow scenes. Prints
+median / p90 (over scenes) milliseconds of the landing-height stage, the regions + contours stage,
 and the total (including the cached object-map lookup), plus the mean / max number of
 candidates before truncation to N, over ``--scenes`` random scenes. Objects are random boxes,
 cylinders, capsules, cones and ellipsoids of 3-15 cm extents in 8 rotations (Δθ = π/4) on the
@@ -84,15 +86,68 @@ def _stats(x: list[float]) -> tuple[float, float]:
     return float(np.median(a)), float(np.percentile(a, 90))
 
 
+def time_generation(cache, names, picks, scenes, thetas, cfg, repeats: int) -> dict[str, list]:
+    """Per scene: min over ``repeats`` of (total, landing, regions) seconds, and counts."""
+    from packbench.config import EnvConfig
+    from packbench.env.candidates import generate_candidates
+
+    uncapped = EnvConfig(n_candidates=100_000)
+    out: dict[str, list] = {"total": [], "landing": [], "regions": [], "count": [], "kept": []}
+    for H, p in zip(scenes, picks):
+        best = None
+        for _ in range(repeats + 1):  # one warm-up pass, then the per-scene minimum
+            tm: dict = {}
+            t0 = time.perf_counter()
+            maps = cache.get_all(names[p], 0, thetas)
+            cands = generate_candidates(H, maps, thetas, cfg, timings=tm)
+            run = (time.perf_counter() - t0, tm["landing_s"], tm["regions_s"])
+            best = run if best is None or run[0] < best[0] else best
+        for key, v in zip(("total", "landing", "regions"), best):
+            out[key].append(v)
+        out["count"].append(generate_candidates(H, maps, thetas, uncapped).n_valid)
+        out["kept"].append(cands.n_valid)
+    return out
+
+
+def lz_grey_dilation(H: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Landing heights by scipy's non-flat grey dilation (the alternative to the gather)."""
+    from scipy import ndimage
+
+    fp = np.isfinite(b)
+    full = ndimage.grey_dilation(H, footprint=fp[::-1, ::-1], structure=np.where(fp, -b, 0)[::-1, ::-1], mode="nearest")
+    (nx, ny), (w, l) = H.shape, b.shape
+    ox, oy = (w - 1) // 2, (l - 1) // 2  # origin of the flipped structure (checked against gather)
+    return np.maximum(full[ox : ox + nx - w + 1, oy : oy + ny - l + 1], 0)
+
+
+def compare_lz_methods(cache, names, picks, scenes, thetas, repeats: int) -> dict[str, list]:
+    """Stride-1 landing heights of all rotations: the gather used vs grey dilation (checked equal)."""
+    from packbench.env.candidates import landing_heights
+
+    alt: dict[str, list] = {"gather": [], "grey_dilation": []}
+    for H, p in zip(scenes, picks):
+        maps = cache.get_all(names[p], 0, thetas)
+        for key, fn in (("gather", landing_heights), ("grey_dilation", lz_grey_dilation)):
+            dt = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                res = [fn(H, m.bottom) for m in maps]
+                dt.append(time.perf_counter() - t0)
+            alt[key].append(min(dt))
+        ref = [landing_heights(H, m.bottom) for m in maps]
+        assert all(np.allclose(a, b) for a, b in zip(res, ref)), "grey_dilation disagrees with the gather"
+    return alt
+
+
 def main() -> None:
     from packbench.config import EnvConfig
-    from packbench.env import candidates as C
     from packbench.env.heightmap import ObjectMapCache, rotation_grid
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, default=200)
     ap.add_argument("--objects", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per scene; the minimum is kept (shared CPUs)")
     args = ap.parse_args()
 
     cfg = EnvConfig()
@@ -108,58 +163,22 @@ def main() -> None:
     scenes = [box_scene(rng, nx, ny, cfg.container.sz) for _ in range(args.scenes)]
     names = list(objs)
     picks = rng.integers(0, len(names), size=args.scenes)
-    uncapped = EnvConfig(n_candidates=100_000)
+    res = time_generation(cache, names, picks, scenes, thetas, cfg, args.repeats)
+    alt = compare_lz_methods(cache, names, picks[:50], scenes[:50], thetas, args.repeats)
 
-    lz_t, reg_t, tot_t, counts, kept = [], [], [], [], []
-    for rep in range(2):  # first pass warms the gather-plan cache, as a running env would
-        for H, p in zip(scenes, picks):
-            tm: dict = {}
-            t0 = time.perf_counter()
-            maps = cache.get_all(names[p], 0, thetas)
-            cands = C.generate_candidates(H, maps, thetas, cfg, timings=tm)
-            t1 = time.perf_counter()
-            if rep:
-                lz_t.append(tm["landing_s"])
-                reg_t.append(tm["regions_s"])
-                tot_t.append(t1 - t0)
-                counts.append(C.generate_candidates(H, maps, thetas, uncapped).n_valid)
-                kept.append(cands.n_valid)
-
-    # Landing-height alternatives on the same scenes (stride 1, 8 rotations): gather (used)
-    # vs scipy grey_dilation with a non-flat structure.
-    from scipy import ndimage
-
-    def lz_grey(H, b):
-        fp = np.isfinite(b)
-        full = ndimage.grey_dilation(H, footprint=fp[::-1, ::-1], structure=np.where(fp, -b, 0)[::-1, ::-1], mode="nearest")
-        w, l = b.shape
-        ox, oy = (w - 1) // 2, (l - 1) // 2  # origin of the flipped structure, checked against gather
-        return np.maximum(full[ox : ox + nx - w + 1, oy : oy + ny - l + 1], 0)
-
-    alt = {"gather": [], "grey_dilation": []}
-    for H, p in list(zip(scenes, picks))[:50]:
-        maps = cache.get_all(names[p], 0, thetas)
-        for key, fn in (("gather", C.landing_heights), ("grey_dilation", lz_grey)):
-            t0 = time.perf_counter()
-            res = [fn(H, m.bottom) for m in maps]
-            alt[key].append(time.perf_counter() - t0)
-            if key == "grey_dilation":
-                ref = [C.landing_heights(H, m.bottom) for m in maps]
-                assert all(np.allclose(a, b) for a, b in zip(res, ref)), "grey_dilation disagrees"
-
-    print(f"candidate generation, {args.scenes} half-full box scenes, {len(objs)} objects x {len(thetas)} rotations,"
-          f" 32x32 map, dg={cfg.dg}, N={cfg.n_candidates}")
+    print(f"candidate generation (per-scene min of {args.repeats}), {args.scenes} half-full box scenes,"
+          f" {len(objs)} objects x {len(thetas)} rotations, {nx}x{ny} map, dg={cfg.dg}, N={cfg.n_candidates}")
     print(f"object maps (cache miss, once per pose and rotation): {t_maps * 1e3:.1f} ms mean")
-    print(f"| stage | median ms | p90 ms |\n|---|---|---|")
-    for label, xs in (("landing heights (dg grid)", lz_t), ("regions + contours + top-N", reg_t), ("total incl. cached map lookup", tot_t)):
+    print("| stage | median ms | p90 ms |\n|---|---|---|")
+    rows = [("landing heights (dg grid)", res["landing"]), ("regions + contours + top-N", res["regions"]),
+            ("total incl. cached map lookup", res["total"])]
+    rows += [(f"lz stride 1, {len(thetas)} rotations, {key}", xs) for key, xs in alt.items()]
+    for label, xs in rows:
         med, p90 = _stats(xs)
         print(f"| {label} | {med:.3f} | {p90:.3f} |")
-    for key, xs in alt.items():
-        med, p90 = _stats(xs)
-        print(f"| lz stride 1, 8 rotations, {key} | {med:.3f} | {p90:.3f} |")
-    print(f"candidates before truncation: mean {np.mean(counts):.1f}, max {np.max(counts)};"
-          f" kept (<= N): mean {np.mean(kept):.1f}")
-    print(f"target: total median <= 3 ms -> {'met' if np.median(tot_t) <= 3e-3 else 'MISSED'}")
+    print(f"candidates before truncation: mean {np.mean(res['count']):.1f}, max {np.max(res['count'])};"
+          f" kept (<= N): mean {np.mean(res['kept']):.1f}")
+    print(f"target: total median <= 3 ms -> {'met' if np.median(res['total']) <= 3e-3 else 'MISSED'}")
 
 
 if __name__ == "__main__":

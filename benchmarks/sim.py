@@ -31,72 +31,118 @@ from packbench.types import Container
 HALF_FULL = (0.25, 0.60)
 
 
-def box_parts(size: tuple[float, float, float]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """One convex part: an axis-aligned box centred at the origin, (8, 3) vertices in metres."""
+def box_parts(size, centre=(0.0, 0.0, 0.0)) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One convex part: an axis-aligned box of ``size`` (metres) around ``centre``."""
     from scipy.spatial import ConvexHull
 
-    v = np.array(list(itertools.product(*[(-h / 2, h / 2) for h in size])), dtype=np.float64)
+    v = np.array(list(itertools.product(*[(-h / 2, h / 2) for h in size])), dtype=np.float64) + centre
     return [(v, ConvexHull(v).simplices)]
 
 
-def item_catalog(kind: str, rng: np.random.Generator) -> list[tuple[float, float, float]]:
-    """Box sizes (metres) of one item set; a handful of shapes so collision shapes get reused."""
+POLYCUBES = {  # SPEC §8 BlockOut cells (x, y) of 6 cm cubes, one convex part per cube
+    "mono": [(0, 0)], "domino": [(0, 0), (1, 0)], "i3": [(0, 0), (1, 0), (2, 0)],
+    "square": [(0, 0), (1, 0), (0, 1), (1, 1)], "v3": [(0, 0), (1, 0), (0, 1)],
+    "l4": [(0, 0), (1, 0), (2, 0), (0, 1)], "t4": [(0, 0), (1, 0), (2, 0), (1, 1)],
+    "z4": [(0, 0), (1, 0), (1, 1), (2, 1)],
+}
+
+
+def _item(name, parts):
+    """Shift parts so the centre of mass (uniform density) is at the origin; add volume, AABB."""
+    from packbench.env.sim import mass_properties
+
+    vol = 0.0
+    com = np.zeros(3)
+    for v, f in parts:
+        pv, _ = mass_properties([(v, f)])
+        vol += pv
+        com += pv * v.mean(axis=0)  # parts here are boxes / near-symmetric: centroid ~ vertex mean
+    com /= vol
+    parts = [(v - com, f) for v, f in parts]
+    pts = np.concatenate([v for v, _ in parts])
+    return dict(name=name, parts=parts, volume=vol, lo=pts.min(0), hi=pts.max(0))
+
+
+def item_catalog(kind: str, rng: np.random.Generator) -> list[dict]:
+    """Objects of one item set (a handful of shapes, so collision shapes get reused)."""
     if kind == "cubes":
-        return [(0.06, 0.06, 0.06)]
-    return [tuple(float(v) for v in np.round(rng.uniform(0.04, 0.15, 3), 3)) for _ in range(10)]
+        return [_item("cube", box_parts((0.06, 0.06, 0.06)))]
+    if kind == "mixed":
+        sizes = [tuple(float(v) for v in np.round(rng.uniform(0.04, 0.15, 3), 3)) for _ in range(10)]
+        return [_item(f"box{k}", box_parts(sz)) for k, sz in enumerate(sizes)]
+    if kind == "blockout":
+        c = 0.06
+        return [_item(n, [box_parts((c, c, c), ((i + 0.5) * c, (j + 0.5) * c, c / 2))[0] for i, j in cells])
+                for n, cells in POLYCUBES.items()]
+    if kind == "rocks":  # irregular convex polytopes on a flat base (a stable resting face)
+        from scipy.spatial import ConvexHull
+
+        out = []
+        for k in range(10):
+            size = rng.uniform(0.05, 0.13, 3)
+            base = np.array([[x, y, 0.0] for x in (0, 1) for y in (0, 1)]) * [size[0], size[1], 0]
+            base = (base - [size[0] / 2, size[1] / 2, 0]) * rng.uniform(0.6, 1.0) + [size[0] / 2, size[1] / 2, 0]
+            top = rng.uniform(0, 1, (14, 3)) * size * [1, 1, 1] + [0, 0, 0.2 * size[2]]
+            v = np.concatenate([base, np.minimum(top, size)])
+            v = v[ConvexHull(v).vertices]
+            out.append(_item(f"rock{k}", [(v, ConvexHull(v).simplices)]))
+        return out
+    raise ValueError(f"unknown item set {kind!r}; known: cubes, mixed, blockout, rocks")
 
 
-def choose_placement(hmap, size, container, dh, rng, keep=6):
-    """Pick (x, y, z, yaw, (fx, fy, fz)) near the lowest landing heights, or None if none fits."""
+def choose_placement(hmap, item, container, dh, rng, keep=6):
+    """Pick (T (4, 4), footprint) near the lowest landing heights, or None if nothing fits.
+
+    The landing height is the heightmap maximum over the rotated AABB footprint (exact for
+    boxes, conservative for other shapes, which then drop a little further).
+    """
     options = []
     for yaw in (0.0, math.pi / 2):
-        fx, fy = (size[0], size[1]) if yaw == 0.0 else (size[1], size[0])
-        nx, ny = int(math.ceil(fx / dh - 1e-9)), int(math.ceil(fy / dh - 1e-9))
+        c, s = math.cos(yaw), math.sin(yaw)
+        R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        corners = np.array(list(itertools.product(*zip(item["lo"], item["hi"])))) @ R.T
+        lo, hi = corners.min(0), corners.max(0)
+        nx, ny = (int(math.ceil(v / dh - 1e-9)) for v in (hi - lo)[:2])
         for i in range(0, hmap.shape[0] - nx + 1, 2):
             for j in range(0, hmap.shape[1] - ny + 1, 2):
                 lz = float(hmap[i:i + nx, j:j + ny].max())
-                if lz + size[2] <= container.sz:
-                    options.append((lz, i * dh, j * dh, yaw, (fx, fy, size[2])))
+                if lz + hi[2] - lo[2] <= container.sz:
+                    options.append((lz, i * dh, j * dh, R, lo))
     if not options:
         return None
     options.sort(key=lambda o: o[0])
-    return options[int(rng.integers(min(keep, len(options))))]
+    lz, x, y, R, lo = options[int(rng.integers(min(keep, len(options))))]
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.array([x, y, lz]) - lo
+    return T
 
 
 def run_episode(sim, catalog, rng, dh=0.01):
     """Fill the bin; return one record per placement (timings in seconds)."""
-    from packbench.env.sim import PackingSim  # noqa: F401  (documented dependency)
-
     sim.reset()
     records, packed = [], 0.0
     hmap = sim.heightmap(dh)
     while True:
-        k = int(rng.integers(len(catalog)))
-        size = catalog[k]
-        choice = choose_placement(hmap, size, sim.container, dh, rng)
-        if choice is None:
+        item = catalog[int(rng.integers(len(catalog)))]
+        T = choose_placement(hmap, item, sim.container, dh, rng)
+        if T is None:
             break
-        lz, x, y, yaw, (fx, fy, fz) = choice
-        T = np.eye(4)
-        c, s = math.cos(yaw), math.sin(yaw)
-        T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-        T[:3, 3] = [x + fx / 2, y + fy / 2, lz + fz / 2]
-        vol = size[0] * size[1] * size[2]
         n_before = len(sim.bodies)
-        body = sim.add_object(box_parts(size), vol, T, f"box{k}")
-        t0 = time.perf_counter()
+        body = sim.add_object(item["parts"], item["volume"], T, item["name"])
+        t0, c0 = time.perf_counter(), time.process_time()
         res = sim.settle(body)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         t1 = time.perf_counter()
         if sim.cfg.mode == "partial":
             hmap = sim.heightmap(dh, sim.cell_rect(body, dh), hmap)
         else:
             hmap = sim.heightmap(dh)
         t_map = time.perf_counter() - t1
-        fill = packed / sim.container.volume
         records.append(dict(t=dt, steps=res.steps, settled=res.settled, unstable=res.unstable,
-                            n=n_before, fill=fill, t_map=t_map))
-        packed += vol
+                            n=n_before, fill=packed / sim.container.volume, t_map=t_map, cpu=cpu,
+                            pen=sim.max_penetration()))
+        packed += item["volume"]
         if res.unstable or sim.out_of_bounds():
             break
     return records
@@ -105,15 +151,17 @@ def run_episode(sim, catalog, rng, dh=0.01):
 def summarise(records, label):
     """One table row: median/p90 settle ms, steps, settled and unstable fractions."""
     if not records:
-        return f"| {label} | 0 | - | - | - | - | - | - |"
+        return f"| {label} | 0 | - | - | - | - | - | - | - | - |"
     t = np.array([r["t"] for r in records]) * 1e3
     steps = np.array([r["steps"] for r in records])
     settled = np.mean([r["settled"] for r in records]) * 100
     unstable = np.mean([r["unstable"] for r in records]) * 100
     n = np.mean([r["n"] for r in records])
     tm = np.median([r["t_map"] for r in records]) * 1e3
+    cpu = np.median([r["cpu"] for r in records]) * 1e3
+    pen = np.max([r["pen"] for r in records]) * 1e3
     return (f"| {label} | {len(records)} | {n:.1f} | {np.median(t):.1f} | {np.percentile(t, 90):.1f} | "
-            f"{np.median(steps):.0f} | {settled:.0f}% / {unstable:.0f}% | {tm:.2f} |")
+            f"{cpu:.1f} | {np.median(steps):.0f} | {settled:.0f}% / {unstable:.0f}% | {pen:.2f} | {tm:.2f} |")
 
 
 def main(argv=None) -> int:
@@ -132,8 +180,9 @@ def main(argv=None) -> int:
         base[k] = type(base[k])(v) if not isinstance(base[k], bool) else v.lower() in ("1", "true")
     cfg0 = from_dict(SimConfig, base)
     print(f"SimConfig: {to_dict(cfg0)}")
-    print("| items / mode | placements | bodies in bin | median ms | p90 ms | median steps | settled / unstable | heightmap ms |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| items / mode | placements | bodies in bin | median ms | p90 ms | CPU median ms | median steps "
+          "| settled / unstable | max penetration mm | heightmap ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for items in args.items.split(","):
         for mode in args.modes.split(","):
             rng = np.random.default_rng(args.seed)

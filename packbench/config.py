@@ -48,17 +48,18 @@ class StableConfig:
         coplanar_tol_rad: hull triangles whose normals differ by less than this angle (and that
             lie in one plane within ``coplanar_dist_m``) are merged into one resting face.
         coplanar_dist_m: plane-distance tolerance for that merge, metres.
-        knife_edge_m: a centre of mass whose projection lies closer than this to the boundary
-            of the support polygon is a knife edge, not a stable pose (metres).
+        knife_edge_m: a centre of mass whose projection lies closer than this to an edge of the
+            support polygon across which the object would roll onto a lower face is a knife
+            edge, not a stable pose (metres).
         knife_edge_rel: the same, relative to the object's largest extent; the larger of the
-            two tolerances applies.
+            two tolerances applies (kept small so that thin objects lying flat stay stable).
         min_probability: poses whose quasi-static probability is below this are dropped.
     """
 
     coplanar_tol_rad: float = math.radians(1.0)
     coplanar_dist_m: float = 1e-4
     knife_edge_m: float = 1e-3
-    knife_edge_rel: float = 0.02
+    knife_edge_rel: float = 0.005
     min_probability: float = 0.0
 
 
@@ -203,6 +204,10 @@ class SimConfig:
             time stays real); outside :mod:`packbench.env.sim` everything is metres.
         collision_margin_m: Bullet collision margin of object hulls, in real metres.
         solver_iterations: constraint-solver iterations per step.
+        contact_erp: Bullet's contact error-reduction parameter (fraction of a penetration
+            corrected per step).
+        friction_anchor: Bullet's friction anchors (contacts keep their first touch point, which
+            stops the slow creep of resting objects).
         release_clearance_m: gap between the object's bottom and the landing height at release.
         linear_speed_tol: an object is at rest below this speed (m/s) ...
         angular_speed_tol: ... and below this angular speed (rad/s).
@@ -224,6 +229,8 @@ class SimConfig:
     world_scale: float = 10.0
     collision_margin_m: float = 1e-4
     solver_iterations: int = 50
+    contact_erp: float = 0.2
+    friction_anchor: bool = False
     release_clearance_m: float = 0.002
     linear_speed_tol: float = 0.01
     angular_speed_tol: float = 0.2

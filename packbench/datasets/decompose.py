@@ -37,16 +37,8 @@ from packbench._io import canonical_json
 from packbench.config import DecomposeConfig
 from packbench.datasets.meshio import read_parts_obj, write_parts_obj
 
-__all__ = [
-    "PRESETS",
-    "DecompositionError",
-    "DecompositionResult",
-    "decompose",
-    "decompose_with_timeout",
-    "validate_convex_parts",
-    "use_source_parts",
-    "content_hash",
-]
+__all__ = ["PRESETS", "DecompositionError", "DecompositionResult", "decompose", "decompose_with_timeout",
+           "validate_convex_parts", "use_source_parts", "content_hash"]
 
 Part = tuple[np.ndarray, np.ndarray]
 
@@ -116,31 +108,25 @@ def _hull(points: np.ndarray):
     """scipy ConvexHull of ``points``, or None when they span no volume (flat, too few)."""
     from scipy.spatial import ConvexHull, QhullError
 
-    if len(points) < 4:
-        return None
     try:
-        hull = ConvexHull(points)
+        hull = ConvexHull(points) if len(points) >= 4 else None
     except (QhullError, ValueError):
         return None
-    return hull if hull.volume > 0 else None
+    return hull if hull is not None and hull.volume > 0 else None
 
 
 def _hull_mesh(points: np.ndarray) -> Part:
-    """Closed, outward-oriented hull mesh of ``points``: only hull vertices are kept."""
+    """Closed, outward-oriented hull mesh of ``points`` (which must span a volume)."""
     hull = _hull(points)
-    if hull is None:
-        raise ValueError("points span no volume")
     keep = np.sort(hull.vertices)
     remap = np.full(len(points), -1, dtype=np.int64)
     remap[keep] = np.arange(len(keep))
     faces = remap[hull.simplices]
-    v = points[keep]
+    tri = points[keep][faces]
     # qhull's simplex winding is arbitrary; orient each triangle along its facet's outward normal.
-    tri = v[faces]
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    flip = np.einsum("ij,ij->i", normal, hull.equations[:, :3]) < 0
+    flip = np.einsum("ij,ij->i", np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), hull.equations[:, :3]) < 0
     faces[flip] = faces[flip][:, ::-1]
-    return v.copy(), faces
+    return points[keep].copy(), faces
 
 
 def _cap_vertices(points: np.ndarray, k: int) -> np.ndarray:
@@ -157,12 +143,11 @@ def _cap_vertices(points: np.ndarray, k: int) -> np.ndarray:
     if len(verts) <= k:
         return verts
     c = verts.mean(axis=0)
-    i0 = int(np.argmax(np.linalg.norm(verts - c, axis=1)))
-    i1 = int(np.argmax(np.linalg.norm(verts - verts[i0], axis=1)))
+    i0 = int(np.argmax(np.linalg.norm(verts - c, axis=1)))  # extreme tetrahedron: far point, ...
+    i1 = int(np.argmax(np.linalg.norm(verts - verts[i0], axis=1)))  # ... farthest from it, ...
     line = verts[i1] - verts[i0]
-    i2 = int(np.argmax(np.linalg.norm(np.cross(verts - verts[i0], line), axis=1)))
-    normal = np.cross(line, verts[i2] - verts[i0])
-    i3 = int(np.argmax(np.abs((verts - verts[i0]) @ normal)))
+    i2 = int(np.argmax(np.linalg.norm(np.cross(verts - verts[i0], line), axis=1)))  # ... from the line,
+    i3 = int(np.argmax(np.abs((verts - verts[i0]) @ np.cross(line, verts[i2] - verts[i0]))))  # ... the plane
     chosen = list(dict.fromkeys([i0, i1, i2, i3]))
     while len(chosen) < k:
         sub = _hull(verts[chosen])
@@ -188,10 +173,8 @@ def _merge_to_cap(clouds: list[np.ndarray], max_hulls: int) -> list[np.ndarray]:
     are priced (127 random_urdfs parts: 2 s -> 0.6 s); isolated parts fall back to all pairs.
     """
     clouds: list = list(clouds)
-    vols = [_hull(c).volume for c in clouds]
-    n = len(clouds)
-    allv = np.vstack(clouds)
-    margin = 0.1 * float(np.ptp(allv, axis=0).max())
+    vols, n = [_hull(c).volume for c in clouds], len(clouds)
+    margin = 0.1 * float(np.ptp(np.vstack(clouds), axis=0).max())
     cost = np.full((n, n), np.inf)
 
     def refresh(i: int, first: int = 0) -> None:
@@ -234,7 +217,7 @@ def _finish_parts(raw: list[Part], cfg: DecomposeConfig, notes: list[str]) -> tu
             clouds.append(np.asarray(v, np.float64)[h.vertices])
             vols.append(h.volume)
     if not clouds:
-        raise ValueError("no part spans any volume")
+        raise ValueError(f"none of {len(raw)} part(s) spans a volume")
     big = max(vols)
     kept = [c for c, vol in zip(clouds, vols) if vol >= _SLIVER_REL * big]
     if len(kept) < len(raw):
@@ -242,25 +225,20 @@ def _finish_parts(raw: list[Part], cfg: DecomposeConfig, notes: list[str]) -> tu
     if len(kept) > cfg.max_hulls:
         notes.append(f"merged {len(kept)} hulls down to max_hulls={cfg.max_hulls}")
         kept = _merge_to_cap(kept, cfg.max_hulls)
-    parts = []
-    for c in kept:
-        if len(c) > cfg.max_hull_vertices:
-            c = _cap_vertices(c, cfg.max_hull_vertices)
-        v, f = _hull_mesh(_quantize(c))
-        parts.append((v, f))
-    return tuple(parts)
+    capped = (_cap_vertices(c, cfg.max_hull_vertices) if len(c) > cfg.max_hull_vertices else c for c in kept)
+    return tuple(_hull_mesh(_quantize(c)) for c in capped)
 
 
 # --------------------------------------------------------------------------- validation
-def _as_part(v, f, k: int, name: str) -> Part:
-    """``(float64, int64)`` arrays of source part ``k``, or an error saying what is malformed."""
+def _as_arrays(v, f, what: str, name: str) -> Part:
+    """``(float64, int64)`` arrays of a mesh (``what`` says which), or an error naming the flaw."""
     v, f = np.asarray(v, np.float64), np.asarray(f, np.int64)
     if v.ndim != 2 or v.shape[1:] != (3,) or f.ndim != 2 or f.shape[1:] != (3,) or len(f) == 0:
-        raise DecompositionError(name, f"source part {k}: expected (n,3) vertices and (m,3) faces")
+        raise DecompositionError(name, f"{what}: expected (n,3) vertices and (m,3) faces, got {v.shape}, {f.shape}")
     if not np.isfinite(v).all():
-        raise DecompositionError(name, f"source part {k} has NaN or infinite vertices")
+        raise DecompositionError(name, f"{what} has NaN or infinite vertices")
     if f.min() < 0 or f.max() >= len(v):
-        raise DecompositionError(name, f"source part {k} has a face indexing a missing vertex")
+        raise DecompositionError(name, f"{what} has a face indexing a missing vertex")
     return v, f
 
 
@@ -280,7 +258,7 @@ def validate_convex_parts(parts, tol: float, name: str = "") -> tuple[Part, ...]
     """
     out = []
     for k, (v, f) in enumerate(parts):
-        v, f = _as_part(v, f, k, name)
+        v, f = _as_arrays(v, f, f"source part {k}", name)
         hull = _hull(v)
         if hull is None:
             raise DecompositionError(name, f"source part {k} is flat (zero hull volume)")
@@ -318,7 +296,7 @@ def use_source_parts(shape_parts, cfg: DecomposeConfig, name: str = "",
     notes = [] if notes is None else notes
     if not shape_parts:
         raise DecompositionError(name, "the source gave an empty list of parts")
-    shape_parts = [_as_part(v, f, k, name) for k, (v, f) in enumerate(shape_parts)]
+    shape_parts = [_as_arrays(v, f, f"source part {k}", name) for k, (v, f) in enumerate(shape_parts)]
     hulls = [_hull(v) for v, _ in shape_parts]
     sizes = [h.volume if h is not None else 0.0 for h in hulls]
     if max(sizes) <= 0:
@@ -330,24 +308,15 @@ def use_source_parts(shape_parts, cfg: DecomposeConfig, name: str = "",
     return _finish_parts(list(valid), cfg, notes)
 
 
-def _check_cfg(cfg: DecomposeConfig, name: str) -> None:
+def _check_mesh(vertices, faces, cfg: DecomposeConfig, name: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """Validate settings and input arrays; return (vertices, faces, volume m^3) ready for CoACD."""
     if cfg.preset not in PRESETS:
         raise DecompositionError(name, f"unknown preset {cfg.preset!r}; known: {', '.join(PRESETS)}")
     if cfg.preprocess not in _PREPROCESS:
         raise DecompositionError(name, f"unknown preprocess {cfg.preprocess!r}; known: {', '.join(_PREPROCESS)}")
     if cfg.max_hulls < 1 or cfg.max_hull_vertices < 4:
         raise DecompositionError(name, "max_hulls must be >= 1 and max_hull_vertices >= 4")
-
-
-def _check_mesh(vertices, faces, cfg: DecomposeConfig, name: str) -> tuple[np.ndarray, np.ndarray, float]:
-    """Validate input arrays; return (vertices, faces, volume m^3) ready for CoACD."""
-    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
-    if v.ndim != 2 or v.shape[1:] != (3,) or f.ndim != 2 or f.shape[1:] != (3,) or len(f) == 0:
-        raise DecompositionError(name, f"expected (n,3) vertices and (m,3) faces, got {v.shape} and {f.shape}")
-    if not np.isfinite(v).all():
-        raise DecompositionError(name, "vertices contain NaN or infinity")
-    if f.min() < 0 or f.max() >= len(v):
-        raise DecompositionError(name, "a face indexes a vertex that does not exist")
+    v, f = _as_arrays(vertices, faces, "mesh", name)
     volume = _signed_volume(v, f)
     if volume <= 0:
         raise DecompositionError(name, f"mesh volume is {volume:.3g} m^3; need a closed, outward-facing mesh")
@@ -358,9 +327,7 @@ def _check_mesh(vertices, faces, cfg: DecomposeConfig, name: str) -> tuple[np.nd
         if not mesh.is_watertight:  # duplicated vertices (STL-style) are fine once merged
             mesh = trimesh.Trimesh(v, f, process=True)
             if not mesh.is_watertight:
-                raise DecompositionError(
-                    name, "mesh is not watertight; run the watertight stage first or set preprocess='on'"
-                )
+                raise DecompositionError(name, "mesh is not watertight; run the watertight stage or set preprocess='on'")
             v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
     return v, f, volume
 
@@ -383,10 +350,8 @@ def content_hash(vertices: np.ndarray, faces: np.ndarray, cfg: DecomposeConfig) 
 
 
 def _read_cache(path: Path | None) -> tuple[Part, ...] | None:
-    if path is None or not path.is_file():
-        return None
     try:
-        return tuple(read_parts_obj(path))
+        return tuple(read_parts_obj(path)) if path is not None and path.is_file() else None
     except (OSError, ValueError):  # unreadable cache entry: recompute and overwrite it
         return None
 
@@ -412,16 +377,12 @@ def _child_main(conn, fn, args) -> None:
         conn.send(("ok", fn(*args)))
     except BaseException as exc:  # report, don't die silently: the parent names the reason
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
-    finally:
-        conn.close()
 
 
 def _recv(conn, timeout_s: float):
     """Next message, ``"eof"`` when the child died, or None at the time limit."""
-    if not conn.poll(max(timeout_s, 0.0)):
-        return None
     try:
-        return conn.recv()
+        return conn.recv() if conn.poll(max(timeout_s, 0.0)) else None
     except EOFError:
         return "eof"
 
@@ -443,16 +404,16 @@ def _run_in_child(fn, args: tuple, timeout_s: float, name: str, what: str = "CoA
     try:
         msg = _recv(reader, _STARTUP_TIMEOUT_S)
         started = msg not in (None, "eof")
-        if msg is None:
-            reason = f"worker did not start within {_STARTUP_TIMEOUT_S:.0f} s; killed"
-        elif msg != "eof":
+        reason = f"worker did not start within {_STARTUP_TIMEOUT_S:.0f} s; killed"
+        if started:
             msg = _recv(reader, timeout_s)
-            reason = f"{what} exceeded the time limit of {timeout_s:g} s; worker killed" if msg is None else ""
+            reason = f"{what} exceeded the time limit of {timeout_s:g} s; worker killed"
         if msg == "eof":
             proc.join(10.0)
             code = proc.exitcode
             how = f"signal {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
-            stage = f"while running {what}" if started else "during start-up"
+            stage = f"while running {what}" if started else "during start-up (does the calling script lack an " \
+                "`if __name__ == '__main__':` guard?)"
             reason = f"worker crashed {stage} ({how})"
         elif msg is not None and msg[0] == "error":
             reason = f"{what} failed: {msg[1]}"
@@ -494,7 +455,6 @@ def _decompose(vertices, faces, cfg: DecomposeConfig, cache_dir, name: str, sour
                timeout_s: float | None) -> DecompositionResult:
     """:func:`decompose`; CoACD runs in this process when ``timeout_s`` is None, else in a child."""
     t0 = time.perf_counter()
-    _check_cfg(cfg, name)
     v, f, volume = _check_mesh(vertices, faces, cfg, name)
     key = content_hash(vertices, faces, cfg)
     notes: list[str] = []
@@ -508,21 +468,15 @@ def _decompose(vertices, faces, cfg: DecomposeConfig, cache_dir, name: str, sour
             return result(use_source_parts(source_parts, cfg, name, notes), "source-parts")
         except DecompositionError as exc:
             notes.append(f"source parts rejected: {exc.reason}")
-    hull = _hull(v)
-    if hull is None:
-        raise DecompositionError(name, "mesh spans no volume")
+    hull = _hull(v)  # not None: the mesh encloses a positive volume
     if (hull.volume - volume) / hull.volume <= cfg.convex_tol:
         return result(_finish_parts([(v[hull.vertices], None)], cfg, notes), "convex-skip")
     path = Path(cache_dir) / f"{key}.obj" if cache_dir is not None else None
     cached = _read_cache(path)
     if cached is not None:
         return result(cached, "cache")
-    if timeout_s is None:
-        raw = _coacd_raw(v, f, _coacd_kwargs(cfg))
-    else:
-        raw = _run_in_child(_coacd_raw, (v, f, _coacd_kwargs(cfg)), timeout_s, name)
-    if not raw:
-        raise DecompositionError(name, "CoACD returned no parts")
+    args = (v, f, _coacd_kwargs(cfg))
+    raw = _coacd_raw(*args) if timeout_s is None else _run_in_child(_coacd_raw, args, timeout_s, name)
     try:
         parts = _finish_parts(raw, cfg, notes)
     except ValueError as exc:

@@ -250,7 +250,8 @@ def _self_intersecting(v: np.ndarray, f: np.ndarray, n: int = 256) -> bool:
 def _to_manifold(v: np.ndarray, f: np.ndarray):
     import manifold3d as m3d
 
-    return m3d.Manifold(m3d.Mesh64(np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.uint64)))
+    # copies: nanobind refuses read-only arrays (manifold3d returns read-only ones)
+    return m3d.Manifold(m3d.Mesh64(np.array(v, np.float64, order="C"), np.array(f, np.uint64, order="C")))
 
 
 def _manifold_ok(v: np.ndarray, f: np.ndarray) -> bool:
@@ -398,7 +399,7 @@ def _carve(v: np.ndarray, f: np.ndarray, pts: np.ndarray, h: float, n_views: int
 
     A point is free for a view when it lies in front of the *nearest* of the four depth pixels
     around its projection (conservative near silhouettes and steep slopes, so interior points
-    next to the surface are not carved by pixel aliasing).
+    next to the surface are not carved by pixel aliasing). Pixels have the voxel pitch ``h``.
     """
     import trimesh
 
@@ -407,38 +408,50 @@ def _carve(v: np.ndarray, f: np.ndarray, pts: np.ndarray, h: float, n_views: int
     radius = 0.5 * float(np.linalg.norm(np.ptp(pts, axis=0))) + h
     npx = int(np.ceil(2 * radius / h)) + 2
     grid = (np.arange(npx) - (npx - 1) / 2) * h
-    gu, gv = np.meshgrid(grid, grid, indexing="ij")
-    rel = (pts - centre).astype(np.float32)
+    gu, gv = (a.reshape(-1, 1) for a in np.meshgrid(grid, grid, indexing="ij"))
     alive = np.arange(len(pts))
+    # one contiguous float32 column per axis: three axpy's beat an (n,3)@(3,3) BLAS call here
+    xyz = [np.ascontiguousarray(pts[:, i] - centre[i], np.float32) for i in range(3)]
+    half = (npx - 1) / 2
     for d in _fibonacci(n_views):
         e1 = np.cross(d, [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 else [1.0, 0.0, 0.0])
         e1 /= np.linalg.norm(e1)
         e2 = np.cross(d, e1)
-        origins = centre + radius * d + gu.reshape(-1, 1) * e1 + gv.reshape(-1, 1) * e2
+        origins = centre + radius * d + gu * e1 + gv * e2
         depth = np.full(npx * npx, np.inf, np.float32)
         loc, ir, _ = mesh.ray.intersects_location(origins, np.tile(-d, (len(origins), 1)), multiple_hits=False)
         depth[ir] = (origins[ir] - loc) @ d
         depth = depth.reshape(npx, npx)
-        p = rel[alive]
-        u = np.clip(p @ e1.astype(np.float32) / h + (npx - 1) / 2, 0, npx - 1.001)
-        w = np.clip(p @ e2.astype(np.float32) / h + (npx - 1) / 2, 0, npx - 1.001)
-        i, j = u.astype(np.int64), w.astype(np.int64)
-        near = np.minimum(np.minimum(depth[i, j], depth[i + 1, j]), np.minimum(depth[i, j + 1], depth[i + 1, j + 1]))
-        z = radius - p @ d.astype(np.float32)
-        alive = alive[z >= near - 0.05 * h]  # 0.05 h: points on the surface itself stay inside
+        near = np.full_like(depth, -np.inf)  # min over each pixel's 2x2 block, precomputed once
+        near[:-1, :-1] = np.minimum(np.minimum(depth[:-1, :-1], depth[1:, :-1]),
+                                    np.minimum(depth[:-1, 1:], depth[1:, 1:]))
+        u, w, z = (_dot(xyz, a) for a in (e1 / h, e2 / h, d))
+        cell = (u + half).astype(np.int32) * npx + (w + half).astype(np.int32)
+        free = radius - z < near.ravel()[cell] - 0.05 * h  # 0.05 h: points on the surface stay in
+        if free.any():
+            keep = ~free
+            alive, xyz = alive[keep], [c[keep] for c in xyz]
     inside = np.zeros(len(pts), bool)
     inside[alive] = True
     return inside
 
 
+def _dot(xyz: list[np.ndarray], a: np.ndarray) -> np.ndarray:
+    return xyz[0] * np.float32(a[0]) + xyz[1] * np.float32(a[1]) + xyz[2] * np.float32(a[2])
+
+
 def _fill(samples: np.ndarray, lo: np.ndarray, h: float, dims: tuple[int, int, int]) -> np.ndarray:
-    """Voxel backend: grid points whose cell holds a surface sample, plus what they enclose."""
-    from scipy.ndimage import binary_fill_holes
+    """Voxel backend: grid points whose cell holds a surface sample, plus what they enclose.
+
+    Random samples leave the odd empty cell, through which a flood fill would leak; filling the
+    one-voxel dilation and eroding it back closes such pinholes.
+    """
+    from scipy.ndimage import binary_dilation, binary_erosion, binary_fill_holes
 
     idx = np.clip(np.rint((samples - lo) / h).astype(np.int64), 0, np.array(dims) - 1)
     occ = np.zeros(dims, bool)
     occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return binary_fill_holes(occ)
+    return binary_erosion(binary_fill_holes(binary_dilation(occ)), border_value=0) | occ
 
 
 class _Udf:

@@ -20,7 +20,8 @@ for it) the pipeline is:
    corners where the region pokes into the hole (a reflex corner of the hole, e.g. the inner
    corner of an L-shaped obstacle, is a place the object is pushed tight in two directions);
    spur tips (the contour reverses) count as convex, so a single cell gives itself and a line
-   its endpoints. Polygons of at most 2 vertices keep both.
+   its endpoints. Polygons of at most 2 vertices keep both. As with any RDP at ~1 step, a
+   notch only one grid step deep (a 1-step nook of an obstacle) is simplified away.
 5. Pool over rotations, dedupe ``(rotation, x, y)``, sort by ``lz`` ascending with ties broken
    by rotation index, then x, then y; keep the first ``N``; pad with zero rows, masked out.
 
@@ -33,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import weakref
 
 import numpy as np
 
@@ -56,10 +56,6 @@ __all__ = [
 RDP_EPSILON = 0.7
 #: Slack added to ``dz`` and to the container-top test, metres (float32 rounding of cm steps).
 HEIGHT_TOL_M = 1e-6
-
-# Gather plans (flat H indices of every footprint cell at every grid position) per ObjectMaps
-# and (nx, ny, dg); weak keys, so they go away with the maps.
-_PLANS: "weakref.WeakKeyDictionary[ObjectMaps, dict]" = weakref.WeakKeyDictionary()
 
 
 def grid_positions(n: int, w: int, dg: int) -> np.ndarray:
@@ -107,12 +103,19 @@ def landing_heights_at(H: np.ndarray, bottom: np.ndarray, xs: np.ndarray, ys: np
 
     Returns:
         (len(xs), len(ys)) float32 metres.
+
+    Raises:
+        ValueError: when a footprint at one of the positions would leave the map.
     """
-    idx, bv = _gather_plan(bottom, np.asarray(xs), np.asarray(ys), H.shape[1])
-    return _lz_from_plan(H, idx, bv).reshape(len(xs), len(ys))
+    xs, ys = np.asarray(xs, dtype=np.int64), np.asarray(ys, dtype=np.int64)
+    (nx, ny), (w, l) = H.shape, bottom.shape
+    if (len(xs) and (xs.min() < 0 or xs.max() + w > nx)) or (len(ys) and (ys.min() < 0 or ys.max() + l > ny)):
+        raise ValueError(f"landing heights: a {w}x{l} footprint at the given positions leaves the {nx}x{ny} map")
+    idx, bv = _gather_indices(bottom, xs, ys, ny)
+    return _max_plus(H, idx, bv).reshape(len(xs), len(ys))
 
 
-def _gather_plan(bottom: np.ndarray, xs: np.ndarray, ys: np.ndarray, ny: int) -> tuple[np.ndarray, np.ndarray]:
+def _gather_indices(bottom: np.ndarray, xs: np.ndarray, ys: np.ndarray, ny: int) -> tuple[np.ndarray, np.ndarray]:
     """K-major flat indices (K, G) of footprint cells at each position, and (K, 1) bottoms."""
     fi, fj = np.nonzero(np.isfinite(bottom))
     if len(fi) == 0:
@@ -121,25 +124,16 @@ def _gather_plan(bottom: np.ndarray, xs: np.ndarray, ys: np.ndarray, ny: int) ->
     return (fi * ny + fj)[:, None] + base[None, :], bottom[fi, fj].astype(np.float32)[:, None]
 
 
-def _lz_from_plan(H: np.ndarray, idx: np.ndarray, bv: np.ndarray) -> np.ndarray:
-    # K-major layout so the reduction runs over contiguous rows (measured 2x faster than a
-    # strided sliding-window max, and 10-20x faster than a per-cell slice loop at 15x15 cells).
+def _max_plus(H: np.ndarray, idx: np.ndarray, bv: np.ndarray) -> np.ndarray:
+    # K-major layout so the reduction runs over contiguous rows (measured 1.5-2x faster than a
+    # strided sliding-window max, 10-20x faster than a per-cell slice loop at 15x15 cells, and
+    # 2x faster than scipy's grey_dilation). Index plans are not cached: building them costs
+    # about as much as the gather itself, and they would take ~0.7 MB per pose.
     if idx.shape[1] == 0:
         return np.zeros(0, dtype=np.float32)
     v = np.ascontiguousarray(H, dtype=np.float32).ravel().take(idx)
     v -= bv
     return np.maximum(v.max(0), 0.0)
-
-
-def _cached_plan(maps: ObjectMaps, nx: int, ny: int, dg: int):
-    per = _PLANS.setdefault(maps, {})
-    plan = per.get((nx, ny, dg))
-    if plan is None:
-        w, l = maps.shape
-        xs, ys = grid_positions(nx, w, dg), grid_positions(ny, l, dg)
-        idx, bv = _gather_plan(maps.bottom, xs, ys, ny) if len(xs) and len(ys) else (np.zeros((1, 0), np.int64), None)
-        plan = per[(nx, ny, dg)] = (xs, ys, idx, bv)
-    return plan
 
 
 def _check_inputs(H: np.ndarray, maps: list[ObjectMaps], thetas: np.ndarray, cfg: EnvConfig) -> None:
@@ -153,23 +147,25 @@ def _check_inputs(H: np.ndarray, maps: list[ObjectMaps], thetas: np.ndarray, cfg
     for r, m in enumerate(maps):
         if abs(m.dh - cfg.dh) > 1e-12:
             raise ValueError(f"candidates: maps of rotation {r} were made at dh={m.dh}, config has dh={cfg.dh}")
+        if abs(m.theta - float(thetas[r])) > 1e-9:
+            raise ValueError(f"candidates: maps of rotation {r} were made at theta={m.theta:.6f}, not {float(thetas[r]):.6f}")
 
 
 def _rotation_grids(H: np.ndarray, maps: list[ObjectMaps], cfg: EnvConfig):
     """Per rotation: grid positions and lz on the subsampled grid, padded into (R, GX, GY)."""
     nx, ny = H.shape
-    plans = [_cached_plan(m, nx, ny, cfg.dg) for m in maps]
-    gx = max(1, max(len(p[0]) for p in plans))
-    gy = max(1, max(len(p[1]) for p in plans))
+    grids = [(grid_positions(nx, m.shape[0], cfg.dg), grid_positions(ny, m.shape[1], cfg.dg)) for m in maps]
+    gx = max(1, max(len(xs) for xs, _ in grids))
+    gy = max(1, max(len(ys) for _, ys in grids))
     R = len(maps)
     L = np.full((R, gx, gy), np.inf, dtype=np.float32)
     XS = np.full((R, gx), -1, dtype=np.int64)
     YS = np.full((R, gy), -1, dtype=np.int64)
     top = cfg.container.sz + HEIGHT_TOL_M
-    for r, (m, (xs, ys, idx, bv)) in enumerate(zip(maps, plans)):
-        if idx.shape[1] == 0:
+    for r, (m, (xs, ys)) in enumerate(zip(maps, grids)):
+        if len(xs) == 0 or len(ys) == 0:
             continue
-        lz = _lz_from_plan(H, idx, bv).reshape(len(xs), len(ys))
+        lz = landing_heights_at(H, m.bottom, xs, ys)
         lz[lz + np.float32(m.height) > top] = np.inf
         L[r, : len(xs), : len(ys)] = lz
         XS[r, : len(xs)] = xs
@@ -225,7 +221,7 @@ def _region_vertices(labels: np.ndarray, stats: np.ndarray, eps: float) -> np.nd
         slot[multi] = np.arange(len(multi))
         cells = np.flatnonzero(slot[flat_lab] >= 0)
         k = slot[flat_lab[cells]]
-        cr, ci, cj = np.unravel_index(cells, labels.shape)
+        _, ci, cj = np.unravel_index(cells, labels.shape)
         canvas = np.zeros((int(ni.max()) + 2, int(off[-1] + nj[-1] + 1)), dtype=np.uint8)
         canvas[1 + ci - i0[k], off[k] + cj - j0[k]] = 255
         contours, _ = cv2.findContours(canvas, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)

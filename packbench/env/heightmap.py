@@ -20,10 +20,12 @@ Rasterisation is exact (not sampled): the surface is the union of planar triangl
 extreme height of a plane over the convex set "triangle ∩ cell" is attained at a vertex of that
 intersection polygon. Those vertices are among (a) triangle vertices inside the cell, (b) cell
 corners inside the projected triangle, (c) crossings of triangle edges with the four cell border
-lines — all computed vectorised over every (triangle, cell) pair. Measured: ~3-8 ms for a
-1-5k-face mesh per rotation, deterministic, and conservative by construction, whereas dense
-barycentric sampling misses the true extreme by up to slope x spacing (unbounded on near
-vertical walls) and embree ray casts only see rays, not cell areas.
+lines — all computed vectorised over every (triangle, cell) pair (triangles inside one cell
+just use their vertices). Measured on the 2-core dev machine: ~2 ms per rotation for a 1k-face
+mesh, ~8 ms for a 5k-face icosphere; deterministic and conservative by construction. Dense
+sampling was rejected: 100k surface samples of a 6 cm capsule still miss the cell extremes by
+up to 0.7 mm (always on the unsafe side), and the miss grows with slope on near-vertical
+walls; embree ray casts through a supersampled grid have the same flaw (rays, not areas).
 """
 
 from __future__ import annotations
@@ -169,8 +171,11 @@ def object_maps(
     )
 
 
-def _pairs(tri: np.ndarray, dh: float, w: int, l: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Every (triangle, cell) pair whose shrunk cell meets the triangle's xy bounding box."""
+def _pairs(tri: np.ndarray, dh: float, w: int, l: int) -> tuple[np.ndarray, ...]:
+    """Every (triangle, cell) pair whose shrunk cell meets the triangle's xy bounding box.
+
+    Returns ``(tid, ci, cj, alone)``; ``alone`` marks triangles that meet a single cell.
+    """
     lo, hi = tri[:, :, :2].min(1), tri[:, :, :2].max(1)
     c0 = np.floor((lo + CELL_EPS_M) / dh).astype(np.int64)
     c1 = np.ceil((hi - CELL_EPS_M) / dh).astype(np.int64) - 1
@@ -184,13 +189,35 @@ def _pairs(tri: np.ndarray, dh: float, w: int, l: int) -> tuple[np.ndarray, np.n
     k = np.arange(len(tid)) - np.repeat(np.cumsum(counts) - counts, counts)
     ci = c0[tid, 0] + k // nj[tid]
     cj = c0[tid, 1] + k % nj[tid]
-    return tid, ci, cj
+    return tid, ci, cj, counts[tid] == 1
 
 
 def _rasterise(tri: np.ndarray, dh: float, w: int, l: int) -> tuple[np.ndarray, np.ndarray]:
-    """Exact min/max surface height over each cell; see the module docstring."""
-    tid, ci, cj = _pairs(tri, dh, w, l)
-    t = tri[tid]  # (P, 3, 3)
+    """Min/max surface height over each cell; see the module docstring.
+
+    Most triangles of a fine mesh lie within one cell (plus at most the 1 µm rim): their vertex
+    extremes are the answer (conservative by at most slope x 1 µm), so only triangles that span
+    several cells go through the exact clipping.
+    """
+    tid, ci, cj, alone = _pairs(tri, dh, w, l)
+    zt = tri[tid[alone], :, 2]
+    zmin_a, zmax_a = zt.min(1), zt.max(1)
+    zmin_m, zmax_m = _clipped_extremes(tri[tid[~alone]], ci[~alone], cj[~alone], dh)
+    cell = np.concatenate([ci[alone] * l + cj[alone], ci[~alone] * l + cj[~alone]])
+    bottom = np.full(w * l, np.inf)
+    top = np.full(w * l, -np.inf)
+    np.minimum.at(bottom, cell, np.concatenate([zmin_a, zmin_m]))
+    np.maximum.at(top, cell, np.concatenate([zmax_a, zmax_m]))
+    # Rounding can put the lowest vertex a hair under 0; the AABB bottom is 0 by definition.
+    bottom = np.where(np.isfinite(bottom), np.maximum(bottom, 0.0), np.inf)
+    return bottom.reshape(w, l).astype(np.float32), top.reshape(w, l).astype(np.float32)
+
+
+def _clipped_extremes(t: np.ndarray, ci: np.ndarray, cj: np.ndarray, dh: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact min/max height of triangles ``t`` (P, 3, 3) over the shrunk cells ``(ci, cj)``.
+
+    Pairs that turn out not to intersect give ``(+inf, -inf)``.
+    """
     x, y, z = t[..., 0], t[..., 1], t[..., 2]
     x0 = ci * dh + CELL_EPS_M
     x1 = (ci + 1) * dh - CELL_EPS_M
@@ -234,16 +261,7 @@ def _rasterise(tri: np.ndarray, dh: float, w: int, l: int) -> tuple[np.ndarray, 
             ok.append((du != 0) & (s >= 0) & (s <= 1) & (v >= v0[:, None]) & (v <= v1[:, None]))
     zc = np.concatenate(zs, 1)
     okc = np.concatenate(ok, 1)
-    zmin = np.where(okc, zc, np.inf).min(1)
-    zmax = np.where(okc, zc, -np.inf).max(1)
-    cell = ci * l + cj
-    bottom = np.full(w * l, np.inf)
-    top = np.full(w * l, -np.inf)
-    np.minimum.at(bottom, cell, zmin)
-    np.maximum.at(top, cell, zmax)
-    # Rounding can put the lowest vertex a hair under 0; the AABB bottom is 0 by definition.
-    bottom = np.where(np.isfinite(bottom), np.maximum(bottom, 0.0), np.inf)
-    return bottom.reshape(w, l).astype(np.float32), top.reshape(w, l).astype(np.float32)
+    return np.where(okc, zc, np.inf).min(1), np.where(okc, zc, -np.inf).max(1)
 
 
 class ObjectMapCache:

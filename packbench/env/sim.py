@@ -212,6 +212,7 @@ class PackingSim:
         p.setPhysicsEngineParameter(
             fixedTimeStep=cfg.time_step_s,
             numSolverIterations=cfg.solver_iterations,
+            contactERP=cfg.contact_erp,
             deterministicOverlappingPairs=1,
             physicsClientId=self._cid,
         )
@@ -338,7 +339,7 @@ class PackingSim:
             shape.mass if dynamic else 0.0, shape.shape_id, basePosition=(pos * self.s).tolist(),
             baseOrientation=quat.tolist(), useMaximalCoordinates=True, physicsClientId=cid,
         )
-        kw = dict(lateralFriction=self.cfg.friction, restitution=self.cfg.restitution,
+        kw = dict(lateralFriction=self.cfg.friction, restitution=self.cfg.restitution, frictionAnchor=int(self.cfg.friction_anchor),
                   collisionMargin=self.cfg.collision_margin_m * self.s, physicsClientId=cid)
         if dynamic:  # the mass must come along: an inertia alone resets a rigid body's mass to 0
             kw.update(mass=shape.mass, localInertiaDiagonal=(shape.inertia * self.s**2).tolist())
@@ -482,6 +483,11 @@ class PackingSim:
             if np.any(lo < lo_ok) or np.any(hi > hi_ok):
                 out.append(body)
         return out
+
+    def max_penetration(self) -> float:
+        """Deepest contact penetration between any two shapes right now, metres (>= 0)."""
+        contacts = self._p.getContactPoints(physicsClientId=self._cid)
+        return max([0.0] + [-c[8] / self.s for c in contacts])
 
     def cell_rect(self, body: int, dh: float) -> tuple[int, int, int, int]:
         """Heightmap cells ``(i0, i1, j0, j1)`` (half-open, clipped) under a body's AABB."""

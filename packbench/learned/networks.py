@@ -89,7 +89,9 @@ class NetConfig:
     def __post_init__(self):
         # JSON / YAML round trips give lists and lists of floats; normalise so that equal
         # configs compare equal and the container is a Container.
-        if not isinstance(self.container, Container):
+        if isinstance(self.container, dict):
+            object.__setattr__(self, "container", Container(**self.container))
+        elif not isinstance(self.container, Container):
             object.__setattr__(self, "container", Container.from_list(self.container))
         object.__setattr__(self, "cnn_channels", tuple(int(c) for c in self.cnn_channels))
         object.__setattr__(self, "point_channels", tuple(int(c) for c in self.point_channels))
@@ -99,6 +101,13 @@ class NetConfig:
         if not self.v_max > self.v_min or self.atoms < 2:
             raise ValueError(f"NetConfig: need v_max > v_min and atoms >= 2, got "
                              f"[{self.v_min}, {self.v_max}] with {self.atoms} atoms")
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "NetConfig":
+        """Inverse of :func:`packbench.config.to_dict`; an unknown key is an error naming it."""
+        from packbench.config import from_dict
+
+        return from_dict(cls, data, "NetConfig")
 
     def support(self) -> torch.Tensor:
         """(atoms,) float32 return support ``linspace(v_min, v_max, atoms)``."""
@@ -150,14 +159,11 @@ class NoisyLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training:
             return F.linear(x, self.weight_mu, self.bias_mu)
-        # Factorised noise applied to the input and output sides avoids materialising the
-        # (out, in) noise matrix for the noisy part: (W_sigma ∘ eps_out eps_in^T) x
-        # = eps_out ∘ (W_sigma (eps_in ∘ x)).
-        y = F.linear(x, self.weight_mu, self.bias_mu)
-        y = y + self.eps_out * F.linear(x * self.eps_in, self.weight_sigma)
-        if self.bias_sigma is not None:
-            y = y + self.bias_sigma * self.eps_out
-        return y
+        # Materialise the noisy (out, in) weight once: it is far smaller than the per-candidate
+        # activations (M rows), so one matmul beats the two of the "noise on x" form.
+        weight = self.weight_mu + self.weight_sigma * torch.outer(self.eps_out, self.eps_in)
+        bias = None if self.bias_mu is None else self.bias_mu + self.bias_sigma * self.eps_out
+        return F.linear(x, weight, bias)
 
 
 def init_parameters(module: nn.Module, gen: torch.Generator) -> None:
@@ -245,7 +251,9 @@ class CandidateQNet(nn.Module):
 
     def _encode_points(self, points: torch.Tensor) -> torch.Tensor:
         """(B, P, 3) metres -> f_p (B, p2): shared MLP then max pool (PointNet)."""
-        return self.pointnet(points / self.scale).amax(dim=1)
+        # max() (with indices) back-propagates as a scatter; amax() would build an equality
+        # mask over the whole (B, P, C) activation, several times slower on CPU.
+        return self.pointnet(points / self.scale).max(dim=1).values
 
     def _candidate_features(self, cand: torch.Tensor, extents: torch.Tensor) -> torch.Tensor:
         """(B, N, 4) rows + (B, 3) object extents -> (B, N, N_GEOM) normalised geometry."""
@@ -287,28 +295,28 @@ class CandidateQNet(nn.Module):
             q: (B, N) expected return, ``-inf`` on masked rows.
         """
         mask = mask.bool()
+        b, n = mask.shape
         # Zero padded rows at the input: huge or non-finite padding values then cannot reach
-        # any computation (not even as NaN * 0 in a masked sum or its gradient).
+        # any computation (not even as NaN * 0 in a gradient).
         cand = torch.where(mask.unsqueeze(-1), candidates, torch.zeros((), dtype=candidates.dtype))
         f_h, fmap = self._encode_map(heightmap)
-        f_p = self._encode_points(points)
-        state = self.state_fc(torch.cat([f_h, f_p], dim=1))
-        extents = points.amax(dim=1) - points.amin(dim=1)
-        geom = self._candidate_features(cand, extents)
+        state = self.state_fc(torch.cat([f_h, self._encode_points(points)], dim=1))
+        geom = self._candidate_features(cand, points.amax(dim=1) - points.amin(dim=1))
         if self.cfg.local_features:
             geom = torch.cat([geom, self._local(fmap, geom)], dim=-1)
-        f_a = self.cand_mlp(geom)
-
+        # The per-candidate stream runs on the valid rows only, packed as (M, ·): padding
+        # (most of N = 500 in practice) costs nothing, and cannot influence anything.
+        bi, ni = mask.nonzero(as_tuple=True)
+        f_a = self.cand_mlp(geom[bi, ni])
         value = self.value2(F.relu(self.value1(state)))  # (B, atoms)
-        hidden = F.relu(self.adv1_state(state).unsqueeze(1) + self.adv1_cand(f_a))
-        adv = self.adv2(hidden)  # (B, N, atoms)
-        m = mask.unsqueeze(-1)
-        n_valid = mask.sum(dim=1).clamp(min=1).view(-1, 1, 1)
-        adv_mean = torch.where(m, adv, torch.zeros(())).sum(dim=1, keepdim=True) / n_valid
-        logits = value.unsqueeze(1) + adv - adv_mean
-        log_probs = F.log_softmax(logits, dim=-1)
-        uniform = torch.full((), -math.log(self.cfg.atoms))
-        log_probs = torch.where(m, log_probs, uniform)
-        q = (log_probs.exp() * self.support).sum(-1)
-        q = q.masked_fill(~mask, float("-inf"))
+        adv = self.adv2(F.relu(self.adv1_state(state)[bi] + self.adv1_cand(f_a)))  # (M, atoms)
+        # Dueling combination with the advantage mean over VALID candidates of each state.
+        n_valid = mask.sum(dim=1).clamp(min=1).unsqueeze(1).to(adv.dtype)
+        adv_mean = torch.zeros_like(value).index_add(0, bi, adv) / n_valid
+        log_p_valid = F.log_softmax(value[bi] + adv - adv_mean[bi], dim=-1)
+        atoms = self.cfg.atoms
+        log_probs = torch.full((b, n, atoms), -math.log(atoms), dtype=adv.dtype, device=adv.device)
+        log_probs = log_probs.index_put((bi, ni), log_p_valid)
+        q = torch.full((b, n), float("-inf"), dtype=adv.dtype, device=adv.device)
+        q = q.index_put((bi, ni), (log_p_valid.exp() * self.support).sum(-1))
         return log_probs, q

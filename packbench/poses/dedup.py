@@ -170,15 +170,27 @@ def voxelize_solid(vertices: np.ndarray, faces: np.ndarray, shape: tuple[int, in
     inside = np.ones(len(t), dtype=bool)
     weights = []
     for p0, p1 in ((b, c), (c, a), (a, b)):  # the weight of a vertex is the edge opposite it
-        e0, e1 = p0[t, :2], p1[t, :2]
-        d = e1 - e0
-        w = d[:, 0] * (q[:, 1] - e0[:, 1]) - d[:, 1] * (q[:, 0] - e0[:, 0])
-        owns_edge = (d[:, 1] > 0) | ((d[:, 1] == 0) & (d[:, 0] > 0))  # antisymmetric: top-left rule
+        w, owns_edge = _edge_function(p0[t, :2], p1[t, :2], q)
         inside &= (w > 0) | ((w == 0) & owns_edge)
         weights.append(w)
     z = (weights[0] * a[t, 2] + weights[1] * b[t, 2] + weights[2] * c[t, 2]) / area2[t]
     col, z = (ii * ny + jj)[inside], z[inside]
     return _fill_columns(col, z, nx * ny, nz, pitch).reshape(nx, ny, nz)
+
+
+def _edge_function(e0: np.ndarray, e1: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Edge function ``cross(e1 - e0, q - e0)`` (n,) and the top-left ownership of the edge.
+
+    Both are evaluated from the lexicographically smaller end point and negated for the other
+    direction, so the two triangles sharing an edge get exactly opposite values (consistent
+    signs, whatever the round-off) and exactly one of them owns the edge.
+    """
+    swap = (e0[:, 0] > e1[:, 0]) | ((e0[:, 0] == e1[:, 0]) & (e0[:, 1] > e1[:, 1]))
+    base = np.where(swap[:, None], e1, e0)
+    d = np.where(swap[:, None], e0, e1) - base
+    w = d[:, 0] * (q[:, 1] - base[:, 1]) - d[:, 1] * (q[:, 0] - base[:, 0])
+    owns = (d[:, 1] > 0) | ((d[:, 1] == 0) & (d[:, 0] > 0))
+    return np.where(swap, -w, w), owns ^ swap
 
 
 def _fill_columns(col: np.ndarray, z: np.ndarray, n_cols: int, nz: int, pitch: float) -> np.ndarray:
@@ -199,14 +211,37 @@ def _fill_columns(col: np.ndarray, z: np.ndarray, n_cols: int, nz: int, pitch: f
     return np.cumsum(diff, axis=1)[:, :nz] > 0
 
 
+class _SharedGrid:
+    """Every pose's canonical frames, voxelised lazily in one grid sized by the largest AABB."""
+
+    def __init__(self, mesh, frames: list[list[np.ndarray]], pitch: float):
+        hull_v = np.asarray(mesh.convex_hull.vertices)
+        size = np.max([_apply(tf, hull_v).max(axis=0) for fr in frames for tf in fr], axis=0)
+        self.shape = tuple(int(max(1, math.ceil(s / pitch - 1e-9))) for s in size)
+        self.verts, self.faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+        self.frames, self.pitch = frames, pitch
+        self._cache: dict[tuple[int, int], np.ndarray] = {}
+
+    def __call__(self, i: int, v: int = 0) -> np.ndarray:
+        """(nx, ny, nz) bool occupancy of pose ``i`` in its tied frame ``v``."""
+        if (i, v) not in self._cache:  # extra tied frames are needed only while nothing matched
+            grid = voxelize_solid(_apply(self.frames[i][v], self.verts), self.faces, self.shape, self.pitch)
+            if v == 0 and not grid.any():
+                raise ValueError(
+                    f"pose {i}: the posed mesh occupies no voxel at pitch {self.pitch} m; lower voxel_pitch_m"
+                )
+            self._cache[(i, v)] = grid
+        return self._cache[(i, v)]
+
+
 def dedup_poses(mesh, poses: list[StablePose], cfg: DedupConfig = DedupConfig()) -> list[StablePose]:
     """Algorithm 2: keep one representative per group of yaw-equivalent poses.
 
     Poses are visited in order of decreasing probability (ties by index). A pose is dropped when
-    ``|occ XOR occ_kept| / |occ| <= cfg.c`` for some kept pose, where ``occ`` ranges over the
-    pose's equally canonical frames (:func:`canonical_transforms`, at most ``cfg.max_yaw_ties``)
-    and ``occ_kept`` is the kept pose's first frame; it joins the kept pose with the smallest
-    ratio (ties: the earlier kept pose), which receives its probability.
+    ``|occ XOR occ_kept| / |occ| <= cfg.c`` for a kept pose, where ``occ`` ranges over the pose's
+    equally canonical frames (:func:`canonical_transforms`, at most ``cfg.max_yaw_ties``) and
+    ``occ_kept`` is the kept pose's first frame; it joins the first kept pose it matches (the
+    most probable one), which receives its probability.
 
     Args:
         mesh: watertight ``trimesh.Trimesh``, metres, in its own frame.
@@ -223,41 +258,14 @@ def dedup_poses(mesh, poses: list[StablePose], cfg: DedupConfig = DedupConfig())
     """
     if not poses:
         return []
-    pitch = float(cfg.voxel_pitch_m)
     frames = [canonical_transforms(mesh, p.transform)[: max(1, cfg.max_yaw_ties)] for p in poses]
-    hull_v = np.asarray(mesh.convex_hull.vertices)
-    size = np.max([_apply(tf, hull_v).max(axis=0) for fr in frames for tf in fr], axis=0)
-    shape = tuple(int(max(1, math.ceil(s / pitch - 1e-9))) for s in size)
-    verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    cache: dict[tuple[int, int], np.ndarray] = {}
-
-    def occ(i: int, v: int) -> np.ndarray:
-        # voxelised lazily: extra tied frames are needed only while no match has been found
-        if (i, v) not in cache:
-            grid = voxelize_solid(_apply(frames[i][v], verts), faces, shape, pitch)
-            if v == 0 and not grid.any():
-                raise ValueError(f"pose {i}: the posed mesh occupies no voxel at pitch {pitch} m; lower voxel_pitch_m")
-            cache[(i, v)] = grid
-        return cache[(i, v)]
-
-    kept: list[int] = []
-    members: dict[int, list[int]] = {}
-    prob: dict[int, float] = {}
+    occ = _SharedGrid(mesh, frames, float(cfg.voxel_pitch_m))
+    members: dict[int, list[int]] = {}  # kept pose -> raw poses it stands for, in kept order
     for i in sorted(range(len(poses)), key=lambda k: (-poses[k].probability, k)):
-        own = np.count_nonzero(occ(i, 0))
-        best, best_ratio = -1, math.inf
-        for k in kept:
-            for v in range(len(frames[i])):
-                ratio = np.count_nonzero(occ(i, v) ^ occ(k, 0)) / own
-                if ratio < best_ratio:
-                    best, best_ratio = k, ratio
-                if ratio <= cfg.c:
-                    break
-        if best >= 0 and best_ratio <= cfg.c:
-            members[best].append(i)
-            prob[best] += poses[i].probability
-        else:
-            kept.append(i)
-            members[i], prob[i] = [i], poses[i].probability
-    kept.sort(key=lambda k: (-prob[k], k))
+        own = np.count_nonzero(occ(i))
+        match = next((k for k in members for v in range(len(frames[i]))
+                      if np.count_nonzero(occ(i, v) ^ occ(k)) <= cfg.c * own), None)
+        members.setdefault(i if match is None else match, []).append(i)
+    prob = {k: sum(poses[i].probability for i in m) for k, m in members.items()}
+    kept = sorted(members, key=lambda k: (-prob[k], k))
     return [StablePose(frames[k][0], prob[k], poses[k].evidence, tuple(sorted(members[k]))) for k in kept]

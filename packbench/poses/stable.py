@@ -17,19 +17,24 @@ What we do differently from :func:`trimesh.poses.compute_stable_poses`:
   definition: each of the 32 lateral quads is a distinct hull face on which the COM projects
   inside, so all 32 are (raw) stable poses. Our reading: raw stable faces = 2 caps + n sides,
   which :func:`packbench.poses.dedup.dedup_poses` collapses to 2 (standing, lying).
-* **Knife edges are not stable**: a face whose projected COM lies within
-  ``max(knife_edge_m, knife_edge_rel * largest extent)`` of the support-polygon boundary (or
-  outside it) topples. This removes exact balance points (a Z-tetromino on its end, a torus on
-  its equator ring) robustly against round-off; marginal but real poses are left to the
-  simulator check (:mod:`packbench.poses.verify`).
+* **Knife edges are not stable**: a face whose projected COM lies outside its support polygon,
+  or inside but within ``max(knife_edge_m, knife_edge_rel * largest extent)`` of an edge across
+  which the object would roll onto a *lower* face, topples. This removes exact balance points
+  (a Z-tetromino on its end) robustly against round-off, while the tiny facets at the bottom of a
+  potential valley (the pole of a finely tessellated ellipsoid, narrower than any sensible
+  tolerance, whose neighbours all roll back onto them) stay stable. Marginal but real poses are
+  left to the simulator check (:mod:`packbench.poses.verify`). The relative default (0.5%) is
+  kept small on purpose: the band only has to swallow round-off and near-balance, and a larger
+  one would reject thin objects lying flat.
 * **No randomness at all**: the COM is the exact one of the watertight mesh.
-* Toppling cycles (possible only among knife-edge faces, whose rolling need not lower the COM)
-  cannot be resolved quasi-statically; their mass, like all mass, is distributed over the stable
-  faces by renormalising, so returned probabilities always sum to 1.
+* Rolling strictly lowers the COM, so the toppling graph is acyclic; should round-off on merged,
+  slightly non-planar faces create a cycle, its mass is distributed over the stable faces by
+  renormalising, so returned probabilities always sum to 1.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,8 +43,9 @@ from packbench.config import StableConfig
 from packbench.types import StablePose
 
 __all__ = [
-    "RestingFace",
+    "HullFaces",
     "compute_stable_poses",
+    "diameter",
     "resting_faces",
     "support_polygon_margin",
     "convex_hull_2d",
@@ -49,26 +55,30 @@ __all__ = [
 
 
 @dataclass(frozen=True, eq=False)
-class RestingFace:
-    """One (merged) face of the convex hull, seen as a candidate resting face.
+class HullFaces:
+    """The merged convex-hull faces of a mesh, each seen as a candidate resting face.
 
     Attributes:
-        normal: (3,) outward unit normal in the mesh frame.
-        polygon: (k, 2) support polygon, CCW, in the face-plane basis ``(u, v)``, metres.
-        com_2d: (2,) the projected centre of mass in the same basis, metres.
-        margin_m: signed distance of ``com_2d`` to the polygon boundary (positive inside).
-        own_probability: solid angle of the face seen from the COM / 4π.
-        stable: True when ``margin_m`` exceeds the knife-edge tolerance.
-        topples_to: index of the face this one rolls onto (-1 when stable).
+        normals: (F, 3) outward unit normals, mesh frame.
+        areas: (F,) face areas, m^2.
+        heights: (F,) distance from the centre of mass to each face plane, metres (the COM
+            height when resting on that face).
+        margins: (F,) signed distance of the projected COM to the support polygon boundary,
+            metres (positive inside).
+        own_probability: (F,) solid angle of each face seen from the COM / 4π (sums to 1).
+        stable: (F,) bool, see :func:`resting_faces`.
+        topples_to: (F,) index of the face each unstable face rolls onto (-1 when stable).
+        com: (3,) centre of mass, mesh frame, metres.
     """
 
-    normal: np.ndarray
-    polygon: np.ndarray
-    com_2d: np.ndarray
-    margin_m: float
-    own_probability: float
-    stable: bool
-    topples_to: int
+    normals: np.ndarray
+    areas: np.ndarray
+    heights: np.ndarray
+    margins: np.ndarray
+    own_probability: np.ndarray
+    stable: np.ndarray
+    topples_to: np.ndarray
+    com: np.ndarray
 
 
 def convex_hull_2d(points: np.ndarray) -> np.ndarray:
@@ -101,28 +111,46 @@ def convex_hull_2d(points: np.ndarray) -> np.ndarray:
     return np.array(lower[:-1] + upper[:-1])
 
 
-def support_polygon_margin(polygon: np.ndarray, point: np.ndarray) -> float:
-    """Signed distance from a point to the boundary of a convex polygon.
+def _edge_geometry(points, normals, centroids, edge_face, p0, p1) -> tuple[np.ndarray, np.ndarray]:
+    """Per boundary segment: inward distance of its face's point to the segment's line, and
+    distance to the segment itself (both metres, shape (E,))."""
+    pt, n, cen = points[edge_face], normals[edge_face], centroids[edge_face]
+    d = p1 - p0
+    m = np.cross(n, d)
+    m *= np.sign(np.einsum("ij,ij->i", cen - p0, m))[:, None]  # orient towards the face interior
+    m /= np.linalg.norm(m, axis=1, keepdims=True)
+    inward = np.einsum("ij,ij->i", pt - p0, m)
+    t = np.clip(np.einsum("ij,ij->i", pt - p0, d) / np.einsum("ij,ij->i", d, d), 0.0, 1.0)
+    seg = np.linalg.norm(p0 + t[:, None] * d - pt, axis=1)
+    return inward, seg
+
+
+def _reduce_margin(n_faces: int, edge_face, inward, seg) -> np.ndarray:
+    min_in = np.full(n_faces, np.inf)
+    min_seg = np.full(n_faces, np.inf)
+    np.minimum.at(min_in, edge_face, inward)
+    np.minimum.at(min_seg, edge_face, seg)
+    return np.where(min_in >= 0, min_in, -min_seg)
+
+
+def support_polygon_margin(points, normals, centroids, edge_face, p0, p1) -> np.ndarray:
+    """Signed distance of points to the boundaries of convex planar polygons (vectorised).
+
+    Each polygon is given by its boundary segments (any subdivision of its edges will do).
 
     Args:
-        polygon: (k, 2) convex polygon, counter-clockwise, metres (k >= 3).
-        point: (2,) query point, metres.
+        points: (F, 3) one query point per polygon, in the polygon's plane, metres.
+        normals: (F, 3) unit normals of the polygon planes.
+        centroids: (F, 3) a point strictly inside each polygon (orients the segments).
+        edge_face: (E,) int, the polygon each segment belongs to (every polygon needs >= 3).
+        p0, p1: (E, 3) segment end points, metres.
 
     Returns:
-        Positive inside (distance to the nearest edge line), negative outside (minus the distance
-        to the polygon), metres.
+        (F,) margins: positive inside (distance to the nearest edge line), negative outside
+        (minus the distance to the polygon), metres.
     """
-    poly = np.asarray(polygon, dtype=np.float64)
-    p = np.asarray(point, dtype=np.float64)
-    a, b = poly, np.roll(poly, -1, axis=0)
-    d = b - a
-    length = np.linalg.norm(d, axis=1)
-    # inward distance to each edge line (CCW polygon: interior is on the left)
-    inward = (d[:, 0] * (p[1] - a[:, 1]) - d[:, 1] * (p[0] - a[:, 0])) / length
-    if np.all(inward >= 0):
-        return float(inward.min())
-    t = np.clip(np.einsum("ij,ij->i", p - a, d) / length**2, 0.0, 1.0)
-    return -float(np.linalg.norm(a + t[:, None] * d - p, axis=1).min())
+    inward, seg = _edge_geometry(points, normals, centroids, edge_face, p0, p1)
+    return _reduce_margin(len(points), edge_face, inward, seg)
 
 
 def _check_mesh(mesh) -> np.ndarray:
@@ -147,28 +175,31 @@ def _merge_coplanar(hull, cfg: StableConfig) -> np.ndarray:
     normals = np.asarray(hull.face_normals)
     tris = np.asarray(hull.triangles)
     n = len(normals)
-    neighbours: list[list[int]] = [[] for _ in range(n)]
-    for a, b in np.asarray(hull.face_adjacency):
-        neighbours[a].append(int(b))
-        neighbours[b].append(int(a))
     cos_tol = np.cos(cfg.coplanar_tol_rad)
+    adj = np.asarray(hull.face_adjacency).reshape(-1, 2)
+    # only pairs that could ever merge are walked (most pairs on a curved hull cannot)
+    adj = adj[np.einsum("ij,ij->i", normals[adj[:, 0]], normals[adj[:, 1]]) >= cos_tol]
+    neighbours: list[list[int]] = [[] for _ in range(n)]
+    for a, b in adj.tolist():
+        neighbours[a].append(b)
+        neighbours[b].append(a)
     label = np.full(n, -1, dtype=np.int64)
-    order = np.lexsort((np.arange(n), -np.asarray(hull.area_faces)))
     n_faces = 0
-    for seed in order:
+    for seed in np.lexsort((np.arange(n), -np.asarray(hull.area_faces))).tolist():
         if label[seed] >= 0:
             continue
-        ns, off = normals[seed], float(normals[seed] @ tris[seed, 0])
         label[seed] = n_faces
-        stack = [int(seed)]
-        while stack:
-            for t in neighbours[stack.pop()]:
-                if label[t] >= 0 or normals[t] @ ns < cos_tol:
-                    continue
-                if np.abs(tris[t] @ ns - off).max() > cfg.coplanar_dist_m:
-                    continue
-                label[t] = n_faces
-                stack.append(t)
+        if neighbours[seed]:
+            ns, off = normals[seed], float(normals[seed] @ tris[seed, 0])
+            stack = [seed]
+            while stack:
+                for t in neighbours[stack.pop()]:
+                    if label[t] >= 0 or normals[t] @ ns < cos_tol:
+                        continue
+                    if np.abs(tris[t] @ ns - off).max() > cfg.coplanar_dist_m:
+                        continue
+                    label[t] = n_faces
+                    stack.append(t)
         n_faces += 1
     return label
 
@@ -183,50 +214,54 @@ def _solid_angles(tris: np.ndarray, com: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(num, den)
 
 
-def _plane_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Deterministic orthonormal (u, v) with u x v = n (so polygons are CCW seen from outside)."""
-    helper = np.eye(3)[int(np.argmin(np.abs(n)))]
-    u = np.cross(helper, n)
-    u /= np.linalg.norm(u)
-    return u, np.cross(n, u)
+def diameter(points: np.ndarray) -> float:
+    """Largest distance between two of the points (the object's largest extent in any
+    direction, unlike an AABB extent independent of the frame), metres; O(n^2) in blocks."""
+    pts = np.asarray(points, dtype=np.float64)
+    best = 0.0
+    for i in range(0, len(pts), 512):
+        block = pts[i : i + 512]
+        d2 = (block**2).sum(1)[:, None] + (pts**2).sum(1)[None, :] - 2.0 * block @ pts.T
+        best = max(best, float(d2.max()))
+    return math.sqrt(max(best, 0.0))
 
 
-def _topple_target(f: int, com2: np.ndarray, basis, edges: list[tuple[int, np.ndarray]]) -> int:
-    """Face that face ``f`` rolls onto: across the boundary edge nearest to the projected COM.
-
-    Args:
-        edges: ``(neighbour face, (2, 3) edge endpoints)`` for every hull-triangle edge on the
-            boundary of face ``f``.
-
-    Ties (the COM projecting outside near a polygon vertex) go to the edge whose line the COM is
-    farther outside of — the edge the object starts rotating about — then to the lower face id.
-    """
-    u, v = basis
-    best, best_key = -1, None
-    for nb, ends in edges:
-        p0, p1 = np.array([ends[0] @ u, ends[0] @ v]), np.array([ends[1] @ u, ends[1] @ v])
-        d = p1 - p0
-        t = np.clip((com2 - p0) @ d / (d @ d), 0.0, 1.0)
-        dist = float(np.linalg.norm(p0 + t * d - com2))
-        side = float(d[0] * (com2[1] - p0[1]) - d[1] * (com2[0] - p0[0])) / float(np.linalg.norm(d))
-        key = (round(dist, 12), round(side, 12), nb)  # side < 0: outside this edge's line
-        if best_key is None or key < best_key:
-            best, best_key = nb, key
-    if best < 0:
-        raise ValueError(f"hull face {f} has no neighbour; the convex hull is degenerate")
-    return best
+def _face_planes(hull, label: np.ndarray, com: np.ndarray):
+    """Merged-face normals (F,3), areas (F,), centroids (F,3) and COM heights (F,)."""
+    n_faces = int(label.max()) + 1
+    tris = np.asarray(hull.triangles)
+    areas_t = np.asarray(hull.area_faces)
+    normals = np.zeros((n_faces, 3))
+    np.add.at(normals, label, np.asarray(hull.face_normals) * areas_t[:, None])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    areas = np.bincount(label, weights=areas_t, minlength=n_faces)
+    centroids = np.zeros((n_faces, 3))
+    np.add.at(centroids, label, tris.mean(axis=1) * areas_t[:, None])
+    centroids /= areas[:, None]
+    # supporting plane: the outermost vertex of the face (all of them, for exactly planar faces)
+    offset = np.full(n_faces, -np.inf)
+    np.maximum.at(offset, label, np.einsum("tij,tj->ti", tris, normals[label]).max(axis=1))
+    return normals, areas, centroids, offset - normals @ com
 
 
-def resting_faces(mesh, cfg: StableConfig = StableConfig()) -> tuple[list[RestingFace], np.ndarray]:
+def resting_faces(mesh, cfg: StableConfig = StableConfig()) -> HullFaces:
     """Analyse every merged convex-hull face as a resting face.
+
+    A face is stable when the projected COM lies inside its support polygon by more than the
+    knife-edge tolerance ``max(knife_edge_m, knife_edge_rel * largest extent)`` (the largest
+    extent is the :func:`diameter` of the hull, so the test does not depend on the frame), or inside by
+    less but no boundary edge within the tolerance leads to a lower face (the COM then sits in a
+    valley: e.g. the pole of a finely tessellated ellipsoid, whose tiny facets are all narrower
+    than any sensible tolerance). An unstable face rolls over the boundary edge nearest to the
+    projected COM (for a knife-edge face: the nearest edge that leads lower); ties go to the edge
+    the COM is farther outside of — the one the object starts rotating about — then the lower id.
 
     Args:
         mesh: watertight ``trimesh.Trimesh`` of uniform density, metres.
         cfg: tolerances.
 
     Returns:
-        ``(faces, com)``: one :class:`RestingFace` per merged hull face (in a deterministic order)
-        and the centre of mass (3,) in the mesh frame.
+        :class:`HullFaces`, faces in a deterministic order.
 
     Raises:
         ValueError: the mesh is empty, non-finite, not watertight or of zero volume.
@@ -234,61 +269,59 @@ def resting_faces(mesh, cfg: StableConfig = StableConfig()) -> tuple[list[Restin
     com = _check_mesh(mesh)
     hull = mesh.convex_hull
     label = _merge_coplanar(hull, cfg)
-    n_faces = int(label.max()) + 1
-    tris = np.asarray(hull.triangles)
-    areas = np.asarray(hull.area_faces)
-    omega = _solid_angles(tris, com)
-    own = np.bincount(label, weights=omega, minlength=n_faces)
+    normals, areas, centroids, heights = _face_planes(hull, label, com)
+    n_faces = len(normals)
+    own = np.bincount(label, weights=_solid_angles(np.asarray(hull.triangles), com), minlength=n_faces)
     own = own / own.sum()  # the hull encloses the COM: the total is 4π up to round-off
-    normals = np.zeros((n_faces, 3))
-    np.add.at(normals, label, np.asarray(hull.face_normals) * areas[:, None])
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
 
-    boundary: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(n_faces)]
-    verts = np.asarray(hull.vertices)
-    for (ta, tb), e in zip(np.asarray(hull.face_adjacency), np.asarray(hull.face_adjacency_edges)):
-        fa, fb = int(label[ta]), int(label[tb])
-        if fa != fb:
-            boundary[fa].append((fb, verts[e]))
-            boundary[fb].append((fa, verts[e]))
+    adj = np.asarray(hull.face_adjacency).reshape(-1, 2)
+    ends = np.asarray(hull.vertices)[np.asarray(hull.face_adjacency_edges).reshape(-1, 2)]
+    fa, fb = label[adj[:, 0]], label[adj[:, 1]]
+    cut = fa != fb  # hull-triangle edges on the boundary of a merged face, seen from both sides
+    face = np.concatenate([fa[cut], fb[cut]])
+    nb = np.concatenate([fb[cut], fa[cut]])
+    p0, p1 = np.concatenate([ends[cut, 0]] * 2), np.concatenate([ends[cut, 1]] * 2)
+    proj = com + heights[:, None] * normals  # the COM projected onto each face plane
+    inward, seg = _edge_geometry(proj, normals, centroids, face, p0, p1)
+    margins = _reduce_margin(n_faces, face, inward, seg)
 
-    tol = max(cfg.knife_edge_m, cfg.knife_edge_rel * float(np.max(mesh.extents)))
-    faces: list[RestingFace] = []
-    for f in range(n_faces):
-        u, v = _plane_basis(normals[f])
-        pts = tris[label == f].reshape(-1, 3)
-        poly = convex_hull_2d(np.stack([pts @ u, pts @ v], axis=1))
-        com2 = np.array([com @ u, com @ v])
-        margin = support_polygon_margin(poly, com2) if len(poly) >= 3 else -np.inf
-        stable = margin > tol
-        target = -1 if stable else _topple_target(f, com2, (u, v), boundary[f])
-        faces.append(RestingFace(normals[f], poly, com2, float(margin), float(own[f]), bool(stable), target))
-    return faces, com
+    size = diameter(hull.vertices)
+    tol = max(cfg.knife_edge_m, cfg.knife_edge_rel * size)
+    lower = heights[nb] < heights[face] - 1e-9 * size
+    near_lower = np.zeros(n_faces, dtype=bool)
+    np.logical_or.at(near_lower, face, lower & (seg <= tol))
+    stable = (margins > tol) | ((margins > 0) & ~near_lower)
+
+    excluded = (margins[face] > 0) & ~lower  # a knife-edge face never rolls uphill
+    order = np.lexsort((nb, np.round(inward, 12), np.round(seg, 12), excluded, face))
+    first_face, first = np.unique(face[order], return_index=True)
+    topples = np.full(n_faces, -1, dtype=np.int64)
+    topples[first_face] = nb[order[first]]
+    topples[stable] = -1
+    if np.any((topples < 0) & ~stable):
+        raise ValueError("resting_faces: a hull face has no neighbour; the convex hull is degenerate")
+    return HullFaces(normals, areas, heights, margins, own, stable, topples, com)
 
 
-def _sink_probabilities(faces: list[RestingFace]) -> np.ndarray:
-    """Push each face's own probability along the toppling graph to its stable sink.
+def _sink_probabilities(faces: HullFaces) -> np.ndarray:
+    """Push each face's own probability along the toppling graph to its stable sink, (F,).
 
-    Mass that ends in a cycle (knife-edge faces rolling onto each other) is discarded here and
-    implicitly redistributed by the caller's renormalisation.
+    Rolling strictly lowers the COM, so the graph is acyclic up to round-off on merged,
+    slightly non-planar faces; mass caught in such a cycle is dropped here and redistributed
+    by the caller's renormalisation.
     """
-    n = len(faces)
-    sink = np.full(n, -2, dtype=np.int64)  # -2 unknown, -1 cycle
+    n = len(faces.normals)
+    sink = np.where(faces.stable, np.arange(n), -2)  # -2 unknown, -1 cycle
     for start in range(n):
         path, f = [], start
         while sink[f] == -2 and f not in path:
-            if faces[f].stable:
-                sink[f] = f
-                break
             path.append(f)
-            f = faces[f].topples_to
+            f = int(faces.topples_to[f])
         end = sink[f] if sink[f] != -2 else -1
-        for p in path:
-            sink[p] = end
+        sink[path] = end
     prob = np.zeros(n)
-    for f in range(n):
-        if sink[f] >= 0:
-            prob[sink[f]] += faces[f].own_probability
+    ok = sink >= 0
+    np.add.at(prob, sink[ok], faces.own_probability[ok])
     return prob
 
 
@@ -325,6 +358,11 @@ def resting_transform(normal: np.ndarray, vertices: np.ndarray, com: np.ndarray)
 def compute_stable_poses(mesh, cfg: StableConfig = StableConfig()) -> list[StablePose]:
     """Planar-stable poses of a watertight, uniform-density mesh (see the module docstring).
 
+    Every stable merged hull face is one raw pose: a cube gives 6, an n-sided prism 2 + n (the
+    issue's "3 resting faces, not 34" for a 32-gon is read as what dedup then leaves: 2), an
+    icosahedron 20 of probability 0.05. Symmetric duplicates are removed later, by
+    :func:`packbench.poses.dedup.dedup_poses`.
+
     Args:
         mesh: watertight ``trimesh.Trimesh``, metres (any frame).
         cfg: merge and knife-edge tolerances, probability floor.
@@ -333,23 +371,23 @@ def compute_stable_poses(mesh, cfg: StableConfig = StableConfig()) -> list[Stabl
         One :class:`StablePose` per stable merged hull face, sorted by probability descending
         (ties by face normal, so the order is deterministic); ``transform`` (4, 4) takes the mesh
         to the resting frame (face on ``z = 0``, object in ``z >= 0``, COM over the origin);
-        probabilities sum to 1. Empty when no face is stable beyond the knife-edge tolerance.
+        probabilities sum to 1. Empty when no face is stable.
 
     Raises:
         ValueError: the mesh is empty, non-finite, not watertight or of zero volume.
     """
-    faces, com = resting_faces(mesh, cfg)
+    faces = resting_faces(mesh, cfg)
     prob = _sink_probabilities(faces)
-    stable = [f for f in range(len(faces)) if faces[f].stable]
+    stable = np.flatnonzero(faces.stable).tolist()
     total = prob[stable].sum() if stable else 0.0
     if total <= 0:
         return []
     prob = prob / total
     keep = [f for f in stable if prob[f] >= cfg.min_probability] or stable
     prob = prob / prob[keep].sum()
-    keep.sort(key=lambda f: (-round(float(prob[f]), 12), tuple(np.round(faces[f].normal, 9))))
+    keep.sort(key=lambda f: (-round(float(prob[f]), 12), tuple(np.round(faces.normals[f], 9))))
     hull_v = np.asarray(mesh.convex_hull.vertices)
-    return [StablePose(resting_transform(faces[f].normal, hull_v, com), float(prob[f])) for f in keep]
+    return [StablePose(resting_transform(faces.normals[f], hull_v, faces.com), float(prob[f])) for f in keep]
 
 
 def pose_height(mesh, transform: np.ndarray) -> float:

@@ -175,7 +175,7 @@ def test_decompose__source_parts_are_used_when_convex_else_coacd_with_reason():
 
 def test_decompose__bad_meshes_raise_naming_the_object():
     box = trimesh.creation.box([0.1] * 3)
-    with pytest.raises(DecompositionError, match="nan-box: vertices contain NaN"):
+    with pytest.raises(DecompositionError, match="nan-box: mesh has NaN"):
         decompose(np.where(np.arange(8)[:, None] == 0, np.nan, box.vertices), box.faces, FAST, name="nan-box")
     with pytest.raises(DecompositionError, match="open-box: mesh volume"):
         decompose(box.vertices, box.faces[:, ::-1], FAST, name="open-box")

@@ -1,0 +1,186 @@
+"""C51 projection, masked double-Q targets, learning on a fixed batch, state round trip."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from packbench.learned.networks import NetConfig
+from packbench.learned.rainbow import Learner, RainbowConfig, project_distribution
+from packbench.learned.replay import TransitionBatch
+
+NET = NetConfig(cnn_channels=(8, 8, 8), point_channels=(16, 32), state_dim=32, cand_dim=16,
+                head_hidden=32, atoms=11, v_min=0.0, v_max=10.0)
+B, N, P, MAP = 6, 12, 32, (8, 8)
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """The machine's cores are shared: intra-op threads would only contend (10x slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _batch(seed=0, done=None, next_valid=None):
+    rng = np.random.default_rng(seed)
+
+    def state():
+        cand = np.zeros((B, N, 4), np.float32)
+        mask = np.zeros((B, N), bool)
+        for k in range(B):
+            v = int(rng.integers(2, N))
+            cand[k, :v] = rng.random((v, 4)) * [6.28, 0.3, 0.3, 0.2]
+            mask[k, :v] = True
+        return (rng.random((B, *MAP), np.float32) * 0.2, rng.random((B, P, 3), np.float32) * 0.08,
+                cand, mask)
+
+    s, s2 = state(), state()
+    if next_valid is not None:
+        s2[3][:] = s2[3] & next_valid[:, None]
+    return TransitionBatch(
+        *s, action=np.zeros(B, np.int64), reward=rng.random(B).astype(np.float32) * 3,
+        gamma_n=np.full(B, 0.99**3, np.float32),
+        done=np.zeros(B, bool) if done is None else done, next_heightmap=s2[0],
+        next_points=s2[1], next_candidates=s2[2], next_mask=s2[3],
+        weights=np.ones(B, np.float32), indices=np.arange(B))
+
+
+def test_project_distribution__hand_computed_small_case():
+    support = torch.arange(5, dtype=torch.float32)  # atoms 0..4, spacing 1
+    probs = torch.tensor([[0.2, 0.3, 0.5, 0.0, 0.0]] * 4)
+    rewards = torch.tensor([0.5, 2.25, 10.0, -1.0])
+    gamma = torch.full((4,), 0.5)
+    terminal = torch.tensor([False, True, False, False])
+    out = project_distribution(probs, rewards, gamma, terminal, support)
+    # Row 0: r + 0.5 z = (0.5, 1, 1.5) carrying (0.2, 0.3, 0.5).
+    np.testing.assert_allclose(out[0], [0.1, 0.1 + 0.3 + 0.25, 0.25, 0, 0], atol=1e-6)
+    # Row 1: terminal -> all mass at r = 2.25, split 0.75 / 0.25 between atoms 2 and 3.
+    np.testing.assert_allclose(out[1], [0, 0, 0.75, 0.25, 0], atol=1e-6)
+    # Rows 2, 3: clipped to the support's ends.
+    np.testing.assert_allclose(out[2], [0, 0, 0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(out[3], [1, 0, 0, 0, 0], atol=1e-6)
+
+
+def _deterministic_learner(**kw):
+    """Noise-free nets (sigma 0), so the expected target can be computed outside update()."""
+    learner = Learner(dataclasses.replace(NET, noisy_std=0.0), RainbowConfig(**kw))
+    with torch.no_grad():  # make the target net differ from the online net (double Q matters)
+        for name, p in learner.target.named_parameters():
+            if "sigma" not in name:
+                p.add_(torch.randn(p.shape, generator=torch.Generator().manual_seed(7)) * 0.3)
+    return learner
+
+
+def _expected_priorities(learner, batch):
+    """Double-Q C51 target by hand: online argmax over valid next rows, target distribution."""
+    t = lambda x: torch.as_tensor(x)
+    with torch.no_grad():
+        nxt = [t(batch.next_heightmap), t(batch.next_points), t(batch.next_candidates), t(batch.next_mask)]
+        _, q_next = learner.online.eval()(*nxt)
+        next_log_p, _ = learner.target.eval()(*nxt)
+        log_p, _ = learner.online(t(batch.heightmap), t(batch.points), t(batch.candidates), t(batch.mask))
+    support = learner.online.support
+    out = []
+    for k in range(B):
+        valid = np.flatnonzero(batch.next_mask[k])
+        if batch.done[k] or valid.size == 0:
+            m = project_distribution(torch.ones(1, 11) / 11, t(batch.reward[k:k + 1]), t([0.0]),
+                                     torch.tensor([True]), support)[0]
+        else:
+            a_star = valid[int(torch.argmax(q_next[k, valid]))]
+            m = project_distribution(next_log_p[k, a_star].exp()[None], t(batch.reward[k:k + 1]),
+                                     t(batch.gamma_n[k:k + 1]), torch.tensor([False]), support)[0]
+        out.append(float(-(m * log_p[k, batch.action[k]]).sum()))
+    return np.array(out)
+
+
+def test_learner__double_q_target_with_terminal_and_empty_next_states():
+    learner = _deterministic_learner()
+    done = np.array([False, True, False, False, True, False])
+    batch = _batch(1, done=done, next_valid=np.array([True, True, False, True, True, True]))
+    expected = _expected_priorities(learner, batch)
+    metrics = learner.update(batch)
+    np.testing.assert_allclose(metrics["priorities"], expected, rtol=1e-5)
+
+
+def test_learner__never_bootstraps_from_padding():
+    a, b = _deterministic_learner(), _deterministic_learner()
+    batch = _batch(2)
+    garbage = dataclasses.replace(batch, next_candidates=batch.next_candidates.copy())
+    garbage.next_candidates[~batch.next_mask] = 1e4  # padded next rows with huge features
+    ma, mb = a.update(batch), b.update(garbage)
+    np.testing.assert_allclose(ma["priorities"], mb["priorities"], rtol=1e-6)
+
+
+def test_learner__loss_decreases_on_a_fixed_batch():
+    learner = Learner(NET, RainbowConfig(lr=1e-3, target_update=10**6))
+    # Terminal transitions: the target is a fixed two-atom distribution at r, so the
+    # cross-entropy can fall far below its initial value (~log 11) — a near-uniform bootstrap
+    # target would bound it by its own entropy instead.
+    batch = _batch(3, done=np.ones(B, bool))
+    losses = [learner.update(batch)["loss"] for _ in range(50)]
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses[::10]
+    assert learner.updates == 50
+
+
+def test_learner__target_network_hard_and_soft_updates():
+    hard = Learner(NET, RainbowConfig(lr=1e-3, target_update=3))
+    batch = _batch(4)
+    same = lambda l: all(torch.equal(x, y) for x, y in zip(l.online.parameters(), l.target.parameters()))
+    hard.update(batch)
+    assert not same(hard)
+    hard.update(batch)
+    hard.update(batch)
+    assert same(hard)
+    soft = Learner(NET, RainbowConfig(lr=1e-3, tau=0.25))
+    before = [p.clone() for p in soft.target.parameters()]
+    soft.update(batch)
+    for p_t, p0, p in zip(soft.target.parameters(), before, soft.online.parameters()):
+        torch.testing.assert_close(p_t, 0.75 * p0 + 0.25 * p)
+
+
+def test_learner__act_picks_valid_candidates_and_minus_one_when_none():
+    learner = Learner(NET)
+    batch = _batch(5)
+    mask = batch.mask.copy()
+    mask[2] = False
+    obs = {"heightmap": batch.heightmap, "points": batch.points, "candidates": batch.candidates, "mask": mask}
+    for explore in (True, False):
+        idx = learner.act(obs, explore=explore)
+        assert idx[2] == -1
+        assert all(mask[k, idx[k]] for k in range(B) if k != 2)
+    np.testing.assert_array_equal(learner.act(obs, explore=False), learner.act(obs, explore=False))
+    assert learner.online.training  # acting does not change the learner's mode
+
+
+def test_learner__state_dict_round_trip_resumes_identically():
+    a = Learner(NET, RainbowConfig(lr=1e-3))
+    for s in range(3):
+        a.update(_batch(s))
+    b = Learner(dataclasses.replace(NET, seed=123), RainbowConfig(lr=1e-3))
+    b.load_state_dict(a.state_dict())
+    assert b.updates == 3
+    ma, mb = a.update(_batch(9)), b.update(_batch(9))
+    assert ma["loss"] == pytest.approx(mb["loss"], rel=1e-6)
+    np.testing.assert_allclose(ma["priorities"], mb["priorities"], rtol=1e-6)
+    with pytest.raises(KeyError, match="optimizer"):
+        b.load_state_dict({"online": {}, "target": {}, "counters": {}})
+
+
+def test_learner__train_step_samples_updates_and_writes_priorities():
+    cfg = RainbowConfig(batch_size=4, n_step=2, alpha=1.0)
+    replay = cfg.make_replay(32, dataclasses.replace(NET, n_candidates=N, n_points=P), MAP)
+    assert (replay.n_step, replay.gamma, replay.alpha, replay.n_candidates) == (2, cfg.gamma, 1.0, N)
+    batch = _batch(6)
+    for t in range(10):
+        k = t % B
+        replay.add(0, batch.heightmap[k], batch.points[k], batch.candidates[k], batch.mask[k], 0,
+                   1.0, t == 9)
+    learner = Learner(NET, cfg)
+    metrics = learner.train_step(replay)
+    assert np.isfinite(metrics["loss"]) and metrics["updates"] == 1
+    leaves = replay.tree.get(np.arange(10))
+    assert np.any(leaves != 1.0)  # the sampled transitions got their losses as priorities
