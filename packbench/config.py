@@ -230,7 +230,7 @@ class SimConfig:
     collision_margin_m: float = 1e-4
     solver_iterations: int = 50
     contact_erp: float = 0.2
-    friction_anchor: bool = False
+    friction_anchor: bool = True
     release_clearance_m: float = 0.002
     linear_speed_tol: float = 0.01
     angular_speed_tol: float = 0.2

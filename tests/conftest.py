@@ -8,3 +8,29 @@ def _packbench_home(tmp_path, monkeypatch):
     home = tmp_path / "packbench_home"
     monkeypatch.setenv("PACKBENCH_HOME", str(home))
     return home
+
+
+@pytest.fixture(scope="session")
+def blockout_dataset(tmp_path_factory):
+    """The real BlockOut dataset, prepared once per test session (in-process, cached stages)."""
+    import os
+
+    from packbench.datasets.catalog import get_recipe
+    from packbench.datasets.prepare import prepare_dataset
+    from packbench.datasets.store import load_dataset
+
+    home = tmp_path_factory.mktemp("blockout_home")
+    old = os.environ.get("PACKBENCH_HOME")
+    os.environ["PACKBENCH_HOME"] = str(home)
+    try:
+        recipe = get_recipe("blockout")
+        shapes, sources = recipe.shapes([], None, 0)
+        out = home / "datasets" / recipe.id
+        prepare_dataset(shapes, out, recipe.prepare_config(), name=recipe.name, sources=sources,
+                        env_hints=recipe.env_hints, workers=0, progress=False)
+    finally:
+        if old is None:
+            os.environ.pop("PACKBENCH_HOME", None)
+        else:
+            os.environ["PACKBENCH_HOME"] = old
+    return load_dataset(out)

@@ -102,19 +102,21 @@ class ScoredMethod(abc.ABC):
         a = cands.actions
         return [a[:, 3], cands.rot_index, cands.cell[:, 0], cands.cell[:, 1]]
 
-    def _best(self, obs: Observation, slot: int) -> tuple[float, int]:
+    def _best(self, obs: Observation, slot: int) -> tuple[tuple[float, ...], int]:
+        """The best row of one slot and its full key tuple (score, *tie keys)."""
         cands = obs.candidates_per_item[slot] if obs.candidates_per_item else obs.candidates
         if not cands.mask.any():
-            return np.inf, -1
-        s = np.asarray(self.score(obs, slot, cands), dtype=np.float64)
-        row = lexsort_argmin([s, *self.tie_keys(obs, slot, cands)], cands.mask)
-        return float(s[row]), row
+            return (np.inf,), -1
+        keys = [np.asarray(self.score(obs, slot, cands), dtype=np.float64), *self.tie_keys(obs, slot, cands)]
+        row = lexsort_argmin(keys, cands.mask)
+        return tuple(float(np.asarray(k)[row]) for k in keys), row
 
     def select(self, obs: Observation) -> Action:
         n_slots = max(1, len(obs.candidates_per_item))
         slot = self.order.choose(obs) if self.order is not None and n_slots > 1 else None
         if slot is not None:
             return slot, self._best(obs, slot)[1]
-        best = min(((self._best(obs, k), k) for k in range(n_slots)), key=lambda t: (t[0][0], t[1]))
-        (score, row), k = best
+        # Slots compare by the whole key tuple, not the score alone: BLBF's score is only the
+        # height band, so left/back must also decide between slots; equal keys -> earlier slot.
+        (_, row), k = min(((self._best(obs, k), k) for k in range(n_slots)), key=lambda t: (t[0][0], t[1]))
         return k, row

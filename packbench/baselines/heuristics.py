@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from packbench.baselines.base import Action, ScoredMethod
+from packbench.env.candidates import HEIGHT_TOL_M
 from packbench.types import Candidates, Observation
 
 __all__ = ["RandomMethod", "FirstFit", "MTPE", "HeightmapMin", "BLBF", "heightmap_increase"]
@@ -133,7 +134,9 @@ class BLBF(ScoredMethod):
         self.height_tol = float(height_tol)
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
-        return np.floor(cands.actions[:, 3].astype(np.float64) / self.height_tol + 1e-9)
+        # Slack of HEIGHT_TOL_M (1 µm): float32 lz of an exact multiple of the band width (0.06 m
+        # -> 0.0599999987) must fall in its own band, not the one below.
+        return np.floor((cands.actions[:, 3].astype(np.float64) + HEIGHT_TOL_M) / self.height_tol)
 
     def tie_keys(self, obs: Observation, slot: int, cands: Candidates) -> list[np.ndarray]:
         return [cands.cell[:, 0], -cands.cell[:, 1].astype(np.int64), cands.actions[:, 3], cands.rot_index]

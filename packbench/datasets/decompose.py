@@ -72,6 +72,9 @@ class DecompositionError(RuntimeError):
         super().__init__(f"{name or '<unnamed mesh>'}: {reason}")
         self.name, self.reason, self.worker_pid = name, reason, worker_pid
 
+    def __reduce__(self):  # picklable, so a process pool can hand it back to its parent
+        return type(self), (self.name, self.reason, self.worker_pid)
+
 
 @dataclass(frozen=True, eq=False)
 class DecompositionResult:

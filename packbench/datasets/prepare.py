@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing as mp
 import re
 import sys
 import time
@@ -138,7 +139,7 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
     """
     import trimesh
 
-    from packbench.datasets.decompose import decompose, use_source_parts
+    from packbench.datasets.decompose import decompose, decompose_with_timeout, use_source_parts
     from packbench.datasets.meshio import write_mesh_obj, write_parts_obj
     from packbench.datasets.watertight import make_watertight
     from packbench.poses.dedup import dedup_poses
@@ -181,8 +182,11 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
         parts = use_source_parts(src_parts, cfg.decompose)
         decomp_method = "source-parts"
     else:
-        res = decompose(verts, mesh.faces, cfg.decompose, cache_dir=Path(cache_dir) / "coacd" if cache_dir else None,
-                        name=shape.name)
+        # Inside a supervised worker (daemonic) the whole object is already isolated and
+        # time-limited; in-process runs isolate CoACD in a spawned child of its own.
+        run = decompose if mp.current_process().daemon else decompose_with_timeout
+        res = run(verts, mesh.faces, cfg.decompose, cache_dir=Path(cache_dir) / "coacd" if cache_dir else None,
+                  name=shape.name)
         parts, decomp_method = list(res.parts), res.method
     lap("decompose")
 

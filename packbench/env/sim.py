@@ -38,7 +38,6 @@ import contextlib
 import math
 import os
 import shutil
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,92 +46,16 @@ from typing import Sequence
 import numpy as np
 
 from packbench.config import SimConfig
+from packbench.env._bullet import Part, Shape, build_shape, colour, import_pybullet, mass_properties
+from packbench.env._bullet import matrix_from_quat, quat_from_matrix
 from packbench.types import Container
 
 __all__ = ["PackingSim", "SettleResult", "ObjectState", "import_pybullet", "mass_properties"]
 
-Part = tuple[np.ndarray, np.ndarray]
 _GRAVITY = 9.81
 _RAY_CHUNK = 8192  # PyBullet returns nothing for a batch of exactly 16384 rays (its maximum)
 _MODES = ("full", "partial", "kinematic")
-_pybullet = None
-
-
-def import_pybullet():
-    """Import pybullet once, keeping its "pybullet build time" banner out of stdout and stderr.
-
-    The banner is printed by C code (to fd 1 or fd 2 depending on the build), so redirecting
-    ``sys.stdout`` is not enough: the file descriptors themselves are pointed at /dev/null.
-    An import failure still raises normally.
-    """
-    global _pybullet
-    if _pybullet is None:
-        with _quiet_fds(1, 2):
-            import pybullet
-
-        _pybullet = pybullet
-    return _pybullet
-
-
-@contextlib.contextmanager
-def _quiet_fds(*fds: int):
-    """Point the given file descriptors at /dev/null for the duration of the block."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = [os.dup(fd) for fd in fds]
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        for fd in fds:
-            os.dup2(devnull, fd)
-        yield
-    finally:
-        _libc_fflush()  # C stdio may buffer what it printed; flush it while it still goes nowhere
-        for fd, old in zip(fds, saved):
-            os.dup2(old, fd)
-            os.close(old)
-        os.close(devnull)
-
-
-def _libc_fflush() -> None:
-    import ctypes
-
-    with contextlib.suppress(Exception):
-        ctypes.CDLL(None).fflush(None)
-
-
-def mass_properties(parts: Sequence[Part]) -> tuple[float, np.ndarray]:
-    """Volume and inertia of a union of convex parts with unit density, about the origin.
-
-    Each part is replaced by the convex hull of its vertices (the shape Bullet simulates);
-    overlaps between parts are counted twice, as CoACD parts barely overlap.
-
-    Args:
-        parts: ``[(vertices (n, 3) metres, faces (m, 3)), ...]``.
-
-    Returns:
-        ``(volume m^3, inertia (3, 3) m^5)``: multiply the inertia by a density for kg m^2.
-    """
-    from scipy.spatial import ConvexHull, QhullError
-
-    volume, second = 0.0, np.zeros((3, 3))
-    for v, _ in parts:
-        v = np.asarray(v, dtype=np.float64)
-        try:
-            hull = ConvexHull(v)
-        except (QhullError, ValueError):
-            continue  # a flat or degenerate part has no volume to contribute
-        c = v[hull.vertices].mean(axis=0)
-        tri = v[hull.simplices]  # (t, 3, 3); tetrahedra (c, a, b, d) cover the hull
-        a, b, d = tri[:, 0] - c, tri[:, 1] - c, tri[:, 2] - c
-        vol = np.abs(np.einsum("ij,ij->i", a, np.cross(b, d))) / 6.0
-        corners = np.stack([np.broadcast_to(c, a.shape), tri[:, 0], tri[:, 1], tri[:, 2]], axis=1)
-        s = corners.sum(axis=1)
-        # integral of x x^T over a tetrahedron = V/20 (sum_i v_i v_i^T + (sum_i v_i)(sum_i v_i)^T)
-        cov = np.einsum("tki,tkj->tij", corners, corners) + np.einsum("ti,tj->tij", s, s)
-        second += np.einsum("t,tij->ij", vol / 20.0, cov)
-        volume += float(vol.sum())
-    inertia = np.trace(second) * np.eye(3) - second
-    return volume, inertia
+_STATIC_GROUP, _STATIC_MASK = 2, -1 ^ 2  # Bullet's StaticFilter and AllFilter ^ StaticFilter
 
 
 @dataclass(frozen=True)
@@ -146,6 +69,8 @@ class SettleResult:
         unstable: the simulation blew up (see ``reason``); positions are then meaningless.
         max_speed: largest linear speed of a checked body at the last check, m/s.
         reason: ``""``, or why it is unstable (``"speed"``, ``"energy"``, ``"nan"``).
+        rest_time_s: simulated time of the first check of the final calm streak (when the
+            scene came to rest for good); ``sim_time_s`` when it never did.
     """
 
     steps: int
@@ -154,6 +79,7 @@ class SettleResult:
     unstable: bool
     max_speed: float
     reason: str = ""
+    rest_time_s: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,22 +94,10 @@ class ObjectState:
     transform: np.ndarray
 
 
-@dataclass(frozen=True, eq=False)
-class _Shape:
-    """Cached per object name: Bullet shape id and the mass properties in the body frame."""
-
-    shape_id: int
-    mass: float  # kg
-    inertia: np.ndarray  # (3,) principal moments, kg m^2 (real units)
-    rot: np.ndarray  # (3, 3) body axes in the mesh frame: x_mesh = rot @ x_body
-    points: np.ndarray  # (n, 3) hull vertices in the body frame, metres
-    volume: float
-
-
 @dataclass
 class _Body:
     name: str
-    shape: _Shape
+    shape: Shape
     dynamic: bool
 
 
@@ -206,7 +120,7 @@ class PackingSim:
         if self._cid < 0:
             raise RuntimeError("PackingSim: cannot open a PyBullet DIRECT client")
         self._tmp = Path(tempfile.mkdtemp(prefix="packbench_sim_"))
-        self._shapes: dict[str, _Shape] = {}
+        self._shapes: dict[str, Shape] = {}
         self._bodies: dict[int, _Body] = {}
         p.setGravity(0, 0, -_GRAVITY * self.s, physicsClientId=self._cid)
         p.setPhysicsEngineParameter(
@@ -261,46 +175,18 @@ class PackingSim:
             shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[e * s for e in half], physicsClientId=cid)
             body = p.createMultiBody(0, shape, basePosition=[c * s for c in centre], physicsClientId=cid)
             p.changeDynamics(body, -1, lateralFriction=self.cfg.friction, restitution=self.cfg.restitution,
-                             physicsClientId=cid)
+                             frictionAnchor=int(self.cfg.friction_anchor), physicsClientId=cid)
             p.changeVisualShape(body, -1, rgbaColor=[0.75, 0.75, 0.78, 1.0 if not ids else 0.35], physicsClientId=cid)
             ids.append(body)
         return ids
 
-    def _shape(self, name: str, parts: Sequence[Part] | str | os.PathLike, volume: float) -> _Shape:
-        """Build (once per name) the compound collision shape and the mass properties."""
-        cached = self._shapes.get(name)
-        if cached is not None:
-            return cached
-        if isinstance(parts, (str, os.PathLike)):
-            from packbench.datasets.meshio import read_parts_obj
-
-            parts = read_parts_obj(parts)
-        if not parts:
-            raise ValueError(f"PackingSim.add_object({name!r}): no convex parts given")
-        if not volume > 0:
-            raise ValueError(f"PackingSim.add_object({name!r}): volume must be > 0, got {volume}")
-        part_volume, inertia = mass_properties(parts)
-        if part_volume <= 0:
-            raise ValueError(f"PackingSim.add_object({name!r}): the convex parts enclose no volume")
-        mass = self.cfg.density_kg_m3 * volume
-        moments, rot = np.linalg.eigh(inertia * (mass / part_volume))
-        if np.linalg.det(rot) < 0:
-            rot[:, 2] *= -1.0
-        body_parts = [(np.asarray(v, dtype=np.float64) @ rot, np.asarray(f)) for v, f in parts]
-        from packbench.datasets.meshio import write_parts_obj
-
-        # A unique file per shape: PyBullet caches meshes by file name.
-        path = write_parts_obj(self._tmp / f"shape_{len(self._shapes)}.obj", body_parts)
-        p = self._p
-        with _quiet_fds(1):
-            shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=[self.s] * 3,
-                                              physicsClientId=self._cid)
-        if shape_id < 0:
-            raise RuntimeError(f"PackingSim.add_object({name!r}): PyBullet rejected the parts file {path}")
-        points = np.concatenate([v for v, _ in body_parts])
-        entry = _Shape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume))
-        self._shapes[name] = entry
-        return entry
+    def _shape(self, name: str, parts, volume: float) -> Shape:
+        """The cached collision shape of ``name``, built on first use."""
+        if name not in self._shapes:
+            path = self._tmp / f"shape_{len(self._shapes)}.obj"
+            self._shapes[name] = build_shape(self._p, self._cid, parts, volume, self.cfg.density_kg_m3,
+                                             self.s, path, name)
+        return self._shapes[name]
 
     def add_object(
         self,
@@ -333,18 +219,18 @@ class PackingSim:
         if clearance_m is None:
             clearance_m = self.cfg.release_clearance_m if dynamic else 0.0
         pos = T[:3, 3] + np.array([0.0, 0.0, clearance_m])
-        quat = _quat_from_matrix(T[:3, :3] @ shape.rot)
+        quat = quat_from_matrix(T[:3, :3] @ shape.rot)
         p, cid = self._p, self._cid
         body = p.createMultiBody(
             shape.mass if dynamic else 0.0, shape.shape_id, basePosition=(pos * self.s).tolist(),
             baseOrientation=quat.tolist(), useMaximalCoordinates=True, physicsClientId=cid,
         )
-        kw = dict(lateralFriction=self.cfg.friction, restitution=self.cfg.restitution, frictionAnchor=int(self.cfg.friction_anchor),
-                  collisionMargin=self.cfg.collision_margin_m * self.s, physicsClientId=cid)
+        kw = dict(lateralFriction=self.cfg.friction, restitution=self.cfg.restitution,
+                  frictionAnchor=int(self.cfg.friction_anchor), collisionMargin=self.cfg.collision_margin_m * self.s, physicsClientId=cid)
         if dynamic:  # the mass must come along: an inertia alone resets a rigid body's mass to 0
             kw.update(mass=shape.mass, localInertiaDiagonal=(shape.inertia * self.s**2).tolist())
         p.changeDynamics(body, -1, **kw)
-        p.changeVisualShape(body, -1, rgbaColor=_colour(name), physicsClientId=cid)
+        p.changeVisualShape(body, -1, rgbaColor=colour(name), physicsClientId=cid)
         self._bodies[body] = _Body(name, shape, dynamic)
         return body
 
@@ -361,6 +247,9 @@ class PackingSim:
         if b.dynamic:
             self._p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self._cid)
             self._p.changeDynamics(body, -1, mass=0.0, physicsClientId=self._cid)
+            # Mass 0 alone keeps the body in the dynamic broadphase group, so frozen pairs would
+            # still be collided every step (and their stale manifolds reported): regroup it.
+            self._p.setCollisionFilterGroupMask(body, -1, _STATIC_GROUP, _STATIC_MASK, physicsClientId=self._cid)
             b.dynamic = False
 
     @property
@@ -408,28 +297,30 @@ class PackingSim:
         dt = cfg.time_step_s
         max_steps = max(1, int(math.ceil(cfg.max_sim_time_s / dt - 1e-9)))
         min_steps = int(math.ceil(cfg.min_sim_time_s / dt - 1e-9))
-        steps, calm, vmax = 0, 0, 0.0
+        steps, calm, calm_since, vmax = 0, 0, 0, 0.0
         while steps < max_steps:
             n = min(cfg.check_every, max_steps - steps)
             self.step(n)
             steps += n
             pos, rot, lin, ang = self._kinematics(watch)
             if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(lin)) and np.all(np.isfinite(ang))):
-                return SettleResult(steps, steps * dt, False, True, math.inf, "nan")
+                return SettleResult(steps, steps * dt, False, True, math.inf, "nan", steps * dt)
             v = np.linalg.norm(lin, axis=1)
             w = np.linalg.norm(ang, axis=1)
             vmax = float(v.max())
             if vmax > cfg.unstable_speed:
-                return SettleResult(steps, steps * dt, False, True, vmax, "speed")
+                return SettleResult(steps, steps * dt, False, True, vmax, "speed", steps * dt)
             w_body = np.einsum("nji,nj->ni", rot, ang)  # angular velocity in the principal frame
             kinetic = 0.5 * float(mass @ v**2 + np.sum(moments * w_body**2))
             released = max(0.0, float(mass @ (z0 - pos[:, 2])) * _GRAVITY)
             if kinetic > cfg.unstable_energy_factor * (released + energy_floor):
-                return SettleResult(steps, steps * dt, False, True, vmax, "energy")
+                return SettleResult(steps, steps * dt, False, True, vmax, "energy", steps * dt)
             calm = calm + 1 if vmax < cfg.linear_speed_tol and float(w.max()) < cfg.angular_speed_tol else 0
+            calm_since = steps if calm == 1 else calm_since
             if calm >= cfg.rest_checks and steps >= min_steps:
-                return SettleResult(steps, steps * dt, True, False, vmax)
-        return SettleResult(steps, steps * dt, False, False, vmax)
+                return SettleResult(steps, steps * dt, True, False, vmax, "", calm_since * dt)
+        at_rest = calm >= cfg.rest_checks
+        return SettleResult(steps, steps * dt, at_rest, False, vmax, "", (calm_since if calm else steps) * dt)
 
     def _kinematics(self, bodies: Sequence[int]) -> tuple[np.ndarray, ...]:
         """Body-frame poses and velocities in real units: pos (n,3) m, rot (n,3,3), lin (n,3)
@@ -441,7 +332,7 @@ class PackingSim:
             v, w = p.getBaseVelocity(b, physicsClientId=cid)
             pos.append(x), quat.append(q), lin.append(v), ang.append(w)
         s = self.s
-        return (np.array(pos).reshape(-1, 3) / s, _matrix_from_quat(np.array(quat).reshape(-1, 4)),
+        return (np.array(pos).reshape(-1, 3) / s, matrix_from_quat(np.array(quat).reshape(-1, 4)),
                 np.array(lin).reshape(-1, 3) / s, np.array(ang).reshape(-1, 3))
 
     # ------------------------------------------------------------------ queries
@@ -458,8 +349,13 @@ class PackingSim:
         states = []
         for body, b in self._bodies.items():
             T = self.object_transform(body)
-            states.append(ObjectState(b.name, body, T[:3, 3].copy(), _quat_from_matrix(T[:3, :3]), T))
+            states.append(ObjectState(b.name, body, T[:3, 3].copy(), quat_from_matrix(T[:3, :3]), T))
         return states
+
+    def velocities(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        """Linear (3,) m/s and angular (3,) rad/s velocity of a body's centre of mass."""
+        _, _, lin, ang = self._kinematics([body])
+        return lin[0], ang[0]
 
     def aabb(self, body: int) -> tuple[np.ndarray, np.ndarray]:
         """Exact world AABB ``(lo (3,), hi (3,))`` of a body's hull vertices, metres."""
@@ -550,33 +446,3 @@ class PackingSim:
         rgba = p.getCameraImage(int(width), int(height), view, proj, renderer=p.ER_TINY_RENDERER,
                                 physicsClientId=self._cid)[2]
         return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
-
-
-def _colour(name: str) -> list[float]:
-    """A stable, saturated colour per object name (for renders)."""
-    import colorsys
-    import zlib
-
-    hue = (zlib.crc32(name.encode()) % 997) / 997.0
-    return [*colorsys.hsv_to_rgb(hue, 0.65, 0.9), 1.0]
-
-
-def _matrix_from_quat(q: np.ndarray) -> np.ndarray:
-    """(n, 4) unit quaternions ``(x, y, z, w)`` -> (n, 3, 3) rotation matrices."""
-    x, y, z, w = q.T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(-1, 3, 3)
-
-
-def _quat_from_matrix(m: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation (re-orthonormalised) -> unit quaternion ``(x, y, z, w)``."""
-    from scipy.spatial.transform import Rotation
-
-    u, _, vt = np.linalg.svd(np.asarray(m, dtype=np.float64))
-    r = u @ vt
-    if np.linalg.det(r) < 0:
-        raise ValueError("PackingSim: transform rotation is a reflection (det < 0)")
-    return Rotation.from_matrix(r).as_quat()

@@ -25,9 +25,13 @@ Design decisions (why, not what):
   would fill, which is what makes learning efficient on a CPU budget. They assume ``theta`` is
   the in-plane rotation applied to the canonical cloud; a wrong assumption only makes a
   feature less informative, never breaks masking or equivariance.
-* The heightmap CNN ends in an adaptive pool, so any map size works; the head widths were
-  chosen to keep batch-1, N = 500 inference under 5 ms on one CPU core (measured in
-  ``tests/learned/test_networks.py`` and reported in ``benchmarks``).
+* The heightmap CNN ends in an adaptive pool, so any map size works.
+* Cost scales with the number of *valid* candidates: the padding tail is never computed and
+  the per-candidate stream runs on the packed valid rows. Measured on one core of the 2-core
+  dev machine (``torch.set_num_threads(1)``, default widths, 0.61 M parameters): batch-1,
+  N = 500 inference 1.6 ms median with 50 valid rows, 2.1 ms with all 500 valid (limit 5 ms,
+  asserted in ``tests/learned/test_networks.py``); a Rainbow update at batch 32 with ~150
+  valid rows about 0.25-0.3 s, dominated by the PointNet over 32 x 1024 points.
 """
 
 from __future__ import annotations
@@ -296,9 +300,13 @@ class CandidateQNet(nn.Module):
         """
         mask = mask.bool()
         b, n = mask.shape
-        # Zero padded rows at the input: huge or non-finite padding values then cannot reach
-        # any computation (not even as NaN * 0 in a gradient).
-        cand = torch.where(mask.unsqueeze(-1), candidates, torch.zeros((), dtype=candidates.dtype))
+        # Rows after the last valid one (the padding tail) are never computed; inside the kept
+        # range, padded rows are zeroed so huge or non-finite values cannot reach any
+        # computation (not even as NaN * 0 in a gradient).
+        used = mask.any(dim=0).nonzero()
+        n_used = int(used.max()) + 1 if used.numel() else 0
+        kept = mask[:, :n_used]
+        cand = torch.where(kept.unsqueeze(-1), candidates[:, :n_used], torch.zeros((), dtype=candidates.dtype))
         f_h, fmap = self._encode_map(heightmap)
         state = self.state_fc(torch.cat([f_h, self._encode_points(points)], dim=1))
         geom = self._candidate_features(cand, points.amax(dim=1) - points.amin(dim=1))
@@ -306,7 +314,7 @@ class CandidateQNet(nn.Module):
             geom = torch.cat([geom, self._local(fmap, geom)], dim=-1)
         # The per-candidate stream runs on the valid rows only, packed as (M, ·): padding
         # (most of N = 500 in practice) costs nothing, and cannot influence anything.
-        bi, ni = mask.nonzero(as_tuple=True)
+        bi, ni = kept.nonzero(as_tuple=True)
         f_a = self.cand_mlp(geom[bi, ni])
         value = self.value2(F.relu(self.value1(state)))  # (B, atoms)
         adv = self.adv2(F.relu(self.adv1_state(state)[bi] + self.adv1_cand(f_a)))  # (M, atoms)

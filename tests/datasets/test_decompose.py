@@ -5,6 +5,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import os
+import pickle
 
 import manifold3d as m3d
 import numpy as np
@@ -211,3 +212,8 @@ def test_run_in_child__native_crash_is_reported_with_its_signal():
     # ctypes.string_at(0) dereferences NULL: a segfault like a crashing native library's.
     with pytest.raises(DecompositionError, match=r"obj: worker crashed while running CoACD \(signal SIGSEGV\)"):
         _run_in_child(ctypes.string_at, (0,), 30.0, "obj")
+
+
+def test_decomposition_error__survives_pickling_for_process_pools():
+    err = pickle.loads(pickle.dumps(DecompositionError("obj", "CoACD failed", worker_pid=7)))
+    assert (str(err), err.name, err.reason, err.worker_pid) == ("obj: CoACD failed", "obj", "CoACD failed", 7)

@@ -89,6 +89,25 @@ def test_candidate_q_net__permuting_candidates_permutes_q():
     assert torch.allclose(q_perm, q[:, perm], atol=1e-5)
 
 
+def test_candidate_q_net__permutation_with_interleaved_padding_permutes_q():
+    net = _net()
+    hmap, pts, cand, mask = _obs(b=2, n=40, n_valid=(25, 10))
+    _, q = net(hmap, pts, cand, mask)
+    perm = torch.randperm(40, generator=torch.Generator().manual_seed(4))
+    _, q_perm = net(hmap, pts, cand[:, perm], mask[:, perm])
+    m = mask[:, perm]
+    assert torch.allclose(q_perm[m], q[:, perm][m], atol=1e-5) and torch.isneginf(q_perm[~m]).all()
+
+
+def test_net_config__from_dict_round_trip_and_unknown_key():
+    from packbench.config import ConfigError, to_dict
+
+    cfg = NetConfig(**SMALL, container=Container(0.4, 0.3, 0.2))
+    assert NetConfig.from_dict(to_dict(cfg)) == cfg
+    with pytest.raises(ConfigError, match="widht"):
+        NetConfig.from_dict({"widht": 3})
+
+
 @pytest.mark.parametrize("shape", [(16, 24), (32, 32), (45, 45), (3, 5)])
 def test_candidate_q_net__any_heightmap_size_works(shape):
     net = _net(container=Container(0.45, 0.45, 0.3))
@@ -147,7 +166,7 @@ def test_candidate_q_net__gradients_finite_with_garbage_padding():
 
 def test_candidate_q_net__default_inference_n500_batch1_under_5ms_one_thread():
     net = CandidateQNet(NetConfig()).eval()
-    hmap, pts, cand, mask = _obs(b=1, n=500, n_valid=(200,), p=1024)
+    hmap, pts, cand, mask = _obs(b=1, n=500, n_valid=(500,), p=1024)  # worst case: all valid
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

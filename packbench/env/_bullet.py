@@ -1,0 +1,186 @@
+"""PyBullet plumbing shared by :mod:`packbench.env.sim` and :mod:`packbench.poses.verify`.
+
+A quiet, once-only ``import pybullet``; the mass properties of a union of convex parts; quaternion
+conversions; render colours. Imported only by modules that are themselves imported lazily.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["import_pybullet", "quiet_fds", "mass_properties", "Shape", "build_shape", "matrix_from_quat",
+           "quat_from_matrix", "colour"]
+
+Part = tuple[np.ndarray, np.ndarray]
+_pybullet = None
+
+
+def import_pybullet():
+    """Import pybullet once, keeping its "pybullet build time" banner out of stdout and stderr.
+
+    The banner is printed by C code (to fd 1 or fd 2 depending on the build), so redirecting
+    ``sys.stdout`` is not enough: the file descriptors themselves are pointed at /dev/null.
+    An import failure still raises normally.
+    """
+    global _pybullet
+    if _pybullet is None:
+        with quiet_fds(1, 2):
+            import pybullet
+
+        _pybullet = pybullet
+    return _pybullet
+
+
+@contextlib.contextmanager
+def quiet_fds(*fds: int):
+    """Point the given file descriptors at /dev/null for the duration of the block."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(fd) for fd in fds]
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd in fds:
+            os.dup2(devnull, fd)
+        yield
+    finally:
+        with contextlib.suppress(Exception):  # C stdio may buffer the text: flush it to nowhere
+            import ctypes
+
+            ctypes.CDLL(None).fflush(None)
+        for fd, old in zip(fds, saved):
+            os.dup2(old, fd)
+            os.close(old)
+        os.close(devnull)
+
+
+def mass_properties(parts: Sequence[Part]) -> tuple[float, np.ndarray]:
+    """Volume and inertia of a union of convex parts with unit density, about the origin.
+
+    Each part is replaced by the convex hull of its vertices (the shape Bullet simulates);
+    overlaps between parts are counted twice, as CoACD parts barely overlap.
+
+    Args:
+        parts: ``[(vertices (n, 3) metres, faces (m, 3)), ...]``.
+
+    Returns:
+        ``(volume m^3, inertia (3, 3) m^5)``: multiply the inertia by a density for kg m^2.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    volume, second = 0.0, np.zeros((3, 3))
+    for v, _ in parts:
+        v = np.asarray(v, dtype=np.float64)
+        try:
+            hull = ConvexHull(v)
+        except (QhullError, ValueError):
+            continue  # a flat or degenerate part has no volume to contribute
+        c = v[hull.vertices].mean(axis=0)
+        tri = v[hull.simplices]  # (t, 3, 3); tetrahedra (c, a, b, d) cover the hull
+        a, b, d = tri[:, 0] - c, tri[:, 1] - c, tri[:, 2] - c
+        vol = np.abs(np.einsum("ij,ij->i", a, np.cross(b, d))) / 6.0
+        corners = np.stack([np.broadcast_to(c, a.shape), tri[:, 0], tri[:, 1], tri[:, 2]], axis=1)
+        s = corners.sum(axis=1)
+        # integral of x x^T over a tetrahedron = V/20 (sum_i v_i v_i^T + (sum_i v_i)(sum_i v_i)^T)
+        cov = np.einsum("tki,tkj->tij", corners, corners) + np.einsum("ti,tj->tij", s, s)
+        second += np.einsum("t,tij->ij", vol / 20.0, cov)
+        volume += float(vol.sum())
+    inertia = np.trace(second) * np.eye(3) - second
+    return volume, inertia
+
+
+@dataclass(frozen=True, eq=False)
+class Shape:
+    """A Bullet collision shape and the mass properties of its body frame (see :func:`build_shape`).
+
+    Attributes:
+        shape_id: PyBullet collision shape id.
+        mass: kg.
+        inertia: (3,) principal moments of inertia, kg m^2 (real units, not world-scaled).
+        rot: (3, 3) body axes in the mesh frame: ``x_mesh = rot @ x_body`` (same origin).
+        points: (n, 3) hull vertices in the body frame, metres (for exact AABBs).
+        volume: m^3.
+    """
+
+    shape_id: int
+    mass: float
+    inertia: np.ndarray
+    rot: np.ndarray
+    points: np.ndarray
+    volume: float
+
+
+def build_shape(p, cid: int, parts, volume: float, density: float, scale: float, path: Path,
+                name: str) -> Shape:
+    """Build a compound collision shape whose frame is the object's principal inertia frame.
+
+    The parts are rotated into the principal axes of their uniform-density inertia about the
+    origin (the object's centre of mass) and written to ``path`` as one OBJ with an ``o`` group
+    per hull, which PyBullet loads as a compound of convex hulls (scaled by ``scale``).
+
+    Args:
+        p: the pybullet module; cid: its client id.
+        parts: ``[(vertices (n, 3) metres, faces), ...]`` in the mesh frame, or a parts OBJ path.
+        volume: object volume, m^3; mass = density * volume (the parts only shape the inertia).
+        density: kg/m^3.
+        scale: world scale, Bullet units per metre.
+        path: where to write the rotated parts; must be unique per shape, as PyBullet caches
+            meshes by file name.
+        name: object id, for error messages.
+    """
+    from packbench.datasets.meshio import read_parts_obj, write_parts_obj
+
+    where = f"PackingSim.add_object({name!r})"
+    if isinstance(parts, (str, os.PathLike)):
+        parts = read_parts_obj(parts)
+    if len(parts) == 0:
+        raise ValueError(f"{where}: no convex parts given")
+    if not volume > 0:
+        raise ValueError(f"{where}: volume must be > 0 m^3, got {volume}")
+    part_volume, inertia = mass_properties(parts)
+    if part_volume <= 0:
+        raise ValueError(f"{where}: the convex parts enclose no volume")
+    mass = density * volume
+    moments, rot = np.linalg.eigh(inertia * (mass / part_volume))
+    if np.linalg.det(rot) < 0:
+        rot[:, 2] *= -1.0
+    body_parts = [(np.asarray(v, dtype=np.float64) @ rot, np.asarray(f)) for v, f in parts]
+    write_parts_obj(path, body_parts)
+    with quiet_fds(1):  # Bullet's OBJ loader may chatter on stdout
+        shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=[scale] * 3,
+                                          physicsClientId=cid)
+    if shape_id < 0:
+        raise RuntimeError(f"{where}: PyBullet rejected the parts file {path}")
+    points = np.concatenate([v for v, _ in body_parts])
+    return Shape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume))
+
+
+def colour(name: str) -> list[float]:
+    """A stable, saturated colour per object name (for renders)."""
+    import colorsys
+    import zlib
+
+    hue = (zlib.crc32(name.encode()) % 997) / 997.0
+    return [*colorsys.hsv_to_rgb(hue, 0.65, 0.9), 1.0]
+
+
+def matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    """(n, 4) unit quaternions ``(x, y, z, w)`` -> (n, 3, 3) rotation matrices."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(q).as_matrix().reshape(-1, 3, 3)
+
+
+def quat_from_matrix(m: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation (nearest one, if not exactly orthonormal) -> quaternion ``(x, y, z, w)``."""
+    from scipy.spatial.transform import Rotation
+
+    if np.linalg.det(m) <= 0:
+        raise ValueError("PackingSim: a pose's rotation block is singular or a reflection (det <= 0)")
+    return Rotation.from_matrix(m).as_quat()

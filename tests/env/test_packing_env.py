@@ -1,0 +1,150 @@
+import numpy as np
+import pytest
+
+from packbench.config import EnvConfig
+from packbench.datasets.sequences import UniformGenerator, generate_sequences
+from packbench.env.core import PackingCore
+from packbench.env.factory import env_config_for
+from packbench.types import Item, ItemSequence
+
+
+@pytest.fixture(scope="module")
+def core(blockout_dataset):
+    c = PackingCore(blockout_dataset, env_config_for(blockout_dataset))
+    yield c
+    c.close()
+
+
+def _seq(ds, n=3):
+    return generate_sequences(UniformGenerator(ds.objects, ds.container), n, seed=5)
+
+
+def test_env_config_for__blockout_uses_quarter_turns(blockout_dataset):
+    cfg = env_config_for(blockout_dataset)
+    assert cfg.dtheta == pytest.approx(np.pi / 2)
+    assert cfg.container.size == pytest.approx((0.32, 0.32, 0.30))
+
+
+def test_core__cube_dropped_on_floor_stays_put(core, blockout_dataset):
+    seq = ItemSequence((Item("monocube", 0, 0.0),) * 2)
+    core.reset(seq, seed=0)
+    obs = core.observe()
+    row = int(np.flatnonzero(obs.candidates.mask)[0])
+    out = core.commit(0, row, obs)
+    assert not out.terminated and out.reward > 0
+    T = core.sim.object_states()[0].transform
+    # the cube's centre is 3 cm above its FLB corner in x, y, z
+    assert np.allclose(T[:3, 3], np.array([out.placement.x, out.placement.y, out.placement.z]) + 0.03, atol=2e-3)
+    assert core.heightmap.max() == pytest.approx(0.06, abs=2e-3)
+    assert core.utility == pytest.approx(0.06**3 / (0.32 * 0.32 * 0.30))
+
+
+def test_core__overhanging_placement_ends_episode(core):
+    seq = ItemSequence((Item("i3", 0, 0.0),) * 2)
+    core.reset(seq, seed=0)
+    obs = core.observe()
+    cands = obs.candidates
+    # forge a candidate that overhangs the +x wall by half the piece
+    bad = cands.actions.copy()
+    bad[0] = (bad[0, 0], 0.32 - 0.09, bad[0, 2], 0.0)
+    forged = type(cands)(bad, cands.mask, cands.rot_index, cands.cell, cands.n_valid)
+    obs2 = type(obs)(obs.heightmap, obs.points, forged, obs.buffer, (forged,), obs.points_per_item, obs.info)
+    out = core.commit(0, 0, obs2)
+    assert out.terminated and out.reason == "out_of_bounds" and out.reward == 0.0
+
+
+def test_core__same_seed_same_episode(core, blockout_dataset):
+    from packbench.baselines.heuristics import BLBF
+    from packbench.bench.runner import run_episode
+
+    seq = _seq(blockout_dataset, 1)[0]
+    a = run_episode(core, BLBF(action_set="candidates"), "blbf", seq, seed=3)
+    b = run_episode(core, BLBF(action_set="candidates"), "blbf", seq, seed=3)
+    assert a.placements == b.placements and a.utility == b.utility
+    assert 0 < a.utility <= 1
+    packed = sum(blockout_dataset.object(p.object).volume for p in a.placements)
+    assert a.utility == pytest.approx(packed / blockout_dataset.container.volume)
+
+
+def test_core__placements_never_penetrate_heightfield(core, blockout_dataset):
+    from packbench.baselines.heuristics import RandomMethod
+
+    seq = _seq(blockout_dataset, 1)[0]
+    core.reset(seq, seed=1)
+    m = RandomMethod("candidates")
+    m.reset(1)
+    for _ in range(8):
+        if core.state.done:
+            break
+        obs = core.observe()
+        slot, row = m.select(obs)
+        c = obs.candidates
+        maps = obs.info["maps"][0][int(c.rot_index[row])]
+        i, j = c.cell[row]
+        w, l = maps.shape
+        under = obs.heightmap[i:i + w, j:j + l]
+        cov = maps.covered
+        assert np.all(c.actions[row, 3] + maps.bottom[cov] >= under[cov] - 1e-6)
+        core.commit(slot, row, obs)
+
+
+def test_core__modes_are_recorded_and_kinematic_is_exact(blockout_dataset):
+    cfg = env_config_for(blockout_dataset, {"sim": {"mode": "kinematic"}})
+    core = PackingCore(blockout_dataset, cfg)
+    try:
+        core.reset(ItemSequence((Item("square", 0, 0.0),) * 3), seed=0)
+        obs = core.observe()
+        row = int(np.flatnonzero(obs.candidates.mask)[0])
+        out = core.commit(0, row, obs)
+        T = core.sim.object_states()[0].transform
+        maps = obs.info["maps"][0][int(obs.candidates.rot_index[row])]
+        expect = maps.transform.copy()
+        expect[:3, 3] += obs.candidates.actions[row, 1:4]
+        assert np.allclose(T, expect, atol=1e-6)
+        assert not out.terminated
+    finally:
+        core.close()
+
+
+def test_gym_env__passes_check_env(blockout_dataset):
+    from gymnasium.utils.env_checker import check_env
+
+    from packbench.env.packing_env import PackingEnv
+
+    env = PackingEnv(blockout_dataset, sim={"mode": "kinematic"})
+    check_env(env, skip_render_check=True)
+    env.close()
+
+
+def test_gym_env__buffered_spaces_and_step(blockout_dataset):
+    from packbench.env.packing_env import PackingEnv
+
+    env = PackingEnv(blockout_dataset, buffer_size=3, sim={"mode": "kinematic"})
+    obs, info = env.reset(seed=0)
+    assert obs["candidates"].shape == (3, 500, 4) and obs["mask"].shape == (3, 500)
+    slot = int(np.flatnonzero(obs["mask"].any(axis=1))[0])
+    row = int(np.flatnonzero(obs["mask"][slot])[0])
+    obs, r, term, trunc, info = env.step((slot, row))
+    assert r > 0 and not term and info["n_packed"] == 1
+    frame = PackingEnv(blockout_dataset, render_mode="rgb_array", sim={"mode": "kinematic"})
+    frame.reset(seed=0)
+    img = frame.render()
+    assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8
+    frame.close()
+    env.close()
+
+
+def test_gym_env__runs_in_vector_env(blockout_dataset):
+    import gymnasium as gym
+
+    import packbench.env  # noqa: F401  (registers packbench/Packing-v0)
+
+    envs = gym.vector.SyncVectorEnv([
+        lambda: gym.make("packbench/Packing-v0", dataset=blockout_dataset, sim={"mode": "kinematic"})
+        for _ in range(2)
+    ])
+    obs, _ = envs.reset(seed=[0, 1])
+    actions = np.array([int(np.flatnonzero(m)[0]) for m in obs["mask"]])
+    obs, r, term, trunc, _ = envs.step(actions)
+    assert r.shape == (2,) and (r > 0).all()
+    envs.close()
