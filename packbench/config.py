@@ -75,6 +75,10 @@ class VerifyConfig:
         time_step_s: physics time step, seconds.
         drop_height_m: clearance above the plane at release, metres.
         friction: lateral friction of object and plane.
+        tilt_rad: besides the nominal drop, the pose is dropped tilted by this angle about the
+            world x and y axes; all drops must come back to the nominal pose. This rejects poses
+            balanced on an edge or a vertex, which a perfectly symmetric nominal drop keeps
+            (a cube on its edge stays up in PyBullet). 0 disables the tilted drops.
     """
 
     enabled: bool = True
@@ -84,6 +88,7 @@ class VerifyConfig:
     time_step_s: float = 1.0 / 240.0
     drop_height_m: float = 0.002
     friction: float = 0.7
+    tilt_rad: float = math.radians(1.0)
 
 
 @dataclass(frozen=True)

@@ -124,7 +124,8 @@ class BLBF(ScoredMethod):
 
     Bottom-most compares landing heights in bands of ``height_tol`` metres (default 1 cm =
     Δz, so sub-centimetre differences do not override left/back); within a band, the smallest x
-    wins, then the largest y (back wall), then the exact lz.
+    wins, then the back-most back face (largest ``ly + footprint length``, so a footprint
+    pushed against the back wall wins whatever its rotation), then the exact lz.
     """
 
     name = "blbf"
@@ -139,4 +140,7 @@ class BLBF(ScoredMethod):
         return np.floor((cands.actions[:, 3].astype(np.float64) + HEIGHT_TOL_M) / self.height_tol)
 
     def tie_keys(self, obs: Observation, slot: int, cands: Candidates) -> list[np.ndarray]:
-        return [cands.cell[:, 0], -cands.cell[:, 1].astype(np.int64), cands.actions[:, 3], cands.rot_index]
+        maps = obs.info["maps"][slot]
+        length = np.array([maps[int(r)].shape[1] if r >= 0 else 0 for r in range(len(maps))] + [0])
+        back = cands.cell[:, 1].astype(np.int64) + length[cands.rot_index.astype(np.int64)]
+        return [cands.cell[:, 0], -back, cands.actions[:, 3], cands.rot_index]

@@ -222,14 +222,19 @@ def _carve(v: np.ndarray, f: np.ndarray, lo: np.ndarray, h: float, dims: tuple[i
     axes = [(a - c).astype(np.float32) for a, c in zip(_grid_axes(lo, h, dims), centre)]
     xyz = [np.broadcast_to(a.reshape([-1 if i == j else 1 for j in range(3)]), dims).ravel() for i, a in enumerate(axes)]
     alive = np.arange(xyz[0].size)
+    corners = np.array(np.meshgrid(*zip(v.min(0), v.max(0)), indexing="ij")).reshape(3, -1).T - centre
     for d in _fibonacci(n_views):
         e1 = np.cross(d, [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 else [1.0, 0.0, 0.0])
         e1 /= np.linalg.norm(e1)
         e2 = np.cross(d, e1)
-        origins = centre + radius * d + gu * e1 + gv * e2
+        # rays only where the object's bounding box projects (about half of the square)
+        cu, cw = corners @ e1 / h + half, corners @ e2 / h + half
+        ray = ((gu >= (np.floor(cu.min()) - 1 - half) * h) & (gu <= (np.ceil(cu.max()) + 1 - half) * h)
+               & (gv >= (np.floor(cw.min()) - 1 - half) * h) & (gv <= (np.ceil(cw.max()) + 1 - half) * h)).ravel()
+        origins = centre + radius * d + gu[ray] * e1 + gv[ray] * e2
         depth = np.full(npx * npx, np.inf, np.float32)
         loc, ir, _ = mesh.ray.intersects_location(origins, np.tile(-d, (len(origins), 1)), multiple_hits=False)
-        depth[ir] = np.einsum("ij,j->i", origins[ir] - loc, d)
+        depth[np.flatnonzero(ray)[ir]] = np.einsum("ij,j->i", origins[ir] - loc, d)
         depth = depth.reshape(npx, npx)
         near = np.full_like(depth, -np.inf)  # min over each pixel's 2x2 block, once per view
         near[:-1, :-1] = np.minimum(np.minimum(depth[:-1, :-1], depth[1:, :-1]), np.minimum(depth[:-1, 1:], depth[1:, 1:]))

@@ -5,7 +5,7 @@
 * ``pass``: the mesh is already one closed, consistently oriented 2-manifold (our edge counts
   and ``manifold3d``) without self-intersections (a ray-parity winding probe). Its geometry is
   returned unchanged; only lossless clean-up is applied (exact duplicate vertices merged;
-  unreferenced vertices, repeated-index, zero-area and duplicate faces dropped; winding made
+  unreferenced vertices, repeated-index and duplicate faces dropped; winding made
   consistent; inverted bodies flipped), recorded in ``qa["cleanup"]``. Meshes above
   ``cfg.max_pass_faces`` are simplified with manifold3d towards ``cfg.face_budget``.
 * ``union``: the source ships convex parts (``Shape.parts``), or the mesh is several closed
@@ -164,10 +164,9 @@ def _clean(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
         remap[used] = rank[inv]
         info["merged_vertices"] = int(len(v) - len(first))
         v, f = v[used][first[order]], remap[f]
-    tri = v[f]
-    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    scale2 = float(np.ptp(v, axis=0).max()) ** 2
-    degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2]) | (area2 <= 1e-18 * scale2)
+    # zero-area faces with distinct corners stay: they can carry a closed mesh's topology, and
+    # manifold3d collapses them itself
+    degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
     unique = np.zeros(len(f), bool)
     unique[_unique_rows(np.sort(f, axis=1))[0]] = True
     good = unique & ~degenerate
@@ -342,8 +341,11 @@ def _qa(v, f, out, h: float, cfg: WatertightConfig, before: dict, identical: boo
         qa.update(surface_dist_mean=0.0, surface_dist_max=0.0, input_coverage=1.0)
     else:
         rng = np.random.default_rng(_SEED)
-        d_out = fusion.SurfaceDistance(v, f, h / 2, 100_000)(fusion.sample_surface(ov, of, cfg.qa_samples, rng)[0])
-        d_in = fusion.SurfaceDistance(ov, of, h / 2, 100_000)(fusion.sample_surface(v, f, cfg.qa_samples, rng)[0])
+        to_input = fusion.SurfaceDistance(v, f, h / 2, 100_000)
+        d_out = to_input(fusion.sample_surface(ov, of, cfg.qa_samples, rng)[0])
+        # the tree's own samples are area-weighted input samples already: reuse a subset
+        pick = rng.choice(len(to_input.samples), min(cfg.qa_samples, len(to_input.samples)), replace=False)
+        d_in = fusion.SurfaceDistance(ov, of, h / 2, 100_000)(to_input.samples[pick])
         qa.update(surface_dist_mean=float(d_out.mean()), surface_dist_max=float(d_out.max()),
                   input_coverage=float((d_in <= 2 * h).mean()))
     qa["surface_dist_mean_rel"] = qa["surface_dist_mean"] / extent

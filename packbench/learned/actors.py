@@ -367,3 +367,243 @@ def make_env(kind: str, args: tuple):
     if kind == "ray":
         return RayEnv(args)
     raise ValueError(f"unknown env worker kind {kind!r}; known: local, process, ray")
+
+
+# --------------------------------------------------------------------------- the actor
+@dataclass(frozen=True)
+class ActorSpec:
+    """Everything an actor (in this process or a child) needs; plain data, picklable.
+
+    Attributes:
+        dataset / env_overrides / seed / teacher: as for :class:`EnvWorker`.
+        net: the :class:`~packbench.learned.networks.NetConfig` as a dict.
+        n_envs: environment workers stepped per round (one batched forward for all).
+        env_kind: ``local`` (in the actor's process), ``process`` or ``ray``.
+        first_stream / first_index: first stream id and train-sequence index to use
+            (a resumed run continues after the last ones used).
+        watchdog_min_s / watchdog_factor: a busy worker is suspended for the round after
+            ``max(watchdog_min_s, watchdog_factor x median reply latency)`` seconds.
+        kill_after_s: a worker busy this long is killed and replaced.
+        torch_threads: intra-op threads for inference (1: more threads only fight the learner).
+    """
+
+    dataset: str
+    env_overrides: dict
+    net: dict
+    seed: int = 0
+    n_envs: int = 4
+    env_kind: str = "local"
+    teacher: str | None = None
+    first_stream: int = 0
+    first_index: int = 0
+    watchdog_min_s: float = 2.0
+    watchdog_factor: float = 5.0
+    kill_after_s: float = 300.0
+    torch_threads: int = 1
+
+
+@dataclass
+class _Slot:
+    handle: Any
+    decision: tuple | None = None  # (obs, row, demo) awaiting the step reply
+    suspended: bool = False
+
+
+@dataclass
+class ActorCounters:
+    """Running totals of one actor: env steps, episodes started, suspensions, replaced workers."""
+
+    env_steps: int = 0
+    episodes: int = 0
+    suspended: int = 0
+    killed: int = 0
+    inference_s: float = 0.0
+    rounds: int = 0
+    batch_sizes: deque = field(default_factory=lambda: deque(maxlen=256))
+
+
+class Actor:
+    """Steps ``spec.n_envs`` workers with one batched, noisy-net forward per round.
+
+    Args:
+        spec: the actor's settings.
+        net: an existing :class:`CandidateQNet` to act with (synchronous mode shares the
+            learner's online network); None builds one from ``spec.net`` (weights then come
+            from :class:`SharedWeights`).
+    """
+
+    def __init__(self, spec: ActorSpec, net=None):
+        import torch
+
+        from packbench.learned.networks import CandidateQNet, NetConfig
+
+        torch.set_num_threads(max(1, spec.torch_threads))
+        self.spec = spec
+        self.net = net if net is not None else CandidateQNet(NetConfig.from_dict(spec.net))
+        self.rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(8, spec.first_index)))
+        self.teacher_prob = 0.0
+        self.next_index, self.next_stream = int(spec.first_index), int(spec.first_stream)
+        self.counters = ActorCounters()
+        self.latency: deque = deque(maxlen=64)
+        self.slots = [_Slot(self._new_handle()) for _ in range(spec.n_envs)]
+        for slot in self.slots:
+            self._reset(slot)
+
+    def _new_handle(self):
+        s = self.spec
+        args = (s.dataset, s.env_overrides, s.seed, self.next_stream, s.teacher)
+        self.next_stream += 1
+        return make_env(s.env_kind, args)
+
+    def _reset(self, slot: _Slot) -> None:
+        use_teacher = bool(self.spec.teacher) and self.rng.random() < self.teacher_prob
+        slot.decision = None
+        slot.handle.submit(("reset", self.next_index, use_teacher))
+        self.next_index += 1
+        self.counters.episodes += 1
+
+    # ------------------------------------------------------------------ watchdog
+    def _deadline(self) -> float:
+        med = statistics.median(self.latency) if self.latency else 0.0
+        return max(self.spec.watchdog_min_s, self.spec.watchdog_factor * med)
+
+    def _wait_ready(self) -> list[int]:
+        """Indices of slots with a reply; slow workers past the deadline are left behind."""
+        while True:
+            now = time.monotonic()
+            ready = [i for i, s in enumerate(self.slots) if s.handle.ready()]
+            if len(ready) == len(self.slots):
+                return ready
+            limit = self._deadline()
+            late = [i for i, s in enumerate(self.slots) if i not in ready and now - s.handle.sent > limit]
+            for i in late:
+                if now - self.slots[i].handle.sent > self.spec.kill_after_s:
+                    self._replace(i)
+                elif not self.slots[i].suspended:
+                    self.slots[i].suspended = True
+                    self.counters.suspended += 1
+            if ready and len(ready) + len(late) == len(self.slots):
+                return ready
+            self._block(min(0.05, max(1e-3, limit)))
+
+    def _block(self, timeout: float) -> None:
+        conns = [s.handle.conn for s in self.slots if isinstance(s.handle, ProcessEnv)]
+        if len(conns) == len(self.slots):
+            wait(conns, timeout=timeout)
+        else:
+            time.sleep(min(timeout, 0.002))
+
+    def _replace(self, i: int) -> None:
+        """Kill a hung worker and start a fresh one on a new stream (its episode is dropped)."""
+        slot = self.slots[i]
+        if isinstance(slot.handle, ProcessEnv):
+            slot.handle.proc.kill()
+        slot.handle.close()
+        self.counters.killed += 1
+        self.slots[i] = _Slot(self._new_handle())
+        self._reset(self.slots[i])
+
+    # ------------------------------------------------------------------ acting
+    def round(self) -> tuple[list[Transition], list[EpisodeStats]]:
+        """Collect ready replies, act on their observations in one batch, submit the actions."""
+        transitions: list[Transition] = []
+        episodes: list[EpisodeStats] = []
+        batch: list[tuple[int, dict]] = []
+        for i in self._wait_ready():
+            slot = self.slots[i]
+            self.latency.append(time.monotonic() - slot.handle.sent)
+            reply = slot.handle.take()
+            slot.suspended = False
+            if slot.decision is not None and reply.reward is not None:
+                transitions.append(_compact(reply.stream, slot.decision, reply))
+                self.counters.env_steps += 1
+            if reply.episode is not None:
+                episodes.append(reply.episode)
+            if reply.obs is None:
+                self._reset(slot)
+            else:
+                batch.append((i, reply.obs))
+        if batch:
+            rows = self._act([obs for _, obs in batch])
+            for (i, obs), row in zip(batch, rows):
+                self.slots[i].decision = (obs, int(row), obs["teacher_row"] >= 0)
+                self.slots[i].handle.submit(("step", int(row)))
+            self.counters.batch_sizes.append(len(batch))
+        self.counters.rounds += 1
+        return transitions, episodes
+
+    def _act(self, batch: list[dict]) -> np.ndarray:
+        """Teacher rows where the teacher drives, else the noisy-net argmax over valid rows."""
+        import torch
+
+        rows = np.array([obs["teacher_row"] for obs in batch], np.int64)
+        learn = np.flatnonzero(rows < 0)
+        if len(learn):
+            t0 = time.perf_counter()
+            stack = [torch.from_numpy(np.stack([batch[k][name] for k in learn]))
+                     for name in ("heightmap", "points", "candidates", "mask")]
+            self.net.train()  # noisy layers on: exploration (SPEC §4, Rainbow)
+            self.net.reset_noise()
+            with torch.no_grad():
+                q = self.net(stack[0].float(), stack[1].float(), stack[2].float(), stack[3].bool())[1]
+            rows[learn] = q.argmax(dim=1).numpy()
+            self.counters.inference_s += time.perf_counter() - t0
+        return rows
+
+    def close(self) -> None:
+        for slot in self.slots:
+            try:
+                slot.handle.close()
+            except Exception:  # closing is best effort: a dead worker has nothing to release
+                pass
+
+
+def _compact(stream: int, decision: tuple, reply: EnvReply) -> Transition:
+    obs, row, demo = decision
+    mask = obs["mask"]
+    count = int(np.flatnonzero(mask)[-1]) + 1
+    return Transition(stream, obs["heightmap"].astype(np.float16), obs["key"],
+                      obs["candidates"][:count].astype(np.float16), mask[:count].copy(), row,
+                      float(reply.reward), bool(reply.done), bool(demo))
+
+
+# --------------------------------------------------------------------------- actor process
+def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teacher_prob) -> None:
+    """Actor process: pull fresh weights, act while under the env-step ``budget``, send data.
+
+    Args:
+        spec: actor settings.
+        shared: the learner's published weights.
+        out_q: queue of messages ``{"transitions", "episodes", "next_index", "next_stream",
+            "counters", "weights_version"}`` to the learner.
+        stop: ``Event`` set by the learner to end the loop.
+        budget: shared int, env steps this actor may have taken in total (the learner raises
+            it as it trains, which caps the replay ratio from below).
+        teacher_prob: shared float, probability that a new episode is played by the teacher.
+    """
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    actor = Actor(spec)
+    seen = -1
+    try:
+        while not stop.is_set():
+            seen = shared.pull(actor.net, seen)
+            actor.teacher_prob = float(teacher_prob.value)
+            if actor.counters.env_steps >= budget.value:
+                time.sleep(0.005)
+                continue
+            transitions, episodes = actor.round()
+            if not (transitions or episodes):
+                continue
+            c = actor.counters
+            msg = {"transitions": transitions, "episodes": episodes, "next_index": actor.next_index,
+                   "next_stream": actor.next_stream, "weights_version": seen,
+                   "counters": {"env_steps": c.env_steps, "suspended": c.suspended, "killed": c.killed,
+                                "inference_s": c.inference_s, "rounds": c.rounds}}
+            while not stop.is_set():
+                try:
+                    out_q.put(msg, timeout=0.2)
+                    break
+                except Exception:  # queue.Full: the learner is busy (evaluating, saving)
+                    continue
+    finally:
+        actor.close()

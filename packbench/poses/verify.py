@@ -1,0 +1,118 @@
+"""Simulator check of planar-stable poses (SPEC §6.4): drop each pose on a plane, keep the ones
+that stay put.
+
+Each pose is released ``drop_height_m`` above a flat floor (its convex parts' lowest point at
+that height, the centre of mass over the middle of the floor), simulated for exactly
+``sim_time_s`` with :class:`packbench.env.sim.PackingSim` (so verification and packing share one
+way of building bodies and one set of physics settings), and then compared with the released
+pose: ``drift_m`` is the horizontal displacement of the centre of mass and ``rotation_rad`` the
+angle of the relative rotation. A pose is stable when both are within tolerance and the
+simulation stayed sane. The full duration is always simulated (no early exit), because a pose
+balanced near a knife edge starts to topple slowly and would pass a speed test at first.
+
+Deterministic: one fresh DIRECT world per call and one fixed sequence of operations, so the same
+input gives the same numbers; each pose starts from the same empty world state.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import replace
+from typing import Sequence
+
+import numpy as np
+
+from packbench.config import SimConfig, VerifyConfig
+from packbench.types import Container, PoseEvidence, StablePose
+
+__all__ = ["verify_poses", "keep_verified", "rotation_angle"]
+
+Part = tuple[np.ndarray, np.ndarray]
+
+
+def rotation_angle(r0: np.ndarray, r1: np.ndarray) -> float:
+    """Angle (radians, in [0, pi]) of the rotation taking (3, 3) ``r0`` to (3, 3) ``r1``."""
+    c = (np.trace(np.asarray(r0).T @ np.asarray(r1)) - 1.0) / 2.0
+    return float(math.acos(min(1.0, max(-1.0, c))))
+
+
+def verify_poses(
+    parts: Sequence[Part] | str | os.PathLike,
+    volume: float,
+    poses: Sequence[StablePose],
+    cfg: VerifyConfig = VerifyConfig(),
+    sim_cfg: SimConfig = SimConfig(),
+) -> list[StablePose]:
+    """Drop every pose on a plane in PyBullet and attach the measured evidence.
+
+    Args:
+        parts: the object's convex parts ``[(vertices (n, 3) metres, faces (m, 3)), ...]`` in
+            its mesh frame (centre of mass at the origin), or a parts OBJ file.
+        volume: object volume, m^3 (sets the mass; irrelevant to the outcome on a plane).
+        poses: poses whose ``transform`` (4, 4) puts the mesh resting on ``z = 0``.
+        cfg: tolerances, duration, time step, drop height, friction.
+        sim_cfg: remaining physics settings (world scale, margins, solver); its mode, time
+            step, friction and durations are overridden from ``cfg``.
+
+    Returns:
+        The poses in input order, each with ``evidence`` set; with ``cfg.enabled`` False the
+        input poses unchanged (no evidence).
+    """
+    if not cfg.enabled:
+        return list(poses)
+    if not poses:
+        return []
+    from packbench.env.sim import PackingSim
+    from packbench.datasets.meshio import read_parts_obj
+
+    if isinstance(parts, (str, os.PathLike)):
+        parts = read_parts_obj(parts)
+    points = np.concatenate([np.asarray(v, dtype=np.float64) for v, _ in parts])
+    radius = float(np.linalg.norm(points, axis=1).max())
+    span = max(0.5, 8.0 * radius)  # floor well beyond any drift or topple of the object
+    scfg = replace(
+        sim_cfg, mode="full", time_step_s=cfg.time_step_s, friction=cfg.friction,
+        min_sim_time_s=cfg.sim_time_s, max_sim_time_s=cfg.sim_time_s,
+    )
+    out = []
+    with PackingSim(Container(span, span, span), scfg, walls=False) as sim:
+        for k, pose in enumerate(poses):
+            T = _release_transform(pose.transform, points, span, k)
+            body = sim.add_object(parts, volume, T, "object", clearance_m=cfg.drop_height_m)
+            T0 = sim.object_transform(body)
+            res = sim.settle(body)
+            T1 = sim.object_transform(body)
+            sim.remove_object(body)
+            drift = float(np.linalg.norm(T1[:2, 3] - T0[:2, 3]))
+            angle = rotation_angle(T0[:3, :3], T1[:3, :3])
+            stable = (not res.unstable and np.isfinite(drift) and drift <= cfg.max_drift_m
+                      and angle <= cfg.max_rotation_rad)
+            settle_time = res.rest_time_s if res.settled else res.sim_time_s
+            evidence = PoseEvidence(drift, angle, float(settle_time), bool(stable))
+            out.append(replace(pose, evidence=evidence))
+    return out
+
+
+def _release_transform(transform: np.ndarray, points: np.ndarray, span: float, index: int) -> np.ndarray:
+    """The pose moved so its parts' lowest point is on ``z = 0`` and its centre of mass is over
+    the middle of the floor (the parts may reach slightly below the watertight mesh)."""
+    T = np.array(transform, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"verify_poses: pose {index} transform must be a finite 4x4 matrix")
+    z = points @ T[:3, :3].T
+    T[:3, 3] = [span / 2, span / 2, -float(z[:, 2].min())]
+    return T
+
+
+def keep_verified(poses: Sequence[StablePose]) -> list[StablePose]:
+    """The poses whose simulator evidence says stable, in order.
+
+    Raises:
+        ValueError: naming the first pose that carries no evidence (run :func:`verify_poses`
+            first, or skip this step when verification is disabled).
+    """
+    for k, pose in enumerate(poses):
+        if pose.evidence is None:
+            raise ValueError(f"keep_verified: pose {k} has no simulator evidence; run verify_poses first")
+    return [pose for pose in poses if pose.evidence.stable]
