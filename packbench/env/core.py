@@ -210,6 +210,8 @@ class PackingCore:
         T[:3, 3] += (lx, ly, lz)
         placement = Placement(item.object, item.pose, theta, lx, ly, lz)
         t0 = time.perf_counter()
+        if not self._inside(lx, ly, lz, maps.size):  # e.g. a forged or resolution-complete row
+            return self._end("out_of_bounds", placement, t0)
         body = self.sim.add_object(self.dataset.path(obj.parts_file), obj.volume, T, item.object)
         res = self.sim.settle(body)
         out = self.sim.out_of_bounds(self.container, self.cfg.sim.bounds_tol_m)
@@ -229,6 +231,12 @@ class PackingCore:
         if not st.buffer:
             st.done, st.reason = True, "sequence_end"
         return StepOutcome(reward, st.done, st.reason, placement, dt, res.steps)
+
+    def _inside(self, lx: float, ly: float, lz: float, size) -> bool:
+        """The placed AABB lies in the container (with ``bounds_tol_m``)."""
+        tol, c = self.cfg.sim.bounds_tol_m, self.container
+        return (lx >= -tol and ly >= -tol and lz >= -tol and lx + size[0] <= c.sx + tol
+                and ly + size[1] <= c.sy + tol and lz + size[2] <= c.sz + tol)
 
     def _update_heightmap(self, body: int, maps, cell: tuple[int, int], lz: float) -> None:
         mode = self.cfg.sim.mode

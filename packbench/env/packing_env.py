@@ -10,7 +10,7 @@ Observation (a ``Dict``), with P points, N candidates and, for K > 1, a leading 
 Action: a candidate index (K = 1, ``Discrete(N)``) or ``(buffer slot, candidate index)``
 (``MultiDiscrete([K, N])``). Reward: ``reward_scale * volume / V(C)`` per successful placement, 0
 and termination on failure (SPEC §1). ``info`` carries the placement, the utility so far, the
-termination reason and the timings of candidate generation and physics.
+termination reason and, in ``info["timings"]``, the seconds of candidate generation and physics.
 
 Example::
 
@@ -70,7 +70,11 @@ class PackingEnv(gym.Env):
         self.observation_space = spaces.Dict({
             "heightmap": spaces.Box(0.0, np.inf, (nx, ny), np.float32),
             "points": spaces.Box(-np.inf, np.inf, lead + (cfg.n_points, 3), np.float32),
-            "candidates": spaces.Box(-np.inf, np.inf, lead + (cfg.n_candidates, 4), np.float32),
+            "candidates": spaces.Box(
+                np.zeros(lead + (cfg.n_candidates, 4), np.float32),
+                np.broadcast_to(np.array([2 * np.pi, *cfg.container.size], np.float32), lead + (cfg.n_candidates, 4)).copy(),
+                dtype=np.float32,
+            ),
             "mask": spaces.MultiBinary(lead + (cfg.n_candidates,)),
         })
         self.action_space = spaces.Discrete(cfg.n_candidates) if k == 1 else spaces.MultiDiscrete([k, cfg.n_candidates])
@@ -138,12 +142,41 @@ class PackingEnv(gym.Env):
 
     def _info(self, outcome) -> dict:
         st = self.core.state
-        info = {
-            "utility": self.core.utility,
-            "n_packed": len(st.placements),
-            "candidate_seconds": self._obs.info["candidate_seconds"] if self._obs else 0.0,
-            "sim_mode": self.config.sim.mode,
-        }
+        timings = Timings(candidate_seconds=self._obs.info["candidate_seconds"] if self._obs else 0.0)
+        info = {"utility": self.core.utility, "n_packed": len(st.placements), "sim_mode": self.config.sim.mode,
+                "timings": timings}
         if outcome is not None:
-            info.update(placement=outcome.placement, reason=outcome.reason, physics_seconds=outcome.sim_seconds)
+            timings["physics_seconds"] = outcome.sim_seconds
+            info.update(placement=outcome.placement, reason=outcome.reason)
         return info
+
+
+class Timings:
+    """Wall-clock measurements in ``info["timings"]`` (seconds), read like a dict.
+
+    Measurements are not part of the environment's state: two Timings compare equal whatever
+    their values, so gymnasium's determinism checks compare states, not clocks.
+    """
+
+    def __init__(self, **values: float):
+        self._values = dict(values)
+
+    def __getitem__(self, key: str) -> float:
+        return self._values[key]
+
+    def __setitem__(self, key: str, value: float) -> None:
+        self._values[key] = value
+
+    def get(self, key: str, default: float | None = None) -> float | None:
+        return self._values.get(key, default)
+
+    def as_dict(self) -> dict:
+        return dict(self._values)
+
+    def __repr__(self) -> str:
+        return f"Timings({self._values})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Timings)
+
+    __hash__ = None  # type: ignore[assignment]

@@ -161,7 +161,7 @@ class PackingSim:
     def _build_container(self, walls: bool) -> list[int]:
         p, cid, s = self._p, self._cid, self.s
         sx, sy, sz = self.container.size
-        t, h = 0.05, 1.5 * sz  # wall thickness and height (taller than the bin), metres
+        t, h = 0.05, sz + 0.1  # wall thickness and height (taller than the bin), metres
         boxes = [((sx / 2, sy / 2, -t / 2), (1.5 * sx + t, 1.5 * sy + t, t / 2))]  # floor beyond the walls
         if walls:
             boxes += [
@@ -176,7 +176,8 @@ class PackingSim:
             body = p.createMultiBody(0, shape, basePosition=[c * s for c in centre], physicsClientId=cid)
             p.changeDynamics(body, -1, lateralFriction=self.cfg.friction, restitution=self.cfg.restitution,
                              frictionAnchor=int(self.cfg.friction_anchor), physicsClientId=cid)
-            p.changeVisualShape(body, -1, rgbaColor=[0.75, 0.75, 0.78, 1.0 if not ids else 0.35], physicsClientId=cid)
+            grey = 0.55 if not ids else 0.8  # floor darker than the walls
+            p.changeVisualShape(body, -1, rgbaColor=[grey, grey, grey + 0.03, 1.0], physicsClientId=cid)
             ids.append(body)
         return ids
 
@@ -385,12 +386,14 @@ class PackingSim:
         contacts = self._p.getContactPoints(physicsClientId=self._cid)
         return max([0.0] + [-c[8] / self.s for c in contacts])
 
-    def cell_rect(self, body: int, dh: float) -> tuple[int, int, int, int]:
-        """Heightmap cells ``(i0, i1, j0, j1)`` (half-open, clipped) under a body's AABB."""
+    def cell_rect(self, body: int, dh: float, pad_m: float = 1e-3) -> tuple[int, int, int, int]:
+        """Heightmap cells ``(i0, i1, j0, j1)`` (half-open, clipped to the bin) whose centres lie
+        under a body's AABB grown by ``pad_m`` metres: the only rays the body can intercept."""
         lo, hi = self.aabb(body)
         nx, ny = self.container.grid_shape(dh)
-        i0, j0 = (max(0, int(math.floor(v / dh))) for v in lo[:2])
-        i1, j1 = min(nx, int(math.ceil(hi[0] / dh))), min(ny, int(math.ceil(hi[1] / dh)))
+        i0, j0 = (max(0, math.ceil((v - pad_m) / dh - 0.5)) for v in lo[:2])
+        i1, j1 = (math.floor((v + pad_m) / dh - 0.5) + 1 for v in hi[:2])
+        i1, j1 = min(nx, i1), min(ny, j1)
         return i0, max(i0, i1), j0, max(j0, j1)
 
     def heightmap(self, dh: float, rect: tuple[int, int, int, int] | None = None,
@@ -432,17 +435,17 @@ class PackingSim:
         return out
 
     def render(self, width: int = 320, height: int = 240) -> np.ndarray:
-        """Headless RGB image (TinyRenderer) from a camera above the front wall.
+        """Headless RGB image (TinyRenderer) of the bin, looking down from above its front wall.
 
         Returns:
             (height, width, 3) uint8.
         """
         p, s = self._p, self.s
         sx, sy, sz = self.container.size
-        target = [sx / 2 * s, sy / 2 * s, 0.25 * sz * s]
-        eye = [sx / 2 * s, -0.75 * sy * s, 2.2 * sz * s]
-        view = p.computeViewMatrix(eye, target, [0, 0, 1])
-        proj = p.computeProjectionMatrixFOV(50.0, width / height, 0.01 * s, 10.0 * s)
+        # Steep enough (70 degrees down) to see most of the floor over the front wall.
+        view = p.computeViewMatrixFromYawPitchRoll([sx / 2 * s, sy / 2 * s, 0.0], 3.2 * max(sx, sy, sz) * s,
+                                                   0.0, -70.0, 0.0, 2)
+        proj = p.computeProjectionMatrixFOV(40.0, width / height, 0.01 * s, 10.0 * s)
         rgba = p.getCameraImage(int(width), int(height), view, proj, renderer=p.ER_TINY_RENDERER,
                                 physicsClientId=self._cid)[2]
         return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()

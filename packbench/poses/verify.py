@@ -6,9 +6,14 @@ that height, the centre of mass over the middle of the floor), simulated for exa
 ``sim_time_s`` with :class:`packbench.env.sim.PackingSim` (so verification and packing share one
 way of building bodies and one set of physics settings), and then compared with the released
 pose: ``drift_m`` is the horizontal displacement of the centre of mass and ``rotation_rad`` the
-angle of the relative rotation. A pose is stable when both are within tolerance and the
-simulation stayed sane. The full duration is always simulated (no early exit), because a pose
-balanced near a knife edge starts to topple slowly and would pass a speed test at first.
+angle of the relative rotation. The full duration is always simulated (no early exit), because a
+pose near a knife edge starts to topple slowly and would pass a speed test at first.
+
+A perfectly symmetric drop keeps even a cube balanced on its edge (measured: 0 rad after 1.5 s),
+so each pose is also dropped tilted by ``tilt_rad`` (1 degree) about the world x and y axes: a
+resting face rocks back to the nominal pose, an edge or vertex balance falls over. The evidence
+is the worst of the drops (largest drift, rotation and settle time); stable means every drop
+stayed within tolerance and the simulation stayed sane.
 
 Deterministic: one fresh DIRECT world per call and one fixed sequence of operations, so the same
 input gives the same numbers; each pose starts from the same empty world state.
@@ -78,20 +83,41 @@ def verify_poses(
     out = []
     with PackingSim(Container(span, span, span), scfg, walls=False) as sim:
         for k, pose in enumerate(poses):
-            T = _release_transform(pose.transform, points, span, k)
-            body = sim.add_object(parts, volume, T, "object", clearance_m=cfg.drop_height_m)
-            T0 = sim.object_transform(body)
-            res = sim.settle(body)
-            T1 = sim.object_transform(body)
-            sim.remove_object(body)
-            drift = float(np.linalg.norm(T1[:2, 3] - T0[:2, 3]))
-            angle = rotation_angle(T0[:3, :3], T1[:3, :3])
-            stable = (not res.unstable and np.isfinite(drift) and drift <= cfg.max_drift_m
-                      and angle <= cfg.max_rotation_rad)
-            settle_time = res.rest_time_s if res.settled else res.sim_time_s
-            evidence = PoseEvidence(drift, angle, float(settle_time), bool(stable))
+            ref = _release_transform(pose.transform, points, span, k)
+            drops = [_drop(sim, parts, volume, ref, _tilted(ref, axis, cfg.tilt_rad, points), cfg)
+                     for axis in ([None, 0, 1] if cfg.tilt_rad > 0 else [None])]
+            drift, angle, settle_time, stable = (f(d[i] for d in drops) for i, f in
+                                                 enumerate((max, max, max, all)))
+            evidence = PoseEvidence(float(drift), float(angle), float(settle_time), bool(stable))
             out.append(replace(pose, evidence=evidence))
     return out
+
+
+def _drop(sim, parts, volume, ref: np.ndarray, start: np.ndarray, cfg: VerifyConfig):
+    """Release at ``start``; return (drift m, rotation rad, settle time s, stable) relative to
+    the nominal resting transform ``ref``."""
+    body = sim.add_object(parts, volume, start, "object", clearance_m=cfg.drop_height_m)
+    res = sim.settle(body)
+    final = sim.object_transform(body)
+    sim.remove_object(body)
+    drift = float(np.linalg.norm(final[:2, 3] - ref[:2, 3]))
+    angle = rotation_angle(ref[:3, :3], final[:3, :3])
+    stable = (not res.unstable and np.isfinite(drift) and drift <= cfg.max_drift_m
+              and angle <= cfg.max_rotation_rad)
+    return drift, angle, (res.rest_time_s if res.settled else res.sim_time_s), stable
+
+
+def _tilted(ref: np.ndarray, axis: int | None, tilt: float, points: np.ndarray) -> np.ndarray:
+    """``ref`` rotated by ``tilt`` about the world axis ``axis`` (0 = x, 1 = y) through the
+    centre of mass and lowered back onto ``z = 0``; ``axis=None`` returns ``ref``."""
+    if axis is None:
+        return ref
+    c, s = math.cos(tilt), math.sin(tilt)
+    R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) if axis == 0 else np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    T = ref.copy()
+    T[:3, :3] = R @ ref[:3, :3]
+    T[2, 3] = -float((points @ T[:3, :3].T)[:, 2].min())
+    return T
 
 
 def _release_transform(transform: np.ndarray, points: np.ndarray, span: float, index: int) -> np.ndarray:

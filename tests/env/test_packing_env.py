@@ -46,7 +46,8 @@ def test_core__overhanging_placement_ends_episode(core):
     cands = obs.candidates
     # forge a candidate that overhangs the +x wall by half the piece
     bad = cands.actions.copy()
-    bad[0] = (bad[0, 0], 0.32 - 0.09, bad[0, 2], 0.0)
+    size_x = obs.info["maps"][0][int(cands.rot_index[0])].size[0]
+    bad[0] = (bad[0, 0], 0.32 - size_x / 2, bad[0, 2], 0.0)
     forged = type(cands)(bad, cands.mask, cands.rot_index, cands.cell, cands.n_valid)
     obs2 = type(obs)(obs.heightmap, obs.points, forged, obs.buffer, (forged,), obs.points_per_item, obs.info)
     out = core.commit(0, 0, obs2)

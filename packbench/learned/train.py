@@ -1,0 +1,264 @@
+"""``packbench train``: Rainbow training of the placement policy, asynchronous by default.
+
+One call of :func:`train` runs the learner in this process and (``workers >= 1``) one actor
+process stepping ``workers`` environments with batched inference (:mod:`.actors`); ``workers=0``
+interleaves acting and learning in this process (deterministic; tests, debugging).
+
+What makes learning efficient on a few CPU cores (measured on the 2-core dev machine; see the
+report in ``benchmarks/RESULTS.md``):
+
+* **Partial simulation** while training (settled objects frozen, heightmap rescanned only under
+  the new object): ~70 env steps/s on BlockOut vs ~16 with full physics, and a policy that
+  scores the same under the full test protocol as in partial mode (kinematic mode is faster
+  still but teaches a physics-free world: its utilities run ~7 points higher than the truth).
+  The periodic validation always uses ``eval_sim_mode`` (full by default).
+* **The learner is the bottleneck**, not the simulator, so every update counts: clouds are
+  subsampled to ``learner_points`` = 256 inside the learner only (PointNet's max pool is
+  invariant to the subset; the per-axis extremes are kept so the AABB features stay exact) —
+  an update at batch 32 drops from ~250 ms to ~130 ms.
+* **Demonstrations** (DQfD, Hester et al. 2018): the first ``demo_steps`` env steps are played
+  by a heuristic teacher (``hm-candidates``), ``pretrain_updates`` updates run on them before
+  the policy acts, and a large-margin loss ``max_a [Q(s,a) + m·1(a != a_E)] - Q(s, a_E)`` on a
+  permanent demonstration buffer keeps the policy anchored while Rainbow improves on it. The
+  policy starts at the teacher's level instead of random-candidate level.
+* **Replay ratio** ``replay_ratio`` = sampled transitions per env step (4 by default): the actor is
+  throttled to it, so CPU goes to learning once the simulator is fast enough.
+* Reward scale 10 (returns in [0, 10], the C51 support), n = 3, a faster learning rate (1e-4)
+  and target copy (every 500 updates) than Atari Rainbow: runs here are 10^4-10^5 updates.
+
+Run folder (``out_dir``)::
+
+    config.json            the TrainConfig (a resume must match it, budgets aside)
+    checkpoints/last.*     full learner state (nets, Adam, counters) + run counters, atomic
+    checkpoints/best.*     the policy with the best validation utility so far
+    replay.npz, demo.npz   replay memories (when ``save_replay``); else a resume refills them
+    metrics.csv            one row per log interval and per evaluation (TensorBoard if installed)
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from packbench.config import ConfigError, from_dict, to_dict, with_overrides
+
+__all__ = ["TrainConfig", "train", "export_policy", "default_run_dir", "margin_loss"]
+
+#: TrainConfig fields that may change when a run is resumed (budgets, parallelism, logging).
+RESUMABLE = ("steps", "hours", "workers", "sync_envs", "env_kind", "backend", "resume", "init_from",
+             "log_every_s", "checkpoint_every_s", "eval_every", "torch_threads")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run (defaults: what worked best on the 2-core machine, see module docstring).
+
+    Attributes:
+        dataset: prepared dataset name or folder.
+        steps / hours: budget in env steps / wall-clock hours, totals over all resumes (None:
+            unlimited; training then runs until interrupted).
+        workers: environment workers stepped by the actor process; 0 = synchronous mode.
+        sync_envs: environments stepped per round in synchronous mode.
+        env_kind: where async env workers live: ``local`` (inside the actor process: fastest on
+            2 cores), ``process`` (one process each), ``auto`` (process when > 4 CPUs).
+        backend: ``local`` or ``ray`` (env workers as Ray actors; ``pip install packbench[ray]``).
+        seed: master seed (network init, train sequences, replay sampling).
+        sim_mode: training physics, ``partial`` / ``kinematic`` / ``full``.
+        env / net / rainbow: overrides of EnvConfig / NetConfig / RainbowConfig (nested dicts).
+        lr, batch_size, n_step, target_update: the Rainbow settings tuned here.
+        learner_points: points per cloud inside the learner (the actor sees all n_points).
+        replay_capacity: transitions in the replay (1e5 ~ 0.44 GB).
+        replay_ratio: sampled transitions per env step that the actor is throttled to.
+        warmup_steps: env steps before learning starts (after the demonstrations).
+        teacher: demonstrating heuristic (a ``*-candidates`` method id), or None.
+        demo_steps: env steps the teacher plays at the start; pretrain_updates: updates on
+            them before the policy acts; teacher_mix: later share of teacher episodes.
+        demo_capacity / demo_batch / margin / demo_weight / margin_every: the permanent
+            demonstration buffer and its large-margin loss (margin in return units).
+        publish_every: push weights to the actor every this many updates.
+        eval_every / eval_episodes / eval_sim_mode: validation (held-out split) cadence in
+            updates, size and physics.
+        checkpoint_every_s / log_every_s: seconds between checkpoints / progress lines.
+        save_replay: write the replay memories with each checkpoint.
+        init_from: start from this checkpoint's weights (policy or training checkpoint).
+        resume: continue the run in ``out_dir``.
+        torch_threads: intra-op threads of the learner.
+    """
+
+    dataset: str = "blockout"
+    steps: int | None = None
+    hours: float | None = None
+    workers: int = 2
+    sync_envs: int = 4
+    env_kind: str = "local"
+    backend: str = "local"
+    seed: int = 0
+    sim_mode: str = "partial"
+    env: dict = field(default_factory=dict)
+    net: dict = field(default_factory=dict)
+    rainbow: dict = field(default_factory=dict)
+    lr: float = 1e-4
+    batch_size: int = 32
+    n_step: int = 3
+    target_update: int = 500
+    learner_points: int = 256
+    replay_capacity: int = 50_000
+    replay_ratio: float = 4.0
+    warmup_steps: int = 500
+    teacher: str | None = "hm-candidates"
+    demo_steps: int = 3000
+    pretrain_updates: int = 1500
+    teacher_mix: float = 0.0
+    demo_capacity: int = 20_000
+    demo_batch: int = 16
+    margin: float = 0.2
+    demo_weight: float = 1.0
+    margin_every: int = 1
+    publish_every: int = 25
+    eval_every: int = 2000
+    eval_episodes: int = 16
+    eval_sim_mode: str = "full"
+    checkpoint_every_s: float = 600.0
+    log_every_s: float = 30.0
+    save_replay: bool = True
+    init_from: str | None = None
+    resume: bool = False
+    torch_threads: int = 1
+
+    def __post_init__(self):
+        if self.steps is not None and self.steps < 1 or self.hours is not None and self.hours <= 0:
+            raise ConfigError(f"TrainConfig: steps must be >= 1 and hours > 0, got {self.steps}, {self.hours}")
+        if self.workers < 0 or self.sync_envs < 1 or self.replay_ratio <= 0:
+            raise ConfigError("TrainConfig: need workers >= 0, sync_envs >= 1 and replay_ratio > 0")
+        for key in ("sim_mode", "eval_sim_mode"):
+            if getattr(self, key) not in ("full", "partial", "kinematic"):
+                raise ConfigError(f"TrainConfig.{key}: unknown mode {getattr(self, key)!r}; known: full, partial, kinematic")
+        if self.env_kind not in ("auto", "local", "process") or self.backend not in ("local", "ray"):
+            raise ConfigError(f"TrainConfig: env_kind {self.env_kind!r} / backend {self.backend!r} unknown")
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TrainConfig":
+        return from_dict(cls, data, "TrainConfig")
+
+
+def default_run_dir(dataset: str) -> Path:
+    """``<data root>/runs/<dataset>``: where ``packbench train`` writes without ``--out``."""
+    from packbench.paths import data_root
+
+    return data_root() / "runs" / Path(str(dataset)).name
+
+
+def margin_loss(q, mask, expert, margin: float):
+    """DQfD large-margin loss, mean over the batch.
+
+    Args:
+        q: (B, N) Q values, ``-inf`` on masked rows.
+        mask: (B, N) bool valid rows; expert: (B,) int64 demonstrated rows (valid).
+        margin: the margin m, in return units.
+
+    Returns:
+        Scalar ``mean_b( max_a [q_a + m·1(a != a_E)] - q_{a_E} )`` (>= 0; 0 once the expert's
+        Q leads every other valid row by m).
+    """
+    import torch
+
+    rows = torch.arange(q.shape[0], device=q.device)
+    bonus = torch.where(mask, torch.full_like(q, float(margin)), torch.zeros_like(q))
+    bonus[rows, expert] = 0.0
+    q_e = q[rows, expert]
+    return ((q + bonus).max(dim=1).values - q_e).mean()
+
+
+class _Metrics:
+    """metrics.csv (fixed columns, appended; resumed runs continue the file) + TensorBoard."""
+
+    COLUMNS = ("wall_s", "env_steps", "updates", "episodes", "env_steps_per_s", "updates_per_s", "loss",
+               "q_taken", "margin_loss", "recent_utility", "val_utility", "val_teacher", "replay_size",
+               "teacher_prob", "suspended", "killed")
+
+    def __init__(self, out: Path):
+        self.path = out / "metrics.csv"
+        self.tb = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(out / "tensorboard"))
+        except Exception:  # TensorBoard is optional (ImportError, or a broken install)
+            self.tb = None
+
+    def write(self, row: dict) -> None:
+        new = not self.path.exists()
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.COLUMNS, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow({k: row.get(k, "") for k in self.COLUMNS})
+            f.flush()
+            os.fsync(f.fileno())
+        if self.tb is not None:
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and math.isfinite(v) and k not in ("env_steps", "wall_s"):
+                    self.tb.add_scalar(k, v, int(row["env_steps"]))
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+from packbench.learned._trainer import Trainer  # noqa: E402  (the loop; split out for size)
+
+
+def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
+          log: Callable[[str], None] | None = None) -> dict:
+    """Train the placement policy; returns a summary dict (counters, throughput, best validation).
+
+    Args:
+        cfg: the run's settings.
+        out_dir: run folder (default :func:`default_run_dir`); must be empty or, with
+            ``cfg.resume``, hold the run to continue.
+        log: receives progress lines (default: stderr).
+
+    Raises:
+        ConfigError: resuming with a config that differs in a non-budget key, or a folder that
+            already holds a run without ``resume``.
+    """
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    out = Path(out_dir) if out_dir is not None else default_run_dir(cfg.dataset)
+    trainer = Trainer(cfg, out.expanduser().resolve(), log)
+    try:
+        return trainer.run()
+    finally:
+        trainer.close()
+
+
+def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = None) -> tuple[Path, Path]:
+    """Copy a run's best policy (by validation utility; else its last weights) to
+    ``dest/<dataset>.{pt,json}`` (default: the shipped ``packbench/learned/weights/``)."""
+    import json
+
+    from packbench.learned.checkpoint import load_checkpoint, read_checkpoint_meta, save_checkpoint
+    from packbench.learned.networks import CandidateQNet, NetConfig
+    from packbench.learned.policy import WEIGHTS_DIR
+
+    run = Path(run_dir).expanduser().resolve()
+    cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+    stem = run / "checkpoints" / ("best" if (run / "checkpoints" / "best.json").exists() else "last")
+    state, saved = load_checkpoint(stem)
+    meta = read_checkpoint_meta(stem)
+    net = CandidateQNet(NetConfig.from_dict(saved["net"]))
+    net.load_state_dict(state["online"] if "online" in state else state)
+    from packbench.datasets.store import load_dataset
+
+    name = load_dataset(cfg.dataset).name
+    extra = dict(meta.get("extra", {}))
+    extra.update({"exported_from": str(stem), "train_config": to_dict(cfg)})
+    return save_checkpoint(Path(dest or WEIGHTS_DIR) / name, net, saved, extra)

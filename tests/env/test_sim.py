@@ -1,0 +1,219 @@
+"""PackingSim: closed-form boxes in the default 0.32 x 0.32 x 0.30 m bin."""
+
+import itertools
+import math
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from packbench.config import SimConfig
+from packbench.datasets.meshio import write_parts_obj
+from packbench.env.sim import PackingSim, mass_properties
+from packbench.types import Container
+
+CUBE = 0.06
+
+
+def box(size, centre=(0.0, 0.0, 0.0)):
+    """One convex part: box of ``size`` metres around ``centre`` (vertices, hull faces)."""
+    from scipy.spatial import ConvexHull
+
+    v = np.array(list(itertools.product(*[(-h / 2, h / 2) for h in size]))) + centre
+    return v, ConvexHull(v).simplices
+
+
+def pose(x, y, z, yaw=0.0):
+    T = np.eye(4)
+    c, s = math.cos(yaw), math.sin(yaw)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def sim_with(mode="full", **kw):
+    return PackingSim(Container(), replace(SimConfig(), mode=mode, **kw))
+
+
+def add_box(sim, size, x, y, z, name=None, **kw):
+    return sim.add_object([box(size)], float(np.prod(size)), pose(x, y, z), name or f"box{size}", **kw)
+
+
+def test_mass_properties__box_and_rotated_box_closed_form():
+    a, b, c = 0.1, 0.06, 0.02
+    vol, inertia = mass_properties([box((a, b, c))])
+    assert vol == pytest.approx(a * b * c, rel=1e-12)
+    expected = vol / 12 * np.diag([b * b + c * c, a * a + c * c, a * a + b * b])
+    np.testing.assert_allclose(inertia, expected, rtol=1e-9, atol=1e-16)
+    R = pose(0, 0, 0, yaw=0.7)[:3, :3]
+    v, f = box((a, b, c))
+    _, rotated = mass_properties([(v @ R.T, f)])
+    np.testing.assert_allclose(rotated, R @ expected @ R.T, rtol=1e-9, atol=1e-16)
+
+
+def test_sim__cube_dropped_on_floor_stays_put():
+    with sim_with() as sim:
+        body = add_box(sim, (CUBE,) * 3, 0.10, 0.12, CUBE / 2)
+        res = sim.settle(body)
+        (state,) = sim.object_states()
+        assert res.settled and not res.unstable
+        assert np.linalg.norm(state.position[:2] - (0.10, 0.12)) < 0.002
+        assert abs(state.position[2] - CUBE / 2) < 5e-4  # rests within 0.5 mm of the floor
+        assert sim.max_penetration() < 1e-3
+        assert sim.out_of_bounds() == []
+
+
+def test_sim__cube_on_cube_comes_to_rest_without_jitter():
+    with sim_with() as sim:
+        a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
+        sim.settle(a)
+        b = add_box(sim, (CUBE,) * 3, 0.105, 0.1, 1.5 * CUBE)
+        res = sim.settle(b)
+        assert res.settled and res.sim_time_s < 0.3
+        before = [s.transform for s in sim.object_states()]
+        sim.step(120)  # half a second more: nothing may creep
+        for T0, s in zip(before, sim.object_states()):
+            assert np.abs(s.transform - T0).max() < 2e-4
+        assert sim.object_states()[1].position[2] == pytest.approx(1.5 * CUBE, abs=1e-3)
+        assert sim.max_penetration() < 1e-3
+
+
+def test_sim__out_of_bounds_flags_overhang_outside_and_above():
+    sx = Container().sx
+    with sim_with("kinematic") as sim:
+        inside = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
+        flush = add_box(sim, (CUBE,) * 3, sx - CUBE / 2, 0.2, CUBE / 2)  # touching the wall
+        overhang = add_box(sim, (CUBE,) * 3, sx - 0.01, 0.1, 0.2)  # 2 cm beyond the wall
+        outside = add_box(sim, (CUBE,) * 3, sx + 0.1, 0.1, CUBE / 2)
+        above = add_box(sim, (CUBE,) * 3, 0.2, 0.2, 0.29)  # top at 0.32 > 0.30 + 0.01
+        assert sim.out_of_bounds() == [overhang, outside, above]
+        assert inside not in sim.out_of_bounds(tol=0.0) and flush not in sim.out_of_bounds()
+
+
+def test_sim__tall_box_sticking_out_of_the_bin_is_out_of_bounds_after_settling():
+    with sim_with() as sim:
+        body = add_box(sim, (0.1, 0.1, 0.35), 0.16, 0.16, 0.175)
+        assert sim.settle(body).settled
+        assert sim.out_of_bounds() == [body]
+
+
+def test_sim__heightmap_of_box_is_its_top_over_its_footprint_and_zero_elsewhere():
+    with sim_with("kinematic") as sim:
+        add_box(sim, (0.10, 0.06, 0.05), 0.05 + 0.05, 0.10 + 0.03, 0.025)  # FLB (0.05, 0.10, 0)
+        add_box(sim, (0.04, 0.04, 0.03), 0.22, 0.22, 0.015 + 0.05, name="small")  # floating
+        hm = sim.heightmap(0.01)
+    assert hm.shape == (32, 32) and hm.dtype == np.float32
+    expected = np.zeros((32, 32))
+    expected[5:15, 10:16] = 0.05
+    expected[20:24, 20:24] = 0.08
+    np.testing.assert_allclose(hm, expected, atol=3e-4)  # hull margins are 0.1 mm
+    assert np.all(hm[expected == 0] == 0.0)
+
+
+def test_sim__heightmap_handles_batches_over_16384_rays_and_rect_rescans():
+    with sim_with("kinematic") as sim:
+        add_box(sim, (0.10, 0.06, 0.05), 0.10, 0.13, 0.025)
+        fine = sim.heightmap(0.002)  # 160 x 160 = 25600 rays in chunks
+        assert fine.shape == (160, 160)
+        assert np.count_nonzero(fine > 0.049) == 50 * 30
+        coarse = sim.heightmap(0.01)
+        body = add_box(sim, (CUBE,) * 3, 0.25, 0.25, CUBE / 2, name="cube")
+        rect = sim.cell_rect(body, 0.01)
+        assert rect == (22, 28, 22, 28)
+        updated = sim.heightmap(0.01, rect, coarse)
+        np.testing.assert_array_equal(updated, sim.heightmap(0.01))
+        assert np.all(coarse[22:28, 22:28] == 0)  # the base map is not modified
+
+
+def test_sim__partial_mode_leaves_settled_objects_exactly_unmoved():
+    with sim_with("partial") as sim:
+        a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
+        sim.settle(a)
+        before = sim.object_states()[0]
+        # Lands overhanging a's edge by half its width: it would shove a in full simulation.
+        b = add_box(sim, (CUBE,) * 3, 0.1 + 0.045, 0.1, 1.5 * CUBE)
+        res = sim.settle(b)
+        after = sim.object_states()
+        assert res.steps > 0
+        np.testing.assert_array_equal(after[0].transform, before.transform)
+        assert after[1].position[2] < 1.5 * CUBE - 0.005  # the new one did tip off the edge
+
+
+def test_sim__kinematic_mode_leaves_the_object_where_put():
+    with sim_with("kinematic") as sim:
+        T = pose(0.12, 0.2, 0.1, yaw=0.3)  # in mid-air: nothing is simulated
+        body = sim.add_object([box((0.05, 0.08, 0.03))], 0.05 * 0.08 * 0.03, T, "b")
+        res = sim.settle(body)
+        assert (res.steps, res.settled, res.unstable) == (0, True, False)
+        np.testing.assert_allclose(sim.object_transform(body), T, atol=1e-12)
+
+
+def test_sim__principal_frame_round_trip_of_a_rotated_off_axis_object():
+    # An L made of two boxes, COM at the origin: its inertia axes are not the mesh axes.
+    parts = [box((0.12, 0.06, 0.06), (0.06, 0.03, 0.03)), box((0.06, 0.06, 0.06), (0.03, 0.09, 0.03))]
+    com = (0.12 * np.array([0.06, 0.03, 0.03]) + 0.06 * np.array([0.03, 0.09, 0.03])) / 0.18
+    parts = [(v - com, f) for v, f in parts]
+    with sim_with("kinematic") as sim:
+        T = pose(0.15, 0.15, 0.05, yaw=1.1)
+        body = sim.add_object(parts, 0.18 * 0.06 * 0.06, T, "L")
+        np.testing.assert_allclose(sim.object_transform(body), T, atol=1e-12)
+
+
+def test_sim__compound_parts_collide_as_separate_hulls(tmp_path):
+    # A cube dropped into the notch of an L must reach the floor, not rest on the L's hull.
+    parts = [box((0.12, 0.06, 0.06), (0.06, 0.03, 0.03)), box((0.06, 0.06, 0.06), (0.03, 0.09, 0.03))]
+    path = write_parts_obj(tmp_path / "L.obj", parts)
+    with sim_with("partial") as sim:
+        L = sim.add_object(path, 0.18 * 0.06 * 0.06, np.eye(4) @ pose(0.05, 0.05, 0.0), "L")
+        sim.freeze(L)
+        cube = add_box(sim, (0.05,) * 3, 0.05 + 0.09, 0.05 + 0.09, 0.025)
+        assert sim.settle(cube).settled
+        assert sim.object_states()[1].position[2] == pytest.approx(0.025, abs=1e-3)
+
+
+def test_sim__coincident_bodies_are_reported_unstable():
+    with sim_with() as sim:
+        add_box(sim, (CUBE,) * 3, 0.16, 0.16, CUBE / 2, clearance_m=0.0)
+        b = add_box(sim, (CUBE,) * 3, 0.16, 0.16, CUBE / 2 + 0.001, clearance_m=0.0)
+        res = sim.settle(b)
+        assert res.unstable and not res.settled and res.reason in ("energy", "speed")
+
+
+def test_sim__same_inputs_give_identical_states():
+    def run():
+        with sim_with() as sim:
+            for k in range(4):
+                body = add_box(sim, (0.05, 0.07, 0.04), 0.05 + 0.03 * k, 0.1 + 0.02 * k, 0.02 + 0.05 * k)
+                sim.settle(body)
+            return np.stack([s.transform for s in sim.object_states()])
+
+    np.testing.assert_array_equal(run(), run())
+
+
+def test_sim__render_returns_an_rgb_image_showing_the_objects():
+    with sim_with("kinematic") as sim:
+        empty = sim.render(64, 48)
+        add_box(sim, (0.1, 0.1, 0.1), 0.16, 0.16, 0.05)
+        img = sim.render(64, 48)
+    assert img.shape == (48, 64, 3) and img.dtype == np.uint8
+    assert np.abs(img.astype(int) - empty.astype(int)).sum() > 0
+
+
+def test_sim__rejects_bad_inputs():
+    with pytest.raises(ValueError, match="mode"):
+        PackingSim(Container(), replace(SimConfig(), mode="fast"))
+    with sim_with() as sim:
+        with pytest.raises(ValueError, match="volume"):
+            sim.add_object([box((0.05,) * 3)], 0.0, np.eye(4), "zero")
+        with pytest.raises(ValueError, match="4x4"):
+            sim.add_object([box((0.05,) * 3)], 1e-4, np.eye(3), "bad")
+        with pytest.raises(KeyError):
+            sim.remove_object(12345)
+
+
+def test_sim__import_prints_nothing():
+    code = "from packbench.env.sim import PackingSim; PackingSim().close()"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout == "" and out.stderr == ""
