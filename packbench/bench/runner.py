@@ -203,6 +203,16 @@ def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
     return seqs, sha
 
 
+def _drop_torn_tail(path: Path) -> None:
+    """Cut a half-written last record (a kill mid-append) so new records start on a new line."""
+    if not path.exists():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
+
+
 def _append(path: Path, rec: dict) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(rec) + "\n")
@@ -234,6 +244,7 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         make_method(m, cfg.order, cfg.checkpoint, env_cfg)
     seqs, sha = _test_set(cfg, ds, out)
     ep_path = out / "episodes.jsonl"
+    _drop_torn_tail(ep_path)
     done = {(r["method"], int(r["sequence_id"])) for r in load_episode_records(ep_path)}
     todo = [((m, s.sequence_id), (m, cfg.order, cfg.checkpoint, s.to_json(), episode_seed(cfg.seed, s.sequence_id),
                                   cfg.episode_timeout_s))

@@ -220,3 +220,269 @@ class FolderSource:
                 wanted = stem if len(groups) == 1 or node is None else f"{stem}__{node}"
                 p = dict(prov, node=node) if len(groups) > 1 else prov
                 yield make_shape(names(wanted, path.suffix.lstrip(".")), v, f, p, self.licence)
+
+
+# --------------------------------------------------------------------------- URDF
+def _origin(element) -> np.ndarray:
+    """(4, 4) transform of a URDF ``<origin xyz rpy>`` (fixed-axis roll, pitch, yaw)."""
+    import trimesh
+
+    origin = element.find("origin")
+    xyz = [float(x) for x in (origin.get("xyz", "0 0 0") if origin is not None else "0 0 0").split()]
+    rpy = [float(x) for x in (origin.get("rpy", "0 0 0") if origin is not None else "0 0 0").split()]
+    m = trimesh.transformations.euler_matrix(*rpy, axes="sxyz")
+    m[:3, 3] = xyz
+    return m
+
+
+def _resolve(filename: str, urdf: Path) -> Path:
+    """A URDF mesh filename (relative, absolute, ``file://`` or ``package://pkg/...``) as a path."""
+    name = filename.removeprefix("file://")
+    if name.startswith("package://"):
+        rest = name.removeprefix("package://")
+        tails = [rest, rest.split("/", 1)[-1]]  # the package folder may or may not be kept
+        for folder in [urdf.parent, *urdf.parent.parents][:4]:
+            for tail in tails:
+                if (folder / tail).is_file():
+                    return folder / tail
+        raise FileNotFoundError(f"{urdf}: cannot resolve {filename!r} near the URDF")
+    path = Path(name) if Path(name).is_absolute() else urdf.parent / name
+    if not path.is_file():
+        raise FileNotFoundError(f"{urdf}: mesh file {path} not found")
+    return path
+
+
+def _geometry(element, urdf: Path, split: bool) -> tuple[list[tuple[np.ndarray, np.ndarray]], dict]:
+    """Triangle pieces (link frame, metres) of one ``<visual>``/``<collision>`` and its record.
+
+    ``split=True`` splits a mesh into connected components (a VHACD collision OBJ holds one
+    convex hull per component).
+    """
+    import trimesh
+
+    geo = element.find("geometry")
+    if geo is None or not len(geo):
+        raise ValueError(f"{urdf}: a <{element.tag}> without <geometry>")
+    g = geo[0]
+    if g.tag == "mesh":
+        path = _resolve(g.get("filename", ""), urdf)
+        scale = [float(x) for x in g.get("scale", "1 1 1").split()]
+        mesh = trimesh.load_mesh(str(path), process=split)
+        pieces = mesh.split(only_watertight=False) if split else [mesh]
+        record = {"mesh": str(path), "scale": scale}
+    elif g.tag in ("box", "cylinder", "sphere"):
+        pieces = [_primitive(g)]
+        scale, record = [1.0, 1.0, 1.0], {g.tag: dict(g.attrib)}
+    else:
+        raise ValueError(f"{urdf}: unsupported geometry <{g.tag}>")
+    t = _origin(element) @ np.diag([*scale, 1.0])
+    out = [(trimesh.transform_points(np.asarray(p.vertices, np.float64), t), np.asarray(p.faces, np.int64))
+           for p in pieces if len(p.faces)]
+    return out, record
+
+
+def _primitive(g):
+    import trimesh
+
+    if g.tag == "box":
+        return trimesh.creation.box([float(x) for x in g.get("size").split()])
+    if g.tag == "cylinder":
+        return trimesh.creation.cylinder(radius=float(g.get("radius")), height=float(g.get("length")), sections=32)
+    return trimesh.creation.icosphere(subdivisions=3, radius=float(g.get("radius")))
+
+
+def _is_convex(v: np.ndarray, f: np.ndarray, tol: float = 0.01) -> bool:
+    """Closed and within ``tol`` (relative) of its convex hull's volume."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(v, f, process=True)
+    if not mesh.is_watertight or len(mesh.vertices) < 4:
+        return False
+    hull = mesh.convex_hull.volume
+    return hull > 0 and abs(abs(mesh.volume) - hull) <= tol * hull
+
+
+def _concat(pieces: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    offsets = np.cumsum([0] + [len(v) for v, _ in pieces])[:-1]
+    return np.concatenate([v for v, _ in pieces]), np.concatenate([f + o for (_, f), o in zip(pieces, offsets)])
+
+
+def _urdf_links(urdf: Path) -> list[tuple[str, list, list, dict]]:
+    """(link name, visual pieces, collision pieces, record) of every link that has geometry."""
+    import xml.etree.ElementTree as ET
+
+    out = []
+    for link in ET.parse(urdf).getroot().iter("link"):
+        visual, collision, record = [], [], {"visual": [], "collision": []}
+        for tag, pieces, split in (("visual", visual, False), ("collision", collision, True)):
+            for el in link.findall(tag):
+                got, rec = _geometry(el, urdf, split)
+                pieces.extend(got)
+                record[tag].append(rec)
+        if visual or collision:
+            out.append((link.get("name", "link"), visual, collision, record))
+    return out
+
+
+class UrdfSource:
+    """Rigid objects from URDF files: one :class:`Shape` per link that has geometry.
+
+    The shape's mesh is the link's visual geometry (all ``<visual>`` elements, each with its
+    ``<origin>`` and mesh ``scale``), or its collision geometry when it has no visual. The
+    collision geometry (every ``<collision>``, each mesh split into connected components)
+    becomes ``Shape.parts`` when every piece is convex (closed, within 1% of its hull). Joints
+    are ignored: a multi-link URDF gives one shape per link, in the link's own frame.
+
+    Args:
+        paths_or_root: a ``.urdf`` file, a folder (searched recursively, sorted) or a list.
+        licence: licence string recorded on every shape.
+        name_prefix: prepended to the URDF's file stem to form names.
+        provenance: extra keys recorded in every shape's provenance.
+    """
+
+    def __init__(self, paths_or_root: str | Path | Iterable[str | Path], licence: str = "unknown",
+                 name_prefix: str = "", provenance: dict | None = None):
+        if isinstance(paths_or_root, (str, Path)):
+            root = Path(paths_or_root).expanduser()
+            self.paths = sorted(root.rglob("*.urdf")) if root.is_dir() else [root]
+        else:
+            self.paths = [Path(p).expanduser() for p in paths_or_root]
+        self.licence, self.prefix, self.extra = licence, name_prefix, dict(provenance or {})
+
+    def describe(self) -> dict:
+        return {"kind": "urdf", "paths": [str(p) for p in self.paths], "licence": self.licence, **self.extra}
+
+    def __iter__(self) -> Iterator[Shape | Rejected]:
+        names = _Names()
+        for urdf in self.paths:
+            stem = self.prefix + urdf.stem
+            prov = {"kind": "urdf", "path": str(urdf), **self.extra}
+            try:
+                links = _urdf_links(urdf)
+            except Exception as exc:  # noqa: BLE001 - a broken URDF is a reason, not a crash
+                yield Rejected(names(stem), prov, f"unreadable URDF {urdf}: {type(exc).__name__}: {exc}")
+                continue
+            if not links:
+                yield Rejected(names(stem), prov, f"{REASON_EMPTY}: {urdf} has no link with geometry")
+            for link, visual, collision, record in links:
+                v, f = _concat(visual or collision)
+                convex = bool(collision) and all(_is_convex(pv, pf) for pv, pf in collision)
+                p = {**prov, "link": link, **record, "parts": "collision" if convex else None}
+                name = names(stem if len(links) == 1 else f"{stem}__{link}")
+                yield make_shape(name, v, f, p, self.licence, parts=tuple(collision) if convex else None)
+
+
+class RandomUrdfsSource(UrdfSource):
+    """The ~1000 ``random_urdfs`` objects shipped in ``pybullet_data`` (offline, zlib licence).
+
+    Each ``random_urdfs/NNN/NNN.urdf`` references one OBJ (scaled by the URDF, about 0.1 m
+    across) holding the object as a few VHACD convex hulls: it is the visual mesh, and its
+    components are the collision parts. Names: ``random_urdfs_NNN``.
+
+    Args:
+        limit: only the first ``limit`` objects (sorted by number).
+    """
+
+    def __init__(self, limit: int | None = None):
+        import pybullet_data
+
+        root = Path(pybullet_data.getDataPath()) / "random_urdfs"
+        if not root.is_dir():
+            raise FileNotFoundError(f"{root} not found: this pybullet wheel ships no random_urdfs")
+        paths = sorted(root.glob("[0-9][0-9][0-9]/[0-9][0-9][0-9].urdf"))[:limit]
+        super().__init__(paths, licence=PYBULLET_DATA_LICENCE, name_prefix="random_urdfs_", provenance={
+            "dataset": "pybullet_data/random_urdfs",
+            "licence_note": "pybullet_data ships with Bullet Physics under the zlib licence"})
+
+
+class ProceduralSource:
+    """Shapes from a procedural generator.
+
+    ``generator_fn(**spec)`` is called for every mapping in ``specs`` (default: once, with no
+    arguments) and may return one :class:`Shape` or an iterable of them. Shapes without a
+    provenance get ``{"kind": "procedural", "generator": <name>, "spec": spec}``; a generator
+    that raises yields a :class:`Rejected` with the exception.
+    """
+
+    def __init__(self, generator_fn: Callable[..., Any], specs: Iterable[dict] = ({},), licence: str = "CC0-1.0"):
+        self.fn, self.specs, self.licence = generator_fn, list(specs), licence
+        self.name = getattr(generator_fn, "__name__", type(generator_fn).__name__)
+
+    def describe(self) -> dict:
+        return {"kind": "procedural", "generator": self.name, "specs": self.specs, "licence": self.licence}
+
+    def __iter__(self) -> Iterator[Shape | Rejected]:
+        for i, spec in enumerate(self.specs):
+            prov = {"kind": "procedural", "generator": self.name, "spec": spec}
+            try:
+                out = self.fn(**spec)
+                shapes = [out] if isinstance(out, Shape) else list(out)
+            except Exception as exc:  # noqa: BLE001 - generator failures are recorded, not raised
+                yield Rejected(f"{self.name}_{i}", prov, f"generator {self.name}({spec}) raised {type(exc).__name__}: {exc}")
+                continue
+            for s in shapes:
+                yield make_shape(s.name, s.vertices, s.faces, s.provenance or prov, s.licence or self.licence,
+                                 parts=s.parts, category=s.category, scale=s.scale)
+
+
+# --------------------------------------------------------------------------- degenerate / scale
+def _volume_estimate(shape: Shape) -> float:
+    """m^3: the sum of convex parts, else the mesh volume when closed, else the hull volume."""
+    import trimesh
+
+    if shape.parts:
+        return float(sum(trimesh.Trimesh(v, f).convex_hull.volume for v, f in shape.parts))
+    mesh = trimesh.Trimesh(shape.vertices, shape.faces)
+    return abs(float(mesh.volume)) if mesh.is_watertight else float(mesh.convex_hull.volume)
+
+
+def is_degenerate(shape: Shape, min_thickness_ratio: float = 0.1, min_fill: float = 0.005) -> str | None:
+    """Why a shape is unfit for packing (None when it is fine).
+
+    * near-flat sheet: thinnest / widest principal extent (PCA frame, so rotation invariant)
+      below ``min_thickness_ratio``;
+    * tiny volume: volume / (largest extent)^3 below ``min_fill`` (needles, wire frames).
+    """
+    v = np.asarray(shape.vertices, np.float64)
+    axes = np.linalg.svd(v - v.mean(0), full_matrices=False)[2]
+    ext = np.ptp(v @ axes.T, axis=0)
+    if ext.max() <= 0 or ext.min() / ext.max() < min_thickness_ratio:
+        return f"near-flat sheet: principal extents {np.round(ext, 4).tolist()} m, ratio {ext.min() / max(ext.max(), 1e-300):.3f} < {min_thickness_ratio}"
+    fill = _volume_estimate(shape) / float(np.ptp(v, axis=0).max()) ** 3
+    if fill < min_fill:
+        return f"tiny volume: volume / largest extent^3 = {fill:.4f} < {min_fill}"
+    return None
+
+
+def rescale(shape: Shape, target_extent_m: float) -> Shape:
+    """Uniformly scale (about the origin) so the largest AABB extent equals ``target_extent_m``.
+
+    Parts scale with the mesh; ``Shape.scale`` is multiplied by the factor, so it keeps the
+    total scale from the source file.
+    """
+    extent = float(np.ptp(np.asarray(shape.vertices), axis=0).max())
+    if not target_extent_m > 0 or not extent > 0:
+        raise ValueError(f"{shape.name}: cannot rescale extent {extent} m to {target_extent_m} m")
+    k = target_extent_m / extent
+    parts = None if shape.parts is None else tuple((np.asarray(v) * k, f) for v, f in shape.parts)
+    return dataclasses.replace(shape, vertices=np.asarray(shape.vertices) * k, parts=parts, scale=shape.scale * k)
+
+
+def scale_for_bin(shapes: Iterable[Shape], container: Container | None = None, target_count: int = 30,
+                  utility: float = 0.4) -> float:
+    """Largest extent (m) that makes ``target_count`` typical objects fill the bin.
+
+    Rule: after scaling object i to largest extent ``e`` its volume is ``r_i e^3`` with the
+    shape's fill ratio ``r_i = V_i / L_i^3``. We want ``target_count`` objects of the median
+    ratio to occupy ``utility`` of the bin (0.4: roughly what good policies reach on irregular
+    objects), so ``e = (utility * V_C / (target_count * median r))^(1/3)``, capped at 90% of the
+    bin's smallest side so every object fits in any orientation. The default 0.32 x 0.32 x
+    0.30 m bin and ``target_count=30`` then hold on the order of 20-40 objects.
+    """
+    container = container or Container()
+    ratios = [_volume_estimate(s) / float(np.ptp(np.asarray(s.vertices), axis=0).max()) ** 3 for s in shapes]
+    ratios = [r for r in ratios if r > 0 and math.isfinite(r)]
+    if not ratios:
+        raise ValueError("scale_for_bin: no shape with a positive volume")
+    e = (utility * container.volume / (target_count * float(np.median(ratios)))) ** (1.0 / 3.0)
+    return float(min(e, 0.9 * min(container.size)))

@@ -442,10 +442,11 @@ class PackingSim:
         """
         p, s = self._p, self.s
         sx, sy, sz = self.container.size
-        # Steep enough (70 degrees down) to see most of the floor over the front wall.
-        view = p.computeViewMatrixFromYawPitchRoll([sx / 2 * s, sy / 2 * s, 0.0], 3.2 * max(sx, sy, sz) * s,
-                                                   0.0, -70.0, 0.0, 2)
-        proj = p.computeProjectionMatrixFOV(40.0, width / height, 0.01 * s, 10.0 * s)
+        # Far and narrow (little perspective), 72 degrees down: most of the floor shows over the
+        # front wall, which is 10 cm taller than the 30 cm deep bin.
+        view = p.computeViewMatrixFromYawPitchRoll([sx / 2 * s, sy / 2 * s, 0.0], 6.0 * max(sx, sy, sz) * s,
+                                                   0.0, -72.0, 0.0, 2)
+        proj = p.computeProjectionMatrixFOV(22.0, width / height, 0.01 * s, 10.0 * s)
         rgba = p.getCameraImage(int(width), int(height), view, proj, renderer=p.ER_TINY_RENDERER,
                                 physicsClientId=self._cid)[2]
         return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()

@@ -1,0 +1,106 @@
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from packbench.bench.runner import EvalConfig, episode_seed, evaluate, load_episode_records
+
+
+@pytest.fixture()
+def ds_path(blockout_dataset):
+    return str(blockout_dataset.root)
+
+
+def _cfg(ds_path, **kw):
+    base = dict(dataset=ds_path, methods=("blbf-candidates", "random-candidate"), n=3, seed=11, workers=0,
+                env={"sim": {"mode": "kinematic"}})
+    base.update(kw)
+    return EvalConfig(**base)
+
+
+def test_evaluate__same_seed_same_table(ds_path, tmp_path):
+    df1, s1 = evaluate(_cfg(ds_path), tmp_path / "a", progress=False)
+    df2, s2 = evaluate(_cfg(ds_path), tmp_path / "b", progress=False)
+    cols = ["method", "sequence_id", "utility", "n_packed", "product_utility", "termination"]
+    pd.testing.assert_frame_equal(df1[cols], df2[cols])
+    assert (tmp_path / "a" / "sequences.jsonl").read_text() == (tmp_path / "b" / "sequences.jsonl").read_text()
+    run = json.loads((tmp_path / "a" / "run.json").read_text())
+    assert run["sequences_sha256"] and run["n_sequences"] == 3 and run["methods"] == ["blbf-candidates-v0",
+                                                                                        "random-candidate-v0"]
+    for name in ("summary.csv", "summary.md", "summary.tex", "episodes.csv"):
+        assert (tmp_path / "a" / name).stat().st_size > 0
+
+
+def test_evaluate__workers_match_in_process(ds_path, tmp_path):
+    df0, _ = evaluate(_cfg(ds_path, methods=("blbf-candidates",), n=2), tmp_path / "a", progress=False)
+    df2, _ = evaluate(_cfg(ds_path, methods=("blbf-candidates",), n=2, workers=2), tmp_path / "b", progress=False)
+    assert df0["utility"].tolist() == df2["utility"].tolist()
+
+
+def test_evaluate__resumes_after_interruption(ds_path, tmp_path):
+    out = tmp_path / "run"
+    full, _ = evaluate(_cfg(ds_path), out, progress=False)
+    recs = load_episode_records(out / "episodes.jsonl")
+    # simulate a kill: keep two finished episodes and a torn half line
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    (out / "episodes.jsonl").write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])
+    resumed, _ = evaluate(_cfg(ds_path), out, progress=False)
+    assert len(resumed) == len(recs) == 6
+    assert resumed["utility"].tolist() == full["utility"].tolist()
+
+
+def test_evaluate__summary_values_match_episodes(ds_path, tmp_path):
+    df, summary = evaluate(_cfg(ds_path), tmp_path / "r", progress=False)
+    for m, g in df.groupby("method"):
+        row = summary.set_index("method").loc[m]
+        u = g["utility"].to_numpy()
+        assert row["utility_mean"] == pytest.approx(u.mean())
+        assert row["utility_var_1e3"] == pytest.approx(((u - u.mean()) ** 2).mean() * 1e3)
+        assert row["n_packed_mean"] == pytest.approx(g["n_packed"].mean())
+    best = summary["utility_mean"].max()
+    assert summary.set_index("method")["gap"].to_dict() == pytest.approx(
+        {m: (best - u) / best for m, u in summary.set_index("method")["utility_mean"].items()})
+
+
+def test_evaluate__buffered_with_lfss(ds_path, tmp_path):
+    df, _ = evaluate(_cfg(ds_path, methods=("blbf-candidates",), buffer=3, order="lfss", n=2), tmp_path / "k",
+                     progress=False)
+    assert (df["n_packed"] > 0).all()
+
+
+def test_evaluate__refuses_other_test_set_in_same_folder(ds_path, tmp_path):
+    evaluate(_cfg(ds_path, n=2), tmp_path / "r", progress=False)
+    with pytest.raises(ValueError, match="use another --out"):
+        evaluate(_cfg(ds_path, n=3), tmp_path / "r", progress=False)
+
+
+def test_episode_seed__differs_by_sequence_not_method():
+    assert episode_seed(0, 1) != episode_seed(0, 2)
+    assert episode_seed(0, 1) == episode_seed(0, 1)
+
+
+def test_evaluate__ray_backend_matches_local(ds_path, tmp_path):
+    pytest.importorskip("ray")
+    local, _ = evaluate(_cfg(ds_path, n=2), tmp_path / "l", progress=False)
+    ray_df, _ = evaluate(_cfg(ds_path, n=2, backend="ray"), tmp_path / "r", progress=False)
+    cols = ["method", "sequence_id", "utility", "n_packed"]
+    pd.testing.assert_frame_equal(local[cols], ray_df[cols])
+
+
+def test_render_and_report__write_readable_pngs(ds_path, tmp_path):
+    from PIL import Image
+
+    from packbench.bench.render import render_episode
+    from packbench.bench.report import write_report
+
+    out = tmp_path / "r"
+    df, _ = evaluate(_cfg(ds_path, n=1), out, progress=False)
+    png, gif = render_episode(out, 0, "blbf-candidates", (160, 120))
+    img = np.asarray(Image.open(png))
+    assert img.shape[:2] == (120, 160) and img.std() > 5
+    n_packed = int(df[df.method == "blbf-candidates-v0"]["n_packed"].iloc[0])
+    assert 2 <= Image.open(gif).n_frames <= n_packed + 1  # Pillow merges identical consecutive frames
+    _, paths = write_report(df, out)
+    pngs = sorted(out.glob("*.png"))
+    assert len(pngs) >= 4
