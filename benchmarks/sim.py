@@ -1,17 +1,23 @@
 """Settle-time benchmark of :class:`packbench.env.sim.PackingSim` (issue 4, "Speed").
 
-Drops boxes one by one into the default 0.32 x 0.32 x 0.30 m bin and times each ``settle()``
-(wall clock, one core). Placements are chosen like a greedy policy would: on a 2 cm grid of
-front-left-bottom corners and both axis-aligned yaws, compute the landing height from the
-ray-cast container heightmap (1 cm cells), keep the 6 lowest feasible spots and pick one at random,
-then release it ``release_clearance_m`` above the landing height. Rows report placements made
-while the bin is "half full" (25-60 % of its volume packed, ~15 mixed boxes) and over all
-placements. Item sets: 6 cm cubes (BlockOut's cell) and mixed boxes of 4-15 cm sides.
+Drops objects one by one into the default 0.32 x 0.32 x 0.30 m bin and times each ``settle()``
+(wall clock and CPU time of this process; PyBullet runs on one core). Placements are chosen like
+a greedy policy would: on a 2 cm grid of front-left-bottom corners and both axis-aligned yaws,
+the landing height is the maximum of the ray-cast container heightmap (1 cm cells) over the
+rotated AABB footprint; one of the 6 lowest feasible spots is picked at random and the object is
+released ``release_clearance_m`` above it. Rows report placements made while the bin is "half
+full" (25-60 % of its volume packed: ~15 mixed boxes) and over all placements of the episodes.
+
+Item sets: ``cubes`` (6 cm, BlockOut's cell), ``mixed`` (10 boxes with 4-15 cm sides),
+``blockout`` (SPEC §8's 8 flat polycubes, one convex part per cube: compound shapes) and
+``rocks`` (10 irregular convex polytopes on a flat base: they slide and tip). Wall-clock times
+on a shared machine are noisy; the CPU column is the better estimate of an idle core.
 
 Usage::
 
-    python benchmarks/sim.py                      # the table recorded in benchmarks/RESULTS.md
-    python benchmarks/sim.py --placements 20 --set check_every=4 --set time_step_s=0.005
+    python benchmarks/sim.py                                   # every item set and mode
+    python benchmarks/sim.py --items cubes,mixed --placements 40
+    python benchmarks/sim.py --modes full --set solver_iterations=30   # any SimConfig field
 """
 
 from __future__ import annotations
@@ -51,13 +57,7 @@ def _item(name, parts):
     """Shift parts so the centre of mass (uniform density) is at the origin; add volume, AABB."""
     from packbench.env.sim import mass_properties
 
-    vol = 0.0
-    com = np.zeros(3)
-    for v, f in parts:
-        pv, _ = mass_properties([(v, f)])
-        vol += pv
-        com += pv * v.mean(axis=0)  # parts here are boxes / near-symmetric: centroid ~ vertex mean
-    com /= vol
+    vol, com, _ = mass_properties(parts)
     parts = [(v - com, f) for v, f in parts]
     pts = np.concatenate([v for v, _ in parts])
     return dict(name=name, parts=parts, volume=vol, lo=pts.min(0), hi=pts.max(0))
@@ -80,9 +80,10 @@ def item_catalog(kind: str, rng: np.random.Generator) -> list[dict]:
         out = []
         for k in range(10):
             size = rng.uniform(0.05, 0.13, 3)
-            base = np.array([[x, y, 0.0] for x in (0, 1) for y in (0, 1)]) * [size[0], size[1], 0]
-            base = (base - [size[0] / 2, size[1] / 2, 0]) * rng.uniform(0.6, 1.0) + [size[0] / 2, size[1] / 2, 0]
-            top = rng.uniform(0, 1, (14, 3)) * size * [1, 1, 1] + [0, 0, 0.2 * size[2]]
+            half = np.array([size[0] / 2, size[1] / 2, 0.0])
+            corners = np.array([[x, y, 0.0] for x in (-1, 1) for y in (-1, 1)]) * half
+            base = corners * rng.uniform(0.6, 1.0) + half  # a flat face: the resting pose
+            top = rng.uniform(0, 1, (14, 3)) * size + [0, 0, 0.2 * size[2]]
             v = np.concatenate([base, np.minimum(top, size)])
             v = v[ConvexHull(v).vertices]
             out.append(_item(f"rock{k}", [(v, ConvexHull(v).simplices)]))
@@ -141,7 +142,7 @@ def run_episode(sim, catalog, rng, dh=0.01):
         t_map = time.perf_counter() - t1
         records.append(dict(t=dt, steps=res.steps, settled=res.settled, unstable=res.unstable,
                             n=n_before, fill=packed / sim.container.volume, t_map=t_map, cpu=cpu,
-                            pen=sim.max_penetration()))
+                            pen=sim.max_penetration() if sim.cfg.mode == "full" else math.nan))
         packed += item["volume"]
         if res.unstable or sim.out_of_bounds():
             break
@@ -159,9 +160,10 @@ def summarise(records, label):
     n = np.mean([r["n"] for r in records])
     tm = np.median([r["t_map"] for r in records]) * 1e3
     cpu = np.median([r["cpu"] for r in records]) * 1e3
-    pen = np.max([r["pen"] for r in records]) * 1e3
+    pen = np.max([r["pen"] for r in records]) * 1e3  # nan outside full mode: frozen bodies have no contacts
     return (f"| {label} | {len(records)} | {n:.1f} | {np.median(t):.1f} | {np.percentile(t, 90):.1f} | "
-            f"{cpu:.1f} | {np.median(steps):.0f} | {settled:.0f}% / {unstable:.0f}% | {pen:.2f} | {tm:.2f} |")
+            f"{cpu:.1f} | {np.median(steps):.0f} | {settled:.0f}% / {unstable:.0f}% | "
+            f"{'-' if math.isnan(pen) else f'{pen:.2f}'} | {tm:.2f} |")
 
 
 def main(argv=None) -> int:
@@ -169,7 +171,7 @@ def main(argv=None) -> int:
     ap.add_argument("--placements", type=int, default=40, help="half-full placements per row")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--modes", default="full,partial,kinematic")
-    ap.add_argument("--items", default="cubes,mixed")
+    ap.add_argument("--items", default="cubes,mixed,blockout,rocks")
     ap.add_argument("--set", action="append", default=[], help="SimConfig override key=value")
     args = ap.parse_args(argv)
     from packbench.env.sim import PackingSim

@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["reconstruct", "simplify_to_budget", "sample_surface", "SurfaceDistance", "EmptyReconstruction"]
+__all__ = ["reconstruct", "simplify_to_budget", "sample_surface", "cluster", "areas", "to_manifold",
+           "SurfaceDistance", "EmptyReconstruction"]
 
 _PAD = 2  # empty grid layers around the object, so marching cubes always closes the surface
 _SEED = 0  # sampling is seeded: the same mesh always gives the same field and QA numbers
@@ -42,7 +43,8 @@ def areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
 
 
-def sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator,
+                   area: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted uniform surface samples.
 
     Args:
@@ -50,11 +52,12 @@ def sample_surface(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generato
         f: (F, 3) int faces.
         n: number of samples.
         rng: the generator (the only randomness used).
+        area: (F,) face areas when already known (saves a pass over a big mesh).
 
     Returns:
         points (n, 3) float64 and the index (n,) of the face each lies on.
     """
-    area = areas(v, f)
+    area = areas(v, f) if area is None else area
     idx = np.searchsorted(np.cumsum(area), rng.random(n) * area.sum()).clip(0, len(f) - 1)
     a, b = rng.random((2, n))
     flip = a + b > 1
@@ -73,8 +76,9 @@ class SurfaceDistance:
     def __init__(self, v: np.ndarray, f: np.ndarray, spacing: float, max_samples: int = 300_000):
         from scipy.spatial import cKDTree
 
-        n = int(np.clip(areas(v, f).sum() / spacing**2, 10_000, max_samples))
-        self.samples, _ = sample_surface(v, f, n, np.random.default_rng(_SEED))
+        area = areas(v, f)
+        n = int(np.clip(area.sum() / spacing**2, 10_000, max_samples))
+        self.samples, _ = sample_surface(v, f, n, np.random.default_rng(_SEED), area)
         self.tree = cKDTree(self.samples)
 
     def __call__(self, pts: np.ndarray) -> np.ndarray:
@@ -121,7 +125,7 @@ def reconstruct(v: np.ndarray, f: np.ndarray, h: float, cfg, method: str):
     """
     info = {}
     if len(f) > cfg.max_input_faces:
-        v, f = _cluster(v, f, 0.5 * h)
+        v, f = cluster(v, f, 0.5 * h)
         info["clustered_faces"] = int(len(f))
     cv, cf = _caps(v, f)
     info["holes_capped"] = int(len(cv) - len(v))
@@ -144,7 +148,7 @@ def reconstruct(v: np.ndarray, f: np.ndarray, h: float, cfg, method: str):
     return man, info
 
 
-def _cluster(v: np.ndarray, f: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray]:
+def cluster(v: np.ndarray, f: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray]:
     """Vertex clustering: one vertex (the mean) per cell of side ``pitch``; drops collapsed faces.
 
     Duplicate faces are kept on purpose: a face collapsing onto an edge removes two uses of

@@ -200,6 +200,10 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
     verified = keep_verified(verified_all) if cfg.verify.enabled else verified_all
     if not verified:
         raise ValueError(f"none of {len(raw)} stable pose(s) survived the simulator check")
+    # A pose that topples in the simulator is not a resting state: its quasi-static mass goes to
+    # the survivors in proportion (renormalised), so kept probabilities always sum to 1.
+    total = sum(p.probability for p in verified)
+    verified = [StablePose(p.transform, p.probability / total, p.evidence, p.merged) for p in verified]
     lap("verify")
 
     kept_json, _ = cache.get_or_compute(
@@ -219,6 +223,7 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
     lap("write")
 
     qa = dict(wt.qa)
+    qa.pop("seconds", None)  # timings live in timings.json: the manifest holds content only
     qa.update({"watertight_method": wt.method, "decomposition": decomp_method,
                "parts_volume_ratio": float(sum(trimesh.Trimesh(v, f).volume for v, f in parts) / mesh.volume)})
     obj = PreparedObject(

@@ -45,8 +45,6 @@ MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
 REASON_NAN = "NaN/inf vertices"
 REASON_EMPTY = "empty mesh"
 REASON_SHEET = "zero-volume sheet"
-#: pybullet_data ships inside the pybullet wheel, under Bullet Physics' zlib licence.
-PYBULLET_DATA_LICENCE = "Zlib"
 _SHEET_RATIO = 1e-6  # thinnest / widest principal extent below which a mesh is a flat sheet
 _SAFE = re.compile(r"[^A-Za-z0-9_.\-]+")
 
@@ -59,6 +57,15 @@ class Rejected:
     name: str
     source: dict
     reason: str
+
+
+def __getattr__(name: str) -> Any:
+    """``UrdfSource`` and ``RandomUrdfsSource`` live in :mod:`packbench.datasets.urdf` (PEP 562)."""
+    if name in ("UrdfSource", "RandomUrdfsSource", "PYBULLET_DATA_LICENCE"):
+        from packbench.datasets import urdf
+
+        return getattr(urdf, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # --------------------------------------------------------------------------- sanitising
@@ -220,179 +227,6 @@ class FolderSource:
                 wanted = stem if len(groups) == 1 or node is None else f"{stem}__{node}"
                 p = dict(prov, node=node) if len(groups) > 1 else prov
                 yield make_shape(names(wanted, path.suffix.lstrip(".")), v, f, p, self.licence)
-
-
-# --------------------------------------------------------------------------- URDF
-def _origin(element) -> np.ndarray:
-    """(4, 4) transform of a URDF ``<origin xyz rpy>`` (fixed-axis roll, pitch, yaw)."""
-    import trimesh
-
-    origin = element.find("origin")
-    xyz = [float(x) for x in (origin.get("xyz", "0 0 0") if origin is not None else "0 0 0").split()]
-    rpy = [float(x) for x in (origin.get("rpy", "0 0 0") if origin is not None else "0 0 0").split()]
-    m = trimesh.transformations.euler_matrix(*rpy, axes="sxyz")
-    m[:3, 3] = xyz
-    return m
-
-
-def _resolve(filename: str, urdf: Path) -> Path:
-    """A URDF mesh filename (relative, absolute, ``file://`` or ``package://pkg/...``) as a path."""
-    name = filename.removeprefix("file://")
-    if name.startswith("package://"):
-        rest = name.removeprefix("package://")
-        tails = [rest, rest.split("/", 1)[-1]]  # the package folder may or may not be kept
-        for folder in [urdf.parent, *urdf.parent.parents][:4]:
-            for tail in tails:
-                if (folder / tail).is_file():
-                    return folder / tail
-        raise FileNotFoundError(f"{urdf}: cannot resolve {filename!r} near the URDF")
-    path = Path(name) if Path(name).is_absolute() else urdf.parent / name
-    if not path.is_file():
-        raise FileNotFoundError(f"{urdf}: mesh file {path} not found")
-    return path
-
-
-def _geometry(element, urdf: Path, split: bool) -> tuple[list[tuple[np.ndarray, np.ndarray]], dict]:
-    """Triangle pieces (link frame, metres) of one ``<visual>``/``<collision>`` and its record.
-
-    ``split=True`` splits a mesh into connected components (a VHACD collision OBJ holds one
-    convex hull per component).
-    """
-    import trimesh
-
-    geo = element.find("geometry")
-    if geo is None or not len(geo):
-        raise ValueError(f"{urdf}: a <{element.tag}> without <geometry>")
-    g = geo[0]
-    if g.tag == "mesh":
-        path = _resolve(g.get("filename", ""), urdf)
-        scale = [float(x) for x in g.get("scale", "1 1 1").split()]
-        mesh = trimesh.load_mesh(str(path), process=split)
-        pieces = mesh.split(only_watertight=False) if split else [mesh]
-        record = {"mesh": str(path), "scale": scale}
-    elif g.tag in ("box", "cylinder", "sphere"):
-        pieces = [_primitive(g)]
-        scale, record = [1.0, 1.0, 1.0], {g.tag: dict(g.attrib)}
-    else:
-        raise ValueError(f"{urdf}: unsupported geometry <{g.tag}>")
-    t = _origin(element) @ np.diag([*scale, 1.0])
-    out = [(trimesh.transform_points(np.asarray(p.vertices, np.float64), t), np.asarray(p.faces, np.int64))
-           for p in pieces if len(p.faces)]
-    return out, record
-
-
-def _primitive(g):
-    import trimesh
-
-    if g.tag == "box":
-        return trimesh.creation.box([float(x) for x in g.get("size").split()])
-    if g.tag == "cylinder":
-        return trimesh.creation.cylinder(radius=float(g.get("radius")), height=float(g.get("length")), sections=32)
-    return trimesh.creation.icosphere(subdivisions=3, radius=float(g.get("radius")))
-
-
-def _is_convex(v: np.ndarray, f: np.ndarray, tol: float = 0.01) -> bool:
-    """Closed and within ``tol`` (relative) of its convex hull's volume."""
-    import trimesh
-
-    mesh = trimesh.Trimesh(v, f, process=True)
-    if not mesh.is_watertight or len(mesh.vertices) < 4:
-        return False
-    hull = mesh.convex_hull.volume
-    return hull > 0 and abs(abs(mesh.volume) - hull) <= tol * hull
-
-
-def _concat(pieces: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    offsets = np.cumsum([0] + [len(v) for v, _ in pieces])[:-1]
-    return np.concatenate([v for v, _ in pieces]), np.concatenate([f + o for (_, f), o in zip(pieces, offsets)])
-
-
-def _urdf_links(urdf: Path) -> list[tuple[str, list, list, dict]]:
-    """(link name, visual pieces, collision pieces, record) of every link that has geometry."""
-    import xml.etree.ElementTree as ET
-
-    out = []
-    for link in ET.parse(urdf).getroot().iter("link"):
-        visual, collision, record = [], [], {"visual": [], "collision": []}
-        for tag, pieces, split in (("visual", visual, False), ("collision", collision, True)):
-            for el in link.findall(tag):
-                got, rec = _geometry(el, urdf, split)
-                pieces.extend(got)
-                record[tag].append(rec)
-        if visual or collision:
-            out.append((link.get("name", "link"), visual, collision, record))
-    return out
-
-
-class UrdfSource:
-    """Rigid objects from URDF files: one :class:`Shape` per link that has geometry.
-
-    The shape's mesh is the link's visual geometry (all ``<visual>`` elements, each with its
-    ``<origin>`` and mesh ``scale``), or its collision geometry when it has no visual. The
-    collision geometry (every ``<collision>``, each mesh split into connected components)
-    becomes ``Shape.parts`` when every piece is convex (closed, within 1% of its hull). Joints
-    are ignored: a multi-link URDF gives one shape per link, in the link's own frame.
-
-    Args:
-        paths_or_root: a ``.urdf`` file, a folder (searched recursively, sorted) or a list.
-        licence: licence string recorded on every shape.
-        name_prefix: prepended to the URDF's file stem to form names.
-        provenance: extra keys recorded in every shape's provenance.
-    """
-
-    def __init__(self, paths_or_root: str | Path | Iterable[str | Path], licence: str = "unknown",
-                 name_prefix: str = "", provenance: dict | None = None):
-        if isinstance(paths_or_root, (str, Path)):
-            root = Path(paths_or_root).expanduser()
-            self.paths = sorted(root.rglob("*.urdf")) if root.is_dir() else [root]
-        else:
-            self.paths = [Path(p).expanduser() for p in paths_or_root]
-        self.licence, self.prefix, self.extra = licence, name_prefix, dict(provenance or {})
-
-    def describe(self) -> dict:
-        return {"kind": "urdf", "paths": [str(p) for p in self.paths], "licence": self.licence, **self.extra}
-
-    def __iter__(self) -> Iterator[Shape | Rejected]:
-        names = _Names()
-        for urdf in self.paths:
-            stem = self.prefix + urdf.stem
-            prov = {"kind": "urdf", "path": str(urdf), **self.extra}
-            try:
-                links = _urdf_links(urdf)
-            except Exception as exc:  # noqa: BLE001 - a broken URDF is a reason, not a crash
-                yield Rejected(names(stem), prov, f"unreadable URDF {urdf}: {type(exc).__name__}: {exc}")
-                continue
-            if not links:
-                yield Rejected(names(stem), prov, f"{REASON_EMPTY}: {urdf} has no link with geometry")
-            for link, visual, collision, record in links:
-                v, f = _concat(visual or collision)
-                convex = bool(collision) and all(_is_convex(pv, pf) for pv, pf in collision)
-                p = {**prov, "link": link, **record, "parts": "collision" if convex else None}
-                name = names(stem if len(links) == 1 else f"{stem}__{link}")
-                yield make_shape(name, v, f, p, self.licence, parts=tuple(collision) if convex else None)
-
-
-class RandomUrdfsSource(UrdfSource):
-    """The ~1000 ``random_urdfs`` objects shipped in ``pybullet_data`` (offline, zlib licence).
-
-    Each ``random_urdfs/NNN/NNN.urdf`` references one OBJ (scaled by the URDF, about 0.1 m
-    across) holding the object as a few VHACD convex hulls: it is the visual mesh, and its
-    components are the collision parts. Names: ``random_urdfs_NNN``.
-
-    Args:
-        limit: only the first ``limit`` objects (sorted by number).
-    """
-
-    def __init__(self, limit: int | None = None):
-        import pybullet_data
-
-        root = Path(pybullet_data.getDataPath()) / "random_urdfs"
-        if not root.is_dir():
-            raise FileNotFoundError(f"{root} not found: this pybullet wheel ships no random_urdfs")
-        paths = sorted(root.glob("[0-9][0-9][0-9]/[0-9][0-9][0-9].urdf"))[:limit]
-        super().__init__(paths, licence=PYBULLET_DATA_LICENCE, name_prefix="random_urdfs_", provenance={
-            "dataset": "pybullet_data/random_urdfs",
-            "licence_note": "pybullet_data ships with Bullet Physics under the zlib licence"})
 
 
 class ProceduralSource:

@@ -78,7 +78,8 @@ def make_watertight(shape: Shape, cfg: WatertightConfig | None = None) -> Watert
         v, f, cleanup = _clean(*_validated(shape))
         method, out, before = _route(shape, v, f, cleanup, cfg)
         h = float(np.ptp(v, axis=0).max()) / cfg.resolution
-        qa = _qa(v, f, out, h, cfg, before, identical=out[0] is v and out[1] is f)
+        # pass keeps the geometry (clean-up is lossless), so its distances are zero exactly
+        qa = _qa(v, f, out, h, cfg, before, identical=method == "pass" and "simplify_tol_m" not in out[2])
     except (WatertightError, fusion.EmptyReconstruction) as exc:
         raise WatertightError(f"{shape.name}: {exc}") from None
     qa.update(method=method, cleanup=cleanup, seconds=round(time.perf_counter() - t0, 4))
@@ -90,25 +91,30 @@ def make_watertight(shape: Shape, cfg: WatertightConfig | None = None) -> Watert
 
 def _route(shape: Shape, v: np.ndarray, f: np.ndarray, cleanup: dict, cfg: WatertightConfig):
     """Choose pass / union / tsdf / voxel; returns ``(method, (v, f, info), before)``."""
+    import manifold3d as m3d
+
     h = float(np.ptp(v, axis=0).max()) / cfg.resolution
-    f, closed, consistent, labels, n_bodies = _orient(v, f, cleanup)
-    before = {"faces": int(len(f)), "vertices": int(len(v)), "extents": _extents(v),
-              "components": n_bodies, "watertight": bool(closed and consistent), "volume": None}
-    solid = closed and consistent and n_bodies == 1
-    if solid and _self_intersecting(v, f):
+    topo = _orient(v, f, cleanup)
+    f, n_bodies = topo.faces, len(topo.volumes)
+    solid = topo.consistent and n_bodies == 1 and topo.volumes[0] > 0
+    before = {"faces": int(len(f)), "vertices": int(len(v)), "extents": _extents(v), "components": n_bodies,
+              "watertight": bool(topo.consistent), "volume": None}
+    if solid and _self_intersecting(*((v, f) if len(f) <= cfg.max_input_faces else fusion.cluster(v, f, h / 2))):
         cleanup["self_intersecting"] = True  # its volume means nothing: fuse it
         solid = False
     if solid:
-        before["volume"] = _signed_volume(v, f)
-    if cfg.backend == "auto" and solid and before["volume"] > 0 and _manifold_ok(v, f):
+        before["volume"] = float(topo.volumes[0])
+    man = fusion.to_manifold(v, f) if cfg.backend == "auto" and solid else None
+    if man is not None and man.status() == m3d.Error.NoError and man.volume() > 0:
         if len(f) <= cfg.max_pass_faces:
             return "pass", (v, f, {}), before
-        return "pass", _finish(fusion.to_manifold(v, f), cfg, h), before
+        return "pass", _finish(man, cfg, h), before
     if cfg.backend == "auto" and shape.parts:
         weld = _WELD_REL * h * cfg.resolution
         return "union", _finish(_union([_part_manifold(pv, weld) for pv, _ in shape.parts]), cfg, h), before
-    if cfg.backend == "auto" and closed and consistent and n_bodies > 1:
-        bodies = [fusion.to_manifold(v, f[labels == k]) for k in range(n_bodies)]
+    if cfg.backend == "auto" and topo.consistent and n_bodies > 1:
+        # sealed cavities (inward bodies) are left out of the union, i.e. filled
+        bodies = [fusion.to_manifold(v, f[topo.labels == k]) for k in range(n_bodies) if topo.volumes[k] > 0]
         return "union", _finish(_union(bodies), cfg, h), before
     method = "voxel" if cfg.backend == "voxel" else "tsdf"
     man, info = fusion.reconstruct(v, f, h, cfg, method)
@@ -185,10 +191,20 @@ def _edge_keys(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return s[:, 0] * n + s[:, 1], e[:, 0] * n + e[:, 1]
 
 
-def _orient(v: np.ndarray, f: np.ndarray, info: dict):
-    """Edge topology; makes a closed mesh's winding consistent and outward (volume > 0).
+@dataclass
+class _Topology:
+    faces: np.ndarray  # (m, 3), re-wound / flipped where that was possible
+    closed: bool  # every edge used by exactly two faces
+    consistent: bool  # ... in opposite directions
+    labels: np.ndarray  # (m,) body of each face
+    volumes: np.ndarray  # (bodies,) signed volume of each body, m^3 (0 when not consistent)
 
-    Returns ``(faces, closed, consistent, body label per face, body count)``.
+
+def _orient(v: np.ndarray, f: np.ndarray, info: dict) -> _Topology:
+    """Edge topology; makes a closed mesh's winding consistent and its bodies outward.
+
+    A body of negative volume is flipped unless it lies inside another body's bounding box:
+    then it is a sealed cavity (a hollow shell's inner wall), kept inward and later filled.
     """
     undirected, directed = _edge_keys(f)
     _, counts = np.unique(undirected, return_counts=True)
@@ -204,14 +220,29 @@ def _orient(v: np.ndarray, f: np.ndarray, info: dict):
             info["rewound_faces"] = int((f2 != f).any(axis=1).sum())
             f, consistent = f2, True
     labels, n = _bodies(v, f)
-    if consistent:
-        vol = np.bincount(labels, weights=_face_volumes(v, f), minlength=n)
-        if (vol < 0).any():  # inverted bodies (normals pointing in): flip each one
-            flip = vol[labels] < 0
-            f = f.copy()
-            f[flip] = f[flip][:, ::-1]
-            info["flipped_bodies"] = int((vol < 0).sum())
-    return f, closed, consistent, labels, n
+    vol = np.bincount(labels, weights=_face_volumes(v, f), minlength=n) if consistent else np.zeros(n)
+    flip = (vol < 0) & ~_nested(v, f, labels, n)
+    if flip.any():
+        f = f.copy()
+        f[flip[labels]] = f[flip[labels]][:, ::-1]
+        vol = np.where(flip, -vol, vol)
+        info["flipped_bodies"] = int(flip.sum())
+    if (vol < 0).any():
+        info["filled_cavities"] = int((vol < 0).sum())
+    return _Topology(f, closed, consistent, labels, vol)
+
+
+def _nested(v: np.ndarray, f: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """(n,) True for bodies whose bounding box lies strictly inside another body's."""
+    if n == 1 or n > 2000:  # one body, or too many for the n^2 test (then: none nested)
+        return np.zeros(n, bool)
+    corners = v[f].reshape(-1, 3)
+    lab = np.repeat(labels, 3)
+    lo, hi = np.full((n, 3), np.inf), np.full((n, 3), -np.inf)
+    np.minimum.at(lo, lab, corners)
+    np.maximum.at(hi, lab, corners)
+    inside = (lo[:, None] > lo[None]).all(-1) & (hi[:, None] < hi[None]).all(-1)  # [b, a]: b in a
+    return inside.any(axis=1)
 
 
 def _bodies(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, int]:
@@ -246,7 +277,8 @@ def _self_intersecting(v: np.ndarray, f: np.ndarray, n: int = 256) -> bool:
     Winding numbers along a ray are the signed count of crossings; a point counted twice
     inside (overlapping folds) or -1 (an inverted pocket) proves a self-intersection. Each
     point is cast along three random directions and must agree in two, so a ray grazing an
-    edge (counted twice) cannot raise a false alarm.
+    edge (counted twice) cannot raise a false alarm. Huge meshes are probed after vertex
+    clustering, which keeps face orientations and so the winding numbers away from the surface.
     """
     import trimesh
 
@@ -266,13 +298,6 @@ def _self_intersecting(v: np.ndarray, f: np.ndarray, n: int = 256) -> bool:
 
 
 # --------------------------------------------------------------------------- manifold3d
-def _manifold_ok(v: np.ndarray, f: np.ndarray) -> bool:
-    import manifold3d as m3d
-
-    man = fusion.to_manifold(v, f)
-    return man.status() == m3d.Error.NoError and man.volume() > 0
-
-
 def _part_manifold(v: np.ndarray, weld: float):
     """A convex source part grown by at least ``weld`` metres (Minkowski sum with an octahedron).
 

@@ -60,8 +60,8 @@ def quiet_fds(*fds: int):
         os.close(devnull)
 
 
-def mass_properties(parts: Sequence[Part]) -> tuple[float, np.ndarray]:
-    """Volume and inertia of a union of convex parts with unit density, about the origin.
+def mass_properties(parts: Sequence[Part]) -> tuple[float, np.ndarray, np.ndarray]:
+    """Volume, centroid and inertia of a union of convex parts of unit density.
 
     Each part is replaced by the convex hull of its vertices (the shape Bullet simulates);
     overlaps between parts are counted twice, as CoACD parts barely overlap.
@@ -70,11 +70,12 @@ def mass_properties(parts: Sequence[Part]) -> tuple[float, np.ndarray]:
         parts: ``[(vertices (n, 3) metres, faces (m, 3)), ...]``.
 
     Returns:
-        ``(volume m^3, inertia (3, 3) m^5)``: multiply the inertia by a density for kg m^2.
+        ``(volume m^3, centroid (3,) m, inertia (3, 3) m^5 about the origin)``; multiply the
+        inertia by a density for kg m^2.
     """
     from scipy.spatial import ConvexHull, QhullError
 
-    volume, second = 0.0, np.zeros((3, 3))
+    volume, first, second = 0.0, np.zeros(3), np.zeros((3, 3))
     for v, _ in parts:
         v = np.asarray(v, dtype=np.float64)
         try:
@@ -90,9 +91,10 @@ def mass_properties(parts: Sequence[Part]) -> tuple[float, np.ndarray]:
         # integral of x x^T over a tetrahedron = V/20 (sum_i v_i v_i^T + (sum_i v_i)(sum_i v_i)^T)
         cov = np.einsum("tki,tkj->tij", corners, corners) + np.einsum("ti,tj->tij", s, s)
         second += np.einsum("t,tij->ij", vol / 20.0, cov)
+        first += (vol / 4.0) @ s
         volume += float(vol.sum())
     inertia = np.trace(second) * np.eye(3) - second
-    return volume, inertia
+    return volume, first / volume if volume > 0 else first, inertia
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,7 +145,7 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
         raise ValueError(f"{where}: no convex parts given")
     if not volume > 0:
         raise ValueError(f"{where}: volume must be > 0 m^3, got {volume}")
-    part_volume, inertia = mass_properties(parts)
+    part_volume, _, inertia = mass_properties(parts)  # the origin is the centre of mass by contract
     if part_volume <= 0:
         raise ValueError(f"{where}: the convex parts enclose no volume")
     mass = density * volume

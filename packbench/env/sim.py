@@ -1,35 +1,49 @@
 """PyBullet physics of the packing bin: bodies from convex parts, settling, heightmaps, images.
 
-Everything that enters or leaves :class:`PackingSim` is in metres, seconds and radians; a pose is
-the 4x4 transform of an object's mesh frame (centre of mass at its origin) in the world, whose
-container spans ``[0, Sx] x [0, Sy] x [0, Sz]`` with the floor's top face at ``z = 0``.
+Everything entering or leaving :class:`PackingSim` is in metres, seconds and radians. A pose is
+the 4x4 transform of an object's mesh frame (centre of mass at its origin) in the world; the bin
+spans ``[0, Sx] x [0, Sy] x [0, Sz]``, the floor's top face is ``z = 0``, the walls are 5 cm thick
+and Sz + 10 cm tall, and the floor extends well beyond them (a fallen object lands and is then
+reported out of bounds).
 
-Choices, and the measurements behind them (``benchmarks/sim.py``; one core of the dev box):
+Choices, measured on the 2-core dev machine (CPU time of one process; piles from
+``benchmarks/sim.py``, dt = 1/240 s unless stated):
 
-* **World scale 10.** Bullet's absolute tolerances are tuned for objects of ~1 unit: a convex hull
-  is inflated by its collision margin (default 0.001 units), contacts are kept up to 0.02 units
-  away, and the split-impulse threshold is 0.04 units. In metres a 6 cm cube therefore rests
-  1.0 mm *above* the floor and a 2-cube stack 3.0 mm high, errors that accumulate up a pile and
-  show in the heightmap. Inside PyBullet lengths are multiplied by ``world_scale`` = 10 and
-  gravity likewise (-98.1 units/s^2), so time, masses and friction stay real; the same cube
-  then rests 0.1 mm high (0.3 mm for the stack), the collision margin is ``collision_margin_m``
-  = 0.1 mm real, and rest is reached without jitter (residual speed < 1e-4 m/s). (The reference
-  code scales by 100 and keeps g = 10, i.e. gravity 98x too weak: things fall in slow motion.)
-* **Time step 1/240 s, 50 solver iterations** (Bullet defaults): see the module's measured
-  numbers in ``benchmarks/RESULTS.md``.
-* **Bodies** are single rigid bodies in maximal coordinates (cheaper than a Featherstone
-  multibody with one link). The collision shape is the compound of the object's convex parts,
-  loaded from one OBJ file with one ``o`` group per hull (PyBullet makes a hull per group) and
-  cached per object name. The body frame is the object's principal inertia frame at its centre of
-  mass, so the inertia tensor of the uniform-density parts is exact, not Bullet's AABB estimate.
-* **Settle rule**: step ``check_every`` steps at a time; the scene is at rest once every checked
-  body's linear speed is below ``linear_speed_tol`` and its angular speed below
-  ``angular_speed_tol`` for ``rest_checks`` consecutive checks, after at least
-  ``min_sim_time_s``; ``max_sim_time_s`` caps it. Checked bodies: all dynamic ones in ``full``
-  mode, only the new one in ``partial`` mode (the others are frozen), none in ``kinematic``.
+* **Collision margin 0.1 mm, world scale 10.** Bullet inflates a convex hull by its margin
+  (0.001 units by default): in metres a 6 cm cube rests 1.0 mm above the floor and a two-cube
+  stack 3.0 mm high, an error that accumulates up a pile. With ``collision_margin_m`` = 1e-4 the
+  same cube rests 0.09 mm high, at either scale. Lengths inside PyBullet are still multiplied by
+  ``world_scale`` = 10, with gravity scaled alike (-98.1 units/s^2) so time, masses and friction
+  stay real, because Bullet keeps speculative contacts up to 0.02 *units* away: 2 cm in metres,
+  2 mm at x10. In a 57-cube pile that is 888 vs 743 contact points and 3.2 vs 2.45 ms per step
+  (rocks: 1.26 vs 1.06 ms). (The reference code scales by 100 but keeps g = 10: gravity 98x too
+  weak, so everything falls in slow motion.)
+* **50 solver iterations, contact ERP 0.2** (Bullet's defaults). Deepest penetration in a settled
+  pile: 0.07 mm (57 cubes) / 0.11 mm (38 rocks) at 50 iterations, 0.18 / 0.45 mm at 30,
+  0.39 / 0.39 mm at 20, for 2.45 / 1.97 / 1.36 ms per step (cubes). dt = 1/120 s gave 1.7 mm.
+* **Friction anchors on.** Without them resting objects creep: one second after a placement was
+  declared settled, 23 % of rock placements had moved by > 1 mm more (p90 3.5 mm, worst 25 mm);
+  with anchors 3 % (p90 0.6 mm, worst 1.9 mm), at the same cost.
+* **Settle rule**: step ``check_every`` = 6 steps at a time; the scene is at rest once every
+  checked body is below ``linear_speed_tol`` = 1 cm/s and ``angular_speed_tol`` = 0.2 rad/s on
+  ``rest_checks`` = 2 consecutive checks, after at least ``min_sim_time_s``; ``max_sim_time_s``
+  caps it. Checked bodies: every dynamic one in ``full`` mode, only the new one in ``partial``
+  mode, none in ``kinematic`` mode. Stricter tolerances (3 mm/s, 0.02 rad/s) left 20 % of rock
+  placements unsettled at the 2 s cap without reducing the later creep; sleeping (Bullet's
+  deactivation) saves nothing, because a pile is one contact island that every drop wakes.
+* **Partial mode** freezes each placed body (mass 0) and moves it to Bullet's static collision
+  group: mass 0 alone still collides frozen pairs every step, 0.4 ms per step in a 30-rock bin.
 * **Instability**: a speed above ``unstable_speed`` or a kinetic energy above
   ``unstable_energy_factor`` x (potential energy released since the drop + the energy of a 5 mm
-  drop of the new body) means Bullet is injecting energy (deep penetration, solver blow-up).
+  drop of the new body) means Bullet is injecting energy (deep initial overlap, solver blow-up).
+* **Bodies** are single rigid bodies in maximal coordinates. The collision shape is the compound
+  of the object's convex parts, loaded from one OBJ with an ``o`` group per hull (PyBullet's
+  ``createCollisionShapeArray`` takes no vertex lists, so a compound of in-memory hulls must go
+  through a file) and cached per object name; the body frame is the principal inertia frame at
+  the centre of mass, so the uniform-density inertia is exact rather than Bullet's AABB guess.
+* **Heightmap** by ``rayTestBatch`` at cell centres in chunks of 8192 rays (a batch of exactly
+  16384 returns 16383 answers, larger ones raise): 1024 rays cost ~1 ms in an empty bin, 5-8 ms
+  with 15-55 boxes and ~16 ms with 38 rocks (Bullet's convex ray cast is ~2 us per hull crossed).
 """
 
 from __future__ import annotations
@@ -53,7 +67,7 @@ from packbench.types import Container
 __all__ = ["PackingSim", "SettleResult", "ObjectState", "import_pybullet", "mass_properties"]
 
 _GRAVITY = 9.81
-_RAY_CHUNK = 8192  # PyBullet returns nothing for a batch of exactly 16384 rays (its maximum)
+_RAY_CHUNK = 8192  # PyBullet's batch limit is 16384 rays, and a full batch loses one answer
 _MODES = ("full", "partial", "kinematic")
 _STATIC_GROUP, _STATIC_MASK = 2, -1 ^ 2  # Bullet's StaticFilter and AllFilter ^ StaticFilter
 
@@ -114,7 +128,9 @@ class PackingSim:
         if cfg.mode not in _MODES:
             raise ValueError(f"SimConfig.mode: unknown mode {cfg.mode!r}; known: {', '.join(_MODES)}")
         self._cid = -1
-        self.container, self.cfg, self.s = container, cfg, float(cfg.world_scale)
+        if not (cfg.world_scale > 0 and cfg.time_step_s > 0):
+            raise ValueError("SimConfig: world_scale and time_step_s must be > 0")
+        self.container, self.cfg, self._scale = container, cfg, float(cfg.world_scale)
         self._p = p = import_pybullet()
         self._cid = p.connect(p.DIRECT)
         if self._cid < 0:
@@ -122,7 +138,7 @@ class PackingSim:
         self._tmp = Path(tempfile.mkdtemp(prefix="packbench_sim_"))
         self._shapes: dict[str, Shape] = {}
         self._bodies: dict[int, _Body] = {}
-        p.setGravity(0, 0, -_GRAVITY * self.s, physicsClientId=self._cid)
+        p.setGravity(0, 0, -_GRAVITY * self._scale, physicsClientId=self._cid)
         p.setPhysicsEngineParameter(
             fixedTimeStep=cfg.time_step_s,
             numSolverIterations=cfg.solver_iterations,
@@ -159,7 +175,7 @@ class PackingSim:
 
     # ------------------------------------------------------------------ scene
     def _build_container(self, walls: bool) -> list[int]:
-        p, cid, s = self._p, self._cid, self.s
+        p, cid, s = self._p, self._cid, self._scale
         sx, sy, sz = self.container.size
         t, h = 0.05, sz + 0.1  # wall thickness and height (taller than the bin), metres
         boxes = [((sx / 2, sy / 2, -t / 2), (1.5 * sx + t, 1.5 * sy + t, t / 2))]  # floor beyond the walls
@@ -186,7 +202,7 @@ class PackingSim:
         if name not in self._shapes:
             path = self._tmp / f"shape_{len(self._shapes)}.obj"
             self._shapes[name] = build_shape(self._p, self._cid, parts, volume, self.cfg.density_kg_m3,
-                                             self.s, path, name)
+                                             self._scale, path, name)
         return self._shapes[name]
 
     def add_object(
@@ -223,13 +239,14 @@ class PackingSim:
         quat = quat_from_matrix(T[:3, :3] @ shape.rot)
         p, cid = self._p, self._cid
         body = p.createMultiBody(
-            shape.mass if dynamic else 0.0, shape.shape_id, basePosition=(pos * self.s).tolist(),
+            shape.mass if dynamic else 0.0, shape.shape_id, basePosition=(pos * self._scale).tolist(),
             baseOrientation=quat.tolist(), useMaximalCoordinates=True, physicsClientId=cid,
         )
         kw = dict(lateralFriction=self.cfg.friction, restitution=self.cfg.restitution,
-                  frictionAnchor=int(self.cfg.friction_anchor), collisionMargin=self.cfg.collision_margin_m * self.s, physicsClientId=cid)
+                  frictionAnchor=int(self.cfg.friction_anchor),
+                  collisionMargin=self.cfg.collision_margin_m * self._scale, physicsClientId=cid)
         if dynamic:  # the mass must come along: an inertia alone resets a rigid body's mass to 0
-            kw.update(mass=shape.mass, localInertiaDiagonal=(shape.inertia * self.s**2).tolist())
+            kw.update(mass=shape.mass, localInertiaDiagonal=(shape.inertia * self._scale**2).tolist())
         p.changeDynamics(body, -1, **kw)
         p.changeVisualShape(body, -1, rgbaColor=colour(name), physicsClientId=cid)
         self._bodies[body] = _Body(name, shape, dynamic)
@@ -244,13 +261,13 @@ class PackingSim:
 
     def freeze(self, body: int) -> None:
         """Make a body static (mass 0): it never moves again (partial simulation)."""
-        b = self._bodies[body]
+        b, p, cid = self._bodies[body], self._p, self._cid
         if b.dynamic:
-            self._p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self._cid)
-            self._p.changeDynamics(body, -1, mass=0.0, physicsClientId=self._cid)
+            p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+            p.changeDynamics(body, -1, mass=0.0, physicsClientId=cid)
             # Mass 0 alone keeps the body in the dynamic broadphase group, so frozen pairs would
             # still be collided every step (and their stale manifolds reported): regroup it.
-            self._p.setCollisionFilterGroupMask(body, -1, _STATIC_GROUP, _STATIC_MASK, physicsClientId=self._cid)
+            p.setCollisionFilterGroupMask(body, -1, _STATIC_GROUP, _STATIC_MASK, physicsClientId=cid)
             b.dynamic = False
 
     @property
@@ -332,7 +349,7 @@ class PackingSim:
             x, q = p.getBasePositionAndOrientation(b, physicsClientId=cid)
             v, w = p.getBaseVelocity(b, physicsClientId=cid)
             pos.append(x), quat.append(q), lin.append(v), ang.append(w)
-        s = self.s
+        s = self._scale
         return (np.array(pos).reshape(-1, 3) / s, matrix_from_quat(np.array(quat).reshape(-1, 4)),
                 np.array(lin).reshape(-1, 3) / s, np.array(ang).reshape(-1, 3))
 
@@ -384,7 +401,7 @@ class PackingSim:
     def max_penetration(self) -> float:
         """Deepest contact penetration between any two shapes right now, metres (>= 0)."""
         contacts = self._p.getContactPoints(physicsClientId=self._cid)
-        return max([0.0] + [-c[8] / self.s for c in contacts])
+        return max([0.0] + [-c[8] / self._scale for c in contacts])
 
     def cell_rect(self, body: int, dh: float, pad_m: float = 1e-3) -> tuple[int, int, int, int]:
         """Heightmap cells ``(i0, i1, j0, j1)`` (half-open, clipped to the bin) whose centres lie
@@ -419,8 +436,8 @@ class PackingSim:
         if i1 <= i0 or j1 <= j0:
             return out
         x, y = np.meshgrid((np.arange(i0, i1) + 0.5) * dh, (np.arange(j0, j1) + 0.5) * dh, indexing="ij")
-        xy = np.stack([x.ravel(), y.ravel()], axis=1) * self.s
-        top, bottom = (2.0 * self.container.sz + 1.0) * self.s, -0.01 * self.s
+        xy = np.stack([x.ravel(), y.ravel()], axis=1) * self._scale
+        top, bottom = (2.0 * self.container.sz + 1.0) * self._scale, -0.01 * self._scale
         heights = np.zeros(len(xy))
         p, cid, floor = self._p, self._cid, self._static[0]
         for k in range(0, len(xy), _RAY_CHUNK):
@@ -429,9 +446,10 @@ class PackingSim:
             dst = np.column_stack([chunk, np.full(len(chunk), bottom)])
             hits = p.rayTestBatch(src.tolist(), dst.tolist(), numThreads=1, physicsClientId=cid)
             if len(hits) != len(chunk):
-                raise RuntimeError(f"PackingSim.heightmap: PyBullet answered {len(hits)} of {len(chunk)} rays")
+                raise RuntimeError(f"PackingSim.heightmap: PyBullet answered {len(hits)} of {len(chunk)} "
+                                   "rays")
             heights[k:k + len(chunk)] = [h[3][2] if h[0] not in (-1, floor) else 0.0 for h in hits]
-        out[i0:i1, j0:j1] = np.maximum(heights / self.s, 0.0).reshape(i1 - i0, j1 - j0)
+        out[i0:i1, j0:j1] = np.maximum(heights / self._scale, 0.0).reshape(i1 - i0, j1 - j0)
         return out
 
     def render(self, width: int = 320, height: int = 240) -> np.ndarray:
@@ -440,7 +458,7 @@ class PackingSim:
         Returns:
             (height, width, 3) uint8.
         """
-        p, s = self._p, self.s
+        p, s = self._p, self._scale
         sx, sy, sz = self.container.size
         # Far and narrow (little perspective), 72 degrees down: most of the floor shows over the
         # front wall, which is 10 cm taller than the 30 cm deep bin.

@@ -86,9 +86,8 @@ def verify_poses(
             ref = _release_transform(pose.transform, points, span, k)
             drops = [_drop(sim, parts, volume, ref, _tilted(ref, axis, cfg.tilt_rad, points), cfg)
                      for axis in ([None, 0, 1] if cfg.tilt_rad > 0 else [None])]
-            drift, angle, settle_time, stable = (f(d[i] for d in drops) for i, f in
-                                                 enumerate((max, max, max, all)))
-            evidence = PoseEvidence(float(drift), float(angle), float(settle_time), bool(stable))
+            drift, angle, settle_time, stable = zip(*drops)  # the worst drop is the evidence
+            evidence = PoseEvidence(max(drift), max(angle), max(settle_time), all(stable))
             out.append(replace(pose, evidence=evidence))
     return out
 
@@ -104,7 +103,7 @@ def _drop(sim, parts, volume, ref: np.ndarray, start: np.ndarray, cfg: VerifyCon
     angle = rotation_angle(ref[:3, :3], final[:3, :3])
     stable = (not res.unstable and np.isfinite(drift) and drift <= cfg.max_drift_m
               and angle <= cfg.max_rotation_rad)
-    return drift, angle, (res.rest_time_s if res.settled else res.sim_time_s), stable
+    return drift, angle, float(res.rest_time_s if res.settled else res.sim_time_s), bool(stable)
 
 
 def _tilted(ref: np.ndarray, axis: int | None, tilt: float, points: np.ndarray) -> np.ndarray:
@@ -113,7 +112,7 @@ def _tilted(ref: np.ndarray, axis: int | None, tilt: float, points: np.ndarray) 
     if axis is None:
         return ref
     c, s = math.cos(tilt), math.sin(tilt)
-    R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) if axis == 0 else np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]] if axis == 0 else [[c, 0, s], [0, 1, 0], [-s, 0, c]])
     T = ref.copy()
     T[:3, :3] = R @ ref[:3, :3]
     T[2, 3] = -float((points @ T[:3, :3].T)[:, 2].min())

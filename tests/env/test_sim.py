@@ -43,14 +43,26 @@ def add_box(sim, size, x, y, z, name=None, **kw):
 
 def test_mass_properties__box_and_rotated_box_closed_form():
     a, b, c = 0.1, 0.06, 0.02
-    vol, inertia = mass_properties([box((a, b, c))])
+    vol, com, inertia = mass_properties([box((a, b, c), (0.01, 0.02, 0.03))])
     assert vol == pytest.approx(a * b * c, rel=1e-12)
+    np.testing.assert_allclose(com, (0.01, 0.02, 0.03), atol=1e-15)
+    vol, com, inertia = mass_properties([box((a, b, c))])
     expected = vol / 12 * np.diag([b * b + c * c, a * a + c * c, a * a + b * b])
     np.testing.assert_allclose(inertia, expected, rtol=1e-9, atol=1e-16)
     R = pose(0, 0, 0, yaw=0.7)[:3, :3]
     v, f = box((a, b, c))
-    _, rotated = mass_properties([(v @ R.T, f)])
+    _, _, rotated = mass_properties([(v @ R.T, f)])
     np.testing.assert_allclose(rotated, R @ expected @ R.T, rtol=1e-9, atol=1e-16)
+
+
+def test_mass_properties__pyramid_centroid_is_a_quarter_up_not_the_vertex_mean():
+    from scipy.spatial import ConvexHull
+
+    h = 0.09
+    v = np.array([[0, 0, 0], [0.06, 0, 0], [0, 0.06, 0], [0.06, 0.06, 0], [0.03, 0.03, h]])
+    vol, com, _ = mass_properties([(v, ConvexHull(v).simplices)])
+    assert vol == pytest.approx(0.06**2 * h / 3, rel=1e-12)
+    np.testing.assert_allclose(com, (0.03, 0.03, h / 4), atol=1e-12)  # vertex mean: h / 5
 
 
 def test_sim__cube_dropped_on_floor_stays_put():

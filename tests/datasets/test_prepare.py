@@ -1,0 +1,137 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import trimesh
+
+from packbench.config import PrepareConfig, with_overrides
+from packbench.datasets.prepare import PrepareError, prepare_dataset
+from packbench.datasets.store import DatasetError, SCHEMA_VERSION, load_dataset
+from packbench.types import Shape
+
+#: Hand counts of kept poses per BlockOut piece (derivations in tests/poses/test_dedup.py).
+BLOCKOUT_KEPT = {"monocube": 1, "domino": 2, "i3": 2, "square": 2, "v3": 4, "l4": 6, "t4": 5, "z4": 4}
+
+
+def _box(name, extents=(0.04, 0.05, 0.06)):
+    m = trimesh.creation.box(extents)
+    return Shape(name, np.asarray(m.vertices), np.asarray(m.faces), {"kind": "test"}, "CC0-1.0")
+
+
+def _strip(manifest):
+    m = dict(manifest)
+    m.pop("created")
+    return m
+
+
+def test_blockout_dataset__kept_poses_match_hand_counts(blockout_dataset):
+    kept = {o.name: len(o.poses) for o in blockout_dataset.objects}
+    assert kept == BLOCKOUT_KEPT
+    for o in blockout_dataset.objects:
+        assert sum(p.probability for p in o.poses) == pytest.approx(1.0, abs=1e-6)
+        assert all(p.evidence is not None and p.evidence.stable for p in o.poses)
+        v, _ = blockout_dataset.load_mesh(o.name)
+        # the most probable pose of every piece is lying flat: one cube (6 cm) high
+        w0 = v @ o.poses[0].transform[:3, :3].T + o.poses[0].transform[:3, 3]
+        assert w0[:, 2].max() == pytest.approx(0.06, abs=1e-6)
+        for p in o.poses:  # canonical frame: resting on z=0, FLB corner at the origin, s_x <= s_y
+            w = v @ p.transform[:3, :3].T + p.transform[:3, 3]
+            assert np.allclose(w.min(axis=0), 0.0, atol=1e-6)
+            ext = w.max(axis=0)
+            assert ext[0] <= ext[1] + 1e-6
+    vol = {o.name: o.volume for o in blockout_dataset.objects}
+    assert vol["t4"] == pytest.approx(4 * 0.06**3, rel=1e-9)
+
+
+def test_blockout_dataset__hulls_are_the_cubes(blockout_dataset):
+    cells = {"monocube": 1, "domino": 2, "i3": 3, "square": 4, "v3": 3, "l4": 4, "t4": 4, "z4": 4}
+    assert {o.name: o.n_hulls for o in blockout_dataset.objects} == cells
+
+
+def test_prepare__format_round_trip_and_checks(tmp_path):
+    out = tmp_path / "ds"
+    rep = prepare_dataset([_box("a"), _box("b", (0.03, 0.03, 0.03))], out, name="toy", workers=0, progress=False)
+    ds = load_dataset(out)
+    assert rep.n_shapes == 2 and ds.summary()["n_shapes"] == 2
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["schema_version"] == SCHEMA_VERSION and m["units"] == "metres" and m["container_m"] == [0.32, 0.32, 0.3]
+    assert len(ds.object("a").poses) == 3 and len(ds.object("b").poses) == 1
+    assert ds.load_points("a").shape == (4096, 3) and ds.load_points("a").dtype == np.float32
+    assert np.allclose(np.ptp(ds.load_mesh("a")[0], axis=0), (0.04, 0.05, 0.06))
+    m["schema_version"] = 99
+    (out / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="schema version 99"):
+        load_dataset(out)
+    (out / "manifest.json").write_text("{oops")
+    with pytest.raises(DatasetError, match="not valid JSON"):
+        load_dataset(out)
+
+
+def test_prepare__bad_inputs_are_rejected_and_batch_continues(tmp_path):
+    nan = _box("nan")
+    v = nan.vertices.copy()
+    v[0, 0] = np.nan
+    sheet_v = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0]], float)
+    shapes = [
+        _box("good"),
+        Shape("nan", v, nan.faces),
+        Shape("sheet", sheet_v, np.array([[0, 1, 2], [1, 3, 2]])),
+        Shape("empty", np.zeros((0, 3)), np.zeros((0, 3), int)),
+        type("Rejected", (), {"name": "broken.stl", "source": {"path": "broken.stl"}, "reason": "unreadable file"})(),
+    ]
+    lines = []
+    rep = prepare_dataset(shapes, tmp_path / "ds", workers=0, progress=False, log=lines.append)
+    assert rep.n_shapes == 1
+    reasons = {r["name"]: r["reason"] for r in rep.rejected}
+    assert set(reasons) == {"nan", "sheet", "empty", "broken.stl"}
+    assert "NaN" in reasons["nan"] and "empty" in reasons["empty"] and "unreadable" in reasons["broken.stl"]
+    assert reasons["sheet"]  # a zero-volume sheet has a specific reason too
+    assert len(load_dataset(tmp_path / "ds").manifest["rejected"]) == 4 and len(lines) == 3
+    with pytest.raises(PrepareError, match="strict"):
+        prepare_dataset(shapes, tmp_path / "ds2", workers=0, progress=False, strict=True, log=lines.append)
+    with pytest.raises(PrepareError, match="nothing could be prepared"):
+        prepare_dataset(shapes[1:], tmp_path / "ds3", workers=0, progress=False, log=lines.append)
+
+
+def test_prepare__rerun_reuses_records_and_tolerance_change_recomputes_only_its_stage(tmp_path, monkeypatch):
+    shapes = [_box("a"), _box("b", (0.02, 0.05, 0.08))]
+    out = tmp_path / "ds"
+    prepare_dataset(shapes, out, workers=0, progress=False)
+    first = json.loads((out / "manifest.json").read_text())
+    rep = prepare_dataset(shapes, out, workers=0, progress=False)
+    assert rep.n_reused == 2
+    assert _strip(json.loads((out / "manifest.json").read_text())) == _strip(first)
+
+    import packbench.poses.stable as stable
+
+    calls = []
+    real = stable.compute_stable_poses
+    monkeypatch.setattr(stable, "compute_stable_poses", lambda *a, **k: calls.append(1) or real(*a, **k))
+    cfg = with_overrides(PrepareConfig(), {"dedup": {"c": 0.2}})
+    rep = prepare_dataset(shapes, out, cfg, workers=0, progress=False)
+    assert rep.n_reused == 0 and calls == []  # dedup changed; stable poses came from the stage cache
+
+
+@pytest.mark.slow
+def test_prepare__killed_run_resumes_to_the_same_manifest(tmp_path):
+    env = {**os.environ, "PACKBENCH_HOME": str(tmp_path / "home")}
+    ref = tmp_path / "ref"
+    cmd = [sys.executable, "-m", "packbench.cli", "prepare", "blockout", "--no-progress", "--workers", "1", "--no-cache"]
+    subprocess.run(cmd + ["--out", str(ref)], env=env, check=True, capture_output=True)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(cmd + ["--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / ".work" / "objects").glob("*.json"))) < 3:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "manifest.json").exists()
+    subprocess.run(cmd[:-1] + ["--out", str(out)], env=env, check=True, capture_output=True)
+    a = _strip(json.loads((ref / "manifest.json").read_text()))
+    b = _strip(json.loads((out / "manifest.json").read_text()))
+    assert a == b

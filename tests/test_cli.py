@@ -1,0 +1,61 @@
+import json
+import subprocess
+import sys
+
+from click.testing import CliRunner
+
+from packbench.cli import main
+
+
+def test_cli__help_lists_commands_and_is_fast():
+    r = CliRunner().invoke(main, ["--help"])
+    assert r.exit_code == 0
+    for cmd in ("prepare", "datasets", "sequences", "eval", "report", "render"):
+        assert cmd in r.output
+    out = subprocess.run([sys.executable, "-X", "importtime", "-c", "import packbench.cli"], capture_output=True,
+                         text=True)
+    imported = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if "|" in line}
+    assert "packbench.cli" in imported
+    heavy = [m for m in ("torch", "pybullet", "coacd", "trimesh", "pandas") if m in imported]
+    assert heavy == []
+
+
+def test_cli__prepare_blockout_then_info_json_and_cached_rerun():
+    runner = CliRunner()
+    r = runner.invoke(main, ["prepare", "blockout", "--workers", "0", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "kept poses      26" in r.output and "raw poses" in r.output
+    r = runner.invoke(main, ["datasets", "info", "blockout", "--json"])
+    info = json.loads(r.output)
+    assert info["n_shapes"] == 8 and info["n_poses"] == 26 and info["n_rejected"] == 0
+    assert info["container_m"] == [0.32, 0.32, 0.3]
+    r = runner.invoke(main, ["prepare", "blockout", "--workers", "0", "--json"])
+    assert json.loads(r.output)["n_reused"] == 8
+    r = runner.invoke(main, ["datasets", "info", "blockout"])
+    assert "l4" in r.output and "config_hash" in r.output
+
+
+def test_cli__unknown_recipe_and_missing_dataset_are_clear_errors(tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(main, ["prepare", "nope"])
+    assert r.exit_code == 2 and "unknown dataset 'nope'" in r.output and "blockout-v1" in r.output
+    r = runner.invoke(main, ["datasets", "info", str(tmp_path / "missing")])
+    assert r.exit_code == 2 and "no dataset manifest" in r.output
+    r = runner.invoke(main, ["prepare", "blockout", "--set", "dedup.pitch=3"])
+    assert r.exit_code == 2 and "unknown key" in r.output
+
+
+def test_cli__sequences_and_eval_end_to_end(tmp_path):
+    runner = CliRunner()
+    assert runner.invoke(main, ["prepare", "blockout", "--workers", "0", "--no-progress"]).exit_code == 0
+    seq = tmp_path / "test.jsonl"
+    r = runner.invoke(main, ["sequences", "blockout", "--n", "2", "--seed", "4", "--out", str(seq)])
+    assert r.exit_code == 0 and "sha256" in r.output
+    out = tmp_path / "run"
+    r = runner.invoke(main, ["eval", "--dataset", "blockout", "--method", "blbf", "--method", "random-candidate",
+                             "--sequences", str(seq), "--workers", "0", "--sim-mode", "kinematic", "--out", str(out),
+                             "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "blbf-v0" in r.output and (out / "summary.md").exists()
+    r = runner.invoke(main, ["report", str(out)])
+    assert r.exit_code == 0 and (out / "utility_distribution.png").exists()
