@@ -6,7 +6,8 @@ a greedy policy would: on a 2 cm grid of front-left-bottom corners and both axis
 the landing height is the maximum of the ray-cast container heightmap (1 cm cells) over the
 rotated AABB footprint; one of the 6 lowest feasible spots is picked at random and the object is
 released ``release_clearance_m`` above it. Rows report placements made while the bin is "half
-full" (25-60 % of its volume packed: ~15 mixed boxes) and over all placements of the episodes.
+full" (25-60 % of its volume packed: ~15 mixed boxes), with 12-18 objects already in the bin,
+and over all placements of the episodes.
 
 Item sets: ``cubes`` (6 cm, BlockOut's cell), ``mixed`` (10 boxes with 4-15 cm sides),
 ``blockout`` (SPEC §8's 8 flat polycubes, one convex part per cube: compound shapes) and
@@ -34,7 +35,8 @@ import numpy as np
 from packbench.config import SimConfig, from_dict, to_dict
 from packbench.types import Container
 
-HALF_FULL = (0.25, 0.60)
+HALF_FULL = (0.25, 0.60)  # fraction of the bin volume already packed
+FIFTEEN = (12, 18)  # objects already in the bin: the issue's "half-full bin (~15 objects)"
 
 
 def box_parts(size, centre=(0.0, 0.0, 0.0)) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -167,6 +169,7 @@ def summarise(records, label):
 
 
 def main(argv=None) -> int:
+    """Run every requested (item set, mode) and print one markdown table; returns 0."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--placements", type=int, default=40, help="half-full placements per row")
     ap.add_argument("--seed", type=int, default=0)
@@ -196,6 +199,8 @@ def main(argv=None) -> int:
                     everything += recs
                     half += [r for r in recs if HALF_FULL[0] <= r["fill"] <= HALF_FULL[1]]
             print(summarise(half[: args.placements], f"{items} / {mode} (half full)"))
+            fifteen = [r for r in everything if FIFTEEN[0] <= r["n"] <= FIFTEEN[1]]
+            print(summarise(fifteen, f"{items} / {mode} (12-18 in bin)"))
             print(summarise(everything, f"{items} / {mode} (all)"))
             sys.stdout.flush()
     return 0

@@ -255,7 +255,8 @@ class ProceduralSource:
                 yield Rejected(f"{self.name}_{i}", prov, f"generator {self.name}({spec}) raised {type(exc).__name__}: {exc}")
                 continue
             for s in shapes:
-                yield make_shape(s.name, s.vertices, s.faces, s.provenance or prov, s.licence or self.licence,
+                licence = self.licence if s.licence == "unknown" else s.licence
+                yield make_shape(s.name, s.vertices, s.faces, s.provenance or prov, licence,
                                  parts=s.parts, category=s.category, scale=s.scale)
 
 
@@ -273,15 +274,24 @@ def _volume_estimate(shape: Shape) -> float:
 def is_degenerate(shape: Shape, min_thickness_ratio: float = 0.1, min_fill: float = 0.005) -> str | None:
     """Why a shape is unfit for packing (None when it is fine).
 
-    * near-flat sheet: thinnest / widest principal extent (PCA frame, so rotation invariant)
-      below ``min_thickness_ratio``;
-    * tiny volume: volume / (largest extent)^3 below ``min_fill`` (needles, wire frames).
+    Extents are taken in the vertices' principal-axes frame (rotation invariant), sorted
+    ``e0 <= e1 <= e2``:
+
+    * needle: ``e1 / e2 < min_thickness_ratio``;
+    * near-flat sheet: ``e0 / e2 < min_thickness_ratio``;
+    * tiny volume: volume / (largest AABB extent)^3 below ``min_fill`` (wire frames, jacks).
+
+    Defaults measured on pybullet's random_urdfs: 5 of 999 are sheets (thickness ratio 1st
+    percentile 0.16) and 11 have tiny volume (fill ratio median 0.09, 1st percentile 0.004).
     """
     v = np.asarray(shape.vertices, np.float64)
     axes = np.linalg.svd(v - v.mean(0), full_matrices=False)[2]
-    ext = np.ptp(v @ axes.T, axis=0)
-    if ext.max() <= 0 or ext.min() / ext.max() < min_thickness_ratio:
-        return f"near-flat sheet: principal extents {np.round(ext, 4).tolist()} m, ratio {ext.min() / max(ext.max(), 1e-300):.3f} < {min_thickness_ratio}"
+    e0, e1, e2 = np.sort(np.ptp(v @ axes.T, axis=0))
+    ext = f"principal extents {[round(float(x), 4) for x in (e0, e1, e2)]} m"
+    if e2 <= 0 or e1 / e2 < min_thickness_ratio:
+        return f"needle: {ext}, e1/e2 = {e1 / max(e2, 1e-300):.3f} < {min_thickness_ratio}"
+    if e0 / e2 < min_thickness_ratio:
+        return f"near-flat sheet: {ext}, e0/e2 = {e0 / e2:.3f} < {min_thickness_ratio}"
     fill = _volume_estimate(shape) / float(np.ptp(v, axis=0).max()) ** 3
     if fill < min_fill:
         return f"tiny volume: volume / largest extent^3 = {fill:.4f} < {min_fill}"

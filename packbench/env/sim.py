@@ -53,6 +53,7 @@ import math
 import os
 import shutil
 import tempfile
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -136,6 +137,8 @@ class PackingSim:
         if self._cid < 0:
             raise RuntimeError("PackingSim: cannot open a PyBullet DIRECT client")
         self._tmp = Path(tempfile.mkdtemp(prefix="packbench_sim_"))
+        # Removed even when the object is never closed (at interpreter exit __del__ may not run).
+        self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
         self._shapes: dict[str, Shape] = {}
         self._bodies: dict[int, _Body] = {}
         p.setGravity(0, 0, -_GRAVITY * self._scale, physicsClientId=self._cid)
@@ -156,7 +159,7 @@ class PackingSim:
                 self._p.disconnect(physicsClientId=self._cid)
             finally:
                 self._cid = -1
-                shutil.rmtree(self._tmp, ignore_errors=True)
+                self._cleanup()
 
     def __enter__(self) -> "PackingSim":
         return self

@@ -10,10 +10,13 @@ angle of the relative rotation. The full duration is always simulated (no early 
 pose near a knife edge starts to topple slowly and would pass a speed test at first.
 
 A perfectly symmetric drop keeps even a cube balanced on its edge (measured: 0 rad after 1.5 s),
-so each pose is also dropped tilted by ``tilt_rad`` (1 degree) about the world x and y axes: a
-resting face rocks back to the nominal pose, an edge or vertex balance falls over. The evidence
-is the worst of the drops (largest drift, rotation and settle time); stable means every drop
-stayed within tolerance and the simulation stayed sane.
+so each pose is also released tilted by ``tilt_rad`` (1 degree) about the world x and y axes,
+its lowest point touching the plane: a resting face rocks back to the nominal pose, an edge or
+vertex balance falls over. (Tilted *and* dropped 2 mm, the edge-first impact alone toppled a
+genuinely stable pose: BlockOut's V-tromino standing on one cube, its centre of mass 1 cm from
+the support edge at 7 cm height.) The evidence is the worst of the drops (largest drift,
+rotation and settle time); stable means every drop stayed within tolerance and the simulation
+stayed sane.
 
 Deterministic: one fresh DIRECT world per call and one fixed sequence of operations, so the same
 input gives the same numbers; each pose starts from the same empty world state.
@@ -84,18 +87,20 @@ def verify_poses(
     with PackingSim(Container(span, span, span), scfg, walls=False) as sim:
         for k, pose in enumerate(poses):
             ref = _release_transform(pose.transform, points, span, k)
-            drops = [_drop(sim, parts, volume, ref, _tilted(ref, axis, cfg.tilt_rad, points), cfg)
-                     for axis in ([None, 0, 1] if cfg.tilt_rad > 0 else [None])]
+            drops = [_drop(sim, parts, volume, ref, ref, cfg.drop_height_m, cfg)]
+            if cfg.tilt_rad > 0:  # released touching the plane: a rock, not an edge-first impact
+                drops += [_drop(sim, parts, volume, ref, _tilted(ref, axis, cfg.tilt_rad, points), 0.0, cfg)
+                          for axis in (0, 1)]
             drift, angle, settle_time, stable = zip(*drops)  # the worst drop is the evidence
             evidence = PoseEvidence(max(drift), max(angle), max(settle_time), all(stable))
             out.append(replace(pose, evidence=evidence))
     return out
 
 
-def _drop(sim, parts, volume, ref: np.ndarray, start: np.ndarray, cfg: VerifyConfig):
-    """Release at ``start``; return (drift m, rotation rad, settle time s, stable) relative to
-    the nominal resting transform ``ref``."""
-    body = sim.add_object(parts, volume, start, "object", clearance_m=cfg.drop_height_m)
+def _drop(sim, parts, volume, ref: np.ndarray, start: np.ndarray, lift: float, cfg: VerifyConfig):
+    """Release at ``start`` lifted by ``lift`` metres; return (drift m, rotation rad, settle
+    time s, stable) relative to the nominal resting transform ``ref``."""
+    body = sim.add_object(parts, volume, start, "object", clearance_m=lift)
     res = sim.settle(body)
     final = sim.object_transform(body)
     sim.remove_object(body)

@@ -87,11 +87,11 @@ def _fin_box() -> trimesh.Trimesh:
 
 
 def _self_intersecting() -> trimesh.Trimesh:
-    """One connected closed mesh that overlaps itself: two boxes sharing one corner vertex, the
-    second turned 30 degrees about the vertical through that corner."""
+    """One connected closed mesh that overlaps itself: two cubes sharing one corner vertex, the
+    second turned 30 degrees about an axis through that corner (and through no other vertex)."""
     a = box((0.06, 0.06, 0.06), at=(0.03, 0.03, 0.03))
     b = a.copy()
-    b.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 6, [0, 0, 1]))
+    b.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 6, [1, 2, 3]))
     corner = int(np.argmin(np.linalg.norm(a.vertices, axis=1)))
     fb = b.faces + len(a.vertices)
     fb[fb == corner + len(a.vertices)] = corner  # weld the shared corner: one body

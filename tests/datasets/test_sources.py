@@ -1,0 +1,193 @@
+"""Mesh sources: folders, URDFs, random_urdfs, procedural wrappers, degenerate checks, scale rules."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from packbench.datasets.sources import (
+    FolderSource,
+    ProceduralSource,
+    RandomUrdfsSource,
+    Rejected,
+    UrdfSource,
+    is_degenerate,
+    make_shape,
+    rescale,
+    scale_for_bin,
+)
+from packbench.datasets.watertight import make_watertight
+from packbench.types import Container, Shape
+
+from fixtures_broken import BOX, box, l_shape
+
+
+def _shapes(source) -> dict:
+    return {s.name: s for s in source}
+
+
+def test_folder_source__every_format_sorted_with_safe_unique_names(tmp_path):
+    (tmp_path / "a b").mkdir()
+    (tmp_path / "z").mkdir()
+    for rel in ("a b/box.obj", "a b/box.stl", "z/box.ply", "z/box.off", "z/l.glb", "top.gltf"):
+        (box() if "box" in rel else l_shape()).export(tmp_path / rel)
+    items = list(FolderSource(tmp_path))
+    assert [s.name for s in items] == ["a_b__box", "a_b__box_stl", "top", "z__box", "z__box_ply", "z__l"]
+    assert all(isinstance(s, Shape) for s in items)
+    for s in items:
+        ext = np.ptp(s.vertices, axis=0)
+        assert np.allclose(np.sort(ext), np.sort(BOX if "box" in s.name else (0.08, 0.06, 0.03)), atol=1e-6)
+        assert s.provenance["kind"] == "file" and s.provenance["path"].startswith(str(tmp_path))
+    assert [s.name for s in FolderSource(tmp_path, recursive=False)] == ["top"]
+    assert [s.name for s in FolderSource(tmp_path)] == [s.name for s in items]  # deterministic
+
+
+def test_folder_source__scene_gives_one_object_per_top_level_node(tmp_path):
+    scene = trimesh.Scene()
+    scene.add_geometry(box(), node_name="crate", geom_name="crate",
+                       transform=trimesh.transformations.translation_matrix([1.0, 0, 0]))
+    scene.add_geometry(box((0.02, 0.02, 0.02)), node_name="lid", geom_name="lid", parent_node_name="crate",
+                       transform=trimesh.transformations.translation_matrix([0, 0, 0.04]))
+    scene.add_geometry(l_shape(), node_name="bracket", geom_name="bracket")
+    scene.export(tmp_path / "kit.glb")
+    got = _shapes(FolderSource(tmp_path, licence="CC-BY-4.0"))
+    assert sorted(got) == ["kit__bracket", "kit__crate"]
+    crate = got["kit__crate"]
+    assert len(crate.faces) == 24 and crate.licence == "CC-BY-4.0" and crate.provenance["node"] == "crate"
+    # the lid (a child node) sits on the crate, both moved by the crate's transform
+    assert crate.vertices[:, 0].mean() == pytest.approx(1.0) and crate.vertices[:, 2].max() == pytest.approx(0.05)
+
+
+def test_folder_source__units_hint_converts_to_metres(tmp_path):
+    m = box((100.0, 80.0, 60.0))  # a KIT-style scan in millimetres
+    m.export(tmp_path / "mm.stl")
+    (s,) = FolderSource(tmp_path, units="mm")
+    np.testing.assert_allclose(np.ptp(s.vertices, axis=0), BOX, rtol=1e-6)
+
+
+def test_folder_source__unreadable_files_rejected_with_reasons(tmp_path):
+    (tmp_path / "readme.stl").write_text("not a mesh\n")
+    full = box().export(file_type="stl")
+    (tmp_path / "cut.stl").write_bytes(full[:200])
+    (tmp_path / "empty.obj").write_text("")
+    (tmp_path / "cloud.ply").write_bytes(trimesh.PointCloud(np.random.default_rng(0).random((10, 3))).export(file_type="ply"))
+    (tmp_path / "fake.ply").write_text("solid fake\n")
+    got = _shapes(FolderSource(tmp_path))
+    assert all(isinstance(r, Rejected) for r in got.values()), got
+    assert "neither ASCII STL" in got["readme"].reason and "readme.stl" in got["readme"].reason
+    assert "truncated or mislabelled binary STL: header says 12 triangles" in got["cut"].reason
+    assert got["empty"].reason.startswith("empty mesh") and got["cloud"].reason.startswith("empty mesh")
+    assert "missing the 'ply' magic" in got["fake"].reason
+
+
+def test_make_shape__nan_empty_and_sheet_have_exact_reasons():
+    b = box()
+    v = np.array(b.vertices)
+    v[2] = np.nan
+    assert make_shape("n", v, b.faces, {}).reason.startswith("NaN/inf vertices")
+    assert make_shape("e", b.vertices, np.zeros((0, 3)), {}).reason.startswith("empty mesh")
+    flat = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]])
+    assert make_shape("s", flat, [[0, 1, 2], [0, 2, 3]], {}).reason.startswith("zero-volume sheet")
+    ok = make_shape("b", b.vertices, b.faces, {"kind": "test"}, "MIT", category="fruit")
+    assert isinstance(ok, Shape) and ok.category == "fruit" and ok.licence == "MIT"
+
+
+_URDF = """<?xml version="1.0"?>
+<robot name="gadget">
+  <link name="body">
+    <visual><origin xyz="0 0 0" rpy="0 0 0"/>
+      <geometry><mesh filename="meshes/visual.obj" scale="2 2 2"/></geometry></visual>
+    <collision><origin xyz="0 0 0" rpy="0 0 0"/>
+      <geometry><mesh filename="meshes/cube.stl" scale="2 2 2"/></geometry></collision>
+    <collision><origin xyz="0.1 0 0" rpy="0 0 1.5707963267948966"/>
+      <geometry><mesh filename="package://gadget/meshes/cube.stl" scale="2 1 1"/></geometry></collision>
+  </link>
+  <link name="empty_link"/>
+</robot>
+"""
+
+
+def test_urdf_source__two_collision_meshes_scale_and_origin(tmp_path):
+    (tmp_path / "gadget" / "meshes").mkdir(parents=True)
+    box((0.02, 0.02, 0.02)).export(tmp_path / "gadget" / "meshes" / "cube.stl")
+    l_shape().export(tmp_path / "gadget" / "meshes" / "visual.obj")
+    (tmp_path / "gadget" / "gadget.urdf").write_text(_URDF)
+    (shape,) = UrdfSource(tmp_path, licence="BSD-3-Clause")
+    assert shape.name == "gadget" and shape.licence == "BSD-3-Clause" and shape.provenance["link"] == "body"
+    np.testing.assert_allclose(np.ptp(shape.vertices, axis=0), (0.16, 0.12, 0.06), atol=1e-9)  # visual x2
+    assert len(shape.parts) == 2
+    (v0, _), (v1, _) = shape.parts
+    np.testing.assert_allclose(np.ptp(v0, axis=0), (0.04, 0.04, 0.04), atol=1e-9)
+    # scale (2, 1, 1) first, then the 90 degree yaw swaps x and y, then the 0.1 m offset
+    np.testing.assert_allclose(np.ptp(v1, axis=0), (0.02, 0.04, 0.02), atol=1e-9)
+    np.testing.assert_allclose(v1.mean(0), (0.1, 0, 0), atol=1e-9)
+    assert [r["scale"] for r in shape.provenance["collision"]] == [[2.0, 2.0, 2.0], [2.0, 1.0, 1.0]]
+
+
+def test_urdf_source__nonconvex_collision_gives_no_parts_and_missing_mesh_rejected(tmp_path):
+    l_shape().export(tmp_path / "l.obj")
+    (tmp_path / "l.urdf").write_text('<robot name="l"><link name="a"><collision><geometry>'
+                                     '<mesh filename="l.obj"/></geometry></collision></link></robot>')
+    (tmp_path / "m.urdf").write_text('<robot name="m"><link name="a"><visual><geometry>'
+                                     '<mesh filename="nowhere.obj"/></geometry></visual></link></robot>')
+    (tmp_path / "p.urdf").write_text('<robot name="p"><link name="a"><visual><geometry>'
+                                     '<box size="0.1 0.2 0.3"/></geometry></visual></link></robot>')
+    got = _shapes(UrdfSource(tmp_path))
+    assert got["l"].parts is None and len(got["l"].faces) == len(l_shape().faces)
+    assert isinstance(got["m"], Rejected) and "nowhere.obj not found" in got["m"].reason
+    np.testing.assert_allclose(np.ptp(got["p"].vertices, axis=0), (0.1, 0.2, 0.3))
+
+
+def test_random_urdfs_source__first_objects_have_convex_parts_and_licence():
+    shapes = list(RandomUrdfsSource(limit=3))
+    assert [s.name for s in shapes] == ["random_urdfs_000", "random_urdfs_001", "random_urdfs_002"]
+    for s in shapes:
+        assert s.licence == "Zlib" and "zlib" in s.provenance["licence_note"]
+        assert len(s.parts) >= 2 and 0.05 < np.ptp(s.vertices, axis=0).max() < 0.3
+        assert sum(len(v) for v, _ in s.parts) == len(s.vertices)  # the visual mesh is the parts
+    r = make_watertight(shapes[0])
+    assert r.method == "union" and r.qa["components_dropped"] == 0
+
+
+def test_is_degenerate__sheets_and_needles_flagged_blobs_kept():
+    assert is_degenerate(Shape("cube", box().vertices, box().faces)) is None
+    plate = box((0.2, 0.2, 0.005))
+    plate.apply_transform(trimesh.transformations.random_rotation_matrix(np.random.default_rng(0).random(3)))
+    assert is_degenerate(Shape("plate", plate.vertices, plate.faces)).startswith("near-flat sheet")
+    needle = trimesh.creation.cylinder(radius=0.002, height=0.1)
+    assert is_degenerate(Shape("needle", needle.vertices, needle.faces)).startswith("needle")
+    star = trimesh.util.concatenate([box((0.1, 0.004, 0.004)), box((0.004, 0.1, 0.004)), box((0.004, 0.004, 0.1))])
+    assert is_degenerate(Shape("jack", star.vertices, star.faces)).startswith("tiny volume")
+
+
+def test_rescale__largest_extent_hits_target_and_scale_composes():
+    b = box()
+    s = Shape("b", b.vertices, b.faces, parts=((b.vertices, b.faces),), scale=0.5)
+    r = rescale(s, 0.2)
+    assert np.ptp(r.vertices, axis=0).max() == pytest.approx(0.2)
+    assert r.scale == pytest.approx(0.5 * 2.0) and np.ptp(r.parts[0][0], axis=0).max() == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="cannot rescale"):
+        rescale(s, 0.0)
+
+
+def test_scale_for_bin__closed_form_for_cubes_and_capped():
+    cube = trimesh.creation.box((1.0, 1.0, 1.0))
+    shapes = [Shape(f"c{i}", cube.vertices, cube.faces) for i in range(3)]
+    c = Container()
+    e = scale_for_bin(shapes, c, target_count=30)
+    assert e == pytest.approx((0.4 * c.volume / 30) ** (1 / 3))  # a cube fills its bounding cube
+    assert 30 * e**3 == pytest.approx(0.4 * c.volume)
+    assert scale_for_bin(shapes, c, target_count=1, utility=1.0) == pytest.approx(0.9 * 0.30)
+
+
+def test_procedural_source__wraps_generators_and_records_failures():
+    def cubes(n: int, size: float):
+        if n < 0:
+            raise ValueError("negative count")
+        return [Shape(f"cube{i}", box((size,) * 3).vertices, box((size,) * 3).faces) for i in range(n)]
+
+    items = list(ProceduralSource(cubes, [{"n": 2, "size": 0.05}, {"n": -1, "size": 0.05}]))
+    assert [type(i).__name__ for i in items] == ["Shape", "Shape", "Rejected"]
+    assert items[0].provenance == {"kind": "procedural", "generator": "cubes", "spec": {"n": 2, "size": 0.05}}
+    assert "negative count" in items[2].reason and items[0].licence == "CC0-1.0"
