@@ -27,13 +27,17 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["reconstruct", "simplify_to_budget", "sample_surface", "cluster", "areas", "to_manifold",
-           "SurfaceDistance", "EmptyReconstruction"]
+           "SurfaceDistance", "FusionError", "EmptyReconstruction"]
 
 _PAD = 2  # empty grid layers around the object, so marching cubes always closes the surface
 _SEED = 0  # sampling is seeded: the same mesh always gives the same field and QA numbers
 
 
-class EmptyReconstruction(ValueError):
+class FusionError(ValueError):
+    """The reconstruction failed; the message is the reason."""
+
+
+class EmptyReconstruction(FusionError):
     """No grid point ended inside: the input encloses no volume."""
 
 
@@ -85,6 +89,16 @@ class SurfaceDistance:
         return self.tree.query(pts, workers=1)[0]
 
 
+class _MinDistance:
+    """Distance to the union of two sampled surfaces (the input and its hole caps)."""
+
+    def __init__(self, *parts: SurfaceDistance):
+        self.parts = parts
+
+    def __call__(self, pts: np.ndarray) -> np.ndarray:
+        return np.minimum.reduce([p(pts) for p in self.parts])
+
+
 def to_manifold(v: np.ndarray, f: np.ndarray):
     """A manifold3d.Manifold of a mesh (status is not checked here)."""
     import manifold3d as m3d
@@ -117,8 +131,9 @@ def reconstruct(v: np.ndarray, f: np.ndarray, h: float, cfg, method: str):
         method: ``tsdf`` or ``voxel``.
 
     Returns:
-        ``(manifold3d.Manifold, info)`` with info ``{"holes_capped", "clustered_faces",
-        "pitch_m", "simplify_tol_m"}``.
+        ``(manifold3d.Manifold, info, distance)``: info ``{"holes_capped", "clustered_faces",
+        "pitch_m", "simplify_tol_m"}``; ``distance`` a :class:`SurfaceDistance` to the
+        (clustered) input without its caps, for QA.
 
     Raises:
         EmptyReconstruction: nothing is enclosed (a soup of stray triangles, an open sheet).
@@ -131,21 +146,29 @@ def reconstruct(v: np.ndarray, f: np.ndarray, h: float, cfg, method: str):
     info["holes_capped"] = int(len(cv) - len(v))
     lo = v.min(0) - _PAD * h
     dims = tuple(int(x) for x in np.ceil(np.ptp(v, axis=0) / h) + 2 * _PAD + 1)
+    to_input = SurfaceDistance(v, f, h / 2)
+    caps = SurfaceDistance(cv, cf[len(f):], h / 2) if len(cf) > len(f) else None
     if method == "tsdf":
-        dist = SurfaceDistance(cv, cf, h / 2)
         inside = _carve(cv, cf, lo, h, dims, cfg.n_views)
     else:
-        dist = None
-        inside = _fill(SurfaceDistance(cv, cf, h / 3).samples, lo, h, dims)
+        samples = [to_input.samples] + ([caps.samples] if caps else [])
+        inside = _fill(np.concatenate(samples), lo, h, dims)
     if not inside.any():
         raise EmptyReconstruction("reconstruction is empty: the input encloses no volume (triangle soup or open sheet?)")
-    for k in (1, 2, 3, 4):  # coarser re-extraction only when simplify cannot meet the budget
-        man = _extract(inside[::k, ::k, ::k], lo, k * h, dist)
-        man, tol = simplify_to_budget(man, cfg.face_budget, k * h)
+    dist = None if method == "voxel" else (to_input if caps is None else _MinDistance(to_input, caps))
+    man = None
+    for k in (1, 2, 3, 4):  # coarser re-extraction when simplify cannot meet the budget
+        try:
+            man, tol = simplify_to_budget(_extract(inside[::k, ::k, ::k], lo, k * h, dist), cfg.face_budget, k * h)
+        except FusionError as exc:  # an odd marching-cubes configuration: a coarser grid avoids it
+            info.setdefault("extraction_retries", []).append(f"pitch {k * h:.3g} m: {exc}")
+            continue
         if man.num_tri() <= cfg.face_budget:
             break
+    if man is None:
+        raise FusionError(f"no manifold surface at any pitch: {info['extraction_retries']}")
     info.update(pitch_m=k * h, simplify_tol_m=tol)
-    return man, info
+    return man, info, to_input
 
 
 def cluster(v: np.ndarray, f: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray]:
@@ -278,8 +301,9 @@ def _fill(samples: np.ndarray, lo: np.ndarray, h: float, dims: tuple[int, ...]) 
     return _clear_border(binary_erosion(binary_fill_holes(binary_dilation(occ)), border_value=0) | occ)
 
 
-def _field(inside: np.ndarray, lo: np.ndarray, h: float, dist: SurfaceDistance | None) -> np.ndarray:
-    """Signed field, negative inside: ± distance (``dist`` given) or smoothed occupancy."""
+def _field(inside: np.ndarray, lo: np.ndarray, h: float, dist) -> np.ndarray:
+    """Signed field, negative inside: ± ``dist(points)`` (metres) with the sign of ``inside``
+    where the sign changes, or, with ``dist=None``, the smoothed ±1 occupancy."""
     if dist is None:
         from scipy.ndimage import gaussian_filter
 
@@ -298,11 +322,13 @@ def _field(inside: np.ndarray, lo: np.ndarray, h: float, dist: SurfaceDistance |
     return field
 
 
-def _extract(inside: np.ndarray, lo: np.ndarray, h: float, dist: SurfaceDistance | None):
+def _extract(inside: np.ndarray, lo: np.ndarray, h: float, dist):
     """Marching cubes of the field on a grid with origin ``lo`` and pitch ``h``; a Manifold."""
     import manifold3d as m3d
     from skimage.measure import marching_cubes
 
+    if not inside.any():  # a subsampled grid can miss a thin object entirely
+        raise EmptyReconstruction(f"no grid point inside at pitch {h:.3g} m")
     inside = np.pad(inside, 1)  # a subsampled grid may end inside the object: re-pad
     lo = lo - h
     mv, mf, _, _ = marching_cubes(_field(inside, lo, h, dist), 0.0, spacing=(h, h, h), allow_degenerate=False)
@@ -313,5 +339,5 @@ def _extract(inside: np.ndarray, lo: np.ndarray, h: float, dist: SurfaceDistance
         mf = mf[:, ::-1]  # scikit-image's winding depends on the field's sign convention
     man = to_manifold(mv, mf)
     if man.status() != m3d.Error.NoError:
-        raise ValueError(f"marching cubes gave a non-manifold surface ({man.status()})")
+        raise FusionError(f"marching cubes gave a non-manifold surface ({man.status()})")
     return man

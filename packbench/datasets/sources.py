@@ -90,7 +90,7 @@ def make_shape(name: str, vertices: Any, faces: Any, provenance: dict, licence: 
         return Rejected(name, provenance, f"{REASON_EMPTY}: no triangles in {where}")
     if f.min() < 0 or f.max() >= len(v):
         return Rejected(name, provenance, f"{REASON_EMPTY}: faces of {where} index missing vertices")
-    used = v[np.unique(f)]
+    used = v[np.bincount(f.ravel(), minlength=len(v)) > 0]  # (plain np.unique hashes slowly)
     bad = ~np.isfinite(used).all(axis=1)
     if bad.any():
         return Rejected(name, provenance, f"{REASON_NAN}: {int(bad.sum())} of {len(used)} used vertices in {where}")
@@ -191,17 +191,21 @@ class FolderSource:
         licence: licence string recorded on every shape (SPDX id where one exists).
         units: unit of the files when they carry none (``"mm"``, ``"cm"``, ``"inches"``, ...);
             None means metres unless the file says otherwise.
+        name_prefix: prepended to every name (names are unique within one source; give
+            several folders of one dataset different prefixes).
     """
 
-    def __init__(self, root: str | Path, recursive: bool = True, licence: str = "unknown", units: str | None = None):
+    def __init__(self, root: str | Path, recursive: bool = True, licence: str = "unknown", units: str | None = None,
+                 name_prefix: str = ""):
         self.root = Path(root).expanduser().resolve()
-        self.recursive, self.licence, self.units = recursive, licence, units
+        self.recursive, self.licence, self.units, self.prefix = recursive, licence, units, name_prefix
         if not self.root.exists():
             raise FileNotFoundError(f"mesh source folder {self.root} does not exist")
 
     def describe(self) -> dict:
         """The manifest's description of this source."""
-        return {"kind": "folder", "path": str(self.root), "recursive": self.recursive, "licence": self.licence}
+        return {"kind": "folder", "path": str(self.root), "recursive": self.recursive, "licence": self.licence,
+                "units": self.units or "m"}
 
     def paths(self) -> list[Path]:
         if self.root.is_file():
@@ -213,7 +217,7 @@ class FolderSource:
         names = _Names()
         for path in self.paths():
             rel = path.relative_to(self.root.parent if self.root.is_file() else self.root)
-            stem = "__".join(rel.with_suffix("").parts)
+            stem = self.prefix + "__".join(rel.with_suffix("").parts)
             prov = {"kind": "file", "path": str(path), "format": path.suffix.lower().lstrip(".")}
             reason = _sniff(path)
             try:

@@ -67,6 +67,7 @@ def _geometry(element, urdf: Path, split: bool, cache: dict) -> tuple[list[tuple
     if g.tag == "mesh":
         path = _resolve(g.get("filename", ""), urdf)
         scale = [float(x) for x in g.get("scale", "1 1 1").split()]
+        scale = scale * 3 if len(scale) == 1 else scale  # some exporters write one factor
         if path not in cache:
             cache[path] = trimesh.load_mesh(str(path), process=False)
         mesh = cache[path]
@@ -99,7 +100,7 @@ def _is_convex(v: np.ndarray, f: np.ndarray, tol: float = 0.01) -> bool:
 
     e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     _, counts = np.unique(e, axis=0, return_counts=True)
-    if len(v) < 4 or not (counts == 2).all():
+    if len(v) < 4 or not (counts == 2).all() or not np.isfinite(v).all():
         return False
     t = v[f]
     volume = abs(float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum())) / 6.0

@@ -76,11 +76,12 @@ def make_watertight(shape: Shape, cfg: WatertightConfig | None = None) -> Watert
     t0 = time.perf_counter()
     try:
         v, f, cleanup = _clean(*_validated(shape))
-        method, out, before = _route(shape, v, f, cleanup, cfg)
+        method, out, before, surface = _route(shape, v, f, cleanup, cfg)
         h = float(np.ptp(v, axis=0).max()) / cfg.resolution
         # pass keeps the geometry (clean-up is lossless), so its distances are zero exactly
-        qa = _qa(v, f, out, h, cfg, before, identical=method == "pass" and "simplify_tol_m" not in out[2])
-    except (WatertightError, fusion.EmptyReconstruction) as exc:
+        identical = method == "pass" and "simplify_tol_m" not in out[2]
+        qa = _qa(v, f, out, h, cfg, before, surface, identical)
+    except (WatertightError, fusion.FusionError) as exc:
         raise WatertightError(f"{shape.name}: {exc}") from None
     qa.update(method=method, cleanup=cleanup, seconds=round(time.perf_counter() - t0, 4))
     reason = _beyond_tolerance(qa, cfg)
@@ -90,7 +91,11 @@ def make_watertight(shape: Shape, cfg: WatertightConfig | None = None) -> Watert
 
 
 def _route(shape: Shape, v: np.ndarray, f: np.ndarray, cleanup: dict, cfg: WatertightConfig):
-    """Choose pass / union / tsdf / voxel; returns ``(method, (v, f, info), before)``."""
+    """Choose pass / union / tsdf / voxel.
+
+    Returns ``(method, (vertices, faces, info), before, surface)``: ``before`` the input's QA
+    numbers, ``surface`` the fusion's distance-to-input (None when no fusion ran).
+    """
     import manifold3d as m3d
 
     h = float(np.ptp(v, axis=0).max()) / cfg.resolution
@@ -99,28 +104,29 @@ def _route(shape: Shape, v: np.ndarray, f: np.ndarray, cleanup: dict, cfg: Water
     solid = topo.consistent and n_bodies == 1 and topo.volumes[0] > 0
     before = {"faces": int(len(f)), "vertices": int(len(v)), "extents": _extents(v), "components": n_bodies,
               "watertight": bool(topo.consistent), "volume": None}
-    if solid and _self_intersecting(*((v, f) if len(f) <= cfg.max_input_faces else fusion.cluster(v, f, h / 2))):
+    huge = len(f) > cfg.max_input_faces  # fusing is faster than checking and simplifying it
+    if solid and not huge and _self_intersecting(v, f):
         cleanup["self_intersecting"] = True  # its volume means nothing: fuse it
         solid = False
     if solid:
         before["volume"] = float(topo.volumes[0])
-    man = fusion.to_manifold(v, f) if cfg.backend == "auto" and solid else None
+    man = fusion.to_manifold(v, f) if cfg.backend == "auto" and solid and not huge else None
     if man is not None and man.status() == m3d.Error.NoError and man.volume() > 0:
         if len(f) <= cfg.max_pass_faces:
-            return "pass", (v, f, {}), before
-        return "pass", _finish(man, cfg, h), before
+            return "pass", (v, f, {}), before, None
+        return "pass", _finish(man, cfg, h), before, None
     if cfg.backend == "auto" and shape.parts:
         weld = _WELD_REL * h * cfg.resolution
-        return "union", _finish(_union([_part_manifold(pv, weld) for pv, _ in shape.parts]), cfg, h), before
-    if cfg.backend == "auto" and topo.consistent and n_bodies > 1:
+        return "union", _finish(_union([_part_manifold(pv, weld) for pv, _ in shape.parts]), cfg, h), before, None
+    if cfg.backend == "auto" and topo.consistent and n_bodies > 1 and not huge:
         # sealed cavities (inward bodies) are left out of the union, i.e. filled
         bodies = [fusion.to_manifold(v, f[topo.labels == k]) for k in range(n_bodies) if topo.volumes[k] > 0]
-        return "union", _finish(_union(bodies), cfg, h), before
+        return "union", _finish(_union(bodies), cfg, h), before, None
     method = "voxel" if cfg.backend == "voxel" else "tsdf"
-    man, info = fusion.reconstruct(v, f, h, cfg, method)
+    man, info, surface = fusion.reconstruct(v, f, h, cfg, method)
     out = _finish(man, cfg, h)
     out[2].update(info)
-    return method, out, before
+    return method, out, before, surface
 
 
 # --------------------------------------------------------------------------- analysis
@@ -149,12 +155,22 @@ def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     bits = np.ascontiguousarray(a).view(np.uint64).reshape(len(a), -1)
     key = np.zeros(len(a), np.uint64)
     for j in range(bits.shape[1]):
-        key = (key ^ bits[:, j]) * np.uint64(0x100000001B3) + np.uint64(j + 1)  # FNV-style mix
+        key = _mix(key + _mix(bits[:, j] + np.uint64(j)))
+    ordered = np.sort(key)
+    if (ordered[1:] != ordered[:-1]).all():  # distinct keys prove distinct rows: the usual case
+        return np.arange(len(a)), np.arange(len(a))
     _, first, inv = np.unique(key, return_index=True, return_inverse=True)
     inv = inv.ravel()
     if not np.array_equal(a[first][inv], a):
         _, first, inv = np.unique(a, axis=0, return_index=True, return_inverse=True)
     return first, inv.ravel()
+
+
+def _mix(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser (uint64, wrapping): every input bit reaches every output bit."""
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
 
 
 def _clean(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -200,6 +216,17 @@ class _Topology:
     volumes: np.ndarray  # (bodies,) signed volume of each body, m^3 (0 when not consistent)
 
 
+def _distinct(keys: np.ndarray) -> bool:
+    # sort-based: numpy's hash-based plain np.unique takes seconds on structured edge keys
+    s = np.sort(keys)
+    return bool((s[1:] != s[:-1]).all())
+
+
+def _each_twice(keys: np.ndarray) -> bool:
+    s = np.sort(keys)
+    return len(s) % 2 == 0 and bool((s[0::2] == s[1::2]).all() and (s[1:-1:2] != s[2::2]).all())
+
+
 def _orient(v: np.ndarray, f: np.ndarray, info: dict) -> _Topology:
     """Edge topology; makes a closed mesh's winding consistent and its bodies outward.
 
@@ -207,16 +234,15 @@ def _orient(v: np.ndarray, f: np.ndarray, info: dict) -> _Topology:
     then it is a sealed cavity (a hollow shell's inner wall), kept inward and later filled.
     """
     undirected, directed = _edge_keys(f)
-    _, counts = np.unique(undirected, return_counts=True)
-    closed = bool((counts == 2).all())
-    consistent = closed and len(np.unique(directed)) == len(directed)
+    closed = _each_twice(undirected)
+    consistent = closed and _distinct(directed)
     if closed and not consistent:  # some flipped faces: a BFS over faces re-orients them
         import trimesh
 
         mesh = trimesh.Trimesh(v, f, process=False)
         trimesh.repair.fix_winding(mesh)
         f2 = np.asarray(mesh.faces, np.int64)
-        if len(np.unique(_edge_keys(f2)[1])) == len(f2) * 3:
+        if _distinct(_edge_keys(f2)[1]):
             info["rewound_faces"] = int((f2 != f).any(axis=1).sum())
             f, consistent = f2, True
     labels, n = _bodies(v, f)
@@ -346,13 +372,15 @@ def _finish(man, cfg: WatertightConfig, h: float) -> tuple[np.ndarray, np.ndarra
 
 
 # --------------------------------------------------------------------------- QA
-def _qa(v, f, out, h: float, cfg: WatertightConfig, before: dict, identical: bool) -> dict:
+def _qa(v, f, out, h: float, cfg: WatertightConfig, before: dict, surface, identical: bool) -> dict:
     """QA numbers: before/after volume (m^3), extents (m), components, watertightness, distances.
 
     ``surface_dist_mean`` / ``_max``: distance (m) from ``cfg.qa_samples`` points on the result
     to the input surface, also relative to the input's largest extent (``*_rel``).
     ``input_coverage``: fraction of input samples within ``2h`` of the result. ``volume_before``
     is None where the input's volume means nothing (open, several bodies, self-intersecting).
+    Inputs above ``cfg.max_input_faces`` are measured against their vertex-clustered proxy
+    (within half a voxel of them), which the fusion already sampled.
     """
     ov, of, info = out
     extent = float(np.ptp(v, axis=0).max())
@@ -366,7 +394,7 @@ def _qa(v, f, out, h: float, cfg: WatertightConfig, before: dict, identical: boo
         qa.update(surface_dist_mean=0.0, surface_dist_max=0.0, input_coverage=1.0)
     else:
         rng = np.random.default_rng(_SEED)
-        to_input = fusion.SurfaceDistance(v, f, h / 2, 100_000)
+        to_input = surface or fusion.SurfaceDistance(v, f, h / 2, 100_000)
         d_out = to_input(fusion.sample_surface(ov, of, cfg.qa_samples, rng)[0])
         # the tree's own samples are area-weighted input samples already: reuse a subset
         pick = rng.choice(len(to_input.samples), min(cfg.qa_samples, len(to_input.samples)), replace=False)

@@ -589,7 +589,7 @@ def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teac
             seen = shared.pull(actor.net, seen)
             actor.teacher_prob = float(teacher_prob.value)
             if actor.counters.env_steps >= budget.value:
-                time.sleep(0.005)
+                time.sleep(0.02)
                 continue
             transitions, episodes = actor.round()
             if not (transitions or episodes):

@@ -414,7 +414,9 @@ class Trainer:
     # ------------------------------------------------------------------ schedule
     @property
     def learning_start(self) -> int:
-        return self.cfg.demo_steps if self.cfg.teacher else self.cfg.warmup_steps
+        """Env steps before the first update (enough for a few batches in any case)."""
+        start = self.cfg.demo_steps if self.cfg.teacher else self.cfg.warmup_steps
+        return max(int(start), 4 * self.cfg.batch_size)
 
     def _pretrain(self) -> int:
         return self.cfg.pretrain_updates if self.cfg.teacher else 0
@@ -428,7 +430,9 @@ class Trainer:
 
     def _allowed_steps(self) -> int:
         rl = max(0, self.learner.updates - self._pretrain())
-        slack = max(self.cfg.workers, self.cfg.sync_envs)
+        # Slack: each env stream holds up to n steps that are not sampleable yet.
+        envs = self.cfg.workers or self.cfg.sync_envs
+        slack = envs * (self.rb_cfg.n_step + 1)
         return int(self.learning_start + rl * self.cfg.batch_size / self.cfg.replay_ratio) + slack
 
     def _budget_left(self, t0: float) -> bool:
@@ -477,7 +481,7 @@ class Trainer:
             while self._budget_left(t0):
                 demo_phase = cfg.teacher is not None and c["env_steps"] < cfg.demo_steps
                 self.source.set(1.0 if demo_phase else cfg.teacher_mix, self._allowed_steps())
-                learn = (c["env_steps"] >= self.learning_start and len(self.replay) >= 4 * cfg.batch_size
+                learn = (c["env_steps"] >= self.learning_start and len(self.replay) >= cfg.batch_size
                          and self.learner.updates < self._due_updates(1.0 if cfg.workers == 0 else 2.0))
                 if cfg.workers == 0:
                     if not learn:
@@ -502,6 +506,7 @@ class Trainer:
                 and self.c.get("_last_eval_updates") != self.learner.updates:
             self._eval_and_keep_best()
         self._checkpoint(t0)
+        self.metrics.write(self._row(time.monotonic()))
         return self._summary(t0, start, interrupted)
 
     def _ingest(self, messages: list[dict]) -> None:

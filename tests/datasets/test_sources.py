@@ -39,7 +39,7 @@ def test_folder_source__every_format_sorted_with_safe_unique_names(tmp_path):
         ext = np.ptp(s.vertices, axis=0)
         assert np.allclose(np.sort(ext), np.sort(BOX if "box" in s.name else (0.08, 0.06, 0.03)), atol=1e-6)
         assert s.provenance["kind"] == "file" and s.provenance["path"].startswith(str(tmp_path))
-    assert [s.name for s in FolderSource(tmp_path, recursive=False)] == ["top"]
+    assert [s.name for s in FolderSource(tmp_path, recursive=False, name_prefix="ycb_")] == ["ycb_top"]
     assert [s.name for s in FolderSource(tmp_path)] == [s.name for s in items]  # deterministic
 
 

@@ -170,9 +170,9 @@ def test_make_watertight__nan_and_empty_rejected():
 def test_make_watertight__tolerances_reject_with_numbers():
     v, f = bowl_arrays()
     with pytest.raises(WatertightError, match=r"volume drift \d+\.\d% > max_volume_drift"):
-        make_watertight(Shape("bowl", v, f), WatertightConfig(backend="tsdf", max_volume_drift=1e-6))
+        make_watertight(Shape("bowl", v, f), WatertightConfig(backend="tsdf", resolution=48, max_volume_drift=1e-6))
     with pytest.raises(WatertightError, match="mean surface distance .* > max_surface_dist_rel"):
-        make_watertight(_shape("open", open_box()), WatertightConfig(max_surface_dist_rel=1e-4))
+        make_watertight(_shape("open", open_box()), WatertightConfig(resolution=48, max_surface_dist_rel=1e-4))
 
 
 def test_make_watertight__unknown_backend_rejected():

@@ -1,0 +1,222 @@
+"""Training: the margin loss, the cloud provider, the actor and its watchdog, checkpoints and
+resume after a kill, export, and a short real training run that must beat random-candidate."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from packbench.learned.actors import (  # noqa: E402
+    Actor, ActorSpec, CloudProvider, EnvReply, EpisodeStats, _Slot)
+from packbench.learned.train import TrainConfig, export_policy, margin_loss, train  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_policy import make_box_dataset  # noqa: E402
+
+#: Small everything: a run of a few hundred steps takes seconds on one core.
+QUICK = dict(workers=0, sync_envs=2, sim_mode="kinematic", replay_capacity=3000, demo_capacity=1000,
+             demo_steps=150, pretrain_updates=10, batch_size=16, learner_points=64, eval_episodes=0,
+             log_every_s=3600.0, checkpoint_every_s=3600.0, save_replay=True)
+
+
+@pytest.fixture(scope="module")
+def boxes(tmp_path_factory):
+    return make_box_dataset(tmp_path_factory.mktemp("ds"))
+
+
+def quick(ds, **over) -> TrainConfig:
+    return TrainConfig(dataset=str(ds.root), **{**QUICK, **over})
+
+
+# --------------------------------------------------------------------------- pieces
+def test_margin_loss__matches_the_closed_form():
+    q = torch.tensor([[1.0, 0.5, -float("inf")], [0.0, 2.0, 1.0]])
+    mask = torch.tensor([[True, True, False], [True, True, True]])
+    expert = torch.tensor([0, 0])
+    # Row 0: expert leads by 0.5 >= m = 0.2 -> 0. Row 1: max(0, 2.2, 1.2) - 0 = 2.2.
+    assert float(margin_loss(q, mask, expert, 0.2)) == pytest.approx(1.1)
+    assert float(margin_loss(q[:1], mask[:1], expert[:1], 0.6)) == pytest.approx(0.1)
+
+
+def test_cloud_provider__resamples_keeping_the_exact_extents(boxes):
+    prov = CloudProvider(boxes, 32, seed=0)
+    keys = np.array([[1, 0, 0], [1, 0, 0], [2, 1, 0]])
+    clouds = prov(keys)
+    assert clouds.shape == (3, 32, 3) and clouds.dtype == np.float32
+    for b, (obj, pose, _) in enumerate(keys):
+        full = prov.cloud(obj, pose)
+        np.testing.assert_allclose(np.ptp(clouds[b], axis=0), np.ptp(full, axis=0), atol=1e-7)
+        np.testing.assert_allclose(clouds[b].min(axis=0), 0.0, atol=1e-6)  # canonical: FLB at 0
+    assert not np.array_equal(clouds[0], clouds[1])  # resampled per lookup
+
+
+def _spec(ds, **over) -> ActorSpec:
+    from packbench.config import to_dict
+    from packbench.learned.networks import NetConfig
+
+    return ActorSpec(dataset=str(ds.root), env_overrides={"sim": {"mode": "kinematic"}},
+                     net=to_dict(NetConfig(dh=0.01, seed=0)), **{"n_envs": 2, "teacher": "hm-candidates", **over})
+
+
+def test_actor__sends_compact_valid_transitions_and_ends_episodes(boxes):
+    actor = Actor(_spec(boxes))
+    actor.teacher_prob = 0.5
+    trans, eps = [], []
+    while len(eps) < 3:
+        t, e = actor.round()
+        trans += t
+        eps += e
+    for t in trans:
+        assert t.heightmap.dtype == np.float16 and t.rows.dtype == np.float16 and t.key.shape == (3,)
+        assert t.mask[t.action] and t.mask[-1] and len(t.rows) == len(t.mask)
+    assert {t.stream for t in trans} == {0, 1}
+    assert sum(t.done for t in trans) == len(eps)  # one terminal transition per finished episode
+    assert all(0 < e.utility < 1 for e in eps)
+    for s in (0, 1):  # the teacher drives whole episodes, never single steps
+        flags, cur = [], []
+        for t in (t for t in trans if t.stream == s):
+            cur.append(t.demo)
+            if t.done:
+                flags.append(set(cur))
+                cur = []
+        assert all(len(f) == 1 for f in flags)
+    actor.close()
+
+
+class _FakeEnv:
+    """A worker whose reply takes ``delay`` seconds (watchdog test; no simulator)."""
+
+    def __init__(self, stream: int, delay: float):
+        self.stream, self.delay, self.sent = stream, delay, time.monotonic()
+
+    def submit(self, msg):
+        self.sent = time.monotonic()
+
+    def ready(self):
+        return time.monotonic() - self.sent >= self.delay
+
+    def take(self):
+        return EnvReply(self.stream, None, 0.0, True, EpisodeStats(0.5, 1, "sequence_end", False))
+
+    def close(self):
+        pass
+
+
+def test_actor__watchdog_suspends_a_slow_worker_and_lets_it_rejoin(boxes):
+    actor = Actor(_spec(boxes, n_envs=1, watchdog_min_s=0.05, watchdog_factor=1.0, kill_after_s=60.0))
+    actor.close()
+    actor.slots = [_Slot(_FakeEnv(0, 0.0)), _Slot(_FakeEnv(1, 0.6))]
+    t0 = time.monotonic()
+    assert actor._wait_ready() == [0]  # the batch goes on without the slow worker ...
+    assert time.monotonic() - t0 < 0.4 and actor.counters.suspended == 1 and actor.slots[1].suspended
+    time.sleep(0.6)
+    assert actor._wait_ready() == [0, 1]  # ... which rejoins once its reply is there
+    # A worker busy past kill_after_s is replaced on a fresh stream.
+    actor.spec = type(actor.spec)(**{**actor.spec.__dict__, "kill_after_s": 0.1})
+    actor._new_handle = lambda: _FakeEnv(99, 0.0)
+    actor.slots[1] = _Slot(_FakeEnv(1, 30.0))
+    actor._wait_ready()
+    assert actor.counters.killed == 1 and actor.slots[1].handle.stream == 99
+
+
+def test_train__refuses_an_existing_run_and_a_changed_config_on_resume(boxes, tmp_path):
+    from packbench.config import ConfigError
+
+    train(quick(boxes, steps=40, teacher=None, warmup_steps=20), tmp_path / "run", log=lambda m: None)
+    with pytest.raises(ConfigError, match="already holds a training run"):
+        train(quick(boxes, steps=80, teacher=None), tmp_path / "run", log=lambda m: None)
+    with pytest.raises(ConfigError, match="lr: run has 0.0001, asked 0.001"):
+        train(quick(boxes, steps=80, teacher=None, lr=1e-3, resume=True), tmp_path / "run", log=lambda m: None)
+
+
+# --------------------------------------------------------------------------- resume after a kill
+_CHILD = textwrap.dedent("""
+    import sys
+    from packbench.learned.train import TrainConfig, train
+    if __name__ == "__main__":
+        cfg = TrainConfig.from_dict(__import__("json").loads(sys.argv[1]))
+        train(cfg, sys.argv[2], log=lambda m: None)
+""")
+
+
+def test_train__resumes_after_a_kill_and_continues_the_counters(boxes, tmp_path):
+    from packbench.config import to_dict
+    from packbench.learned.checkpoint import load_checkpoint, read_checkpoint_meta
+
+    run = tmp_path / "run"
+    cfg = quick(boxes, steps=100_000, checkpoint_every_s=1.0)
+    script = tmp_path / "child.py"
+    script.write_text(_CHILD)
+    proc = subprocess.Popen([sys.executable, str(script), json.dumps(to_dict(cfg)), str(run)], env=dict(os.environ))
+    last = run / "checkpoints" / "last.json"
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if last.exists() and read_checkpoint_meta(last)["extra"]["counters"]["env_steps"] > 200:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "training child exited early"
+    finally:
+        proc.kill()  # SIGKILL mid-run: no clean shutdown, no final checkpoint
+        proc.wait()
+    state, _ = load_checkpoint(last)  # torch.load(weights_only=True) + SHA-256 check: not torn
+    meta = read_checkpoint_meta(last)
+    before = meta["extra"]["counters"]
+    assert state["counters"]["updates"] > 0 and meta["extra"]["replay"]["saved"]
+    resumed = train(quick(boxes, steps=before["env_steps"] + 60, resume=True), run, log=lambda m: None)
+    assert resumed["env_steps"] >= before["env_steps"] + 60
+    assert resumed["updates"] > state["counters"]["updates"]
+    after = read_checkpoint_meta(last)["extra"]["counters"]
+    assert after["episodes"] > before["episodes"] and after["next_stream"] > before["next_stream"]
+    assert after["wall_s"] > before["wall_s"]
+
+
+# --------------------------------------------------------------------------- learning
+@pytest.mark.slow
+def test_train__short_run_beats_random_candidate_by_a_margin(boxes, tmp_path):
+    """~1 min on one core: 600 kinematic env steps (300 of them demonstrations by HM), 10x
+    fewer points in the learner. On the 3-box dataset random-candidate packs ~0.45 and HM
+    ~0.75; the trained greedy policy must beat random-candidate by 0.08 utility on 12 fixed
+    test sequences it never trained on."""
+    from packbench.bench.runner import episode_seed, run_episode
+    from packbench.datasets.sequences import generate_sequences
+    from packbench.env.core import PackingCore
+    from packbench.env.factory import env_config_for, make_generator
+    from packbench.learned.policy import LearnedPolicy
+    from packbench.registry import methods
+
+    cfg = quick(boxes, steps=600, demo_steps=300, pretrain_updates=150, replay_ratio=2.0, eval_episodes=4,
+                eval_sim_mode="kinematic", eval_every=100)
+    summary = train(cfg, tmp_path / "run", log=lambda m: None)
+    assert summary["env_steps"] >= 600 and summary["best_val"] is not None
+    dest = export_policy(tmp_path / "run", tmp_path / "weights")
+    assert dest[0].name == "boxes.pt" and dest[0].stat().st_size < 20e6
+
+    env_cfg = env_config_for(boxes, {"sim": {"mode": "kinematic"}})
+    core = PackingCore(boxes, env_cfg)
+    seqs = generate_sequences(make_generator(boxes)[0], 12, 123, "test")
+    ours = LearnedPolicy(env_config=env_cfg, weights_dir=tmp_path / "weights")
+    rnd = methods.make("random-candidate")
+    u = {name: np.mean([run_episode(core, m, name, s, episode_seed(123, s.sequence_id)).utility for s in seqs])
+         for name, m in (("ours", ours), ("random", rnd))}
+    core.close()
+    assert u["ours"] >= u["random"] + 0.08, u
+
+
+@pytest.mark.slow
+def test_train__asynchronous_actor_process_feeds_the_learner(boxes, tmp_path):
+    cfg = quick(boxes, workers=2, steps=300, demo_steps=100, pretrain_updates=5, publish_every=2)
+    summary = train(cfg, tmp_path / "run", log=lambda m: None)
+    assert summary["env_steps"] >= 300 and summary["updates"] > 5
+    rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("wall_s,env_steps,updates")
