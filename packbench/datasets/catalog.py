@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+import numpy as np
+
 from packbench.config import PrepareConfig, load_yaml, with_overrides
 
 __all__ = ["Recipe", "recipes_dir", "get_recipe", "blockout_recipe", "general_recipe", "kitchen_recipe", "abc_recipe"]
@@ -88,14 +90,58 @@ def blockout_recipe() -> Recipe:
 
 
 # --------------------------------------------------------------------------- general
+def bin_scale(shapes: list, container=None, target_count: int = 30) -> float:
+    """One scale factor for a whole source, so the bin holds on the order of 20-40 objects.
+
+    Rule (documented in the README): :func:`packbench.datasets.sources.scale_for_bin` gives the
+    largest extent ``e`` at which ``target_count`` objects of the source's median fill ratio
+    occupy 40% of the bin; every object is multiplied by ``e / median(largest extent)``, so
+    relative sizes within the source are kept. The factor is capped so that no object exceeds
+    90% of the bin's smallest side. It is recorded per object (``scale``) in the manifest.
+    """
+    import numpy as np
+
+    from packbench.datasets.sources import scale_for_bin
+    from packbench.types import Container
+
+    container = container or Container()
+    good = [s for s in shapes if hasattr(s, "vertices")]
+    if not good:
+        return 1.0
+    ext = np.array([float(np.ptp(np.asarray(s.vertices), axis=0).max()) for s in good])
+    k = scale_for_bin(good, container, target_count) / float(np.median(ext))
+    return float(min(k, 0.9 * min(container.size) / float(ext.max())))
+
+
+def _scaled(shapes: list, k: float) -> list:
+    from packbench.datasets.sources import rescale
+
+    out = []
+    for s in shapes:
+        if hasattr(s, "vertices"):
+            extent = float(np.ptp(np.asarray(s.vertices), axis=0).max()) if len(s.vertices) else 0.0
+            out.append(rescale(s, extent * k) if extent > 0 and abs(k - 1) > 1e-12 else s)
+        else:
+            out.append(s)
+    return out
+
+
+def _folders(sources: list[Path]) -> list:
+    from packbench.datasets import sources as src
+
+    shapes: list = []
+    for i, root in enumerate(sources):
+        prefix = f"{Path(root).name}_" if len(sources) > 1 else ""
+        shapes.extend(src.FolderSource(root, name_prefix=prefix))
+    return shapes
+
+
 def _general_shapes(sources: list[Path], limit: int | None, seed: int):
     from packbench.datasets import sources as src
 
     if sources:
-        shapes: list = []
-        for root in sources:
-            shapes.extend(src.FolderSource(root))
-        return _limit(shapes, limit), [{"kind": "folder", "path": str(p)} for p in sources]
+        shapes = _limit(_folders(sources), limit)
+        return _scaled(shapes, bin_scale(shapes)), [{"kind": "folder", "path": str(p)} for p in sources]
     out, dropped = [], []
     for s in src.RandomUrdfsSource():
         reason = src.is_degenerate(s) if hasattr(s, "vertices") else None
@@ -103,9 +149,19 @@ def _general_shapes(sources: list[Path], limit: int | None, seed: int):
             dropped.append(src.Rejected(s.name, s.provenance, f"degenerate: {reason}"))
         else:
             out.append(s)
-        if limit is not None and len(out) >= limit:
+        if limit is not None and len(out) >= max(limit, _SCALE_SAMPLE):
             break
-    return out + dropped, [{"kind": "pybullet_data.random_urdfs", "licence": "zlib"}]
+    # The scale comes from the first objects only, so a --limit subset is scaled exactly like
+    # the full set.
+    k = bin_scale(out[:_SCALE_SAMPLE])
+    out = _limit(out, limit)
+    kept = {s.name for s in out}
+    dropped = [d for d in dropped if limit is None or d.name < max(kept)]
+    return _scaled(out, k) + dropped, [{"kind": "pybullet_data.random_urdfs", "licence": "Zlib", "scale": k}]
+
+
+#: number of leading source objects the bin-scale rule looks at
+_SCALE_SAMPLE = 100
 
 
 def general_recipe() -> Recipe:
@@ -117,28 +173,32 @@ def general_recipe() -> Recipe:
 
 # --------------------------------------------------------------------------- kitchen
 def _kitchen_shapes(sources: list[Path], limit: int | None, seed: int):
-    import numpy as np
-
     from packbench.datasets import sources as src
     from packbench.datasets.procedural import boards, bowls
     from packbench.types import Shape
 
     rng = np.random.default_rng(seed)
-    if sources:  # ShapeNet bowls supplied by the user
-        bowl_shapes = [s if not isinstance(s, Shape) else _with_category(s, "bowl") for r in sources
-                       for s in src.FolderSource(r)]
+    if sources:  # ShapeNet bowls supplied by the user (sized to 8-18 cm diameter like ours)
+        bowl_shapes = [s if not isinstance(s, Shape) else _with_category(s, "bowl") for s in _folders(sources)]
     else:
         bowl_shapes = bowls(54, rng)
-    fruit, _ = _general_shapes([], None, seed)
-    fruit = [s for s in fruit if isinstance(s, Shape)]
-    fruit.sort(key=lambda s: float(np.ptp(s.vertices, axis=0).max()))  # "small objects of General"
-    fruit = [_with_category(s, "fruit") for s in fruit[:106]]
+    # "Fruit": the 106 most compact objects of the General default (largest extent / smallest
+    # extent closest to 1), each rescaled to a largest extent drawn in [4, 7] cm so it fits a bowl.
+    fruit = [s for s in src.RandomUrdfsSource() if isinstance(s, Shape) and not src.is_degenerate(s)]
+    fruit.sort(key=lambda s: (_elongation(s), s.name))
+    sizes = rng.uniform(0.04, 0.07, size=106)
+    fruit = [_with_category(src.rescale(s, float(e)), "fruit") for s, e in zip(fruit[:106], sizes)]
     board_shapes = boards(20, rng)
     n = None if limit is None else max(1, limit // 3)
     shapes = _limit(bowl_shapes, n) + _limit(board_shapes, n) + _limit(fruit, n)
     desc = [{"kind": "procedural", "generator": "bowls" if not sources else "folder"},
             {"kind": "procedural", "generator": "boards"}, {"kind": "pybullet_data.random_urdfs", "role": "fruit"}]
     return shapes, desc
+
+
+def _elongation(shape) -> float:
+    ext = np.sort(np.ptp(np.asarray(shape.vertices), axis=0))
+    return float(ext[2] / max(ext[0], 1e-12))
 
 
 def _with_category(shape, category: str):
@@ -156,18 +216,14 @@ def kitchen_recipe() -> Recipe:
 
 # --------------------------------------------------------------------------- abc
 def _abc_shapes(sources: list[Path], limit: int | None, seed: int):
-    from packbench.datasets import sources as src
     from packbench.datasets.procedural import mechanical_parts
 
     if sources:
-        shapes: list = []
-        for root in sources:
-            shapes.extend(src.FolderSource(root))
-        return _limit(shapes, limit), [{"kind": "folder", "path": str(p)} for p in sources]
-    import numpy as np
-
-    return _limit(mechanical_parts(120, np.random.default_rng(seed)), limit), [
-        {"kind": "procedural", "generator": "mechanical_parts"}]
+        shapes = _limit(_folders(sources), limit)
+        return _scaled(shapes, bin_scale(shapes)), [{"kind": "folder", "path": str(p)} for p in sources]
+    parts = mechanical_parts(120, np.random.default_rng(seed))
+    k = bin_scale(parts)
+    return _scaled(_limit(parts, limit), k), [{"kind": "procedural", "generator": "mechanical_parts", "scale": k}]
 
 
 def abc_recipe() -> Recipe:

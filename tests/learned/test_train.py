@@ -125,7 +125,9 @@ def test_actor__watchdog_suspends_a_slow_worker_and_lets_it_rejoin(boxes):
     actor.spec = type(actor.spec)(**{**actor.spec.__dict__, "kill_after_s": 0.1})
     actor._new_handle = lambda: _FakeEnv(99, 0.0)
     actor.slots[1] = _Slot(_FakeEnv(1, 30.0))
-    actor._wait_ready()
+    actor._wait_ready()  # suspended first (past the deadline) ...
+    time.sleep(0.15)
+    actor._wait_ready()  # ... killed on a later round (past kill_after_s)
     assert actor.counters.killed == 1 and actor.slots[1].handle.stream == 99
 
 
@@ -177,7 +179,7 @@ def test_train__resumes_after_a_kill_and_continues_the_counters(boxes, tmp_path)
     assert resumed["env_steps"] >= before["env_steps"] + 60
     assert resumed["updates"] > state["counters"]["updates"]
     after = read_checkpoint_meta(last)["extra"]["counters"]
-    assert after["episodes"] > before["episodes"] and after["next_stream"] > before["next_stream"]
+    assert after["next_index"] > before["next_index"] and after["next_stream"] > before["next_stream"]
     assert after["wall_s"] > before["wall_s"]
 
 

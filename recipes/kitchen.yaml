@@ -1,0 +1,8 @@
+# Kitchen (SPEC §8): bowls, flat boards, small fruit-like objects; categories for the emitter.
+prepare:
+  stable:
+    min_probability: 0.05
+  decompose:
+    # Bowls are thin-walled: CoACD's default search costs ~45 s per bowl here, `fast` ~8 s
+    # with the same 16-hull cap (benchmarks/decompose.py).
+    preset: fast
