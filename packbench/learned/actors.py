@@ -446,8 +446,7 @@ class Actor:
         self.counters = ActorCounters()
         self.latency: deque = deque(maxlen=64)
         self.slots = [_Slot(self._new_handle()) for _ in range(spec.n_envs)]
-        for slot in self.slots:
-            self._reset(slot)
+        self._started = False  # first episodes start at the first round, under its teacher_prob
 
     def _new_handle(self):
         s = self.spec
@@ -506,6 +505,10 @@ class Actor:
     # ------------------------------------------------------------------ acting
     def round(self) -> tuple[list[Transition], list[EpisodeStats]]:
         """Collect ready replies, act on their observations in one batch, submit the actions."""
+        if not self._started:
+            self._started = True
+            for slot in self.slots:
+                self._reset(slot)
         transitions: list[Transition] = []
         episodes: list[EpisodeStats] = []
         batch: list[tuple[int, dict]] = []

@@ -1,0 +1,139 @@
+"""Training throughput on this machine: actor env steps/s, learner updates/s, replay memory.
+
+Prints three tables:
+
+1. **Actor**: env steps/s of :class:`packbench.learned.actors.Actor` (noisy-net batched
+   inference, random weights, so episodes are random-policy long) with ``--envs`` environments,
+   per simulation mode (partial, kinematic, full) and per worker placement (``local``: inside
+   the actor's process; ``process``: one process per environment).
+2. **Learner**: Rainbow updates/s at batch 32 and 16, with the full 1024-point clouds and with
+   the learner-side subsample (``--learner-points``), on a replay filled by the actor (so the
+   candidate counts are real), plus the DQfD margin step.
+3. **Replay**: bytes of a 10^5-transition replay with the cloud provider (what training uses)
+   and with float16 clouds stored.
+
+Usage (a prepared dataset is needed; single-threaded torch, as in training)::
+
+    python benchmarks/train.py --dataset blockout --seconds 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+
+
+def actor_rate(ds_root: str, mode: str, kind: str, envs: int, seconds: float) -> tuple[float, float, list]:
+    """Env steps/s and inference share of an Actor over ``seconds`` (after one warm-up round)."""
+    from packbench.config import to_dict
+    from packbench.learned.actors import Actor, ActorSpec
+    from packbench.learned.networks import NetConfig
+
+    spec = ActorSpec(dataset=ds_root, env_overrides={"sim": {"mode": mode}}, net=to_dict(NetConfig()),
+                     n_envs=envs, env_kind=kind, teacher=None)
+    actor = Actor(spec)
+    trans = []
+    try:
+        for _ in range(3):
+            trans += actor.round()[0]
+        t0, s0, i0 = time.perf_counter(), actor.counters.env_steps, actor.counters.inference_s
+        while time.perf_counter() - t0 < seconds:
+            trans += actor.round()[0]
+        dt = time.perf_counter() - t0
+        return (actor.counters.env_steps - s0) / dt, (actor.counters.inference_s - i0) / dt, trans
+    finally:
+        actor.close()
+
+
+def fill_replay(ds, transitions: list, n_points: int):
+    from packbench.learned.actors import CloudProvider
+    from packbench.learned.replay import ReplayBuffer
+
+    rb = ReplayBuffer(max(len(transitions), 64), (32, 32), 500, n_points,
+                      points_provider=CloudProvider(ds, n_points), seed=0)
+    for t in transitions:
+        cand, mask = np.zeros((500, 4), np.float32), np.zeros(500, bool)
+        cand[:len(t.rows)], mask[:len(t.mask)] = t.rows, t.mask
+        rb.add(t.stream, t.heightmap, t.key, cand, mask, t.action, t.reward, t.done)
+    return rb
+
+
+def learner_rate(ds, transitions: list, batch: int, points: int, seconds: float) -> tuple[float, float, float]:
+    """(updates/s, margin steps/s, mean valid candidates) on a replay of real transitions."""
+    import torch
+
+    from packbench.learned.networks import NetConfig
+    from packbench.learned.rainbow import Learner, RainbowConfig
+    from packbench.learned.train import margin_loss
+
+    rb = fill_replay(ds, transitions, points)
+    learner = Learner(NetConfig(), RainbowConfig(batch_size=batch))
+    learner.train_step(rb)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        learner.train_step(rb)
+        n += 1
+    ups = n / (time.perf_counter() - t0)
+    m, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds / 2:
+        b = rb.sample(16, 1.0)
+        q = learner.online(*(torch.from_numpy(np.asarray(x)) for x in (b.heightmap, b.points, b.candidates)),
+                           torch.from_numpy(b.mask))[1]
+        loss = margin_loss(q, torch.from_numpy(b.mask), torch.from_numpy(b.action), 0.2)
+        learner.optimizer.zero_grad()
+        loss.backward()
+        learner.optimizer.step()
+        m += 1
+    valid = float(np.mean([t.mask.sum() for t in transitions]))
+    return ups, m / (time.perf_counter() - t0), valid
+
+
+def replay_bytes() -> tuple[int, int]:
+    from packbench.learned.replay import ReplayBuffer
+
+    keyed = ReplayBuffer(100_000, (32, 32), 500, 256, points_provider=lambda k: None).nbytes
+    dense = ReplayBuffer(100_000, (32, 32), 500, 1024).nbytes
+    return keyed, dense
+
+
+def main() -> None:
+    import torch
+
+    from packbench.datasets.store import load_dataset
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dataset", default="blockout")
+    ap.add_argument("--seconds", type=float, default=15.0, help="measuring time per row")
+    ap.add_argument("--envs", type=int, default=4)
+    ap.add_argument("--modes", default="partial,kinematic,full")
+    ap.add_argument("--kinds", default="local,process")
+    ap.add_argument("--learner-points", type=int, default=256)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    ds = load_dataset(args.dataset)
+    print(f"dataset {ds.name} ({len(ds.objects)} objects), {os.cpu_count()} CPUs, torch {torch.__version__}, 1 thread")
+    print(f"\n{'actor':<28}{'env steps/s':>12}{'inference s/s':>15}")
+    pool: list = []
+    for mode in args.modes.split(","):
+        for kind in args.kinds.split(","):
+            rate, inf, trans = actor_rate(str(ds.root), mode, kind, args.envs, args.seconds)
+            pool += trans
+            print(f"{mode + ', ' + kind + f' x{args.envs}':<28}{rate:>12.1f}{inf:>15.2f}")
+    print(f"\n{'learner (batch, points)':<28}{'updates/s':>12}{'ms/update':>11}{'margin/s':>10}{'valid rows':>12}")
+    for batch in (32, 16):
+        for points in sorted({1024, args.learner_points}, reverse=True):
+            ups, mps, valid = learner_rate(ds, pool, batch, points, args.seconds)
+            print(f"{f'{batch}, {points}':<28}{ups:>12.2f}{1000 / ups:>11.0f}{mps:>10.2f}{valid:>12.0f}")
+    keyed, dense = replay_bytes()
+    print(f"\nreplay of 1e5 transitions: {keyed / 1e6:.1f} MB with the cloud provider (training), "
+          f"{dense / 1e6:.1f} MB with float16 clouds stored")
+
+
+if __name__ == "__main__":
+    main()
