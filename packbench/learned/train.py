@@ -453,7 +453,10 @@ class Trainer:
 
         cfg = self.cfg
         kind = cfg.env_kind
-        if cfg.backend == "ray":
+        if cfg.backend == "ray" and cfg.workers:
+            from packbench.bench.ray_backend import _import_ray
+
+            _import_ray()  # fail here, with the install hint, not inside the actor process
             kind = "ray"
         elif kind == "auto":
             kind = "process" if (_os.cpu_count() or 1) > 4 else "local"

@@ -116,12 +116,20 @@ def _edge_geometry(points, normals, centroids, edge_face, p0, p1) -> tuple[np.nd
     distance to the segment itself (both metres, shape (E,))."""
     pt, n, cen = points[edge_face], normals[edge_face], centroids[edge_face]
     d = p1 - p0
-    m = np.cross(n, d)
-    m *= np.sign(np.einsum("ij,ij->i", cen - p0, m))[:, None]  # orient towards the face interior
-    m /= np.linalg.norm(m, axis=1, keepdims=True)
-    inward = np.einsum("ij,ij->i", pt - p0, m)
-    t = np.clip(np.einsum("ij,ij->i", pt - p0, d) / np.einsum("ij,ij->i", d, d), 0.0, 1.0)
-    seg = np.linalg.norm(p0 + t[:, None] * d - pt, axis=1)
+    dd = np.einsum("ij,ij->i", d, d)
+    # A zero-length segment (coincident hull vertices) bounds nothing: it must not turn the
+    # face's margin into NaN, so it gets an infinite distance and is ignored by the minimum.
+    degenerate = dd <= 1e-24 * max(float(np.max(dd, initial=0.0)), 1e-300)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        m = np.cross(n, d)
+        m *= np.sign(np.einsum("ij,ij->i", cen - p0, m))[:, None]  # orient towards the face interior
+        m /= np.linalg.norm(m, axis=1, keepdims=True)
+        inward = np.einsum("ij,ij->i", pt - p0, m)
+        t = np.clip(np.einsum("ij,ij->i", pt - p0, d) / dd, 0.0, 1.0)
+        seg = np.linalg.norm(p0 + t[:, None] * d - pt, axis=1)
+    bad = degenerate | ~np.isfinite(inward) | ~np.isfinite(seg)
+    inward[bad] = np.inf
+    seg[bad] = np.inf
     return inward, seg
 
 

@@ -141,6 +141,16 @@ def test_train__refuses_an_existing_run_and_a_changed_config_on_resume(boxes, tm
         train(quick(boxes, steps=80, teacher=None, lr=1e-3, resume=True), tmp_path / "run", log=lambda m: None)
 
 
+def test_train__ray_backend_without_ray_says_what_to_install(boxes, tmp_path):
+    try:
+        import ray  # noqa: F401
+        pytest.skip("ray is installed")
+    except ImportError:
+        pass
+    with pytest.raises(ImportError, match=r"pip install 'packbench\[ray\]'"):
+        train(quick(boxes, steps=10, workers=1, backend="ray"), tmp_path / "run", log=lambda m: None)
+
+
 # --------------------------------------------------------------------------- resume after a kill
 _CHILD = textwrap.dedent("""
     import sys
