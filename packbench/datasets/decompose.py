@@ -35,6 +35,7 @@ import numpy as np
 
 from packbench._io import canonical_json
 from packbench.config import DecomposeConfig
+from packbench.datasets.hulls import cap_vertices, convex_hull_of, hull_mesh, merge_to_cap, signed_volume
 from packbench.datasets.meshio import read_parts_obj, write_parts_obj
 
 __all__ = ["PRESETS", "DecompositionError", "DecompositionResult", "decompose", "decompose_with_timeout",
@@ -101,111 +102,6 @@ class DecompositionResult:
 
 
 # --------------------------------------------------------------------------- geometry helpers
-def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Signed volume (m^3) enclosed by a closed triangle mesh; negative when faces point inward."""
-    tri = vertices[faces]
-    return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
-
-
-def _hull(points: np.ndarray):
-    """scipy ConvexHull of ``points``, or None when they span no volume (flat, too few)."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    try:
-        hull = ConvexHull(points) if len(points) >= 4 else None
-    except (QhullError, ValueError):
-        return None
-    return hull if hull is not None and hull.volume > 0 else None
-
-
-def _hull_mesh(points: np.ndarray) -> Part:
-    """Closed, outward-oriented hull mesh of ``points`` (which must span a volume)."""
-    hull = _hull(points)
-    keep = np.sort(hull.vertices)
-    remap = np.full(len(points), -1, dtype=np.int64)
-    remap[keep] = np.arange(len(keep))
-    faces = remap[hull.simplices]
-    tri = points[keep][faces]
-    # qhull's simplex winding is arbitrary; orient each triangle along its facet's outward normal.
-    flip = np.einsum("ij,ij->i", np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), hull.equations[:, :3]) < 0
-    faces[flip] = faces[flip][:, ::-1]
-    return points[keep].copy(), faces
-
-
-def _cap_vertices(points: np.ndarray, k: int) -> np.ndarray:
-    """At most ``k`` points whose hull stands in for the hull of ``points`` (metres).
-
-    Greedy farthest-from-hull insertion (quickhull's order): from an extreme tetrahedron, keep
-    adding the point farthest outside the current hull. That inner hull loses volume on round
-    parts (a 64-vertex sphere keeps 91%), so it is then scaled about its vertex centroid to the
-    full hull's volume: measured, this covers 98.5% of a sphere's hull and protrudes by at most
-    1.7% of its diameter (32 vertices: 96%, 3.6%); a cylinder or box is barely changed.
-    """
-    hull = _hull(points)
-    verts = points[hull.vertices]
-    if len(verts) <= k:
-        return verts
-    c = verts.mean(axis=0)
-    i0 = int(np.argmax(np.linalg.norm(verts - c, axis=1)))  # extreme tetrahedron: far point, ...
-    i1 = int(np.argmax(np.linalg.norm(verts - verts[i0], axis=1)))  # ... farthest from it, ...
-    line = verts[i1] - verts[i0]
-    i2 = int(np.argmax(np.linalg.norm(np.cross(verts - verts[i0], line), axis=1)))  # ... from the line,
-    i3 = int(np.argmax(np.abs((verts - verts[i0]) @ np.cross(line, verts[i2] - verts[i0]))))  # ... the plane
-    chosen = list(dict.fromkeys([i0, i1, i2, i3]))
-    while len(chosen) < k:
-        sub = _hull(verts[chosen])
-        if sub is None:  # degenerate seed; fall back to adding the farthest remaining point
-            rest = np.setdiff1d(np.arange(len(verts)), chosen)
-            chosen.append(int(rest[np.argmax(np.linalg.norm(verts[rest] - c, axis=1))]))
-            continue
-        dist = (verts @ sub.equations[:, :3].T + sub.equations[:, 3]).max(axis=1)
-        j = int(np.argmax(dist))
-        if dist[j] <= 1e-12:
-            break
-        chosen.append(j)
-    sub = verts[chosen]
-    centre = sub.mean(axis=0)
-    return centre + (sub - centre) * (hull.volume / _hull(sub).volume) ** (1.0 / 3.0)
-
-
-def _merge_to_cap(clouds: list[np.ndarray], max_hulls: int) -> list[np.ndarray]:
-    """Greedily merge hulls (vertex clouds, metres) until at most ``max_hulls`` remain.
-
-    Each step merges the pair whose joint hull adds the least volume over the two parts (the
-    V-HACD merge cost). Only pairs whose boxes lie within 10% of the object's size of each other
-    are priced (127 random_urdfs parts: 2 s -> 0.6 s); isolated parts fall back to all pairs.
-    """
-    clouds: list = list(clouds)
-    vols, n = [_hull(c).volume for c in clouds], len(clouds)
-    margin = 0.1 * float(np.ptp(np.vstack(clouds), axis=0).max())
-    cost = np.full((n, n), np.inf)
-
-    def refresh(i: int, first: int = 0) -> None:
-        for m in range(first, n):
-            if m == i or clouds[m] is None:
-                continue
-            a, b = min(i, m), max(i, m)
-            gap = np.max(np.maximum(clouds[a].min(0) - clouds[b].max(0), clouds[b].min(0) - clouds[a].max(0)))
-            h = _hull(np.vstack([clouds[a], clouds[b]])) if gap <= margin else None
-            cost[a, b] = np.inf if h is None else h.volume - vols[a] - vols[b]
-
-    for i in range(n):
-        refresh(i, first=i + 1)
-    for _ in range(n - max_hulls):
-        if not np.isfinite(cost.min()):
-            margin = np.inf
-            for i in range(n):
-                if clouds[i] is not None:
-                    refresh(i, first=i + 1)
-        i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
-        merged = np.vstack([clouds[i], clouds[j]])
-        h = _hull(merged)
-        clouds[i], vols[i], clouds[j] = merged[h.vertices], h.volume, None
-        cost[j, :] = cost[:, j] = np.inf
-        refresh(i)
-    return [c for c in clouds if c is not None]
-
-
 def _quantize(v: np.ndarray) -> np.ndarray:
     """Round to the parts OBJ format's 9 significant digits (so cache hits are bit-identical)."""
     return np.array([float(f"{x:.9g}") for x in np.asarray(v, np.float64).ravel()]).reshape(-1, 3)
@@ -215,7 +111,7 @@ def _finish_parts(raw: list[Part], cfg: DecomposeConfig, notes: list[str]) -> tu
     """Hull every part, drop slivers, merge down to ``max_hulls``, cap vertices per hull."""
     clouds, vols = [], []
     for v, _ in raw:
-        h = _hull(np.asarray(v, np.float64))
+        h = convex_hull_of(np.asarray(v, np.float64))
         if h is not None:
             clouds.append(np.asarray(v, np.float64)[h.vertices])
             vols.append(h.volume)
@@ -227,9 +123,9 @@ def _finish_parts(raw: list[Part], cfg: DecomposeConfig, notes: list[str]) -> tu
         notes.append(f"dropped {len(raw) - len(kept)} flat or sliver part(s)")
     if len(kept) > cfg.max_hulls:
         notes.append(f"merged {len(kept)} hulls down to max_hulls={cfg.max_hulls}")
-        kept = _merge_to_cap(kept, cfg.max_hulls)
-    capped = (_cap_vertices(c, cfg.max_hull_vertices) if len(c) > cfg.max_hull_vertices else c for c in kept)
-    return tuple(_hull_mesh(_quantize(c)) for c in capped)
+        kept = merge_to_cap(kept, cfg.max_hulls)
+    capped = (cap_vertices(c, cfg.max_hull_vertices) if len(c) > cfg.max_hull_vertices else c for c in kept)
+    return tuple(hull_mesh(_quantize(c)) for c in capped)
 
 
 # --------------------------------------------------------------------------- validation
@@ -262,10 +158,10 @@ def validate_convex_parts(parts, tol: float, name: str = "") -> tuple[Part, ...]
     out = []
     for k, (v, f) in enumerate(parts):
         v, f = _as_arrays(v, f, f"source part {k}", name)
-        hull = _hull(v)
+        hull = convex_hull_of(v)
         if hull is None:
             raise DecompositionError(name, f"source part {k} is flat (zero hull volume)")
-        vol = _signed_volume(v, f)
+        vol = signed_volume(v, f)
         gap = (hull.volume - vol) / hull.volume
         if abs(gap) > tol:
             hint = " (open or inward-facing surface?)" if vol <= 0 else ""
@@ -300,7 +196,7 @@ def use_source_parts(shape_parts, cfg: DecomposeConfig, name: str = "",
     if not shape_parts:
         raise DecompositionError(name, "the source gave an empty list of parts")
     shape_parts = [_as_arrays(v, f, f"source part {k}", name) for k, (v, f) in enumerate(shape_parts)]
-    hulls = [_hull(v) for v, _ in shape_parts]
+    hulls = [convex_hull_of(v) for v, _ in shape_parts]
     sizes = [h.volume if h is not None else 0.0 for h in hulls]
     if max(sizes) <= 0:
         raise DecompositionError(name, "every source part is flat (zero hull volume)")
@@ -320,7 +216,7 @@ def _check_mesh(vertices, faces, cfg: DecomposeConfig, name: str) -> tuple[np.nd
     if cfg.max_hulls < 1 or cfg.max_hull_vertices < 4:
         raise DecompositionError(name, "max_hulls must be >= 1 and max_hull_vertices >= 4")
     v, f = _as_arrays(vertices, faces, "mesh", name)
-    volume = _signed_volume(v, f)
+    volume = signed_volume(v, f)
     if volume <= 0:
         raise DecompositionError(name, f"mesh volume is {volume:.3g} m^3; need a closed, outward-facing mesh")
     if cfg.preprocess == "off":
@@ -463,7 +359,7 @@ def _decompose(vertices, faces, cfg: DecomposeConfig, cache_dir, name: str, sour
     notes: list[str] = []
 
     def result(parts: tuple[Part, ...], method: str) -> DecompositionResult:
-        ratio = sum(_signed_volume(pv, pf) for pv, pf in parts) / volume
+        ratio = sum(signed_volume(pv, pf) for pv, pf in parts) / volume
         return DecompositionResult(parts, method, time.perf_counter() - t0, ratio, len(parts), key, tuple(notes))
 
     if source_parts is not None:
@@ -471,7 +367,7 @@ def _decompose(vertices, faces, cfg: DecomposeConfig, cache_dir, name: str, sour
             return result(use_source_parts(source_parts, cfg, name, notes), "source-parts")
         except DecompositionError as exc:
             notes.append(f"source parts rejected: {exc.reason}")
-    hull = _hull(v)  # not None: the mesh encloses a positive volume
+    hull = convex_hull_of(v)  # not None: the mesh encloses a positive volume
     if (hull.volume - volume) / hull.volume <= cfg.convex_tol:
         return result(_finish_parts([(v[hull.vertices], None)], cfg, notes), "convex-skip")
     path = Path(cache_dir) / f"{key}.obj" if cache_dir is not None else None
