@@ -55,7 +55,7 @@ class PrepareReport:
     rejected: list[dict] = field(default_factory=list)
     n_reused: int = 0
     seconds: float = 0.0
-    stage_seconds: dict[str, float] = field(default_factory=dict)
+    stage_seconds: dict[str, float] = field(default_factory=dict)  # objects built in this run only
 
 
 def shape_hash(shape: Shape) -> str:
@@ -347,7 +347,10 @@ def prepare_dataset(
 
     entries = [records[n]["entry"] for n in order if n in records]
     rej = [rejected[n] for n in order if n in rejected]
-    for rec in records.values():
+    fresh = {k for k, _ in todo}
+    for nm, rec in records.items():
+        if nm not in fresh:  # reused: its stage times belong to the run that built it
+            continue
         for stage, s in rec.get("times", {}).items():
             report.stage_seconds[stage] = report.stage_seconds.get(stage, 0.0) + s
     report.n_shapes = len(entries)

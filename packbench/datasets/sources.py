@@ -270,7 +270,11 @@ def _volume_estimate(shape: Shape) -> float:
     import trimesh
 
     if shape.parts:
-        return float(sum(trimesh.Trimesh(v, f).convex_hull.volume for v, f in shape.parts))
+        from packbench.datasets.hulls import convex_hull_of
+
+        # qhull directly: ~50x cheaper than trimesh's convex_hull (which also repairs normals)
+        hulls = (convex_hull_of(np.asarray(v, np.float64)) for v, _ in shape.parts)
+        return float(sum(h.volume for h in hulls if h is not None))
     mesh = trimesh.Trimesh(shape.vertices, shape.faces)
     return abs(float(mesh.volume)) if mesh.is_watertight else float(mesh.convex_hull.volume)
 

@@ -133,6 +133,57 @@ def _urdf_links(urdf: Path) -> list[tuple[str, list, list, dict]]:
     return out
 
 
+def _links_key(urdf: Path) -> str:
+    """Cache key of a URDF's parsed links: its path and the size/mtime of every file beside it."""
+    import hashlib
+
+    h = hashlib.sha256(f"{_LINKS_CACHE_FORMAT}:{urdf.resolve()}".encode())
+    for f in sorted(urdf.parent.iterdir()):
+        if f.is_file():
+            st = f.stat()
+            h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns};".encode())
+    return h.hexdigest()[:32]
+
+
+def _cached_links(urdf: Path) -> list[tuple[str, list, list, dict, bool]]:
+    """:func:`_urdf_links` plus each link's "collision pieces are all convex" flag, through an
+    NPZ cache under ``<data root>/cache/urdf``.
+
+    Parsing and splitting the meshes of pybullet's 1000 random_urdfs with trimesh costs ~13 s;
+    reading them back from the cache ~1 s, which is what keeps a cached ``prepare`` re-run fast.
+    """
+    import json
+
+    from packbench._io import atomic_save_npz
+    from packbench.paths import cache_root
+
+    path = cache_root() / "urdf" / f"{_links_key(urdf)}.npz"
+    if path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                return [(m["link"], [(z[f"v{k}_{i}"], z[f"f{k}_{i}"]) for i in range(m["n_visual"])],
+                         [(z[f"cv{k}_{i}"], z[f"cf{k}_{i}"]) for i in range(m["n_collision"])], m["record"],
+                         bool(m["convex"])) for k, m in enumerate(meta)]
+        except (OSError, KeyError, ValueError):
+            pass  # unreadable cache entry: parse again and overwrite it
+    links = [(*lk, bool(lk[2]) and all(_is_convex(pv, pf) for pv, pf in lk[2])) for lk in _urdf_links(urdf)]
+    arrays, meta = {}, []
+    for k, (link, visual, collision, record, convex) in enumerate(links):
+        meta.append({"link": link, "n_visual": len(visual), "n_collision": len(collision), "record": record,
+                     "convex": convex})
+        for i, (v, f) in enumerate(visual):
+            arrays[f"v{k}_{i}"], arrays[f"f{k}_{i}"] = np.asarray(v, np.float64), np.asarray(f, np.int64)
+        for i, (v, f) in enumerate(collision):
+            arrays[f"cv{k}_{i}"], arrays[f"cf{k}_{i}"] = np.asarray(v, np.float64), np.asarray(f, np.int64)
+    atomic_save_npz(path, meta=np.array(json.dumps(meta)), **arrays)
+    return links
+
+
+#: bump when _urdf_links changes what it returns
+_LINKS_CACHE_FORMAT = 2
+
+
 class UrdfSource:
     """Rigid objects from URDF files: one :class:`Shape` per link that has geometry.
 
@@ -167,15 +218,14 @@ class UrdfSource:
             stem = self.prefix + urdf.stem
             prov = {"kind": "urdf", "path": str(urdf), **self.extra}
             try:
-                links = _urdf_links(urdf)
+                links = _cached_links(urdf)
             except Exception as exc:  # noqa: BLE001 - a broken URDF is a reason, not a crash
                 yield Rejected(names(stem), prov, f"unreadable URDF {urdf}: {type(exc).__name__}: {exc}")
                 continue
             if not links:
                 yield Rejected(names(stem), prov, f"{REASON_EMPTY}: {urdf} has no link with geometry")
-            for link, visual, collision, record in links:
+            for link, visual, collision, record, convex in links:
                 v, f = _concat(visual or collision)
-                convex = bool(collision) and all(_is_convex(pv, pf) for pv, pf in collision)
                 p = {**prov, "link": link, **record, "parts": "collision" if convex else None}
                 name = names(stem if len(links) == 1 else f"{stem}__{link}")
                 yield make_shape(name, v, f, p, self.licence, parts=tuple(collision) if convex else None)

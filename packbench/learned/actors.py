@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["Transition", "EpisodeStats", "EnvReply", "EnvWorker", "CloudProvider", "SharedWeights",
-           "Actor", "ActorSpec", "actor_main", "make_envs", "episode_rng_seed"]
+           "Actor", "ActorSpec", "ActorCounters", "actor_main", "make_env", "episode_rng_seed"]
 
 KEY_SIZE = 3  # replay key (object index, pose index, 0): the cloud is canonical, θ is per row
 

@@ -38,7 +38,6 @@ Run folder (``out_dir``)::
 from __future__ import annotations
 
 import csv
-import dataclasses
 import math
 import os
 import sys
@@ -176,6 +175,10 @@ def margin_loss(q, mask, expert, margin: float):
     bonus[rows, expert] = 0.0
     q_e = q[rows, expert]
     return ((q + bonus).max(dim=1).values - q_e).mean()
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.4f}"
 
 
 class _Metrics:
@@ -435,7 +438,7 @@ class Trainer:
         slack = envs * (self.rb_cfg.n_step + 1)
         return int(self.learning_start + rl * self.cfg.batch_size / self.cfg.replay_ratio) + slack
 
-    def _budget_left(self, t0: float) -> bool:
+    def _budget_left(self) -> bool:
         cfg, c = self.cfg, self.c
         if cfg.steps is not None and c["env_steps"] >= cfg.steps:
             return False
@@ -481,7 +484,7 @@ class Trainer:
             c["val_teacher"] = self._evaluate(teacher=True)
             self.log(f"[train] teacher {cfg.teacher} validation utility {c['val_teacher']:.4f}")
         try:
-            while self._budget_left(t0):
+            while self._budget_left():
                 demo_phase = cfg.teacher is not None and c["env_steps"] < cfg.demo_steps
                 self.source.set(1.0 if demo_phase else cfg.teacher_mix, self._allowed_steps())
                 learn = (c["env_steps"] >= self.learning_start and len(self.replay) >= cfg.batch_size
@@ -500,7 +503,7 @@ class Trainer:
                 if self._eval_due():
                     self._eval_and_keep_best()
                 if now - t_ckpt >= cfg.checkpoint_every_s:
-                    self._checkpoint(t0)
+                    self._checkpoint()
                     t_ckpt = time.monotonic()
         except KeyboardInterrupt:
             interrupted = True
@@ -508,7 +511,7 @@ class Trainer:
         if not interrupted and cfg.eval_episodes > 0 and self.learner.updates > 0 \
                 and self.c.get("_last_eval_updates") != self.learner.updates:
             self._eval_and_keep_best()
-        self._checkpoint(t0)
+        self._checkpoint()
         self.metrics.write(self._row(time.monotonic()))
         return self._summary(t0, start, interrupted)
 
@@ -599,7 +602,7 @@ class Trainer:
             c["best_val"] = val
             save_checkpoint(self.out / "checkpoints" / "best", self.learner.online, self.config, self._extra(val))
         self.log(f"[train] validation utility {val:.4f} at update {self.learner.updates} "
-                 f"({'new best' if best else 'best %.4f' % c['best_val']}; teacher {c['val_teacher']}) "
+                 f"({'new best' if best else 'best ' + _fmt(c['best_val'])}; teacher {_fmt(c['val_teacher'])}) "
                  f"[{time.monotonic() - t:.1f} s]")
         self.metrics.write({**self._row(time.monotonic()), "val_utility": val})
 
@@ -612,7 +615,7 @@ class Trainer:
                 "updates": self.learner.updates, "train_hours": round(self.c["wall_s"] / 3600.0, 4),
                 "sim_mode": self.cfg.sim_mode, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs"}
 
-    def _checkpoint(self, t0: float) -> None:
+    def _checkpoint(self) -> None:
         from packbench.learned.checkpoint import save_checkpoint
 
         self.c["wall_s"] = self._wall(time.monotonic())
@@ -646,8 +649,8 @@ class Trainer:
         self._mark = (now, self.c["env_steps"], self.learner.updates)
         ru = row["recent_utility"]
         self.log(f"[train] env steps {row['env_steps']} ({row['env_steps_per_s']:.1f}/s) | updates {row['updates']} "
-                 f"({row['updates_per_s']:.2f}/s) | episode utility {ru if ru is not None else '-'} | "
-                 f"loss {row['loss'] if row['loss'] is None else round(row['loss'], 4)} | best val {self.c['best_val']}")
+                 f"({row['updates_per_s']:.2f}/s) | episode utility {_fmt(ru)} | loss {_fmt(row['loss'])} | "
+                 f"val {_fmt(self.c['val_utility'])} (best {_fmt(self.c['best_val'])}, teacher {_fmt(self.c['val_teacher'])})")
 
     def _summary(self, t0: float, start: tuple[int, int], interrupted: bool) -> dict:
         dt = max(time.monotonic() - t0, 1e-9)
