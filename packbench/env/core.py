@@ -121,6 +121,39 @@ class PackingCore:
             p = p + rng.normal(0.0, self.cfg.noise_sigma * diag, size=p.shape)
         return p.astype(np.float32)
 
+    def object_maps(self, item: Item) -> list:
+        """Object heightmaps of an item for every rotation: memory, then disk, then computed.
+
+        Rasterising one (object, pose) costs 2-8 ms per rotation, so the maps are also kept on
+        disk under ``<data root>/cache/maps/`` (keyed by the dataset's config hash, Δh, the
+        rotation grid and the pose transform): later episodes, workers and runs load them.
+        """
+        key = (item.object, item.pose, 0)
+        if key in self.maps._store:
+            return self.maps.get_all(item.object, item.pose, self.thetas)
+        path = self._map_path(item)
+        if path.exists():
+            try:
+                loaded = _load_maps(path, self.cfg.dh)
+                for k, m in enumerate(loaded):
+                    self.maps._put((item.object, item.pose, k), m)
+                return loaded
+            except (OSError, KeyError, ValueError):
+                pass  # a torn or stale file: recompute below
+        maps = self.maps.precompute(item.object, item.pose, self.thetas)
+        _save_maps(path, maps)
+        return maps
+
+    def _map_path(self, item: Item):
+        import hashlib
+
+        from packbench.paths import cache_root
+
+        T = self.dataset.object(item.object).poses[item.pose].transform
+        grid = f"{self.dataset.config_hash}-dh{self.cfg.dh:g}-r{len(self.thetas)}"
+        h = hashlib.sha256(np.round(T, 9).tobytes() + self.thetas.tobytes()).hexdigest()[:16]
+        return cache_root() / "maps" / grid / f"{item.object}__{item.pose}__{h}.npz"
+
     def com_height(self, item: Item) -> float:
         """Centre-of-mass height above the AABB bottom in the arrival pose, metres."""
         return float(self.dataset.object(item.object).poses[item.pose].transform[2, 3])
@@ -155,7 +188,7 @@ class PackingCore:
         """The candidate set of one item on the current heightmap, and its object maps."""
         from packbench.env.candidates import generate_candidates, resolution_complete
 
-        maps = self.maps.get_all(item.object, item.pose, self.thetas)
+        maps = self.object_maps(item)
         fn = generate_candidates if action_set == "candidates" else resolution_complete
         return fn(self.heightmap, maps, self.thetas, self.cfg), maps
 
@@ -264,3 +297,22 @@ class PackingCore:
 def _empty_candidates(n: int) -> Candidates:
     return Candidates(np.zeros((n, 4), np.float32), np.zeros(n, bool), np.full(n, -1, np.int16),
                       np.full((n, 2), -1, np.int16), 0)
+
+
+def _save_maps(path, maps: list) -> None:
+    from packbench._io import atomic_save_npz
+
+    arrays = {}
+    for k, m in enumerate(maps):
+        arrays.update({f"bottom{k}": m.bottom, f"top{k}": m.top, f"offset{k}": m.offset,
+                       f"transform{k}": m.transform, f"size{k}": m.size,
+                       f"scalars{k}": np.array([m.height, m.theta], np.float64)})
+    atomic_save_npz(path, n=np.array(len(maps)), **arrays)
+
+
+def _load_maps(path, dh: float) -> list:
+    from packbench.env.heightmap import ObjectMaps
+
+    with np.load(path, allow_pickle=False) as z:
+        return [ObjectMaps(z[f"bottom{k}"], z[f"top{k}"], float(z[f"scalars{k}"][0]), float(z[f"scalars{k}"][1]),
+                           z[f"offset{k}"], z[f"transform{k}"], z[f"size{k}"], dh) for k in range(int(z["n"]))]
