@@ -241,11 +241,26 @@ def _face_planes(hull, label: np.ndarray, com: np.ndarray):
     areas_t = np.asarray(hull.area_faces)
     normals = np.zeros((n_faces, 3))
     np.add.at(normals, label, np.asarray(hull.face_normals) * areas_t[:, None])
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     areas = np.bincount(label, weights=areas_t, minlength=n_faces)
     centroids = np.zeros((n_faces, 3))
     np.add.at(centroids, label, tris.mean(axis=1) * areas_t[:, None])
-    centroids /= areas[:, None]
+    # qhull can emit zero-area slivers; a face made only of them has no area-weighted normal or
+    # centroid. It gets its triangles' plain mean (and, having no area, no probability).
+    flat = areas <= 0
+    if flat.any():
+        counts = np.bincount(label, minlength=n_faces)[flat][:, None]
+        plain_n = np.zeros((n_faces, 3))
+        np.add.at(plain_n, label, np.asarray(hull.face_normals) + np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]))
+        plain_c = np.zeros((n_faces, 3))
+        np.add.at(plain_c, label, tris.mean(axis=1))
+        normals[flat] = plain_n[flat]
+        centroids[flat] = plain_c[flat] / counts
+        areas_div = np.where(flat, 1.0, areas)
+    else:
+        areas_div = areas
+    norm = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = np.where(norm > 0, normals / np.where(norm > 0, norm, 1.0), np.array([0.0, 0.0, 1.0]))
+    centroids[~flat] /= areas_div[~flat, None]
     # supporting plane: the outermost vertex of the face (all of them, for exactly planar faces)
     offset = np.full(n_faces, -np.inf)
     np.maximum.at(offset, label, np.einsum("tij,tj->ti", tris, normals[label]).max(axis=1))
