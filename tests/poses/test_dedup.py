@@ -12,21 +12,7 @@ from packbench.poses.dedup import canonical_transforms, canonicalize, dedup_pose
 from packbench.poses.stable import compute_stable_poses
 from packbench.types import StablePose
 
-A = 0.06  # BlockOut cube side, metres
-
-
-def polycube(cells):
-    """Flat polycube of A-sized cubes at integer cells (x, y), union by manifold3d."""
-    boxes = [trimesh.creation.box([A] * 3).apply_translation([A * (x + 0.5), A * (y + 0.5), A / 2]) for x, y in cells]
-    return boxes[0] if len(boxes) == 1 else trimesh.boolean.union(boxes, engine="manifold")
-
-
-def random_rigid(rng):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    tf = trimesh.transformations.quaternion_matrix(q)
-    tf[:3, 3] = rng.uniform(-1.0, 1.0, size=3)
-    return tf
+from pose_shapes import A, polycube, random_rigid  # noqa: E402
 
 
 def posed(mesh, tf):
