@@ -35,10 +35,13 @@ def run_mode(ds, mode: str, episodes: int, lo: float, hi: float, seed: int) -> d
     seqs = generate_sequences(gen, episodes + 1, seed, "validation")
     # Object maps of every (object, pose) in the timed sequences are loaded or computed first:
     # the target is for cached lookups (the maps persist on disk, see PackingCore.object_maps).
+    # "map warm s" in the table is that time (mostly the collision shapes: ~10 ms per object).
     t0 = time.perf_counter()
     for seq in seqs:
         for it in seq.items:
             core.object_maps(it)
+            obj = ds.object(it.object)  # and PyBullet's collision shape, built once per object
+            core.sim.preload(it.object, ds.path(obj.parts_file), obj.volume)
     warm_s = time.perf_counter() - t0
     cand_t, settle_t, counts = [], [], []
     decisions, wall = 0, 0.0

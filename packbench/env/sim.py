@@ -200,6 +200,10 @@ class PackingSim:
             ids.append(body)
         return ids
 
+    def preload(self, name: str, parts, volume: float) -> None:
+        """Build (and cache) an object's collision shape now rather than at its first drop."""
+        self._shape(name, parts, volume)
+
     def _shape(self, name: str, parts, volume: float) -> Shape:
         """The cached collision shape of ``name``, built on first use."""
         if name not in self._shapes:

@@ -50,7 +50,7 @@ import numpy as np
 
 from packbench.config import ConfigError, from_dict, to_dict, with_overrides
 
-__all__ = ["TrainConfig", "train", "export_policy", "default_run_dir", "margin_loss"]
+__all__ = ["TrainConfig", "train", "export_policy", "default_run_dir", "margin_loss", "equivalent_rows"]
 
 #: TrainConfig fields that may change when a run is resumed (budgets, parallelism, logging).
 RESUMABLE = ("steps", "hours", "workers", "sync_envs", "env_kind", "backend", "resume", "init_from",
@@ -156,25 +156,56 @@ def default_run_dir(dataset: str) -> Path:
     return data_root() / "runs" / Path(str(dataset)).name
 
 
-def margin_loss(q, mask, expert, margin: float):
+def margin_loss(q, mask, expert, margin: float, same=None):
     """DQfD large-margin loss, mean over the batch.
 
     Args:
         q: (B, N) Q values, ``-inf`` on masked rows.
         mask: (B, N) bool valid rows; expert: (B,) int64 demonstrated rows (valid).
         margin: the margin m, in return units.
+        same: optional (B, N) bool, rows that place the object exactly like the expert's row
+            (see :func:`equivalent_rows`); they are left out of the max, because no Q can
+            (or should) separate two identical placements.
 
     Returns:
-        Scalar ``mean_b( max_a [q_a + m·1(a != a_E)] - q_{a_E} )`` (>= 0; 0 once the expert's
-        Q leads every other valid row by m).
+        Scalar ``mean_b( max(q_E, max_{a not same} q_a + m) - q_E )`` (>= 0; 0 once the
+        expert's Q leads every other valid placement by m).
     """
     import torch
 
     rows = torch.arange(q.shape[0], device=q.device)
-    bonus = torch.where(mask, torch.full_like(q, float(margin)), torch.zeros_like(q))
-    bonus[rows, expert] = 0.0
+    others = mask.clone()
+    if same is not None:
+        others &= ~same
+    others[rows, expert] = False
     q_e = q[rows, expert]
-    return ((q + bonus).max(dim=1).values - q_e).mean()
+    rival = torch.where(others, q + float(margin), torch.full_like(q, float("-inf"))).max(dim=1).values
+    return (torch.maximum(rival, q_e) - q_e).mean()
+
+
+def equivalent_rows(candidates, mask, points, expert, tol: float = 1e-3):
+    """(B, N) bool: valid rows whose placement equals the expert row's up to symmetry.
+
+    Two rows are taken as the same placement when their FLB corner ``(lx, ly, lz)`` and their
+    rotated AABB footprint agree within ``tol`` metres — e.g. θ and θ + π of a centrally
+    symmetric piece. (θ vs θ + π of an L-shape also match and are thereby only spared the
+    margin, not confused: the TD loss still tells them apart.)
+
+    Args:
+        candidates: (B, N, 4) rows (θ, lx, ly, lz); mask: (B, N) bool; points: (B, P, 3)
+            canonical clouds (their extents give the footprint); expert: (B,) rows.
+    """
+    import torch
+
+    ext = points.amax(dim=1) - points.amin(dim=1)
+    theta = candidates[..., 0]
+    c, s = torch.cos(theta).abs(), torch.sin(theta).abs()
+    wx = c * ext[:, :1] + s * ext[:, 1:2]
+    wy = s * ext[:, :1] + c * ext[:, 1:2]
+    key = torch.stack([candidates[..., 1], candidates[..., 2], candidates[..., 3], wx, wy], dim=-1)
+    rows = torch.arange(candidates.shape[0], device=candidates.device)
+    ref = key[rows, expert].unsqueeze(1)
+    return mask & ((key - ref).abs() < tol).all(dim=-1)
 
 
 def _fmt(v: float | None) -> str:
@@ -554,7 +585,9 @@ class Trainer:
         net.reset_noise()
         t = [torch.from_numpy(np.asarray(x)) for x in (b.heightmap, b.points, b.candidates, b.mask)]
         _, q = net(t[0].float(), t[1].float(), t[2].float(), t[3].bool())
-        loss = self.cfg.demo_weight * margin_loss(q, t[3].bool(), torch.from_numpy(b.action), self.cfg.margin)
+        expert = torch.from_numpy(b.action)
+        same = equivalent_rows(t[2].float(), t[3].bool(), t[1].float(), expert)
+        loss = self.cfg.demo_weight * margin_loss(q, t[3].bool(), expert, self.cfg.margin, same)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), self.rb_cfg.grad_clip)

@@ -18,7 +18,7 @@ torch = pytest.importorskip("torch")
 
 from packbench.learned.actors import (  # noqa: E402
     Actor, ActorSpec, CloudProvider, EnvReply, EpisodeStats, _Slot)
-from packbench.learned.train import TrainConfig, export_policy, margin_loss, train  # noqa: E402
+from packbench.learned.train import TrainConfig, equivalent_rows, export_policy, margin_loss, train  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_policy import make_box_dataset  # noqa: E402
@@ -46,6 +46,20 @@ def test_margin_loss__matches_the_closed_form():
     # Row 0: expert leads by 0.5 >= m = 0.2 -> 0. Row 1: max(0, 2.2, 1.2) - 0 = 2.2.
     assert float(margin_loss(q, mask, expert, 0.2)) == pytest.approx(1.1)
     assert float(margin_loss(q[:1], mask[:1], expert[:1], 0.6)) == pytest.approx(0.1)
+    # A row placing the object exactly like the expert's is no rival: row 1 then ties at 1.2.
+    same = torch.tensor([[True, False, False], [True, True, False]])
+    assert float(margin_loss(q, mask, expert, 0.2, same)) == pytest.approx(0.6)
+
+
+def test_equivalent_rows__match_position_and_rotated_footprint():
+    import math
+
+    box = torch.tensor([[0.0, 0.0, 0.0], [0.12, 0.06, 0.06]]).repeat(8, 1)[None]  # extents 12 x 6 x 6 cm
+    rows = torch.tensor([[[0.0, 0.1, 0.1, 0.0], [math.pi, 0.1, 0.1, 0.0], [math.pi / 2, 0.1, 0.1, 0.0],
+                          [0.0, 0.2, 0.1, 0.0], [0.0, 0.1, 0.1, 0.06], [0.0, 0.0, 0.0, 0.0]]])
+    mask = torch.tensor([[True, True, True, True, True, False]])
+    same = equivalent_rows(rows, mask, box, torch.tensor([0]))
+    assert same.tolist() == [[True, True, False, False, False, False]]
 
 
 def test_cloud_provider__resamples_keeping_the_exact_extents(boxes):
