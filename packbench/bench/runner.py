@@ -248,7 +248,8 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     done = {(r["method"], int(r["sequence_id"])) for r in load_episode_records(ep_path)}
     todo = [((m, s.sequence_id), (m, cfg.order, cfg.checkpoint, s.to_json(), episode_seed(cfg.seed, s.sequence_id),
                                   cfg.episode_timeout_s))
-            for m in method_ids for s in seqs if (m, s.sequence_id) not in done]
+            for s in seqs for m in method_ids if (m, s.sequence_id) not in done]  # interleaved: a partial
+    # run holds every method on the same first sequences
     bar = progress_bar(len(todo), progress, "episodes", "ep")
 
     def on_result(key, result):
