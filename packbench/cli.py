@@ -207,6 +207,45 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
     click.echo(f"results in {out}")
 
 
+# --------------------------------------------------------------------------- train
+@main.command()
+@click.option("--dataset", default="blockout", show_default=True, help="Prepared dataset name or folder.")
+@click.option("--hours", type=float, default=None, help="Wall-clock budget (total over resumes).")
+@click.option("--steps", type=int, default=None, help="Environment-step budget (total over resumes).")
+@click.option("--workers", type=int, default=2, show_default=True,
+              help="Simulation workers stepped by the actor (0 = synchronous, single process).")
+@click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--sim-mode", type=click.Choice(["partial", "kinematic", "full"]), default="partial",
+              show_default=True, help="Training physics (evaluation always uses full).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Run folder (default: <data root>/runs/<dataset>).")
+@click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
+@click.option("--init-from", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Start from this checkpoint's weights.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Override a TrainConfig field, e.g. --set lr=5e-5 --set teacher=blbf-candidates.")
+@click.option("--export", "export_to", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="After training, copy the best checkpoint to DIR/<dataset>.{pt,json}.")
+def train(dataset, hours, steps, workers, backend, sim_mode, out, resume, init_from, seed, sets, export_to):
+    """Train the candidate-Q placement policy with asynchronous Rainbow (SPEC §4)."""
+    from packbench.config import ConfigError
+    from packbench.learned.train import TrainConfig, export_policy
+    from packbench.learned.train import train as run_training
+
+    try:
+        base = dict(dataset=dataset, hours=hours, steps=steps, workers=workers, backend=backend, sim_mode=sim_mode,
+                    resume=resume, init_from=init_from, seed=seed)
+        cfg = TrainConfig.from_dict({**base, **parse_sets(sets)})
+        summary = run_training(cfg, out)
+    except (ConfigError, ValueError, ImportError, FileNotFoundError) as exc:
+        fail(str(exc))
+    click.echo(json.dumps(summary, indent=2, default=str))
+    if export_to is not None:
+        pt, js = export_policy(summary.get("out_dir", out), export_to)
+        click.echo(f"exported {pt} and {js}")
+
+
 # --------------------------------------------------------------------------- report / render
 @main.command()
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
