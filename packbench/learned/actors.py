@@ -270,6 +270,8 @@ def _env_server(conn, args: tuple) -> None:
             except Exception as exc:  # the worker survives; the episode is reported failed
                 reply = EnvReply(env.stream, None, 0.0, True, EpisodeStats(0.0, 0, f"error: {exc}"[:200], False))
             conn.send(reply)
+    except (KeyboardInterrupt, EOFError):  # Ctrl-C, or the actor is gone
+        pass
     finally:
         env.close()
 
@@ -608,5 +610,7 @@ def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teac
                     break
                 except Exception:  # queue.Full: the learner is busy (evaluating, saving)
                     continue
+    except KeyboardInterrupt:  # Ctrl-C reaches the whole process group; the learner saves
+        pass
     finally:
         actor.close()

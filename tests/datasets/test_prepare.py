@@ -135,3 +135,31 @@ def test_prepare__killed_run_resumes_to_the_same_manifest(tmp_path):
     a = _strip(json.loads((ref / "manifest.json").read_text()))
     b = _strip(json.loads((out / "manifest.json").read_text()))
     assert a == b
+
+
+@pytest.mark.slow
+def test_prepare__mixed_broken_folder_end_to_end(tmp_path):
+    """Good meshes are prepared; broken ones are repaired (with QA numbers) or rejected with a
+    reason; nothing crashes; the CLI exits 0 because something was prepared."""
+    from click.testing import CliRunner
+    from fixtures_broken import write_broken_folder
+
+    from packbench.cli import main
+
+    expected = write_broken_folder(tmp_path / "in", with_scan=False)
+    out = tmp_path / "ds"
+    r = CliRunner().invoke(main, ["prepare", "general", "--source", str(tmp_path / "in"), "--out", str(out),
+                                  "--workers", "1", "--no-progress", "--timeout", "300",
+                                  "--set", "decompose.preset=fast", "--set", "decompose.max_hulls=8"])
+    assert r.exit_code == 0, r.output
+    ds = load_dataset(out)
+    prepared = {o.name for o in ds.objects}
+    rejected = {x["name"]: x["reason"] for x in ds.manifest["rejected"]}
+    assert prepared | set(rejected) == set(expected)
+    for name, (stage, _) in expected.items():
+        if name.startswith("good__"):
+            assert name in prepared, rejected.get(name)
+    for o in ds.objects:
+        assert {"watertight_method", "surface_dist_mean_rel", "volume_after"} <= set(o.qa)
+    assert all(reason for reason in rejected.values())
+    assert "rejected" in r.output

@@ -241,7 +241,8 @@ def test_train__short_run_beats_random_candidate_by_a_margin(boxes, tmp_path):
 
 @pytest.mark.slow
 def test_train__asynchronous_actor_process_feeds_the_learner(boxes, tmp_path):
-    cfg = quick(boxes, workers=2, steps=300, demo_steps=100, pretrain_updates=5, publish_every=2)
+    # Env workers in processes of their own (env_kind="process"), under the actor process.
+    cfg = quick(boxes, workers=2, env_kind="process", steps=300, demo_steps=100, pretrain_updates=5, publish_every=2)
     summary = train(cfg, tmp_path / "run", log=lambda m: None)
     assert summary["env_steps"] >= 300 and summary["updates"] > 5
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
