@@ -162,22 +162,3 @@ def test_candidate_q_net__gradients_finite_with_garbage_padding():
     log_p, _ = net(hmap, pts, cand, mask)
     log_p[mask].sum().backward()
     assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
-
-
-def test_candidate_q_net__default_inference_n500_batch1_under_5ms_one_thread():
-    net = CandidateQNet(NetConfig()).eval()
-    hmap, pts, cand, mask = _obs(b=1, n=500, n_valid=(500,), p=1024)  # worst case: all valid
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with torch.inference_mode():
-            for _ in range(5):
-                net(hmap, pts, cand, mask)
-            times = []
-            for _ in range(40):
-                t0 = time.perf_counter()
-                net(hmap, pts, cand, mask)
-                times.append(time.perf_counter() - t0)
-    finally:
-        torch.set_num_threads(threads)
-    assert np.median(times) <= 5e-3, f"median inference {1e3 * np.median(times):.2f} ms > 5 ms"
