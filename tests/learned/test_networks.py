@@ -1,8 +1,6 @@
 """Shapes, masking, equivariance, noise and speed of the candidate-Q network."""
 
-import time
 
-import numpy as np
 import pytest
 import torch
 
