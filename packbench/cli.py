@@ -4,7 +4,6 @@ heavy modules are imported inside the commands so ``packbench --help`` is instan
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import click

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from packbench.config import EnvConfig
 from packbench.datasets.sequences import UniformGenerator, generate_sequences
 from packbench.env.core import PackingCore
 from packbench.env.factory import env_config_for
