@@ -148,3 +148,30 @@ def test_gym_env__runs_in_vector_env(blockout_dataset):
     obs, r, term, trunc, _ = envs.step(actions)
     assert r.shape == (2,) and (r > 0).all()
     envs.close()
+
+
+def test_core__utility_property(blockout_dataset):
+    """Utility <= 1 and equals packed volume / bin volume, over random sequences and policies."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from packbench.baselines.heuristics import RandomMethod
+    from packbench.bench.runner import run_episode
+
+    core = PackingCore(blockout_dataset, env_config_for(blockout_dataset, {"sim": {"mode": "kinematic"}}))
+    gen = UniformGenerator(blockout_dataset.objects, blockout_dataset.container)
+
+    @settings(max_examples=8, deadline=None)
+    @given(seed=st.integers(0, 2**31 - 1), action_set=st.sampled_from(["candidates", "complete"]))
+    def check(seed, action_set):
+        seq = generate_sequences(gen, 1, seed=seed)[0]
+        r = run_episode(core, RandomMethod(action_set), "random", seq, seed=seed)
+        packed = sum(blockout_dataset.object(p.object).volume for p in r.placements)
+        assert 0.0 <= r.utility <= 1.0
+        assert r.utility == pytest.approx(packed / blockout_dataset.container.volume)
+        assert r.n_packed == len(r.placements)
+
+    try:
+        check()
+    finally:
+        core.close()
