@@ -19,12 +19,6 @@ CONFIG = {"container": [0.32, 0.32, 0.3], "dh": 0.01, "dtheta": [0.0, 1.57079632
           "net": to_dict(NET)}
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _obs():

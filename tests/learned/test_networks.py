@@ -11,13 +11,6 @@ SMALL = dict(cnn_channels=(8, 8, 8), point_channels=(16, 32), state_dim=32, cand
              head_hidden=32, atoms=11)
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """The machine's cores are shared: intra-op threads would only contend (10x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _obs(b=2, n=40, n_valid=(25, 10), nx=32, ny=32, p=64, seed=0):

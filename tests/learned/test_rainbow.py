@@ -15,13 +15,6 @@ NET = NetConfig(cnn_channels=(8, 8, 8), point_channels=(16, 32), state_dim=32, c
 B, N, P, MAP = 6, 12, 32, (8, 8)
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """The machine's cores are shared: intra-op threads would only contend (10x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _batch(seed=0, done=None, next_valid=None):
