@@ -4,27 +4,34 @@ One call of :func:`train` runs the learner in this process and (``workers >= 1``
 process stepping ``workers`` environments with batched inference (:mod:`.actors`); ``workers=0``
 interleaves acting and learning in this process (deterministic; tests, debugging).
 
-What makes learning efficient on a few CPU cores (measured on the 2-core dev machine; see the
-report in ``benchmarks/RESULTS.md``):
+What makes learning efficient on a few CPU cores — measured on BlockOut on the shared 2-core dev
+machine (``benchmarks/train.py``; validation = 16 held-out sequences under full physics, where the
+teacher HM-on-candidates scores 0.515):
 
-* **Partial simulation** while training (settled objects frozen, heightmap rescanned only under
-  the new object): ~70 env steps/s on BlockOut vs ~16 with full physics, and a policy that
-  scores the same under the full test protocol as in partial mode (kinematic mode is faster
-  still but teaches a physics-free world: its utilities run ~7 points higher than the truth).
-  The periodic validation always uses ``eval_sim_mode`` (full by default).
-* **The learner is the bottleneck**, not the simulator, so every update counts: clouds are
-  subsampled to ``learner_points`` = 256 inside the learner only (PointNet's max pool is
-  invariant to the subset; the per-axis extremes are kept so the AABB features stay exact) —
-  an update at batch 32 drops from ~250 ms to ~130 ms.
-* **Demonstrations** (DQfD, Hester et al. 2018): the first ``demo_steps`` env steps are played
-  by a heuristic teacher (``hm-candidates``), ``pretrain_updates`` updates run on them before
-  the policy acts, and a large-margin loss ``max_a [Q(s,a) + m·1(a != a_E)] - Q(s, a_E)`` on a
-  permanent demonstration buffer keeps the policy anchored while Rainbow improves on it. The
-  policy starts at the teacher's level instead of random-candidate level.
-* **Replay ratio** ``replay_ratio`` = sampled transitions per env step (4 by default): the actor is
-  throttled to it, so CPU goes to learning once the simulator is fast enough.
-* Reward scale 10 (returns in [0, 10], the C51 support), n = 3, a faster learning rate (1e-4)
-  and target copy (every 500 updates) than Atari Rainbow: runs here are 10^4-10^5 updates.
+* **The learner is the bottleneck**, not the simulator: the actor makes ~117 env steps/s in
+  partial mode (4 in-process envs, one batched forward) but the learner does 4.2 updates/s at
+  batch 32 with 1024-point clouds. Clouds are therefore subsampled to ``learner_points`` = 256
+  inside the learner only (PointNet's max pool is invariant to the subset, and the per-axis
+  extreme points are kept so the AABB features stay exact): 7.5 updates/s.
+* **Partial simulation** while training: 117 env steps/s vs 16 with full physics, and the
+  utilities it teaches match the full test protocol (BLBF: 0.475 both), while kinematic mode
+  (221/s) scores physics-free placements ~7 points too high. Validation uses ``eval_sim_mode``
+  (full by default).
+* **Demonstrations** (DQfD, Hester et al. 2018): a heuristic teacher plays the first
+  ``demo_steps`` steps; ``pretrain_updates`` updates (TD + a large-margin loss) run on them
+  before the policy acts; the margin loss stays on over a permanent demonstration buffer. After
+  3000 teacher steps and 1500 updates (~8 min) the greedy policy scored 0.530 (teacher 0.515);
+  the same pretraining without the margin loss scored 0.452. The margin ignores rows that place
+  the object exactly like the teacher's row (θ vs θ + π of a symmetric piece): no Q can
+  separate identical placements. Longer pretraining overfits (4000 updates: 0.494).
+* **Teacher episodes mixed into the RL phase** (``teacher_mix`` = 0.25): without them the
+  greedy policy drifted down during RL (0.530 -> 0.497 in 2500 updates); with them it climbed
+  back and past the pretrained level (0.494 -> 0.534 in 3000 updates).
+* **Replay ratio** ``replay_ratio`` = sampled transitions per env step (4): the actor is
+  throttled to it, so CPU goes to learning. In-process envs beat one process per env on 2
+  cores (117 vs 64 steps/s); ``env_kind="process"`` is for larger machines.
+* Reward scale 10 (returns in [0, 10], the C51 support), n = 3, and a faster learning rate
+  (1e-4) and target copy (every 500 updates) than Atari Rainbow: runs here are 10^4-10^5 updates.
 
 Run folder (``out_dir``)::
 
@@ -50,7 +57,8 @@ import numpy as np
 
 from packbench.config import ConfigError, from_dict, to_dict, with_overrides
 
-__all__ = ["TrainConfig", "train", "export_policy", "default_run_dir", "margin_loss", "equivalent_rows"]
+__all__ = ["TrainConfig", "train", "load_run_config", "export_policy", "default_run_dir", "margin_loss",
+           "equivalent_rows"]
 
 #: TrainConfig fields that may change when a run is resumed (budgets, parallelism, logging).
 RESUMABLE = ("steps", "hours", "workers", "sync_envs", "env_kind", "backend", "resume", "init_from",
@@ -98,7 +106,7 @@ class TrainConfig:
     hours: float | None = None
     workers: int = 2
     sync_envs: int = 4
-    env_kind: str = "local"
+    env_kind: str = "auto"
     backend: str = "local"
     seed: int = 0
     sim_mode: str = "partial"
@@ -116,14 +124,14 @@ class TrainConfig:
     teacher: str | None = "hm-candidates"
     demo_steps: int = 3000
     pretrain_updates: int = 1500
-    teacher_mix: float = 0.0
+    teacher_mix: float = 0.25
     demo_capacity: int = 20_000
     demo_batch: int = 16
     margin: float = 0.2
     demo_weight: float = 1.0
     margin_every: int = 1
     publish_every: int = 25
-    eval_every: int = 2000
+    eval_every: int = 1000
     eval_episodes: int = 16
     eval_sim_mode: str = "full"
     checkpoint_every_s: float = 600.0
@@ -727,6 +735,30 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
         return trainer.run()
     finally:
         trainer.close()
+
+
+def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig:
+    """The :class:`TrainConfig` of the run in ``run_dir``, set to resume (what ``--resume`` needs).
+
+    Args:
+        run_dir: a folder written by :func:`train`.
+        overrides: new values of resumable keys only (budgets, workers, logging; see
+            ``RESUMABLE``), e.g. ``hours=4``.
+
+    Raises:
+        ConfigError: no run there, or an override of a key a resume must keep.
+    """
+    import json
+
+    path = Path(run_dir).expanduser() / "config.json"
+    if not path.exists():
+        raise ConfigError(f"{path}: no training run to resume here")
+    bad = sorted(set(overrides) - set(RESUMABLE))
+    if bad:
+        raise ConfigError(f"{path}: a resumed run keeps its config; cannot change {', '.join(bad)} "
+                          f"(changeable: {', '.join(RESUMABLE)})")
+    data = {**json.loads(path.read_text()), **overrides, "resume": True}
+    return TrainConfig.from_dict(data)
 
 
 def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = None) -> tuple[Path, Path]:

@@ -18,7 +18,8 @@ torch = pytest.importorskip("torch")
 
 from packbench.learned.actors import (  # noqa: E402
     Actor, ActorSpec, CloudProvider, EnvReply, EpisodeStats, _Slot)
-from packbench.learned.train import TrainConfig, equivalent_rows, export_policy, margin_loss, train  # noqa: E402
+from packbench.learned.train import (  # noqa: E402
+    TrainConfig, equivalent_rows, export_policy, load_run_config, margin_loss, train)
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_policy import make_box_dataset  # noqa: E402
@@ -153,16 +154,24 @@ def test_train__refuses_an_existing_run_and_a_changed_config_on_resume(boxes, tm
         train(quick(boxes, steps=80, teacher=None), tmp_path / "run", log=lambda m: None)
     with pytest.raises(ConfigError, match="lr: run has 0.0001, asked 0.001"):
         train(quick(boxes, steps=80, teacher=None, lr=1e-3, resume=True), tmp_path / "run", log=lambda m: None)
+    cfg = load_run_config(tmp_path / "run", steps=80)  # what `packbench train --resume` builds
+    assert cfg.resume and cfg.steps == 80 and cfg.teacher is None and cfg.sync_envs == 2
+    with pytest.raises(ConfigError, match="cannot change lr"):
+        load_run_config(tmp_path / "run", lr=1e-3)
 
 
-def test_train__ray_backend_without_ray_says_what_to_install(boxes, tmp_path):
-    try:
-        import ray  # noqa: F401
-        pytest.skip("ray is installed")
-    except ImportError:
-        pass
+def test_train__ray_backend_without_ray_says_what_to_install(boxes, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` fail, installed or not
     with pytest.raises(ImportError, match=r"pip install 'packbench\[ray\]'"):
         train(quick(boxes, steps=10, workers=1, backend="ray"), tmp_path / "run", log=lambda m: None)
+
+
+@pytest.mark.slow
+def test_train__ray_backend_runs_env_workers_as_ray_actors(boxes, tmp_path):
+    pytest.importorskip("ray")
+    summary = train(quick(boxes, workers=2, backend="ray", steps=150, demo_steps=60, pretrain_updates=3),
+                    tmp_path / "run", log=lambda m: None)
+    assert summary["env_steps"] >= 150 and summary["updates"] > 3
 
 
 # --------------------------------------------------------------------------- resume after a kill
@@ -210,10 +219,10 @@ def test_train__resumes_after_a_kill_and_continues_the_counters(boxes, tmp_path)
 # --------------------------------------------------------------------------- learning
 @pytest.mark.slow
 def test_train__short_run_beats_random_candidate_by_a_margin(boxes, tmp_path):
-    """~1 min on one core: 600 kinematic env steps (300 of them demonstrations by HM), 10x
-    fewer points in the learner. On the 3-box dataset random-candidate packs ~0.45 and HM
-    ~0.75; the trained greedy policy must beat random-candidate by 0.08 utility on 12 fixed
-    test sequences it never trained on."""
+    """~1.5 min on one core: 600 kinematic env steps (300 of them demonstrations by HM), 16x
+    fewer points in the learner. On the 3-box dataset random-candidate packs ~0.42 and HM
+    ~0.75; the trained greedy policy (measured: 0.75) must beat random-candidate by 0.15
+    utility on 12 fixed test sequences it never trained on."""
     from packbench.bench.runner import episode_seed, run_episode
     from packbench.datasets.sequences import generate_sequences
     from packbench.env.core import PackingCore
@@ -236,7 +245,7 @@ def test_train__short_run_beats_random_candidate_by_a_margin(boxes, tmp_path):
     u = {name: np.mean([run_episode(core, m, name, s, episode_seed(123, s.sequence_id)).utility for s in seqs])
          for name, m in (("ours", ours), ("random", rnd))}
     core.close()
-    assert u["ours"] >= u["random"] + 0.08, u
+    assert u["ours"] >= u["random"] + 0.15, u
 
 
 @pytest.mark.slow
