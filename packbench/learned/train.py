@@ -23,10 +23,13 @@ teacher HM-on-candidates scores 0.515):
   3000 teacher steps and 1500 updates (~8 min) the greedy policy scored 0.530 (teacher 0.515);
   the same pretraining without the margin loss scored 0.452. The margin ignores rows that place
   the object exactly like the teacher's row (θ vs θ + π of a symmetric piece): no Q can
-  separate identical placements. Longer pretraining overfits (4000 updates: 0.494).
-* **Teacher episodes mixed into the RL phase** (``teacher_mix`` = 0.25): without them the
-  greedy policy drifted down during RL (0.530 -> 0.497 in 2500 updates); with them it climbed
-  back and past the pretrained level (0.494 -> 0.534 in 3000 updates).
+  separate identical placements. Longer pretraining overfits (4000 updates on 6000 steps: 0.494).
+* **RL after pretraining** dips for ~2500 updates (0.530 -> 0.497) and recovers past the
+  pretrained level (0.541 at 6000 updates, 39k env steps, 0.5 h). On 50 test sequences under
+  full physics that policy scores 0.522 — HM on candidates
+  0.524, HM 0.501, BLBF 0.485. Mixing 25 % teacher episodes into the RL phase
+  (``teacher_mix``) showed no measurable gain (0.537 validation after 1.5 h, 0.515 test).
+  Validation on 16 sequences is noisy (± 0.01 standard error), hence ``eval_episodes`` = 32.
 * **Replay ratio** ``replay_ratio`` = sampled transitions per env step (4): the actor is
   throttled to it, so CPU goes to learning. In-process envs beat one process per env on 2
   cores (117 vs 64 steps/s); ``env_kind="process"`` is for larger machines.
@@ -124,7 +127,7 @@ class TrainConfig:
     teacher: str | None = "hm-candidates"
     demo_steps: int = 3000
     pretrain_updates: int = 1500
-    teacher_mix: float = 0.25
+    teacher_mix: float = 0.0
     demo_capacity: int = 20_000
     demo_batch: int = 16
     margin: float = 0.2
@@ -132,7 +135,7 @@ class TrainConfig:
     margin_every: int = 1
     publish_every: int = 25
     eval_every: int = 1000
-    eval_episodes: int = 16
+    eval_episodes: int = 32
     eval_sim_mode: str = "full"
     checkpoint_every_s: float = 600.0
     log_every_s: float = 30.0
@@ -653,7 +656,7 @@ class Trainer:
 
         return {"dataset": self.ds.name, "dataset_objects": [o.name for o in self.ds.objects],
                 "dataset_config_hash": self.ds.config_hash, "val_utility": val, "env_steps": self.c["env_steps"],
-                "updates": self.learner.updates, "train_hours": round(self.c["wall_s"] / 3600.0, 4),
+                "updates": self.learner.updates, "train_hours": round(self._wall(time.monotonic()) / 3600.0, 4),
                 "sim_mode": self.cfg.sim_mode, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs"}
 
     def _checkpoint(self) -> None:
