@@ -259,7 +259,7 @@ def report(run_dir):
         fail(f"{path}: no episode table; run packbench eval first")
     summary, paths = write_report(pd.read_csv(path), run_dir)
     click.echo(format_table(summary))
-    for p in paths if isinstance(paths, list) else list(paths.values()) if isinstance(paths, dict) else [paths]:
+    for p in paths.values():
         click.echo(f"wrote {p}")
 
 

@@ -128,15 +128,13 @@ class PackingCore:
         disk under ``<data root>/cache/maps/`` (keyed by the dataset's config hash, Δh, the
         rotation grid and the pose transform): later episodes, workers and runs load them.
         """
-        key = (item.object, item.pose, 0)
-        if key in self.maps._store:
+        if self.maps.has(item.object, item.pose):
             return self.maps.get_all(item.object, item.pose, self.thetas)
         path = self._map_path(item)
         if path.exists():
             try:
                 loaded = _load_maps(path, self.cfg.dh)
-                for k, m in enumerate(loaded):
-                    self.maps._put((item.object, item.pose, k), m)
+                self.maps.put_all(item.object, item.pose, loaded)
                 return loaded
             except (OSError, KeyError, ValueError):
                 pass  # a torn or stale file: recompute below

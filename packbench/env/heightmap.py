@@ -288,6 +288,15 @@ class ObjectMapCache:
     def __len__(self) -> int:
         return len(self._store)
 
+    def has(self, name: str, pose: int) -> bool:
+        """All rotations of (name, pose) are in memory (they are stored together)."""
+        return (name, int(pose), 0) in self._store
+
+    def put_all(self, name: str, pose: int, maps: list[ObjectMaps]) -> None:
+        """Store the maps of every rotation of one pose (e.g. loaded from disk)."""
+        for k, m in enumerate(maps):
+            self._put((name, int(pose), k), m)
+
     def clear(self) -> None:
         """Drop every entry (counters too)."""
         self._store.clear()
