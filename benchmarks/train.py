@@ -70,7 +70,7 @@ def learner_rate(ds, transitions: list, batch: int, points: int, seconds: float)
 
     from packbench.learned.networks import NetConfig
     from packbench.learned.rainbow import Learner, RainbowConfig
-    from packbench.learned.train import margin_loss
+    from packbench.learned.demos import margin_loss
 
     rb = fill_replay(ds, transitions, points)
     learner = Learner(NetConfig(), RainbowConfig(batch_size=batch))

@@ -16,10 +16,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from packbench.learned.actors import (  # noqa: E402
-    Actor, ActorSpec, CloudProvider, EnvReply, EpisodeStats, _Slot)
+from packbench.learned.actors import Actor, ActorSpec, CloudProvider, _Slot  # noqa: E402
+from packbench.learned.workers import EnvReply, EpisodeStats  # noqa: E402
+from packbench.learned.demos import equivalent_rows, margin_loss  # noqa: E402
 from packbench.learned.train import (  # noqa: E402
-    TrainConfig, equivalent_rows, export_policy, load_run_config, margin_loss, train)
+    TrainConfig, export_policy, load_run_config, train)
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_policy import make_box_dataset  # noqa: E402

@@ -1,0 +1,284 @@
+"""Training environments for the Rainbow actor (SPEC §4): one :class:`EnvWorker` per stream and
+the handles that run it in the actor's process, in a ``spawn`` child or as a Ray actor.
+
+An :class:`EnvWorker` plays *train* sequences on a :class:`~packbench.env.core.PackingCore`
+(partial simulation by default) and answers ``reset`` / ``step`` with an :class:`EnvReply`: the
+next decision's arrays, the reward of the step just taken and, when the episode ends, its
+:class:`EpisodeStats`. A handle (:class:`LocalEnv`, :class:`ProcessEnv`, :class:`RayEnv`, built by
+:func:`make_env`) exposes the same non-blocking ``submit`` / ``ready`` / ``take`` / ``close`` to
+the actor (:mod:`packbench.learned.actors`), which batches inference over them.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["KEY_SIZE", "Transition", "EpisodeStats", "EnvReply", "EnvWorker", "LocalEnv", "ProcessEnv",
+           "RayEnv", "make_env", "episode_rng_seed"]
+
+KEY_SIZE = 3  # replay key (object index, pose index, 0): the cloud is canonical, θ is per row
+
+
+def episode_rng_seed(seed: int, index: int) -> int:
+    """Seed of training episode ``index`` (point resampling, teacher draw); stream key 7."""
+    return int(np.random.SeedSequence(int(seed), spawn_key=(7, int(index))).generate_state(1)[0])
+
+
+@dataclass
+class Transition:
+    """One compact environment step, as sent actor -> learner.
+
+    Attributes:
+        stream: id of the environment stream (n-step windows never cross streams).
+        heightmap: (nx, ny) float16, metres, the state before the action.
+        key: (3,) int32 cloud key ``(object index, pose index, 0)``.
+        rows: (n, 4) float16 candidate rows up to the last valid one; mask: (n,) bool.
+        action: chosen row; reward: step reward; done: the episode ended with this step.
+        demo: the teacher (heuristic) chose the action.
+    """
+
+    stream: int
+    heightmap: np.ndarray
+    key: np.ndarray
+    rows: np.ndarray
+    mask: np.ndarray
+    action: int
+    reward: float
+    done: bool
+    demo: bool
+
+
+@dataclass(frozen=True)
+class EpisodeStats:
+    """A finished training episode: utility, objects packed, why it ended, teacher-driven."""
+
+    utility: float
+    n_packed: int
+    termination: str
+    demo: bool
+
+
+@dataclass
+class EnvReply:
+    """A worker's answer to ``reset`` or ``step``.
+
+    Attributes:
+        stream: the worker's stream id.
+        obs: the next decision's arrays (``heightmap`` (nx, ny), ``points`` (P, 3), ``candidates``
+            (N, 4) float32, ``mask`` (N,) bool, ``key`` (3,) int32, ``teacher_row``: the
+            teacher's choice or -1), or None when the episode is over.
+        reward / done: of the step just taken (None / False for a reset).
+        episode: stats when the episode ended.
+        sim_s: wall seconds of physics in this step.
+    """
+
+    stream: int
+    obs: dict | None
+    reward: float | None = None
+    done: bool = False
+    episode: EpisodeStats | None = None
+    sim_s: float = 0.0
+
+
+class EnvWorker:
+    """One training environment: a :class:`~packbench.env.core.PackingCore` on train sequences.
+
+    Args:
+        dataset: prepared dataset name or folder.
+        env_overrides: EnvConfig overrides (nested dict; ``sim.mode`` selects partial /
+            kinematic / full simulation). Training supports K = 1 only.
+        seed: master seed; sequence ``i`` is ``sequence_rng(seed, i, "train")``.
+        stream: stream id reported with every reply.
+        teacher: registered method id of the demonstrating heuristic (action_set
+            ``candidates``), or None.
+    """
+
+    def __init__(self, dataset: str, env_overrides: dict, seed: int, stream: int, teacher: str | None = None):
+        from packbench.datasets.store import load_dataset
+        from packbench.env.core import PackingCore
+        from packbench.env.factory import env_config_for, make_generator
+
+        self.ds = load_dataset(dataset)
+        self.cfg = env_config_for(self.ds, env_overrides)
+        if self.cfg.buffer_size != 1:
+            raise ValueError(f"EnvWorker: training supports buffer_size 1, got {self.cfg.buffer_size}")
+        self.core = PackingCore(self.ds, self.cfg)
+        self.gen, _ = make_generator(self.ds)
+        self.seed, self.stream = int(seed), int(stream)
+        self.teacher = None
+        if teacher:
+            from packbench.registry import methods
+
+            self.teacher = methods.make(teacher)
+            if getattr(self.teacher, "action_set", None) != "candidates":
+                raise ValueError(f"EnvWorker: teacher {teacher!r} must score the SPEC §3 candidates "
+                                 f"(action_set 'candidates'), e.g. 'hm-candidates'")
+        self._obs = None
+        self._use_teacher = False
+
+    def reset(self, index: int, use_teacher: bool = False) -> EnvReply:
+        """Start train sequence ``index``; the teacher drives the whole episode when asked."""
+        from packbench.datasets.sequences import sequence_rng
+
+        seq = self.gen(sequence_rng(self.seed, index, "train"))
+        self.core.reset(seq, seed=episode_rng_seed(self.seed, index))
+        self._use_teacher = bool(use_teacher and self.teacher is not None)
+        if self._use_teacher:
+            self.teacher.reset(episode_rng_seed(self.seed, index))
+        return self._reply(None, 0.0)
+
+    def step(self, row: int) -> EnvReply:
+        """Commit candidate ``row`` of the last observation and observe the next decision."""
+        if self._obs is None:
+            raise RuntimeError("EnvWorker.step: no open decision; call reset")
+        out = self.core.commit(0, int(row), self._obs)
+        return self._reply(float(out.reward), out.sim_seconds)
+
+    def _reply(self, reward: float | None, sim_s: float) -> EnvReply:
+        st = self.core.state
+        obs = None
+        if not st.done:
+            o = self.core.observe("candidates", with_points=True)
+            if o.candidates.mask.any():
+                obs = self._pack(o)
+            else:  # bin full: the step that led here is terminal (never bootstrap a new episode)
+                st.done, st.reason = True, "no_candidate"
+        self._obs = None if st.done else self._obs
+        episode = None
+        if st.done:
+            episode = EpisodeStats(self.core.utility, len(st.placements), st.reason, self._use_teacher)
+        return EnvReply(self.stream, obs, reward, st.done, episode, sim_s)
+
+    def _pack(self, o) -> dict:
+        self._obs = o
+        item = o.buffer[0]
+        teacher_row = -1
+        if self._use_teacher:
+            teacher_row = int(self.teacher.select(o)[1])
+        return {"heightmap": o.heightmap, "points": o.points, "candidates": o.candidates.actions,
+                "mask": o.candidates.mask, "teacher_row": teacher_row,
+                "key": np.array([self.ds.index_of(item.object), item.pose, 0], np.int32)}
+
+    def close(self) -> None:
+        self.core.close()
+
+
+# --------------------------------------------------------------------------- env handles
+def _env_server(conn, args: tuple) -> None:
+    """Process-worker main loop: ("reset", index, teacher) / ("step", row) / None to stop."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    env = EnvWorker(*args)
+    try:
+        while True:
+            msg = conn.recv()
+            if msg is None:
+                return
+            try:
+                reply = env.reset(msg[1], msg[2]) if msg[0] == "reset" else env.step(msg[1])
+            except Exception as exc:  # the worker survives; the episode is reported failed
+                reply = EnvReply(env.stream, None, 0.0, True, EpisodeStats(0.0, 0, f"error: {exc}"[:200], False))
+            conn.send(reply)
+    except (KeyboardInterrupt, EOFError):  # Ctrl-C, or the actor is gone
+        pass
+    finally:
+        env.close()
+
+
+class LocalEnv:
+    """An :class:`EnvWorker` in the actor's own process (requests run at once)."""
+
+    def __init__(self, args: tuple):
+        self.env, self.stream = EnvWorker(*args), int(args[3])
+        self._reply: EnvReply | None = None
+        self.sent = 0.0
+
+    def submit(self, msg: tuple) -> None:
+        self.sent = time.monotonic()
+        self._reply = self.env.reset(msg[1], msg[2]) if msg[0] == "reset" else self.env.step(msg[1])
+
+    def ready(self) -> bool:
+        return self._reply is not None
+
+    def take(self) -> EnvReply:
+        reply, self._reply = self._reply, None
+        return reply
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class ProcessEnv:
+    """An :class:`EnvWorker` in its own ``spawn`` process, spoken to over a pipe."""
+
+    def __init__(self, args: tuple, ctx=None):
+        ctx = ctx or mp.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_env_server, args=(child, args), daemon=True)
+        self.proc.start()
+        child.close()
+        self.stream, self.sent = int(args[3]), 0.0
+
+    def submit(self, msg: tuple) -> None:
+        self.sent = time.monotonic()
+        self.conn.send(msg)
+
+    def ready(self) -> bool:
+        return self.conn.poll()
+
+    def take(self) -> EnvReply:
+        return self.conn.recv()
+
+    def close(self) -> None:
+        try:
+            if self.proc.is_alive():
+                self.conn.send(None)
+                self.proc.join(timeout=2)
+        except (OSError, BrokenPipeError):
+            pass
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout=5)
+        self.conn.close()
+
+
+class RayEnv:
+    """An :class:`EnvWorker` as a Ray actor (``backend="ray"``; ``pip install packbench[ray]``)."""
+
+    def __init__(self, args: tuple):
+        from packbench.bench.ray_backend import _import_ray
+
+        ray = self.ray = _import_ray()
+        if not ray.is_initialized():
+            ray.init(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        self.actor = ray.remote(EnvWorker).remote(*args)
+        self.stream, self.sent, self.ref = int(args[3]), 0.0, None
+
+    def submit(self, msg: tuple) -> None:
+        self.sent = time.monotonic()
+        self.ref = self.actor.reset.remote(msg[1], msg[2]) if msg[0] == "reset" else self.actor.step.remote(msg[1])
+
+    def ready(self) -> bool:
+        return bool(self.ray.wait([self.ref], timeout=0)[0])
+
+    def take(self) -> EnvReply:
+        ref, self.ref = self.ref, None
+        return self.ray.get(ref)
+
+    def close(self) -> None:
+        self.ray.kill(self.actor)
+
+
+def make_env(kind: str, args: tuple):
+    """One env handle: ``local`` (in this process), ``process`` or ``ray``."""
+    if kind == "local":
+        return LocalEnv(args)
+    if kind == "process":
+        return ProcessEnv(args)
+    if kind == "ray":
+        return RayEnv(args)
+    raise ValueError(f"unknown env worker kind {kind!r}; known: local, process, ray")
