@@ -5,10 +5,14 @@ Layout of a run folder::
     sequences.jsonl     the test set (with its SHA-256 header)
     episodes.jsonl      one JSON record per finished episode, appended and fsynced
     episodes.csv        the per-episode table (rewritten at the end)
+    setup.json          what the episodes depend on (written first; see :func:`check_setup`)
     summary.{csv,md,tex}, run.json
 
 Re-running into the same folder skips the (method, sequence) pairs already in
-``episodes.jsonl``; a killed run loses at most the episodes in flight. Episodes run in
+``episodes.jsonl``; a killed run loses at most the episodes in flight. More methods may be
+added to a finished folder (they run on the same sequences), but a re-run whose environment,
+test set, ordering or learned weights differ from the folder's is refused, so one table never
+mixes episodes of two setups. Episodes run in
 supervised worker processes (:mod:`packbench._workers`): a crash or a hung simulation costs one
 episode, recorded with its reason. Each episode also has a wall-clock limit checked between
 decisions (reason ``timeout``, utility so far).
@@ -33,7 +37,7 @@ from packbench._progress import progress_bar
 from packbench.config import config_hash, to_dict
 from packbench.types import EpisodeResult, ItemSequence
 
-__all__ = ["EvalConfig", "run_episode", "evaluate", "episode_seed", "load_episode_records"]
+__all__ = ["EvalConfig", "run_episode", "evaluate", "episode_seed", "load_episode_records", "check_setup"]
 
 
 @dataclass(frozen=True)
@@ -203,6 +207,54 @@ def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
     return seqs, sha
 
 
+def _method_identity(method_id: str, checkpoint: str | None) -> str:
+    """What besides its id a method's episodes depend on: the SHA-256 of its weights, if learned."""
+    import hashlib
+
+    from packbench.registry import methods
+
+    if methods.spec(method_id).name != "ours":
+        return ""
+    if checkpoint:
+        c = Path(checkpoint).expanduser()
+        files = [c.with_suffix(".pt") if c.suffix in (".pt", ".json") else Path(f"{c}.pt")]
+    else:
+        from packbench.learned.policy import shipped_weights
+
+        files = [stem.with_suffix(".pt") for stem in shipped_weights().values()]
+    h = hashlib.sha256()
+    for f in sorted(files):
+        h.update(f.name.encode())
+        h.update(f.read_bytes() if f.exists() else b"missing")
+    return h.hexdigest()[:16]
+
+
+def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> None:
+    """Refuse to add episodes to ``out`` under another setup; record this one in ``setup.json``.
+
+    Args:
+        out: the run folder.
+        setup: episode-relevant settings (dataset and environment hashes, test-set hash, seed,
+            buffer, ordering, episode limit).
+        identities: ``{method id: weights hash}`` ("" for heuristics).
+
+    Raises:
+        ValueError: naming each setting (or method's weights) that differs from the folder's.
+    """
+    path = out / "setup.json"
+    known = {}
+    if path.exists():
+        saved = json.loads(path.read_text())
+        diffs = [f"{k}: folder has {saved['setup'].get(k)!r}, this run {v!r}" for k, v in setup.items()
+                 if saved["setup"].get(k) != v]
+        known = saved.get("methods", {})
+        diffs += [f"{m}: its weights differ from those of the folder's {m} episodes" for m, ident in identities.items()
+                  if m in known and known[m] != ident]
+        if diffs:
+            raise ValueError(f"{out}: holds episodes of another setup ({'; '.join(diffs)}); use another --out")
+    atomic_write_json(path, {"setup": setup, "methods": {**known, **identities}})
+
+
 def _drop_torn_tail(path: Path) -> None:
     """Cut a half-written last record (a kill mid-append) so new records start on a new line."""
     if not path.exists():
@@ -243,6 +295,10 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     for m in method_ids:  # construct once in the parent: a bad checkpoint fails before any work
         make_method(m, cfg.order, cfg.checkpoint, env_cfg)
     seqs, sha = _test_set(cfg, ds, out)
+    check_setup(out, {"dataset_config_hash": ds.config_hash, "env_config_hash": config_hash(env_cfg),
+                      "sequences_sha256": sha, "seed": cfg.seed, "buffer": cfg.buffer, "order": cfg.order,
+                      "episode_timeout_s": cfg.episode_timeout_s},
+                {m: _method_identity(m, cfg.checkpoint) for m in method_ids})
     ep_path = out / "episodes.jsonl"
     _drop_torn_tail(ep_path)
     done = {(r["method"], int(r["sequence_id"])) for r in load_episode_records(ep_path)}

@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from packbench.bench.runner import EvalConfig, episode_seed, evaluate, load_episode_records
+from packbench.bench.runner import EvalConfig, check_setup, episode_seed, evaluate, load_episode_records
 
 
 @pytest.fixture()
@@ -73,6 +73,29 @@ def test_evaluate__refuses_other_test_set_in_same_folder(ds_path, tmp_path):
     evaluate(_cfg(ds_path, n=2), tmp_path / "r", progress=False)
     with pytest.raises(ValueError, match="use another --out"):
         evaluate(_cfg(ds_path, n=3), tmp_path / "r", progress=False)
+
+
+def test_evaluate__adds_methods_to_a_folder_but_refuses_another_setup(ds_path, tmp_path):
+    out = tmp_path / "r"
+    evaluate(_cfg(ds_path, methods=("blbf-candidates",), n=2), out, progress=False)
+    first = load_episode_records(out / "episodes.jsonl")
+    df, summary = evaluate(_cfg(ds_path, n=2), out, progress=False)  # + random-candidate
+    assert load_episode_records(out / "episodes.jsonl")[:2] == first  # old episodes kept, not rerun
+    assert sorted(summary["method"]) == ["blbf-candidates-v0", "random-candidate-v0"] and len(df) == 4
+    with pytest.raises(ValueError, match=r"env_config_hash.*use another --out"):
+        evaluate(_cfg(ds_path, n=2, env={"sim": {"mode": "partial"}}), out, progress=False)
+    with pytest.raises(ValueError, match=r"buffer: folder has 1, this run 3"):
+        evaluate(_cfg(ds_path, n=2, buffer=3), out, progress=False)
+
+
+def test_check_setup__refuses_other_weights_for_a_learned_method(tmp_path):
+    setup = {"seed": 0, "buffer": 1}
+    check_setup(tmp_path, setup, {"hm-v0": "", "ours-v0": "aaaa"})
+    check_setup(tmp_path, setup, {"ours-v0": "aaaa", "blbf-v0": ""})  # same weights, one more method
+    assert json.loads((tmp_path / "setup.json").read_text())["methods"] == {"hm-v0": "", "ours-v0": "aaaa",
+                                                                             "blbf-v0": ""}
+    with pytest.raises(ValueError, match="ours-v0: its weights differ"):
+        check_setup(tmp_path, setup, {"ours-v0": "bbbb"})
 
 
 def test_episode_seed__differs_by_sequence_not_method():
