@@ -1,0 +1,25 @@
+import os
+
+import pytest
+
+from packbench._io import atomic_write_bytes, atomic_write_json
+
+
+def test_atomic_write__replaces_whole_file_with_umask_mode(tmp_path):
+    path = tmp_path / "sub" / "a.json"
+    atomic_write_json(path, {"x": 1})
+    atomic_write_json(path, {"x": 2})
+    assert path.read_text() == '{\n  "x": 2\n}\n'
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask  # like open(), not mkstemp's 0600
+    assert [p.name for p in path.parent.iterdir()] == ["a.json"]  # no temporary left behind
+
+
+def test_atomic_write__failure_keeps_old_file_and_no_temporary(tmp_path):
+    path = tmp_path / "a.bin"
+    atomic_write_bytes(path, b"old")
+    with pytest.raises(TypeError):
+        atomic_write_bytes(path, "not bytes")  # fails inside the write
+    assert path.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["a.bin"]
