@@ -207,8 +207,9 @@ def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
     return seqs, sha
 
 
-def _method_identity(method_id: str, checkpoint: str | None) -> str:
-    """What besides its id a method's episodes depend on: the SHA-256 of its weights, if learned."""
+def _method_identity(method_id: str, checkpoint: str | None, dataset: str) -> str:
+    """What besides its id a method's episodes depend on: the SHA-256 of its weights, if learned
+    (``checkpoint``, else the shipped weights of ``dataset``, else all shipped weights)."""
     import hashlib
 
     from packbench.registry import methods
@@ -221,7 +222,9 @@ def _method_identity(method_id: str, checkpoint: str | None) -> str:
     else:
         from packbench.learned.policy import shipped_weights
 
-        files = [stem.with_suffix(".pt") for stem in shipped_weights().values()]
+        shipped = shipped_weights()
+        stems = [shipped[dataset]] if dataset in shipped else list(shipped.values())
+        files = [stem.with_suffix(".pt") for stem in stems]
     h = hashlib.sha256()
     for f in sorted(files):
         h.update(f.name.encode())
@@ -298,7 +301,7 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     check_setup(out, {"dataset_config_hash": ds.config_hash, "env_config_hash": config_hash(env_cfg),
                       "sequences_sha256": sha, "seed": cfg.seed, "buffer": cfg.buffer, "order": cfg.order,
                       "episode_timeout_s": cfg.episode_timeout_s},
-                {m: _method_identity(m, cfg.checkpoint) for m in method_ids})
+                {m: _method_identity(m, cfg.checkpoint, ds.name) for m in method_ids})
     ep_path = out / "episodes.jsonl"
     _drop_torn_tail(ep_path)
     done = {(r["method"], int(r["sequence_id"])) for r in load_episode_records(ep_path)}
