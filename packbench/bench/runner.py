@@ -207,29 +207,10 @@ def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
     return seqs, sha
 
 
-def _method_identity(method_id: str, checkpoint: str | None, dataset: str) -> str:
-    """What besides its id a method's episodes depend on: the SHA-256 of its weights, if learned
-    (``checkpoint``, else the shipped weights of ``dataset``, else all shipped weights)."""
-    import hashlib
-
-    from packbench.registry import methods
-
-    if methods.spec(method_id).name != "ours":
-        return ""
-    if checkpoint:
-        c = Path(checkpoint).expanduser()
-        files = [c.with_suffix(".pt") if c.suffix in (".pt", ".json") else Path(f"{c}.pt")]
-    else:
-        from packbench.learned.policy import shipped_weights
-
-        shipped = shipped_weights()
-        stems = [shipped[dataset]] if dataset in shipped else list(shipped.values())
-        files = [stem.with_suffix(".pt") for stem in stems]
-    h = hashlib.sha256()
-    for f in sorted(files):
-        h.update(f.name.encode())
-        h.update(f.read_bytes() if f.exists() else b"missing")
-    return h.hexdigest()[:16]
+def _method_identity(method) -> str:
+    """What besides its id a method's episodes depend on: its weights' hash if it is learned."""
+    ident = getattr(method, "weights_identity", None)
+    return ident() if callable(ident) else ""
 
 
 def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> None:
@@ -295,13 +276,14 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     env_overrides = {**cfg.env, "buffer_size": cfg.buffer}
     env_cfg = env_config_for(ds, env_overrides)
     method_ids = [registry.spec(m).id for m in cfg.methods]
-    for m in method_ids:  # construct once in the parent: a bad checkpoint fails before any work
-        make_method(m, cfg.order, cfg.checkpoint, env_cfg)
+    # construct once in the parent: a bad checkpoint fails before any work, and the setup guard
+    # records the weights these very objects load
+    built = {m: make_method(m, cfg.order, cfg.checkpoint, env_cfg) for m in method_ids}
     seqs, sha = _test_set(cfg, ds, out)
     check_setup(out, {"dataset_config_hash": ds.config_hash, "env_config_hash": config_hash(env_cfg),
                       "sequences_sha256": sha, "seed": cfg.seed, "buffer": cfg.buffer, "order": cfg.order,
                       "episode_timeout_s": cfg.episode_timeout_s},
-                {m: _method_identity(m, cfg.checkpoint, ds.name) for m in method_ids})
+                {m: _method_identity(built[m]) for m in method_ids})
     ep_path = out / "episodes.jsonl"
     _drop_torn_tail(ep_path)
     done = {(r["method"], int(r["sequence_id"])) for r in load_episode_records(ep_path)}

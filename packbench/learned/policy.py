@@ -197,6 +197,25 @@ class LearnedPolicy:
         best = int(np.argmax(q.reshape(-1)))  # row-major: earlier slot, then earlier row wins ties
         return live[best // q.shape[1]], best % q.shape[1]
 
+    def weights_identity(self) -> str:
+        """What this policy's decisions depend on besides its id: a short hash of the recorded
+        SHA-256 of every checkpoint it may use (the loaded one, or each shipped one it picks from by
+        object). Run folders compare it so episodes of different weights are never mixed."""
+        import hashlib
+
+        from packbench.learned.checkpoint import read_checkpoint_meta
+
+        if self.source is not None:
+            shas = [self.meta["weights_sha256"]]
+        elif self._choices:
+            shas = sorted(read_checkpoint_meta(stem)["weights_sha256"] for stem in self._choices.values())
+        else:  # wrapped in-memory network: hash its parameters
+            h = hashlib.sha256()
+            for t in self.net.state_dict().values():
+                h.update(t.detach().cpu().numpy().tobytes())
+            shas = [h.hexdigest()]
+        return hashlib.sha256("\n".join(shas).encode()).hexdigest()[:16]
+
     def describe(self) -> dict:
         """Where the weights came from (for run records)."""
         return {"checkpoint": str(self.source) if self.source else None,

@@ -98,16 +98,10 @@ def test_check_setup__refuses_other_weights_for_a_learned_method(tmp_path):
         check_setup(tmp_path, setup, {"ours-v0": "bbbb"})
 
 
-def test_method_identity__hashes_learned_weights_only(tmp_path):
-    from packbench.bench.runner import _method_identity
+def test_method_identity__is_empty_for_heuristics():
+    from packbench.bench.runner import _method_identity, make_method
 
-    ckpt = tmp_path / "p.pt"
-    ckpt.write_bytes(b"weights-1")
-    first = _method_identity("ours", str(tmp_path / "p"), "blockout")
-    assert first == _method_identity("ours", str(ckpt), "blockout") and len(first) == 16
-    ckpt.write_bytes(b"weights-2")
-    assert _method_identity("ours", str(ckpt), "blockout") != first
-    assert _method_identity("hm", str(ckpt), "blockout") == ""
+    assert _method_identity(make_method("hm", None, None)) == ""
 
 
 def test_episode_seed__differs_by_sequence_not_method():

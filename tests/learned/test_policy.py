@@ -143,6 +143,27 @@ def test_learned_policy__finds_shipped_weights_by_config_then_by_object(boxes, t
     core.close()
 
 
+def test_weights_identity__follows_the_weights_not_the_path(boxes, tmp_path):
+    from packbench.bench.runner import _method_identity
+
+    env_cfg = env_for(boxes)
+    first = _method_identity(LearnedPolicy(save_policy(tmp_path / "a", env_cfg, seed=1), env_cfg))
+    assert len(first) == 16
+    assert _method_identity(LearnedPolicy(tmp_path / "a.pt", env_cfg)) == first  # suffix or stem: same
+    save_policy(tmp_path / "copy", env_cfg, seed=1)  # same weights under another name
+    assert _method_identity(LearnedPolicy(tmp_path / "copy", env_cfg)) == first
+    save_policy(tmp_path / "a", env_cfg, seed=2)  # retrained in place
+    assert _method_identity(LearnedPolicy(tmp_path / "a", env_cfg)) != first
+    # Several shipped checkpoints fit: the identity covers each one the policy may pick.
+    weights = tmp_path / "weights"
+    save_policy(weights / "boxes", env_cfg, boxes, seed=1)
+    one = _method_identity(LearnedPolicy(env_config=env_cfg, weights_dir=weights))
+    assert one == first
+    save_policy(weights / "aaa", env_cfg, None, seed=3)
+    two = LearnedPolicy(env_config=env_cfg, weights_dir=weights)
+    assert two.net is None and _method_identity(two) not in ("", first)
+
+
 def test_learned_policy__is_registered_as_ours(boxes, tmp_path):
     from packbench.registry import methods
 
