@@ -4,13 +4,13 @@ Layout of a run folder::
 
     sequences.jsonl     the test set (with its SHA-256 header)
     episodes.jsonl      one JSON record per finished episode, appended and fsynced
-    episodes.csv        the per-episode table (rewritten at the end)
+    episodes.csv        the per-episode table of every method in the folder (rewritten at the end)
     setup.json          what the episodes depend on (written first; see :func:`check_setup`)
     summary.{csv,md,tex}, run.json
 
 Re-running into the same folder skips the (method, sequence) pairs already in
 ``episodes.jsonl``; a killed run loses at most the episodes in flight. More methods may be
-added to a finished folder (they run on the same sequences), but a re-run whose environment,
+added to a finished folder (they run on the same sequences and join its tables), but a re-run whose environment,
 test set, ordering or learned weights differ from the folder's is refused, so one table never
 mixes episodes of two setups. Episodes run in
 supervised worker processes (:mod:`packbench._workers`): a crash or a hung simulation costs one
@@ -316,8 +316,10 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
                   timeout_s=cfg.episode_timeout_s * 1.5 + 60 if cfg.workers > 0 else None,
                   init_path="packbench.bench.runner:_init_worker", init_args=(cfg.dataset, env_overrides))
     bar.close()
-    records = [r for r in load_episode_records(ep_path) if r["method"] in method_ids]
-    records.sort(key=lambda r: (method_ids.index(r["method"]), int(r["sequence_id"])))
+    # The tables cover every method in the folder (earlier runs' too), in the order they joined it.
+    folder_methods = list(json.loads((out / "setup.json").read_text())["methods"])
+    records = [r for r in load_episode_records(ep_path) if r["method"] in folder_methods]
+    records.sort(key=lambda r: (folder_methods.index(r["method"]), int(r["sequence_id"])))
     df = episodes_to_frame([record_to_result(r) for r in records])
     atomic_write_text(out / "episodes.csv", df.to_csv(index=False))
     summary = summarize(df)
@@ -330,5 +332,6 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
         "wall_time_s": round(time.time() - t0, 3), "methods": method_ids,
+        "table_methods": [m for m in folder_methods if any(r["method"] == m for r in records)],
     })
     return df, summary

@@ -82,6 +82,12 @@ def test_evaluate__adds_methods_to_a_folder_but_refuses_another_setup(ds_path, t
     df, summary = evaluate(_cfg(ds_path, n=2), out, progress=False)  # + random-candidate
     assert load_episode_records(out / "episodes.jsonl")[:2] == first  # old episodes kept, not rerun
     assert sorted(summary["method"]) == ["blbf-candidates-v0", "random-candidate-v0"] and len(df) == 4
+    # A run of only the new method still tables the whole folder.
+    df, summary = evaluate(_cfg(ds_path, methods=("random-candidate",), n=2), out, progress=False)
+    assert sorted(summary["method"]) == ["blbf-candidates-v0", "random-candidate-v0"]
+    assert len(df) == 4 and set(pd.read_csv(out / "episodes.csv")["method"]) == set(summary["method"])
+    run = json.loads((out / "run.json").read_text())
+    assert run["methods"] == ["random-candidate-v0"] and len(run["table_methods"]) == 2
     with pytest.raises(ValueError, match=r"env_config_hash.*use another --out"):
         evaluate(_cfg(ds_path, n=2, env={"sim": {"mode": "partial"}}), out, progress=False)
     with pytest.raises(ValueError, match=r"buffer: folder has 1, this run 3"):
