@@ -324,6 +324,13 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     atomic_write_text(out / "episodes.csv", df.to_csv(index=False))
     summary = summarize(df)
     write_tables(summary, out)
+    wall = round(time.time() - t0, 3)
+    try:
+        history = json.loads((out / "run.json").read_text()).get("history", [])
+    except (FileNotFoundError, json.JSONDecodeError):
+        history = []
+    history.append({"methods": method_ids, "episodes_run": len(todo), "wall_time_s": wall,
+                    "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     atomic_write_json(out / "run.json", {
         "config": to_dict(cfg), "config_hash": config_hash(cfg, exclude=("workers", "backend", "ray_address")),
         "env_config": to_dict(env_cfg), "env_config_hash": config_hash(env_cfg),
@@ -331,7 +338,8 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         "sequences_sha256": sha, "n_sequences": len(seqs), "packbench_version": packbench.__version__,
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
-        "wall_time_s": round(time.time() - t0, 3), "methods": method_ids,
+        "wall_time_s": wall, "methods": method_ids,
         "table_methods": [m for m in folder_methods if any(r["method"] == m for r in records)],
+        "history": history,  # every run into this folder: its methods, episodes and wall time
     })
     return df, summary

@@ -88,6 +88,7 @@ def test_evaluate__adds_methods_to_a_folder_but_refuses_another_setup(ds_path, t
     assert len(df) == 4 and set(pd.read_csv(out / "episodes.csv")["method"]) == set(summary["method"])
     run = json.loads((out / "run.json").read_text())
     assert run["methods"] == ["random-candidate-v0"] and len(run["table_methods"]) == 2
+    assert [h["episodes_run"] for h in run["history"]] == [2, 2, 0]
     with pytest.raises(ValueError, match=r"env_config_hash.*use another --out"):
         evaluate(_cfg(ds_path, n=2, env={"sim": {"mode": "partial"}}), out, progress=False)
     with pytest.raises(ValueError, match=r"buffer: folder has 1, this run 3"):
