@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from packbench.cli_util import checkpoint_arg as _checkpoint_arg
 from packbench.cli_util import fail, parse_sets
 
 
@@ -173,8 +174,8 @@ def sequences(name_or_path, n, seed, split, generator, out):
 @click.option("--workers", type=int, default=2, show_default=True, help="Worker processes (0 = in-process).")
 @click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True)
 @click.option("--ray-address", default=None, help="Ray cluster address (default: a local Ray instance).")
-@click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Checkpoint for `ours` (default: the shipped weights for the dataset).")
+@click.option("--checkpoint", callback=_checkpoint_arg, default=None, metavar="PATH",
+              help="Checkpoint for `ours`: its stem, .pt or .json (default: the shipped weights for the dataset).")
 @click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default="full", show_default=True,
               help="Physics mode; only `full` is the test protocol.")
 @click.option("--episode-timeout", type=float, default=600.0, show_default=True, help="Seconds per episode.")
@@ -219,8 +220,8 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Run folder (default: <data root>/runs/<dataset>).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
-@click.option("--init-from", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Start from this checkpoint's weights.")
+@click.option("--init-from", callback=_checkpoint_arg, default=None, metavar="PATH",
+              help="Start from this checkpoint's weights (its stem, .pt or .json).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a TrainConfig field, e.g. --set lr=5e-5 --set teacher=blbf-candidates.")

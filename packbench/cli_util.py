@@ -31,3 +31,18 @@ def parse_sets(sets: tuple[str, ...] | list[str]) -> dict:
             node = node.setdefault(p, {})
         node[parts[-1]] = yaml.safe_load(raw)
     return out
+
+
+def checkpoint_arg(ctx, param, value: str | None) -> str | None:
+    """Click callback: accept a checkpoint as its stem, ``.pt`` or ``.json``; refuse, naming the
+    file, one whose weights file is missing."""
+    if value is None:
+        return None
+    from packbench.learned.checkpoint import checkpoint_paths  # torch-free at import
+
+    pt, js = checkpoint_paths(value)
+    missing = [p.name for p in (pt, js) if not p.exists()]
+    if missing:
+        raise click.BadParameter(f"{pt.with_suffix('')}: no checkpoint there ({' and '.join(missing)} missing); "
+                                 "give a checkpoint's stem, .pt or .json")
+    return value

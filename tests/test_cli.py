@@ -59,3 +59,17 @@ def test_cli__sequences_and_eval_end_to_end(tmp_path):
     assert "blbf-v0" in r.output and (out / "summary.md").exists()
     r = runner.invoke(main, ["report", str(out)])
     assert r.exit_code == 0 and (out / "utility_distribution.png").exists()
+
+
+def test_cli__checkpoint_takes_a_stem_and_names_a_missing_one(tmp_path, blockout_dataset):
+    runner = CliRunner()
+    r = runner.invoke(main, ["eval", "--method", "ours", "--checkpoint", str(tmp_path / "nope"), "-n", "1"])
+    assert r.exit_code == 2 and "nope: no checkpoint there (nope.pt and nope.json missing)" in r.output
+    (tmp_path / "ck.pt").write_bytes(b"x")
+    r = runner.invoke(main, ["train", "--dataset", "blockout", "--init-from", str(tmp_path / "ck"), "--steps", "1"])
+    assert r.exit_code == 2 and "ck.json missing" in r.output
+    # A stem whose files exist passes the option check; the loader then judges the files themselves.
+    (tmp_path / "ck.json").write_text("{}")
+    r = runner.invoke(main, ["eval", "--dataset", str(blockout_dataset.root), "--method", "ours", "--checkpoint",
+                             str(tmp_path / "ck"), "-n", "1", "--out", str(tmp_path / "run"), "--workers", "0"])
+    assert r.exit_code == 2 and "ck.json: not a" in r.output
