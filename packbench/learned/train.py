@@ -30,6 +30,14 @@ teacher HM-on-candidates scores 0.515):
   0.524, HM 0.501, BLBF 0.485. Mixing 25 % teacher episodes into the RL phase
   (``teacher_mix``) showed no measurable gain (0.537 validation after 1.5 h, 0.515 test).
   Validation on 16 sequences is noisy (± 0.01 standard error), hence ``eval_episodes`` = 32.
+  Even 32 is too few to select on: on General a 0.75 h run's best-validation checkpoint scored
+  0.251 on validation (teacher 0.248) but 0.226 on 100 test sequences, below the policy it
+  started from (0.229). The maximum over ~7 evaluations with ± 0.006 standard error is biased
+  upward by about as much as the differences it selects on.
+* **The teacher should be the dataset's best candidate heuristic**: HM on candidates is best on
+  BlockOut (0.532 test) but the weakest candidate heuristic on General (0.218, where MTPE on
+  candidates scores 0.230 and BLBF on candidates 0.228). Pick it with ``packbench eval`` on a
+  few hundred sequences before training (``--set teacher=mtpe-candidates``).
 * **Replay ratio** ``replay_ratio`` = sampled transitions per env step (4): the actor is
   throttled to it, so CPU goes to learning. In-process envs beat one process per env on 2
   cores (117 vs 64 steps/s); ``env_kind="process"`` is for larger machines.
