@@ -213,7 +213,7 @@ def _method_identity(method) -> str:
     return ident() if callable(ident) else ""
 
 
-def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> None:
+def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> dict[str, str]:
     """Refuse to add episodes to ``out`` under another setup; record this one in ``setup.json``.
 
     Args:
@@ -221,6 +221,9 @@ def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> None:
         setup: episode-relevant settings (dataset and environment hashes, test-set hash, seed,
             buffer, ordering, episode limit).
         identities: ``{method id: weights hash}`` ("" for heuristics).
+
+    Returns:
+        ``{method id: weights hash}`` of every method in the folder, in the order they joined it.
 
     Raises:
         ValueError: naming each setting (or method's weights) that differs from the folder's.
@@ -236,7 +239,9 @@ def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> None:
                   if m in known and known[m] != ident]
         if diffs:
             raise ValueError(f"{out}: holds episodes of another setup ({'; '.join(diffs)}); use another --out")
-    atomic_write_json(path, {"setup": setup, "methods": {**known, **identities}})
+    methods = {**known, **identities}
+    atomic_write_json(path, {"setup": setup, "methods": methods})
+    return methods
 
 
 def _drop_torn_tail(path: Path) -> None:
@@ -280,10 +285,9 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     # records the weights these very objects load
     built = {m: make_method(m, cfg.order, cfg.checkpoint, env_cfg) for m in method_ids}
     seqs, sha = _test_set(cfg, ds, out)
-    check_setup(out, {"dataset_config_hash": ds.config_hash, "env_config_hash": config_hash(env_cfg),
-                      "sequences_sha256": sha, "seed": cfg.seed, "buffer": cfg.buffer, "order": cfg.order,
-                      "episode_timeout_s": cfg.episode_timeout_s},
-                {m: _method_identity(built[m]) for m in method_ids})
+    setup = {"dataset_config_hash": ds.config_hash, "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha,
+             "seed": cfg.seed, "buffer": cfg.buffer, "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
+    folder_methods = list(check_setup(out, setup, {m: _method_identity(built[m]) for m in method_ids}))
     ep_path = out / "episodes.jsonl"
     _drop_torn_tail(ep_path)
     done = {(r["method"], int(r["sequence_id"])) for r in load_episode_records(ep_path)}
@@ -317,7 +321,6 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
                   init_path="packbench.bench.runner:_init_worker", init_args=(cfg.dataset, env_overrides))
     bar.close()
     # The tables cover every method in the folder (earlier runs' too), in the order they joined it.
-    folder_methods = list(json.loads((out / "setup.json").read_text())["methods"])
     records = [r for r in load_episode_records(ep_path) if r["method"] in folder_methods]
     records.sort(key=lambda r: (folder_methods.index(r["method"]), int(r["sequence_id"])))
     df = episodes_to_frame([record_to_result(r) for r in records])
@@ -339,7 +342,7 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
         "wall_time_s": wall, "methods": method_ids,
-        "table_methods": [m for m in folder_methods if any(r["method"] == m for r in records)],
+        "table_methods": list(dict.fromkeys(r["method"] for r in records)),  # sorted in folder order
         "history": history,  # every run into this folder: its methods, episodes and wall time
     })
     return df, summary
