@@ -45,7 +45,7 @@ from torch.nn import functional as F
 
 from packbench.types import Container
 
-__all__ = ["NetConfig", "NoisyLinear", "CandidateQNet", "init_parameters"]
+__all__ = ["NetConfig", "NoisyLinear", "CandidateQNet", "init_parameters", "widen_state_dict"]
 
 
 @dataclass(frozen=True)
@@ -70,6 +70,10 @@ class NetConfig:
         head_hidden: hidden width of the value and advantage streams (noisy layers).
         noisy_std: initial sigma scale of the factorised-Gaussian noisy layers (Fortunato 2018).
         local_features: sample CNN features under each candidate's footprint centre.
+        footprint_features: exact heightmap statistics of each candidate's footprint (mean
+            height under it, the gap to ``lz``, and the four neighbouring strips' heights
+            relative to ``lz``, walls counting as ``sz``); see :meth:`CandidateQNet._footprint`.
+            Checkpoints saved before this option existed record ``False``.
         seed: seed of parameter initialisation and of the noise generator.
     """
 
@@ -88,6 +92,7 @@ class NetConfig:
     head_hidden: int = 128
     noisy_std: float = 0.5
     local_features: bool = True
+    footprint_features: bool = True
     seed: int = 0
 
     def __post_init__(self):
@@ -198,6 +203,7 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 
 
 N_GEOM = 10  # per-candidate input features, see CandidateQNet._candidate_features
+N_FOOT = 6  # per-candidate footprint statistics, see CandidateQNet._footprint
 
 
 class CandidateQNet(nn.Module):
@@ -225,8 +231,10 @@ class CandidateQNet(nn.Module):
         p1, p2 = cfg.point_channels
         self.pointnet = _mlp([3, p1, p2])
         self.state_fc = _mlp([cfg.state_dim + p2, cfg.state_dim])
-        local = c2 if cfg.local_features else 0
-        self.cand_mlp = _mlp([N_GEOM + local, cfg.cand_dim, cfg.cand_dim])
+        extra = (c2 if cfg.local_features else 0) + (N_FOOT if cfg.footprint_features else 0)
+        # Input order: geometry, local CNN features, footprint statistics (appended last so a
+        # checkpoint without them can be widened with zero columns, see :func:`widen_state_dict`).
+        self.cand_mlp = _mlp([N_GEOM + extra, cfg.cand_dim, cfg.cand_dim])
         h, std = cfg.head_hidden, cfg.noisy_std
         self.value1 = NoisyLinear(cfg.state_dim, h, std)
         self.value2 = NoisyLinear(h, cfg.atoms, std)
@@ -281,6 +289,42 @@ class CandidateQNet(nn.Module):
         out = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="border", align_corners=False)
         return out.squeeze(3).transpose(1, 2)
 
+    def _footprint(self, heightmap: torch.Tensor, geom: torch.Tensor) -> torch.Tensor:
+        """(B, nx, ny) metres + (B, N, N_GEOM) geometry -> (B, N, N_FOOT) footprint statistics.
+
+        The footprint is the candidate's rotated AABB ``[lx, lx + wx] x [ly, ly + wy]`` snapped to
+        cells. Features, all divided by ``sz`` and clipped to [-1, 1]: the mean container height
+        under it, ``lz`` minus that mean (the empty space the placement would leave below the
+        object's AABB bottom), and for each of the four one-cell strips next to it (-x, +x, -y,
+        +y) the strip's mean height minus ``lz`` (positive: a neighbour or wall to lean on; the
+        wall outside the bin counts as ``sz``). Exact rectangle sums via a summed-area table, so
+        the cost is four gathers per rectangle. These are the quantities the heuristics score
+        on (HM's height increase is ``area * (lz + ez - mean)`` for a box), handed to the
+        advantage stream instead of being left for a CPU-budget run to rediscover.
+        """
+        b, nx, ny = heightmap.shape
+        sx, sy, sz = self.scale
+        sat = F.pad(heightmap.cumsum(1).cumsum(2), (1, 0, 1, 0)).reshape(b, -1)  # (B, (nx+1)(ny+1))
+        i0 = (geom[..., 2] * nx).round().clamp(0, nx - 1).long()
+        j0 = (geom[..., 3] * ny).round().clamp(0, ny - 1).long()
+        i1 = torch.maximum((geom[..., 7] * nx).round().long().clamp(max=nx), i0 + 1)
+        j1 = torch.maximum((geom[..., 8] * ny).round().long().clamp(max=ny), j0 + 1)
+
+        def mean(a0, a1, c0, c1):
+            """Mean height over cells [a0, a1) x [c0, c1) (bounds clamped into the map; an
+            empty rectangle, i.e. beyond a wall, gives the wall height sz)."""
+            a0, a1, c0, c1 = a0.clamp(0, nx), a1.clamp(0, nx), c0.clamp(0, ny), c1.clamp(0, ny)
+            g = lambda i, j: sat.gather(1, i * (ny + 1) + j)  # noqa: E731
+            total = g(a1, c1) - g(a0, c1) - g(a1, c0) + g(a0, c0)
+            area = ((a1 - a0) * (c1 - c0)).to(total.dtype)
+            return torch.where(area > 0, total / area.clamp(min=1), sz.to(total.dtype))
+
+        lz = geom[..., 4] * sz
+        under = mean(i0, i1, j0, j1)
+        sides = [mean(i0 - 1, i0, j0, j1), mean(i1, i1 + 1, j0, j1), mean(i0, i1, j0 - 1, j0), mean(i0, i1, j1, j1 + 1)]
+        feats = [under, lz - under] + [side - lz for side in sides]
+        return (torch.stack(feats, dim=-1) / sz).clamp(-1.0, 1.0)
+
     # ------------------------------------------------------------------ forward
     def forward(
         self, heightmap: torch.Tensor, points: torch.Tensor, candidates: torch.Tensor, mask: torch.Tensor
@@ -312,6 +356,8 @@ class CandidateQNet(nn.Module):
         geom = self._candidate_features(cand, points.amax(dim=1) - points.amin(dim=1))
         if self.cfg.local_features:
             geom = torch.cat([geom, self._local(fmap, geom)], dim=-1)
+        if self.cfg.footprint_features:
+            geom = torch.cat([geom, self._footprint(heightmap, geom)], dim=-1)
         # The per-candidate stream runs on the valid rows only, packed as (M, ·): padding
         # (most of N = 500 in practice) costs nothing, and cannot influence anything.
         bi, ni = kept.nonzero(as_tuple=True)
@@ -328,3 +374,22 @@ class CandidateQNet(nn.Module):
         q = torch.full((b, n), float("-inf"), dtype=adv.dtype, device=adv.device)
         q = q.index_put((bi, ni), (log_p_valid.exp() * self.support).sum(-1))
         return log_probs, q
+
+
+def widen_state_dict(state: dict, net: nn.Module) -> dict:
+    """``state`` (a :class:`CandidateQNet` state dict) fitted to ``net`` where ``net`` takes more
+    per-candidate inputs: the extra input columns of its first candidate layer are zero, so the
+    widened network computes exactly what the saved one did until training uses them.
+
+    Only trailing input columns of ``cand_mlp.0.weight`` may differ (the footprint statistics
+    are appended last); any other shape difference is left for ``load_state_dict`` to report.
+    """
+    out = dict(state)
+    key = "cand_mlp.0.weight"
+    mine = net.state_dict()[key]
+    old = out.get(key)
+    if old is not None and old.shape[0] == mine.shape[0] and old.shape[1] < mine.shape[1]:
+        wide = torch.zeros_like(mine)
+        wide[:, : old.shape[1]] = old
+        out[key] = wide
+    return out

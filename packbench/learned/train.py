@@ -98,7 +98,8 @@ class TrainConfig:
             demonstration buffer and its large-margin loss (margin in return units).
         publish_every: push weights to the actor every this many updates.
         eval_every / eval_episodes / eval_sim_mode: validation (held-out split) cadence in
-            updates, size and physics.
+            updates, size and physics. keep_evals: also keep every evaluated policy as
+            ``checkpoints/evals/u<updates>`` (for a second, larger selection round afterwards).
         checkpoint_every_s / log_every_s: seconds between checkpoints / progress lines.
         save_replay: write the replay memories with each checkpoint.
         init_from: start from this checkpoint's weights (policy or training checkpoint).
@@ -139,6 +140,7 @@ class TrainConfig:
     eval_every: int = 1000
     eval_episodes: int = 32
     eval_sim_mode: str = "full"
+    keep_evals: bool = False
     checkpoint_every_s: float = 600.0
     log_every_s: float = 30.0
     save_replay: bool = True

@@ -1,10 +1,13 @@
 """Shapes, masking, equivariance, noise and speed of the candidate-Q network."""
 
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
-from packbench.learned.networks import CandidateQNet, NetConfig, NoisyLinear
+from packbench.learned.networks import CandidateQNet, NetConfig, NoisyLinear, widen_state_dict
 from packbench.types import Container
 
 SMALL = dict(cnn_channels=(8, 8, 8), point_channels=(16, 32), state_dim=32, cand_dim=16,
@@ -153,3 +156,48 @@ def test_candidate_q_net__gradients_finite_with_garbage_padding():
     log_p, _ = net(hmap, pts, cand, mask)
     log_p[mask].sum().backward()
     assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+
+
+def _footprint_by_hand(hmap, cand, ext, dh=0.01, sz=0.30):
+    """Loops over cells: mean height under the snapped footprint, lz - mean, side strips - lz."""
+    nx, ny = hmap.shape
+    th, lx, ly, lz = cand
+    c, s = abs(np.cos(th)), abs(np.sin(th))
+    wx, wy = c * ext[0] + s * ext[1], s * ext[0] + c * ext[1]
+    i0, j0 = min(int(round(lx / dh)), nx - 1), min(int(round(ly / dh)), ny - 1)
+    i1, j1 = max(min(int(round((lx + wx) / dh)), nx), i0 + 1), max(min(int(round((ly + wy) / dh)), ny), j0 + 1)
+
+    def mean(a0, a1, c0, c1):
+        cells = [hmap[i, j] for i in range(a0, a1) for j in range(c0, c1) if 0 <= i < nx and 0 <= j < ny]
+        return float(np.mean(cells)) if cells else sz
+
+    under = mean(i0, i1, j0, j1)
+    sides = [mean(i0 - 1, i0, j0, j1), mean(i1, i1 + 1, j0, j1), mean(i0, i1, j0 - 1, j0), mean(i0, i1, j1, j1 + 1)]
+    return np.clip(np.array([under, lz - under] + [v - lz for v in sides]) / sz, -1, 1)
+
+
+def test_footprint_features__match_cell_loops_walls_included():
+    net = _net()
+    hmap, pts, cand, mask = _obs(n=30, n_valid=(30, 30))
+    cand[0, 0] = torch.tensor([0.0, 0.0, 0.0, 0.05])  # against the -x and -y walls
+    cand[1, 0] = torch.tensor([math.pi / 2, 0.28, 0.30, 0.1])  # footprint clipped at +x/+y
+    ext = pts.amax(dim=1) - pts.amin(dim=1)
+    got = net._footprint(hmap, net._candidate_features(cand, ext))
+    for b in range(2):
+        for n in range(30):
+            want = _footprint_by_hand(hmap[b].double().numpy(), cand[b, n].double().numpy(), ext[b].double().numpy())
+            np.testing.assert_allclose(got[b, n].numpy(), want, atol=1e-4, err_msg=f"item {b} row {n}")
+    assert got[0, 0, 2] == pytest.approx((0.30 - 0.05) / 0.30, abs=1e-5)  # the -x wall counts as sz
+
+
+def test_widen_state_dict__a_network_without_footprint_features_keeps_its_q_values():
+    old = _net(footprint_features=False)
+    new = _net()
+    new.load_state_dict(widen_state_dict(old.state_dict(), new))
+    obs = _obs()
+    with torch.no_grad():
+        q_old, q_new = old(*obs)[1], new(*obs)[1]
+    assert torch.equal(torch.isneginf(q_old), torch.isneginf(q_new))
+    torch.testing.assert_close(q_new[obs[3]], q_old[obs[3]])
+    with pytest.raises(RuntimeError):  # an incompatible network is still refused by load_state_dict
+        _net(cand_dim=8).load_state_dict(widen_state_dict(old.state_dict(), _net(cand_dim=8)))

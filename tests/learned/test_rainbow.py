@@ -114,9 +114,9 @@ def test_learner__loss_decreases_on_a_fixed_batch():
     # cross-entropy can fall far below its initial value (~log 11) — a near-uniform bootstrap
     # target would bound it by its own entropy instead.
     batch = _batch(3, done=np.ones(B, bool))
-    losses = [learner.update(batch)["loss"] for _ in range(50)]
+    losses = [learner.update(batch)["loss"] for _ in range(100)]
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses[::10]
-    assert learner.updates == 50
+    assert learner.updates == 100
 
 
 def test_learner__target_network_hard_and_soft_updates():

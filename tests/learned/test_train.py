@@ -257,3 +257,41 @@ def test_train__asynchronous_actor_process_feeds_the_learner(boxes, tmp_path):
     assert summary["env_steps"] >= 300 and summary["updates"] > 5
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
     assert rows[0].startswith("wall_s,env_steps,updates")
+
+
+def test_train__init_from_an_older_narrower_checkpoint_widens_it_and_keeps_every_evaluation(boxes, tmp_path):
+    """A policy saved without the footprint statistics starts the new run with the same Q values
+    (zero columns), and ``keep_evals`` leaves one loadable checkpoint per validation."""
+    from packbench.learned.checkpoint import load_checkpoint, save_checkpoint
+    from packbench.learned.networks import CandidateQNet, NetConfig
+
+    first = train(quick(boxes, steps=200, net={"footprint_features": False}), tmp_path / "old", log=lambda m: None)
+    assert first["updates"] > 0
+    old_stem = tmp_path / "old" / "checkpoints" / "last"
+    state, saved = load_checkpoint(old_stem)
+    assert saved["net"]["footprint_features"] is False
+    narrow = CandidateQNet(NetConfig.from_dict(saved["net"])).eval()
+    narrow.load_state_dict(state["online"])
+    save_checkpoint(tmp_path / "narrow", narrow, saved)
+
+    from packbench.learned.trainer import Trainer
+
+    cfg = quick(boxes, steps=400, init_from=str(tmp_path / "narrow"), eval_episodes=2, eval_every=5,
+                eval_sim_mode="kinematic", keep_evals=True, pretrain_updates=10)
+    trainer = Trainer(cfg, (tmp_path / "new").resolve(), lambda m: None)
+    try:
+        wide = trainer.learner.online.eval()
+        assert wide.cfg.footprint_features and wide.cand_mlp[0].in_features == narrow.cand_mlp[0].in_features + 6
+        g = torch.Generator().manual_seed(1)
+        hm, pts = torch.rand(1, 10, 10, generator=g) * 0.1, torch.rand(1, 50, 3, generator=g) * 0.03
+        cand = torch.rand(1, 7, 4, generator=g) * torch.tensor([3.0, 0.07, 0.07, 0.05])
+        mask = torch.ones(1, 7, dtype=torch.bool)
+        with torch.no_grad():
+            torch.testing.assert_close(wide(hm, pts, cand, mask)[1], narrow(hm, pts, cand, mask)[1])
+        trainer.learner.online.train()
+        trainer.run()
+    finally:
+        trainer.close()
+    evals = sorted((tmp_path / "new" / "checkpoints" / "evals").glob("u*.pt"))
+    assert len(evals) >= 2
+    load_checkpoint(evals[-1].with_suffix(""))
