@@ -25,6 +25,12 @@ Design decisions (why, not what):
   would fill, which is what makes learning efficient on a CPU budget. They assume ``theta`` is
   the in-plane rotation applied to the canonical cloud; a wrong assumption only makes a
   feature less informative, never breaks masking or equivariance.
+* ``footprint_features`` adds six exact statistics of the heightmap under and around each
+  candidate's footprint (summed-area table; :meth:`CandidateQNet._footprint`). A centre sample
+  of a stride-2 feature map sees a few cells, while a footprint spans up to the whole bin; the
+  policies trained without them imitated their teacher (HM on candidates) ~1 point short on
+  BlockOut. They are the cheap, exact form of what the heuristics score on, and they leave the
+  advantage stream free to weigh them against everything else in the state.
 * The heightmap CNN ends in an adaptive pool, so any map size works.
 * Cost scales with the number of *valid* candidates: the padding tail is never computed and
   the per-candidate stream runs on the packed valid rows. Measured on one core of the 2-core

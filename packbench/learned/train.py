@@ -220,9 +220,16 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
     return TrainConfig.from_dict(data)
 
 
-def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = None) -> tuple[Path, Path]:
-    """Copy a run's best policy (by validation utility; else its last weights) to
-    ``dest/<dataset>.{pt,json}`` (default: the shipped ``packbench/learned/weights/``)."""
+def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = None,
+                  checkpoint: str | None = None) -> tuple[Path, Path]:
+    """Copy a run's policy to ``dest/<dataset>.{pt,json}`` (default: the shipped
+    ``packbench/learned/weights/``).
+
+    Args:
+        checkpoint: which one, relative to the run's ``checkpoints/`` folder: ``"best"``,
+            ``"last"`` or a kept evaluation such as ``"evals/u0008000"`` (chosen in a second,
+            larger selection round). Default: the best by validation utility, else the last.
+    """
     import json
 
     from packbench.learned.checkpoint import load_checkpoint, read_checkpoint_meta, save_checkpoint
@@ -231,7 +238,11 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
 
     run = Path(run_dir).expanduser().resolve()
     cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
-    stem = run / "checkpoints" / ("best" if (run / "checkpoints" / "best.json").exists() else "last")
+    if checkpoint is None:
+        checkpoint = "best" if (run / "checkpoints" / "best.json").exists() else "last"
+    stem = run / "checkpoints" / checkpoint
+    if not stem.with_suffix(".json").exists():
+        raise FileNotFoundError(f"{stem}.json: no such checkpoint in the run {run}")
     state, saved = load_checkpoint(stem)
     meta = read_checkpoint_meta(stem)
     net = CandidateQNet(NetConfig.from_dict(saved["net"]))

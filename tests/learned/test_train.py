@@ -295,3 +295,7 @@ def test_train__init_from_an_older_narrower_checkpoint_widens_it_and_keeps_every
     evals = sorted((tmp_path / "new" / "checkpoints" / "evals").glob("u*.pt"))
     assert len(evals) >= 2
     load_checkpoint(evals[-1].with_suffix(""))
+    pt, meta = export_policy(tmp_path / "new", tmp_path / "w", checkpoint=f"evals/{evals[0].stem}")
+    assert pt.name == "boxes.pt" and json.loads(meta.read_text())["extra"]["exported_from"].endswith(evals[0].stem)
+    with pytest.raises(FileNotFoundError, match="u9999999"):
+        export_policy(tmp_path / "new", tmp_path / "w", checkpoint="evals/u9999999")
