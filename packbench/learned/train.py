@@ -38,6 +38,19 @@ teacher HM-on-candidates scores 0.515):
   BlockOut (0.532 test) but the weakest candidate heuristic on General (0.218, where MTPE on
   candidates scores 0.230 and BLBF on candidates 0.228). Pick it with ``packbench eval`` on a
   few hundred sequences before training (``--set teacher=mtpe-candidates``).
+* **Footprint statistics** (``NetConfig.footprint_features``, session 4): six exact heightmap
+  numbers per candidate (mean height under its footprint, the gap to ``lz``, the four
+  neighbouring strips). Continuing the shipped BlockOut policy with them (zero-initialised
+  columns, so it starts as the old policy; 5000 teacher steps, 2000 pretraining updates, then
+  RL; 1.35 h, 170k env steps, 22.6k updates) lifted validation from 0.515 (old policy) to
+  0.53-0.535, above the teacher's 0.530; on General (teacher MTPE on candidates, 1.0 h, 74k
+  steps) from 0.224 to 0.235-0.237 (teacher 0.231). The old features only sampled one
+  stride-2 CNN cell at the footprint centre.
+* **Selecting a checkpoint in two rounds** (``keep_evals``): validation on 100 sequences in
+  partial physics every 1000 updates (~20 s each on BlockOut), keeping every evaluated
+  policy; then the top 3-4 on 150-200 *fresh* validation sequences (another seed) under full
+  physics, and :func:`export_policy` with ``checkpoint="evals/u..."``. The second round
+  removes the upward bias of picking the maximum of many noisy evaluations.
 * **Replay ratio** ``replay_ratio`` = sampled transitions per env step (4): the actor is
   throttled to it, so CPU goes to learning. In-process envs beat one process per env on 2
   cores (117 vs 64 steps/s); ``env_kind="process"`` is for larger machines.
