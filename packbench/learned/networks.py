@@ -309,7 +309,7 @@ class CandidateQNet(nn.Module):
         advantage stream instead of being left for a CPU-budget run to rediscover.
         """
         b, nx, ny = heightmap.shape
-        sx, sy, sz = self.scale
+        sz = self.scale[2]
         sat = F.pad(heightmap.cumsum(1).cumsum(2), (1, 0, 1, 0)).reshape(b, -1)  # (B, (nx+1)(ny+1))
         i0 = (geom[..., 2] * nx).round().clamp(0, nx - 1).long()
         j0 = (geom[..., 3] * ny).round().clamp(0, ny - 1).long()

@@ -110,14 +110,12 @@ class Trainer:
 
     def _init_from(self, path: str) -> None:
         from packbench.learned.checkpoint import load_checkpoint
-
         from packbench.learned.networks import widen_state_dict
 
         state, saved = load_checkpoint(path, expected_config=self.expected)
-        # The saved widths, with the run's own feature switches (cfg.net, else today's defaults):
-        # a checkpoint from before the footprint statistics is widened with zero columns.
-        flags = {k: self.cfg.net.get(k, getattr(self.net_cfg, k)) for k in ("footprint_features",)}
-        self._build({**saved["net"], **flags, "seed": self.cfg.seed})
+        # The saved widths with this run's footprint switch (self.net_cfg: defaults + cfg.net): a
+        # checkpoint from before the footprint statistics is widened with zero columns.
+        self._build({**saved["net"], "footprint_features": self.net_cfg.footprint_features, "seed": self.cfg.seed})
         weights = widen_state_dict(state["online"] if "online" in state else state, self.learner.online)
         self.learner.online.load_state_dict(weights)
         self.learner.target.load_state_dict(weights)
@@ -331,12 +329,13 @@ class Trainer:
         val = self._evaluate()
         c["val_utility"], c["_last_eval_updates"] = val, self.learner.updates
         best = c["best_val"] is None or val > c["best_val"]
+        extra = self._extra(val)
         if best:
             c["best_val"] = val
-            save_checkpoint(self.out / "checkpoints" / "best", self.learner.online, self.config, self._extra(val))
+            save_checkpoint(self.out / "checkpoints" / "best", self.learner.online, self.config, extra)
         if self.cfg.keep_evals:
             save_checkpoint(self.out / "checkpoints" / "evals" / f"u{self.learner.updates:07d}", self.learner.online,
-                            self.config, self._extra(val))
+                            self.config, extra)
         self.log(f"[train] validation utility {val:.4f} at update {self.learner.updates} "
                  f"({'new best' if best else 'best ' + fmt(c['best_val'])}; teacher {fmt(c['val_teacher'])}) "
                  f"[{time.monotonic() - t:.1f} s]")
