@@ -320,7 +320,19 @@ def from_dict(cls: type, data: Any, where: str = "") -> Any:
 
 
 def _coerce(hint: Any, value: Any, where: str) -> Any:
-    if hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+    args = typing.get_args(hint)
+    if value is None and type(None) in args:
+        return None
+    if len(args) == 2 and type(None) in args:  # Optional[X]: coerce to X
+        hint = next(a for a in args if a is not type(None))
+    if hint is float:
+        if isinstance(value, str):  # YAML 1.1 reads "5e-5" (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
         return float(value)
     if hint is int and isinstance(value, bool):
         raise ConfigError(f"{where}: expected an integer, got {value!r}")

@@ -26,3 +26,17 @@ def test_config__type_errors_are_reported():
     with pytest.raises(ConfigError, match="n_candidates"):
         from_dict(EnvConfig, {"n_candidates": "many"})
     assert from_dict(EnvConfig, {"dh": 1}).dh == 1.0
+
+
+def test_config__floats_accept_yaml_exponents_and_optionals():
+    # YAML 1.1 reads "5e-5" (no dot) as a string: `--set lr=5e-5` must still give a float
+    from packbench.cli_util import parse_sets
+    from packbench.learned.train import TrainConfig
+
+    cfg = TrainConfig.from_dict({"dataset": "blockout", **parse_sets(["lr=5e-5", "hours=2"])})
+    assert cfg.lr == 5e-5 and isinstance(cfg.lr, float)
+    assert cfg.hours == 2.0 and isinstance(cfg.hours, float)
+    assert TrainConfig.from_dict({"dataset": "blockout", "hours": None}).hours is None
+    for bad in ({"lr": "fast"}, {"lr": True}, {"hours": "soon"}):
+        with pytest.raises(ConfigError, match="expected a number"):
+            TrainConfig.from_dict({"dataset": "blockout", **bad})
