@@ -102,7 +102,7 @@ def datasets_info(name_or_path, as_json):
         click.echo(json.dumps(s))
         return
     for key in ("name", "path", "schema_version", "packbench_version", "created", "container_m", "config_hash",
-                "n_shapes", "n_raw_poses", "n_verified_poses", "n_poses", "n_rejected", "categories"):
+                "content_hash", "env_hints", "software", "n_shapes", "n_raw_poses", "n_verified_poses", "n_poses", "n_rejected", "categories"):
         click.echo(f"{key:18s} {s[key]}")
     click.echo(f"{'sources':18s} " + "; ".join(json.dumps(x) for x in s["sources"]))
     click.echo("")
@@ -154,7 +154,7 @@ def sequences(name_or_path, n, seed, split, generator, out):
         fail(str(exc))
     seqs = generate_sequences(gen, n, seed, split)
     sha = write_sequences(out, seqs, {"dataset": ds.name, "dataset_config_hash": ds.config_hash,
-                                      "generator": gen_id, "seed": seed, "split": split})
+                                      "dataset_content_hash": ds.content_hash, "generator": gen_id, "seed": seed, "split": split})
     mean_len = sum(len(s) for s in seqs) / max(1, len(seqs))
     click.echo(f"wrote {len(seqs)} {split} sequences ({mean_len:.1f} items each) to {out}  sha256 {sha}")
 

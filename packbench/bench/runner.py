@@ -188,7 +188,13 @@ def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
 
     path = out / "sequences.jsonl"
     if cfg.sequences:
-        seqs, sha, _ = read_sequences(cfg.sequences)
+        seqs, sha, header = read_sequences(cfg.sequences)
+        made_from = header.get("dataset_content_hash")
+        if made_from is not None and made_from != ds.content_hash:
+            raise ValueError(f"{cfg.sequences}: made from a {header.get('dataset')} build of content hash "
+                             f"{made_from}, but {ds.root} has content hash {ds.content_hash} (its poses "
+                             f"differ, so the (object, pose) references would point elsewhere); regenerate "
+                             f"the set with `packbench sequences` or evaluate on the dataset it came from")
         if not path.exists():
             write_sequences(path, seqs, {"dataset": ds.name, "source": str(cfg.sequences)})
     elif path.exists():
@@ -200,7 +206,7 @@ def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
         gen, gen_id = make_generator(ds, cfg.generator)
         seqs = generate_sequences(gen, cfg.n, cfg.seed, "test")
         sha = write_sequences(path, seqs, {"dataset": ds.name, "dataset_config_hash": ds.config_hash,
-                                           "generator": gen_id, "seed": cfg.seed, "split": "test"})
+                                           "dataset_content_hash": ds.content_hash, "generator": gen_id, "seed": cfg.seed, "split": "test"})
     for s in seqs:
         for it in s.items:
             ds.object(it.object)  # fail early, naming the object, if the set belongs elsewhere
@@ -232,8 +238,9 @@ def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> dict[str,
     known = {}
     if path.exists():
         saved = json.loads(path.read_text())
-        diffs = [f"{k}: folder has {saved['setup'].get(k)!r}, this run {v!r}" for k, v in setup.items()
-                 if saved["setup"].get(k) != v]
+        # a key the folder never recorded (added to the setup in a later version) is not checked
+        diffs = [f"{k}: folder has {saved['setup'][k]!r}, this run {v!r}" for k, v in setup.items()
+                 if k in saved["setup"] and saved["setup"][k] != v]
         known = saved.get("methods", {})
         diffs += [f"{m}: its weights differ from those of the folder's {m} episodes" for m, ident in identities.items()
                   if m in known and known[m] != ident]
@@ -285,7 +292,7 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     # records the weights these very objects load
     built = {m: make_method(m, cfg.order, cfg.checkpoint, env_cfg) for m in method_ids}
     seqs, sha = _test_set(cfg, ds, out)
-    setup = {"dataset_config_hash": ds.config_hash, "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha,
+    setup = {"dataset_config_hash": ds.config_hash, "dataset_content_hash": ds.content_hash, "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha,
              "seed": cfg.seed, "buffer": cfg.buffer, "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
     folder_methods = list(check_setup(out, setup, {m: _method_identity(built[m]) for m in method_ids}))
     ep_path = out / "episodes.jsonl"
@@ -338,7 +345,7 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         "config": to_dict(cfg), "config_hash": config_hash(cfg, exclude=("workers", "backend", "ray_address")),
         "env_config": to_dict(env_cfg), "env_config_hash": config_hash(env_cfg),
         "dataset": ds.name, "dataset_path": str(ds.root), "dataset_config_hash": ds.config_hash,
-        "sequences_sha256": sha, "n_sequences": len(seqs), "packbench_version": packbench.__version__,
+        "dataset_content_hash": ds.content_hash, "dataset_software": ds.software, "sequences_sha256": sha, "n_sequences": len(seqs), "packbench_version": packbench.__version__,
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
         "wall_time_s": wall, "methods": method_ids,

@@ -380,6 +380,25 @@ def _files_present(out: Path, rec: dict) -> bool:
     return all((out / e.get(k, "\0")).exists() for k in ("mesh", "parts", "points"))
 
 
+#: libraries whose version can change a prepared dataset's geometry, poses or physics checks
+_GEOMETRY_PACKAGES = ("numpy", "scipy", "trimesh", "manifold3d", "coacd", "pybullet", "scikit-image",
+                      "opencv-python-headless")
+
+
+def _software_versions() -> dict:
+    """``{package: version}`` of :data:`_GEOMETRY_PACKAGES` (None when not installed) and Python."""
+    import platform
+    from importlib import metadata
+
+    def version(name: str):
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {"python": platform.python_version(), **{n: version(n) for n in _GEOMETRY_PACKAGES}}
+
+
 def _write_manifest(out: Path, name: str, cfg_d: dict, chash: str, sources: list, env_hints: dict,
                     entries: list, rejected: list, report: PrepareReport) -> None:
     from packbench.datasets.store import SCHEMA_VERSION
@@ -396,6 +415,7 @@ def _write_manifest(out: Path, name: str, cfg_d: dict, chash: str, sources: list
         "config_hash": chash,
         "sources": sources,
         "env_hints": env_hints,
+        "software": _software_versions(),
         "stats": {"n_shapes": report.n_shapes, "n_raw_poses": report.n_raw_poses,
                   "n_verified_poses": report.n_verified_poses, "n_poses": report.n_poses,
                   "n_rejected": len(rejected)},

@@ -144,6 +144,28 @@ class PreparedDataset:
     def config_hash(self) -> str:
         return str(self.manifest["config_hash"])
 
+    @cached_property
+    def content_hash(self) -> str:
+        """SHA-256 (16 hex) of what sequences and episodes depend on: every object's name,
+        volume, and its kept poses (transform to 1e-6, probability to 1e-9).
+
+        ``config_hash`` only says which settings built the dataset; the same settings under
+        other geometry-library versions can keep slightly different poses (seen between two
+        General builds here: 4274 vs 4269 kept poses), which would silently re-map a stored
+        test set's (object, pose) references. Sequences and run folders record this hash.
+        """
+        import hashlib
+
+        rows = [[o.name, round(float(o.volume), 12),
+                 [[np.round(np.asarray(p.transform, float), 6).tolist(), round(float(p.probability), 9)]
+                  for p in o.poses]] for o in self.objects]
+        return hashlib.sha256(json.dumps(rows, separators=(",", ":")).encode()).hexdigest()[:16]
+
+    @property
+    def software(self) -> dict:
+        """Versions of the libraries that built the dataset (absent in manifests before 2026-12-16)."""
+        return dict(self.manifest.get("software") or {})
+
     @property
     def env_hints(self) -> dict:
         """Recipe hints for the environment (e.g. ``{"dtheta": pi/2}`` for BlockOut)."""
@@ -198,6 +220,9 @@ class PreparedDataset:
             "units": self.manifest["units"],
             "container_m": self.manifest["container_m"],
             "config_hash": self.config_hash,
+            "content_hash": self.content_hash,
+            "env_hints": self.env_hints,
+            "software": self.software,
             "sources": self.manifest.get("sources", []),
             "n_shapes": len(self.objects),
             "n_poses": self.n_poses,

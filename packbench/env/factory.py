@@ -10,14 +10,15 @@ __all__ = ["env_config_for", "make_generator"]
 
 
 def env_config_for(dataset: PreparedDataset, overrides: dict | None = None) -> EnvConfig:
-    """EnvConfig for ``dataset``: its container and recipe hints (Δθ), then ``overrides``.
+    """EnvConfig for ``dataset``: its container and recipe hints, then ``overrides``.
 
-    BlockOut's manifest carries ``env_hints = {"dtheta": π/2}`` (axis-aligned set, SPEC §3).
+    Hints are EnvConfig fields stored in the manifest by the recipe: BlockOut's
+    ``{"dtheta": π/2}`` (axis-aligned set, SPEC §3); General's ``{"dtheta": π/4, "dg": 1}``
+    (SPEC §9: a finer FLB grid is the one finer setting that helps; +0.76 ± 0.42 points for
+    ``ours`` on 200 validation sequences, at ~3× the decision time). An unknown hint is a
+    ConfigError naming the key.
     """
-    base = {"container": dataset.container.to_list()}
-    hints = dataset.env_hints
-    if "dtheta" in hints:
-        base["dtheta"] = float(hints["dtheta"])
+    base = {"container": dataset.container.to_list(), **dataset.env_hints}
     return with_overrides(with_overrides(EnvConfig(), base), overrides or {})
 
 

@@ -95,6 +95,31 @@ def test_evaluate__adds_methods_to_a_folder_but_refuses_another_setup(ds_path, t
         evaluate(_cfg(ds_path, n=2, buffer=3), out, progress=False)
 
 
+def test_evaluate__refuses_a_test_set_made_from_another_build_of_the_dataset(ds_path, blockout_dataset, tmp_path):
+    from packbench.datasets.sequences import generate_sequences, read_sequences, write_sequences
+    from packbench.datasets.store import load_dataset
+    from packbench.env.factory import make_generator
+
+    assert blockout_dataset.content_hash == load_dataset(blockout_dataset.root).content_hash  # stable on reload
+    seqs = generate_sequences(make_generator(blockout_dataset)[0], 2, 3, "test")
+    good, other = tmp_path / "good.jsonl", tmp_path / "other.jsonl"
+    write_sequences(good, seqs, {"dataset": "blockout", "dataset_content_hash": blockout_dataset.content_hash})
+    write_sequences(other, seqs, {"dataset": "blockout", "dataset_content_hash": "0123456789abcdef"})
+    _, summary = evaluate(_cfg(ds_path, methods=("blbf-candidates",), sequences=str(good)), tmp_path / "a",
+                          progress=False)
+    assert summary["n_episodes"].tolist() == [2]
+    with pytest.raises(ValueError, match=r"other\.jsonl: made from a blockout build of content hash 0123456789abcdef"):
+        evaluate(_cfg(ds_path, methods=("blbf-candidates",), sequences=str(other)), tmp_path / "b", progress=False)
+    assert read_sequences(good)[2]["dataset_content_hash"] == blockout_dataset.content_hash
+
+
+def test_check_setup__ignores_keys_an_older_folder_never_recorded(tmp_path):
+    check_setup(tmp_path, {"seed": 0}, {})
+    check_setup(tmp_path, {"seed": 0, "dataset_content_hash": "abcd"}, {})  # resumes an older folder
+    with pytest.raises(ValueError, match="dataset_content_hash: folder has 'abcd', this run 'ef01'"):
+        check_setup(tmp_path, {"seed": 0, "dataset_content_hash": "ef01"}, {})
+
+
 def test_check_setup__refuses_other_weights_for_a_learned_method(tmp_path):
     setup = {"seed": 0, "buffer": 1}
     check_setup(tmp_path, setup, {"hm-v0": "", "ours-v0": "aaaa"})

@@ -24,6 +24,21 @@ def test_env_config_for__blockout_uses_quarter_turns(blockout_dataset):
     assert cfg.container.size == pytest.approx((0.32, 0.32, 0.30))
 
 
+def test_env_config_for__applies_every_recipe_hint_then_overrides(blockout_dataset, monkeypatch):
+    from packbench.config import ConfigError
+    from packbench.datasets.catalog import general_recipe
+
+    hints = general_recipe().env_hints
+    assert hints == {"dtheta": pytest.approx(np.pi / 4), "dg": 1}
+    monkeypatch.setattr(type(blockout_dataset), "env_hints", property(lambda self: hints))
+    cfg = env_config_for(blockout_dataset)
+    assert (cfg.dg, cfg.dtheta) == (1, pytest.approx(np.pi / 4))
+    assert env_config_for(blockout_dataset, {"dg": 2}).dg == 2  # the user's --set wins
+    monkeypatch.setattr(type(blockout_dataset), "env_hints", property(lambda self: {"dgg": 1}))
+    with pytest.raises(ConfigError, match="dgg"):
+        env_config_for(blockout_dataset)
+
+
 def test_core__cube_dropped_on_floor_stays_put(core, blockout_dataset):
     seq = ItemSequence((Item("monocube", 0, 0.0),) * 2)
     core.reset(seq, seed=0)
