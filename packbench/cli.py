@@ -102,7 +102,8 @@ def datasets_info(name_or_path, as_json):
         click.echo(json.dumps(s))
         return
     for key in ("name", "path", "schema_version", "packbench_version", "created", "container_m", "config_hash",
-                "content_hash", "env_hints", "software", "n_shapes", "n_raw_poses", "n_verified_poses", "n_poses", "n_rejected", "categories"):
+                "content_hash", "env_hints", "software", "n_shapes", "n_raw_poses", "n_verified_poses", "n_poses",
+                "n_rejected", "categories"):
         click.echo(f"{key:18s} {s[key]}")
     click.echo(f"{'sources':18s} " + "; ".join(json.dumps(x) for x in s["sources"]))
     click.echo("")
@@ -143,7 +144,7 @@ def datasets_list():
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="JSON-lines file.")
 def sequences(name_or_path, n, seed, split, generator, out):
     """Generate N online sequences of a prepared dataset and write them with their SHA-256."""
-    from packbench.datasets.sequences import generate_sequences, write_sequences
+    from packbench.datasets.sequences import generate_sequences, sequence_header, write_sequences
     from packbench.datasets.store import DatasetError, load_dataset
     from packbench.env.factory import make_generator
 
@@ -153,8 +154,7 @@ def sequences(name_or_path, n, seed, split, generator, out):
     except (DatasetError, ValueError, KeyError) as exc:
         fail(str(exc))
     seqs = generate_sequences(gen, n, seed, split)
-    sha = write_sequences(out, seqs, {"dataset": ds.name, "dataset_config_hash": ds.config_hash,
-                                      "dataset_content_hash": ds.content_hash, "generator": gen_id, "seed": seed, "split": split})
+    sha = write_sequences(out, seqs, sequence_header(ds, gen_id, seed, split))
     mean_len = sum(len(s) for s in seqs) / max(1, len(seqs))
     click.echo(f"wrote {len(seqs)} {split} sequences ({mean_len:.1f} items each) to {out}  sha256 {sha}")
 

@@ -183,7 +183,7 @@ def load_episode_records(path: Path) -> list[dict]:
 
 # --------------------------------------------------------------------------- driver
 def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
-    from packbench.datasets.sequences import generate_sequences, read_sequences, write_sequences
+    from packbench.datasets.sequences import generate_sequences, read_sequences, sequence_header, write_sequences
     from packbench.env.factory import make_generator
 
     path = out / "sequences.jsonl"
@@ -205,8 +205,7 @@ def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
     else:
         gen, gen_id = make_generator(ds, cfg.generator)
         seqs = generate_sequences(gen, cfg.n, cfg.seed, "test")
-        sha = write_sequences(path, seqs, {"dataset": ds.name, "dataset_config_hash": ds.config_hash,
-                                           "dataset_content_hash": ds.content_hash, "generator": gen_id, "seed": cfg.seed, "split": "test"})
+        sha = write_sequences(path, seqs, sequence_header(ds, gen_id, cfg.seed, "test"))
     for s in seqs:
         for it in s.items:
             ds.object(it.object)  # fail early, naming the object, if the set belongs elsewhere
@@ -292,8 +291,9 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     # records the weights these very objects load
     built = {m: make_method(m, cfg.order, cfg.checkpoint, env_cfg) for m in method_ids}
     seqs, sha = _test_set(cfg, ds, out)
-    setup = {"dataset_config_hash": ds.config_hash, "dataset_content_hash": ds.content_hash, "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha,
-             "seed": cfg.seed, "buffer": cfg.buffer, "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
+    setup = {"dataset_config_hash": ds.config_hash, "dataset_content_hash": ds.content_hash,
+             "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha, "seed": cfg.seed, "buffer": cfg.buffer,
+             "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
     folder_methods = list(check_setup(out, setup, {m: _method_identity(built[m]) for m in method_ids}))
     ep_path = out / "episodes.jsonl"
     _drop_torn_tail(ep_path)
@@ -345,7 +345,8 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         "config": to_dict(cfg), "config_hash": config_hash(cfg, exclude=("workers", "backend", "ray_address")),
         "env_config": to_dict(env_cfg), "env_config_hash": config_hash(env_cfg),
         "dataset": ds.name, "dataset_path": str(ds.root), "dataset_config_hash": ds.config_hash,
-        "dataset_content_hash": ds.content_hash, "dataset_software": ds.software, "sequences_sha256": sha, "n_sequences": len(seqs), "packbench_version": packbench.__version__,
+        "dataset_content_hash": ds.content_hash, "dataset_software": ds.software, "sequences_sha256": sha,
+        "n_sequences": len(seqs), "packbench_version": packbench.__version__,
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
         "wall_time_s": wall, "methods": method_ids,

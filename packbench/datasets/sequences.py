@@ -45,6 +45,7 @@ __all__ = [
     "sequences_sha256",
     "write_sequences",
     "read_sequences",
+    "sequence_header",
     "assert_disjoint",
     "SequenceFileError",
 ]
@@ -242,6 +243,13 @@ def write_sequences(path: str | Path, sequences: Sequence[ItemSequence], meta: d
     header = {"format": _FORMAT, "version": _FORMAT_VERSION, "sha256": sha, "n": len(lines), **(meta or {})}
     atomic_write_text(path, "\n".join([canonical_json(header), *lines]) + "\n")
     return sha
+
+
+def sequence_header(dataset, generator: str, seed: int, split: str) -> dict:
+    """Header of a generated set: what it was made from (including the dataset build's
+    ``content_hash``, which ``packbench eval --sequences`` checks) and how."""
+    return {"dataset": dataset.name, "dataset_config_hash": dataset.config_hash,
+            "dataset_content_hash": dataset.content_hash, "generator": generator, "seed": seed, "split": split}
 
 
 def read_sequences(path: str | Path) -> tuple[list[ItemSequence], str, dict]:

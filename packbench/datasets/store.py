@@ -156,9 +156,10 @@ class PreparedDataset:
         """
         import hashlib
 
-        rows = [[o.name, round(float(o.volume), 12),
-                 [[np.round(np.asarray(p.transform, float), 6).tolist(), round(float(p.probability), 9)]
-                  for p in o.poses]] for o in self.objects]
+        def pose(p) -> list:  # + 0.0 turns -0.0 into 0.0, so the sign of a zero cannot change the hash
+            return [(np.round(np.asarray(p.transform, float), 6) + 0.0).tolist(), round(float(p.probability), 9)]
+
+        rows = [[o.name, round(float(o.volume), 12), [pose(p) for p in o.poses]] for o in self.objects]
         return hashlib.sha256(json.dumps(rows, separators=(",", ":")).encode()).hexdigest()[:16]
 
     @property
