@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -30,10 +31,8 @@ def test_cli__prepare_blockout_then_info_json_and_cached_rerun():
     info = json.loads(r.output)
     assert info["n_shapes"] == 8 and info["n_poses"] == 26 and info["n_rejected"] == 0
     assert info["container_m"] == [0.32, 0.32, 0.3]
-    import numpy
-
-    assert info["software"]["numpy"] == numpy.__version__ and "manifold3d" in info["software"]
-    assert len(info["content_hash"]) == 16 and info["env_hints"] == {"dtheta": pytest.approx(numpy.pi / 2)}
+    assert info["software"]["numpy"] == np.__version__ and "manifold3d" in info["software"]
+    assert len(info["content_hash"]) == 16 and info["env_hints"] == {"dtheta": pytest.approx(np.pi / 2)}
     r = runner.invoke(main, ["prepare", "blockout", "--workers", "0", "--json"])
     assert json.loads(r.output)["n_reused"] == 8
     r = runner.invoke(main, ["datasets", "info", "blockout"])
