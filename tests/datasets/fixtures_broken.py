@@ -131,7 +131,9 @@ def write_broken_folder(root: str | Path, with_scan: bool = True) -> dict[str, t
     put("good/box.obj", box(), ("pass", None))
     put("good/bowl.stl", trimesh.Trimesh(bv, bf, process=False), ("pass", None))
     put("good/l_shape.ply", l_shape(), ("pass", None))
-    put("good/sphere.off", trimesh.creation.icosphere(subdivisions=3, radius=0.04), ("pass", None))
+    # 80 faces: every hull face is a raw stable pose that the simulator checks (3 drops each), so a
+    # finer sphere only adds minutes of verification, not coverage
+    put("good/sphere.off", trimesh.creation.icosphere(subdivisions=1, radius=0.04), ("pass", None))
     scene = trimesh.Scene()
     scene.add_geometry(l_shape(), node_name="lpart", geom_name="l")
     scene.add_geometry(trimesh.Trimesh(bv, bf, process=False), node_name="bowlpart", geom_name="bowl",

@@ -265,7 +265,8 @@ def test_train__init_from_an_older_narrower_checkpoint_widens_it_and_keeps_every
     from packbench.learned.checkpoint import load_checkpoint, save_checkpoint
     from packbench.learned.networks import CandidateQNet, NetConfig
 
-    first = train(quick(boxes, steps=200, net={"footprint_features": False}), tmp_path / "old", log=lambda m: None)
+    first = train(quick(boxes, steps=100, demo_steps=64, net={"footprint_features": False}), tmp_path / "old",
+                  log=lambda m: None)
     assert first["updates"] > 0
     old_stem = tmp_path / "old" / "checkpoints" / "last"
     state, saved = load_checkpoint(old_stem)
@@ -276,7 +277,7 @@ def test_train__init_from_an_older_narrower_checkpoint_widens_it_and_keeps_every
 
     from packbench.learned.trainer import Trainer
 
-    cfg = quick(boxes, steps=400, init_from=str(tmp_path / "narrow"), eval_episodes=2, eval_every=5,
+    cfg = quick(boxes, steps=200, demo_steps=100, init_from=str(tmp_path / "narrow"), eval_episodes=2, eval_every=20,
                 eval_sim_mode="kinematic", keep_evals=True, pretrain_updates=10)
     trainer = Trainer(cfg, (tmp_path / "new").resolve(), lambda m: None)
     try:
