@@ -39,9 +39,7 @@ class Hybrid(ScoredMethod):
         super().__init__()
         self.kind, self.lam, self.band = kind, lam, band
 
-    @staticmethod
-    def _com(obs, slot, cands) -> np.ndarray:
-        return cands.actions[:, 3].astype(np.float64) + float(obs.info["com_z"][slot])
+    _com = staticmethod(MTPE().score)  # lz + centre-of-mass height, MTPE's own score
 
     def score(self, obs, slot, cands):
         com = self._com(obs, slot, cands)
@@ -69,25 +67,19 @@ def make(name: str):
     raise SystemExit(f"unknown method {name!r}: use mtpe-c, band-hm[:BAND], band-blbf[:BAND] or sum:L")
 
 
-_CORE = {}
-
-
 def _init(dataset: str, mode: str) -> None:
-    from packbench.datasets.store import load_dataset
-    from packbench.env.core import PackingCore
-    from packbench.env.factory import env_config_for
+    from packbench.bench.runner import _init_worker
 
-    ds = load_dataset(dataset)
-    _CORE["core"] = PackingCore(ds, env_config_for(ds, {"sim": {"mode": mode}}))
+    _init_worker(dataset, {"sim": {"mode": mode}})  # the benchmark runner's worker set-up
 
 
 def _episode(job: tuple[str, dict]) -> tuple[str, int, float]:
-    from packbench.bench.runner import episode_seed, run_episode
+    from packbench.bench.runner import _WORKER, episode_seed, run_episode
     from packbench.types import ItemSequence
 
     name, seq_json = job
     seq = ItemSequence.from_json(seq_json)
-    res = run_episode(_CORE["core"], make(name), name, seq, episode_seed(0, seq.sequence_id))
+    res = run_episode(_WORKER["core"], make(name), name, seq, episode_seed(0, seq.sequence_id))
     return name, seq.sequence_id, res.utility
 
 
