@@ -21,13 +21,15 @@ Usage (a prepared dataset and a validation set from ``packbench sequences``)::
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 
 import numpy as np
 
 from packbench.baselines.base import ScoredMethod
 from packbench.baselines.heuristics import BLBF, MTPE, heightmap_increase
+from packbench.datasets.sequences import read_sequences_for
+from packbench.datasets.store import load_dataset
+from packbench.types import ItemSequence
 
 
 class Hybrid(ScoredMethod):
@@ -73,12 +75,10 @@ def _init(dataset: str, mode: str) -> None:
     _init_worker(dataset, {"sim": {"mode": mode}})  # the benchmark runner's worker set-up
 
 
-def _episode(job: tuple[str, dict]) -> tuple[str, int, float]:
+def _episode(job: tuple[str, ItemSequence]) -> tuple[str, int, float]:
     from packbench.bench.runner import _WORKER, episode_seed, run_episode
-    from packbench.types import ItemSequence
 
-    name, seq_json = job
-    seq = ItemSequence.from_json(seq_json)
+    name, seq = job
     res = run_episode(_WORKER["core"], make(name), name, seq, episode_seed(0, seq.sequence_id))
     return name, seq.sequence_id, res.utility
 
@@ -94,8 +94,8 @@ def main() -> None:
     names = list(dict.fromkeys(["mtpe-c", *args.methods]))
     for n in names:
         make(n)  # fail on a bad name before starting workers
-    with open(args.sequences) as f:
-        seqs = [d for d in map(json.loads, f) if "items" in d]
+    # the runner's reader: checks the file's hash and that it was made from this build
+    seqs, _, _ = read_sequences_for(args.sequences, load_dataset(args.dataset))
     jobs = [(n, s) for n in names for s in seqs]
     util: dict[str, dict[int, float]] = {n: {} for n in names}
     with mp.get_context("spawn").Pool(args.workers, _init, (args.dataset, args.sim_mode)) as pool:

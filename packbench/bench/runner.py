@@ -183,18 +183,13 @@ def load_episode_records(path: Path) -> list[dict]:
 
 # --------------------------------------------------------------------------- driver
 def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
-    from packbench.datasets.sequences import generate_sequences, read_sequences, sequence_header, write_sequences
+    from packbench.datasets.sequences import (generate_sequences, read_sequences, read_sequences_for,
+                                              sequence_header, write_sequences)
     from packbench.env.factory import make_generator
 
     path = out / "sequences.jsonl"
     if cfg.sequences:
-        seqs, sha, header = read_sequences(cfg.sequences)
-        made_from = header.get("dataset_content_hash")
-        if made_from is not None and made_from != ds.content_hash:
-            raise ValueError(f"{cfg.sequences}: made from a {header.get('dataset')} build of content hash "
-                             f"{made_from}, but {ds.root} has content hash {ds.content_hash} (its poses "
-                             f"differ, so the (object, pose) references would point elsewhere); regenerate "
-                             f"the set with `packbench sequences` or evaluate on the dataset it came from")
+        seqs, sha, header = read_sequences_for(cfg.sequences, ds)
         if not path.exists():
             write_sequences(path, seqs, {"dataset": ds.name, "source": str(cfg.sequences)})
     elif path.exists():

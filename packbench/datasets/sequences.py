@@ -288,6 +288,23 @@ def read_sequences(path: str | Path) -> tuple[list[ItemSequence], str, dict]:
     return seqs, sha, header
 
 
+def read_sequences_for(path: str | Path, ds) -> tuple[list[ItemSequence], str, dict]:
+    """:func:`read_sequences`, refusing a file made from another build of the dataset ``ds``.
+
+    Raises:
+        SequenceFileError: as :func:`read_sequences`, or when the header's dataset content hash
+            differs from ``ds.content_hash`` (the (object, pose) references would point elsewhere).
+    """
+    seqs, sha, header = read_sequences(path)
+    made_from = header.get("dataset_content_hash")
+    if made_from is not None and made_from != ds.content_hash:
+        raise SequenceFileError(f"{path}: made from a {header.get('dataset')} build of content hash "
+                                f"{made_from}, but {ds.root} has content hash {ds.content_hash} (its poses "
+                                f"differ, so the (object, pose) references would point elsewhere); regenerate "
+                                f"the set with `packbench sequences` or evaluate on the dataset it came from")
+    return seqs, sha, header
+
+
 def assert_disjoint(a: Iterable[ItemSequence], b: Iterable[ItemSequence]) -> None:
     """Raise ``ValueError`` if any sequence (by item content) occurs in both collections."""
     key = lambda s: canonical_json([[i.object, i.pose, round(i.yaw, 12)] for i in s.items])  # noqa: E731
