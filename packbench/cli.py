@@ -9,10 +9,14 @@ from pathlib import Path
 import click
 
 from packbench.cli_util import checkpoint_arg as _checkpoint_arg
-from packbench.cli_util import fail, parse_sets
+from packbench.cli_util import SafeGroup, fail, one_door, parse_sets, parse_size
+
+_POS_INT = click.IntRange(min=1)
+_NONNEG_INT = click.IntRange(min=0)
+_POS_SECONDS = click.FloatRange(min=0.0, min_open=True)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=SafeGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="packbench")
 def main() -> None:
     """packbench: packing datasets and benchmarks for online 3D packing (Zhao et al., TOG 2023)."""
@@ -25,13 +29,13 @@ def main() -> None:
               help="Folder of meshes to use instead of the recipe's default source (repeatable).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Dataset folder (default: <data root>/datasets/NAME-vN).")
-@click.option("--workers", type=int, default=1, show_default=True,
+@click.option("--workers", type=_NONNEG_INT, default=1, show_default=True,
               help="Supervised worker processes (0 = in-process, no crash isolation).")
-@click.option("--limit", type=int, default=None, help="Prepare only the first N shapes (smoke tests).")
+@click.option("--limit", type=_POS_INT, default=None, help="Prepare only the first N shapes (smoke tests).")
 @click.option("--strict", is_flag=True, help="Exit non-zero if any input is rejected.")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a prepare config field, e.g. --set dedup.c=0.05 (repeatable).")
-@click.option("--timeout", type=float, default=600.0, show_default=True, help="Per-object time limit, seconds.")
+@click.option("--timeout", type=_POS_SECONDS, default=600.0, show_default=True, help="Per-object time limit, seconds.")
 @click.option("--no-cache", is_flag=True, help="Recompute every stage.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
@@ -137,7 +141,7 @@ def datasets_list():
 # --------------------------------------------------------------------------- sequences
 @main.command()
 @click.argument("name_or_path")
-@click.option("--n", "n", type=int, default=2000, show_default=True, help="Number of sequences.")
+@click.option("--n", "n", type=_POS_INT, default=2000, show_default=True, help="Number of sequences.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Master seed.")
 @click.option("--split", type=click.Choice(["test", "train", "validation"]), default="test", show_default=True)
 @click.option("--generator", default=None, help="uniform or category (default: category for datasets with categories).")
@@ -166,41 +170,57 @@ def sequences(name_or_path, n, seed, split, generator, out):
               help="Method id (repeatable): random, random-candidate, ff, mtpe, hm, blbf, *-candidates, ours.")
 @click.option("--order", type=click.Choice(["lfss", "random", "joint"]), default=None,
               help="Buffer ordering for heuristics when --buffer > 1 (default: joint scoring).")
-@click.option("--buffer", type=int, default=1, show_default=True, help="Buffer size K (1 = strictly online).")
-@click.option("-n", "n", type=int, default=2000, show_default=True, help="Number of test sequences.")
+@click.option("--buffer", type=_POS_INT, default=None,
+              help="Buffer size K (default 1 = strictly online); the same as --set buffer_size=K.")
+@click.option("-n", "n", type=_POS_INT, default=2000, show_default=True, help="Number of test sequences.")
 @click.option("--sequences", type=click.Path(exists=True, dir_okay=False), default=None,
               help="JSON-lines test set (from `packbench sequences`) instead of generating one.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Master seed of the test set.")
-@click.option("--workers", type=int, default=2, show_default=True, help="Worker processes (0 = in-process).")
+@click.option("--workers", type=_NONNEG_INT, default=2, show_default=True, help="Worker processes (0 = in-process).")
 @click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True)
 @click.option("--ray-address", default=None, help="Ray cluster address (default: a local Ray instance).")
 @click.option("--checkpoint", callback=_checkpoint_arg, default=None, metavar="PATH",
               help="Checkpoint for `ours`: its stem, .pt or .json (default: the shipped weights for the dataset).")
-@click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default="full", show_default=True,
-              help="Physics mode; only `full` is the test protocol.")
-@click.option("--episode-timeout", type=float, default=600.0, show_default=True, help="Seconds per episode.")
+@click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default=None,
+              help="Physics mode (default full, the test protocol); the same as --set sim.mode=MODE.")
+@click.option("--episode-timeout", type=_POS_SECONDS, default=600.0, show_default=True, help="Seconds per episode.")
+@click.option("--retries", type=_NONNEG_INT, default=2, show_default=True,
+              help="Times an episode whose worker crashed or timed out is played again.")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override an EnvConfig field, e.g. --set dg=1.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Run folder (default: ./runs/<dataset>-<hash>). Re-running into it resumes.")
 @click.option("--no-progress", is_flag=True)
 def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backend, ray_address, checkpoint, sim_mode,
-             episode_timeout, sets, out, no_progress):
-    """Benchmark methods on the same test sequences and write the paper's tables."""
+             episode_timeout, retries, sets, out, no_progress):
+    """Benchmark methods on the same test sequences and write the paper's tables.
+
+    Exit status: 0 when every episode has a result; 2 for bad input; 3 when some episodes
+    still have none after their retries (the tables then cover the sequences every method
+    finished, failures.jsonl lists the rest, and re-running the command retries them).
+    """
     from packbench.bench.report import format_table
-    from packbench.bench.runner import EvalConfig, evaluate
+    from packbench.bench.runner import _HASH_EXCLUDE, EvalConfig, IncompleteRunError, evaluate
     from packbench.config import ConfigError, config_hash
     from packbench.datasets.sequences import SequenceFileError
     from packbench.datasets.store import DatasetError
     from packbench.registry import RegistryError
 
     env = parse_sets(sets)
-    env.setdefault("sim", {})["mode"] = sim_mode
-    cfg = EvalConfig(dataset=dataset, methods=tuple(methods), order=order, buffer=buffer, n=n, seed=seed,
-                     sequences=sequences, workers=workers, backend=backend, ray_address=ray_address,
-                     episode_timeout_s=episode_timeout, env=env, checkpoint=checkpoint)
-    out = out or Path("runs") / f"{Path(dataset).name}-{config_hash(cfg, exclude=('workers', 'backend', 'ray_address'))[:8]}"
+    one_door(env, "sim.mode", sim_mode, "--sim-mode")
+    buffer = one_door(env, "buffer_size", buffer, "--buffer", pop=True) or 1
+    try:
+        cfg = EvalConfig(dataset=dataset, methods=tuple(methods), order=order, buffer=buffer, n=n, seed=seed,
+                         sequences=sequences, workers=workers, backend=backend, ray_address=ray_address,
+                         episode_timeout_s=episode_timeout, env=env, checkpoint=checkpoint, retries=retries)
+    except ConfigError as exc:
+        fail(str(exc))
+    out = out or Path("runs") / f"{Path(dataset).name}-{config_hash(cfg, exclude=_HASH_EXCLUDE)[:8]}"
     try:
         _, summary = evaluate(cfg, out, progress=not no_progress)
+    except IncompleteRunError as exc:
+        if exc.summary is not None:
+            click.echo(format_table(exc.summary))
+        fail(str(exc), code=3)
     except (DatasetError, RegistryError, ConfigError, SequenceFileError, ValueError, ImportError) as exc:
         fail(str(exc))
     click.echo(format_table(summary))
@@ -210,13 +230,13 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
 # --------------------------------------------------------------------------- train
 @main.command()
 @click.option("--dataset", default="blockout", show_default=True, help="Prepared dataset name or folder.")
-@click.option("--hours", type=float, default=None, help="Wall-clock budget (total over resumes).")
-@click.option("--steps", type=int, default=None, help="Environment-step budget (total over resumes).")
-@click.option("--workers", type=int, default=2, show_default=True,
+@click.option("--hours", type=_POS_SECONDS, default=None, help="Wall-clock budget (total over resumes).")
+@click.option("--steps", type=_POS_INT, default=None, help="Environment-step budget (total over resumes).")
+@click.option("--workers", type=_NONNEG_INT, default=2, show_default=True,
               help="Simulation workers stepped by the actor (0 = synchronous, single process).")
 @click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True)
-@click.option("--sim-mode", type=click.Choice(["partial", "kinematic", "full"]), default="partial",
-              show_default=True, help="Training physics (evaluation always uses full).")
+@click.option("--sim-mode", type=click.Choice(["partial", "kinematic", "full"]), default=None,
+              help="Training physics (default partial; validation always uses full); the same as --set sim_mode=MODE.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Run folder (default: <data root>/runs/<dataset>).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
@@ -234,9 +254,11 @@ def train(dataset, hours, steps, workers, backend, sim_mode, out, resume, init_f
     from packbench.learned.train import train as run_training
 
     try:
-        base = dict(dataset=dataset, hours=hours, steps=steps, workers=workers, backend=backend, sim_mode=sim_mode,
+        base = dict(dataset=dataset, hours=hours, steps=steps, workers=workers, backend=backend,
                     resume=resume, init_from=init_from, seed=seed)
-        cfg = TrainConfig.from_dict({**base, **parse_sets(sets)})
+        overrides = parse_sets(sets)
+        one_door(overrides, "sim_mode", sim_mode, "--sim-mode")
+        cfg = TrainConfig.from_dict({**base, **overrides})
         summary = run_training(cfg, out)
     except (ConfigError, ValueError, ImportError, FileNotFoundError) as exc:
         fail(str(exc))
@@ -255,11 +277,24 @@ def report(run_dir):
 
     from packbench.bench.report import format_table, write_report
 
+    from packbench.bench.metrics import MetricsError, complete_sequences
+
     path = run_dir / "episodes.csv"
     if not path.exists():
         fail(f"{path}: no episode table; run packbench eval first")
-    summary, paths = write_report(pd.read_csv(path), run_dir)
+    try:
+        df = pd.read_csv(path)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError) as exc:
+        fail(f"{path}: not an episode table ({type(exc).__name__}: {str(exc).splitlines()[0]})")
+    try:
+        complete, missing = complete_sequences(df) if {"method", "sequence_id"} <= set(df.columns) else (df, {})
+        summary, paths = write_report(complete, run_dir, failed=missing)
+    except MetricsError as exc:
+        fail(f"{path}: {exc}")
     click.echo(format_table(summary))
+    if any(missing.values()):
+        click.echo(f"{sum(missing.values())} episode(s) without a result are left out (the 'failed' column); "
+                   f"see {run_dir / 'failures.jsonl'}")
     for p in paths.values():
         click.echo(f"wrote {p}")
 
@@ -268,14 +303,13 @@ def report(run_dir):
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--episode", "episode", type=int, default=0, show_default=True, help="Sequence id to render.")
 @click.option("--method", default=None, help="Method id (default: the first in the run).")
-@click.option("--size", default="480x360", show_default=True, help="Image size WxH.")
+@click.option("--size", default="480x360", show_default=True, callback=parse_size, help="Image size WxH.")
 def render(run_dir, episode, method, size):
     """PNG of the final packing and an animated GIF of the placement sequence (headless)."""
     from packbench.bench.render import render_episode
 
-    w, h = (int(v) for v in size.lower().split("x"))
     try:
-        png, gif = render_episode(run_dir, episode, method, (w, h))
+        png, gif = render_episode(run_dir, episode, method, size)
     except (ValueError, FileNotFoundError) as exc:
         fail(str(exc))
     click.echo(f"wrote {png}\nwrote {gif}")

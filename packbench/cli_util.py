@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import sys
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import click
 import yaml
@@ -46,3 +47,63 @@ def checkpoint_arg(ctx, param, value: str | None) -> str | None:
         raise click.BadParameter(f"{pt.with_suffix('')}: no checkpoint there ({' and '.join(missing)} missing); "
                                  "give a checkpoint's stem, .pt or .json")
     return value
+
+
+def one_door(overrides: dict, path: str, value: Any, flag: str, pop: bool = False) -> Any:
+    """Write a convenience flag's ``value`` into ``overrides`` at the dotted ``path``.
+
+    A flag and ``--set`` name one parameter: when both are given and disagree the command is
+    refused instead of one silently winning. ``value`` None (flag not given) leaves the
+    override as it is. With ``pop`` the entry is removed and returned (for parameters the
+    command passes on separately).
+
+    Returns:
+        the parameter's value (the flag's, else the ``--set`` one's, else None).
+    """
+    *parents, key = path.split(".")
+    node = overrides
+    for p in parents:
+        child = node.setdefault(p, {})
+        if not isinstance(child, dict):
+            fail(f"--set {'.'.join(parents[:parents.index(p) + 1])}={child!r}: expected a group of settings "
+                 f"(e.g. --set {path}=...), not a value")
+        node = child
+    if value is not None and key in node and node[key] != value:
+        fail(f"{flag} {value} contradicts --set {path}={node[key]}; they set the same parameter, give one")
+    if value is not None:
+        node[key] = value
+    result = node.get(key)
+    if pop:
+        node.pop(key, None)
+    return result
+
+
+def parse_size(ctx, param, value: str) -> tuple[int, int]:
+    """Click callback: ``"WxH"`` -> ``(W, H)`` pixels, each 16..8192."""
+    parts = str(value).lower().split("x")
+    try:
+        w, h = (int(v) for v in parts)
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: expected WIDTHxHEIGHT in pixels, e.g. 480x360") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise click.BadParameter(f"{value!r}: each side must be 16..8192 pixels")
+    return w, h
+
+
+class SafeGroup(click.Group):
+    """The command group, turning an operating-system error into one line and exit 2.
+
+    A full disk, a folder that is a file, or a permission problem is the user's to fix; it is
+    reported with the path and the system's reason instead of a traceback. Work already done
+    is never lost: every file is written atomically and every command resumes.
+    """
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except OSError as exc:
+            if exc.errno is None and not exc.filename:
+                raise
+            where = exc.filename or "a file"
+            hint = "; free some space and re-run the command (it resumes)" if exc.errno == errno.ENOSPC else ""
+            fail(f"{where}: {exc.strerror or exc}{hint}")

@@ -26,6 +26,7 @@ __all__ = [
     "PrepareConfig",
     "SimConfig",
     "EnvConfig",
+    "SIM_MODES",
     "to_dict",
     "from_dict",
     "config_hash",
@@ -37,6 +38,41 @@ __all__ = [
 
 class ConfigError(ValueError):
     """A configuration value or recipe key is invalid."""
+
+
+def _range(default: Any, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+           choices: tuple | None = None) -> Any:
+    """A dataclass field whose value :class:`_Checked` range-checks on construction.
+
+    ``lo`` / ``hi`` bound the value (``lo`` exclusive with ``lo_open``); ``choices`` lists the
+    allowed values of a mode string.
+    """
+    return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices})
+
+
+class _Checked:
+    """Mixin: every field declared with :func:`_range` is checked when the config is built,
+    so an impossible value (``dg=0``, ``buffer_size=-2``) is refused where it enters, whether
+    from the CLI, a recipe or Python, instead of producing a meaningless number later."""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            meta = f.metadata
+            if not meta:
+                continue
+            value = getattr(self, f.name)
+            where = f"{type(self).__name__}.{f.name}"
+            if meta.get("choices") is not None:
+                if value not in meta["choices"]:
+                    raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(str, meta['choices']))}")
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+            lo, hi = meta.get("lo"), meta.get("hi")
+            if lo is not None and (value <= lo if meta.get("lo_open") else value < lo):
+                raise ConfigError(f"{where}: {value!r} must be {'>' if meta.get('lo_open') else '>='} {lo:g}")
+            if hi is not None and value > hi:
+                raise ConfigError(f"{where}: {value!r} must be <= {hi:g}")
 
 
 # --------------------------------------------------------------------------- data preparation
@@ -194,8 +230,11 @@ class PrepareConfig:
 
 
 # --------------------------------------------------------------------------- environment
+#: physics modes: ``full`` is the test protocol; ``partial`` and ``kinematic`` are for training
+SIM_MODES = ("full", "partial", "kinematic")
+
 @dataclass(frozen=True)
-class SimConfig:
+class SimConfig(_Checked):
     """PyBullet settings (see :mod:`packbench.env.sim` for the measurements behind them).
 
     Attributes:
@@ -226,30 +265,30 @@ class SimConfig:
         bounds_tol_m: an object may exceed the container by this much before it counts as out.
     """
 
-    mode: str = "full"
-    time_step_s: float = 1.0 / 240.0
-    friction: float = 0.7
-    restitution: float = 0.0
-    density_kg_m3: float = 500.0
-    world_scale: float = 10.0
-    collision_margin_m: float = 1e-4
-    solver_iterations: int = 50
-    contact_erp: float = 0.2
+    mode: str = _range("full", choices=SIM_MODES)
+    time_step_s: float = _range(1.0 / 240.0, 0.0, lo_open=True)
+    friction: float = _range(0.7, 0.0)
+    restitution: float = _range(0.0, 0.0, 1.0)
+    density_kg_m3: float = _range(500.0, 0.0, lo_open=True)
+    world_scale: float = _range(10.0, 0.0, lo_open=True)
+    collision_margin_m: float = _range(1e-4, 0.0)
+    solver_iterations: int = _range(50, 1)
+    contact_erp: float = _range(0.2, 0.0, 1.0, lo_open=True)
     friction_anchor: bool = True
-    release_clearance_m: float = 0.002
-    linear_speed_tol: float = 0.01
-    angular_speed_tol: float = 0.2
-    check_every: int = 6
-    rest_checks: int = 2
-    min_sim_time_s: float = 0.05
-    max_sim_time_s: float = 2.0
-    unstable_speed: float = 5.0
-    unstable_energy_factor: float = 3.0
-    bounds_tol_m: float = 0.01
+    release_clearance_m: float = _range(0.002, 0.0)
+    linear_speed_tol: float = _range(0.01, 0.0, lo_open=True)
+    angular_speed_tol: float = _range(0.2, 0.0, lo_open=True)
+    check_every: int = _range(6, 1)
+    rest_checks: int = _range(2, 1)
+    min_sim_time_s: float = _range(0.05, 0.0)
+    max_sim_time_s: float = _range(2.0, 0.0, lo_open=True)
+    unstable_speed: float = _range(5.0, 0.0, lo_open=True)
+    unstable_energy_factor: float = _range(3.0, 0.0, lo_open=True)
+    bounds_tol_m: float = _range(0.01, 0.0)
 
 
 @dataclass(frozen=True)
-class EnvConfig:
+class EnvConfig(_Checked):
     """The packing environment (SPEC §1-§3).
 
     Attributes:
@@ -267,15 +306,15 @@ class EnvConfig:
     """
 
     container: Container = field(default_factory=Container)
-    dh: float = 0.01
-    dg: int = 2
-    dz: float = 0.01
-    dtheta: float = math.pi / 4
-    n_candidates: int = 500
-    n_points: int = 1024
-    noise_sigma: float = 0.0
-    buffer_size: int = 1
-    reward_scale: float = 10.0
+    dh: float = _range(0.01, 0.0, lo_open=True)
+    dg: int = _range(2, 1)
+    dz: float = _range(0.01, 0.0)
+    dtheta: float = _range(math.pi / 4, 0.0, 2 * math.pi, lo_open=True)
+    n_candidates: int = _range(500, 1)
+    n_points: int = _range(1024, 1)
+    noise_sigma: float = _range(0.0, 0.0)
+    buffer_size: int = _range(1, 1)
+    reward_scale: float = _range(10.0, 0.0, lo_open=True)
     sim: SimConfig = field(default_factory=SimConfig)
 
 

@@ -26,6 +26,7 @@ __all__ = [
     "MetricsError",
     "episodes_to_frame",
     "check_same_sequences",
+    "complete_sequences",
     "summarize",
     "method_order",
 ]
@@ -58,6 +59,7 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "utility_ci95_low",
     "utility_ci95_high",
     "n_episodes",
+    "n_failed",
     "n_decisions",
     "terminations",
     "sim_mode",
@@ -156,6 +158,32 @@ def check_same_sequences(df: pd.DataFrame) -> None:
         )
 
 
+def complete_sequences(df: pd.DataFrame, methods: Iterable[str] | None = None) -> tuple[pd.DataFrame, dict[str, int]]:
+    """Keep only the sequences that every method finished, and count what each method lacks.
+
+    A failed episode (a crashed worker, a time-out) has no result: averaging it in as 0, or
+    comparing methods over different sequence sets, would both publish a number that is not
+    true. The summary is therefore taken over the sequences on which every method has a
+    result, and each method's missing episodes are reported beside it.
+
+    Args:
+        df: per-episode table with ``method`` and ``sequence_id`` columns.
+        methods: the methods that should be present (default: those in ``df``); a method with
+            no episode at all lacks every sequence.
+
+    Returns:
+        ``(table restricted to the complete sequences, {method: number of sequences of the
+        union it lacks})``.
+    """
+    methods = list(dict.fromkeys(methods if methods is not None else df["method"].astype(str)))
+    sets = {m: frozenset(df.loc[df["method"].astype(str) == m, "sequence_id"].tolist()) for m in methods}
+    union = frozenset().union(*sets.values()) if sets else frozenset()
+    common = frozenset.intersection(*sets.values()) if sets else frozenset()
+    missing = {m: len(union - s) for m, s in sets.items()}
+    keep = df["sequence_id"].isin(common) & df["method"].astype(str).isin(methods)
+    return df.loc[keep].reset_index(drop=True), missing
+
+
 def _terminations(reasons: pd.Series) -> str:
     """Compact ``"reason=count"`` string, most frequent first, ties by name.
 
@@ -196,19 +224,22 @@ def _method_row(method: str, g: pd.DataFrame) -> dict:
         "utility_ci95_low": mean - ci,
         "utility_ci95_high": mean + ci,
         "n_episodes": int(n),
+        "n_failed": 0,
         "n_decisions": total_n,
         "terminations": _terminations(g["termination"]),
         "sim_mode": "+".join(modes),
     }
 
 
-def summarize(df: pd.DataFrame, *, same_sequences: bool = True) -> pd.DataFrame:
+def summarize(df: pd.DataFrame, *, same_sequences: bool = True, failed: dict[str, int] | None = None) -> pd.DataFrame:
     """Summarise a per-episode table into one row per method (SPEC §9).
 
     Args:
         df: per-episode table (:data:`EPISODE_COLUMNS`; ``seed`` and ``sim_mode`` optional).
         same_sequences: when True (default), require every method to have been run once on
             the same set of sequence ids (see :func:`check_same_sequences`).
+        failed: ``{method: episodes without a result}`` (see :func:`complete_sequences`),
+            reported in ``n_failed``; they are never part of any mean.
 
     Returns:
         DataFrame with :data:`SUMMARY_COLUMNS`, sorted by mean utility descending (means within
@@ -227,6 +258,7 @@ def summarize(df: pd.DataFrame, *, same_sequences: bool = True) -> pd.DataFrame:
         * ``utility_ci95``: half-width 1.96·s/√n of the normal-approximation 95% confidence
           interval of ū, with ``utility_ci95_low`` / ``_high`` its ends (NaN when n = 1);
         * ``n_episodes``, ``n_decisions``: counts;
+        * ``n_failed``: episodes of the method that have no result (from ``failed``; 0 by default);
         * ``terminations``: ``"reason=count, ..."``, most frequent first;
         * ``sim_mode``: the simulation mode(s) seen, joined by ``+``.
 
@@ -238,6 +270,7 @@ def summarize(df: pd.DataFrame, *, same_sequences: bool = True) -> pd.DataFrame:
         check_same_sequences(df)
     rows = [_method_row(str(m), g) for m, g in df.groupby(df["method"].astype(str), sort=True)]
     out = pd.DataFrame(rows)
+    out["n_failed"] = [int((failed or {}).get(m, 0)) for m in out["method"]]
     best = float(out["utility_mean"].max())
     # Means that differ only by float summation order (0.4 + 0.2 vs 0.3 + 0.3) are ties.
     tied = (best - out["utility_mean"]) <= _TIE_TOL

@@ -69,6 +69,7 @@ _COLUMNS: tuple[_Col, ...] = (
     _Col("decision_time_s", "time/obj(s)", "Time/object (s)", r"Time (s)", _sig3),
     _Col("product_utility_mean", "prod%", "Product utility (%)", r"Prod.\ uti.\ (\%)", _pct),
     _Col("n_episodes", "n", "n", r"$n$", _int),
+    _Col("n_failed", "failed", "Failed", None, _int),
     _Col("terminations", "terminations", "Terminations", None, None),
 )
 
@@ -228,6 +229,8 @@ def read_summary(path: str | Path) -> pd.DataFrame:
         df = pd.read_csv(path, dtype={c: str for c in text_cols}, keep_default_na=False, na_values=numeric_na)
     except (OSError, pd.errors.ParserError) as exc:
         raise MetricsError(f"{path}: cannot read summary table: {exc}") from exc
+    if "n_failed" not in df.columns:  # tables written before failures were counted had none
+        df.insert(list(SUMMARY_COLUMNS).index("n_failed"), "n_failed", 0)
     return df
 
 
@@ -357,7 +360,8 @@ def plot_report(df: pd.DataFrame, out_dir: str | Path) -> list[Path]:
 
 
 def write_report(
-    df: pd.DataFrame, out_dir: str | Path, *, same_sequences: bool = True, plots: bool = True
+    df: pd.DataFrame, out_dir: str | Path, *, same_sequences: bool = True, plots: bool = True,
+    failed: dict[str, int] | None = None,
 ) -> tuple[pd.DataFrame, dict[str, Path]]:
     """Summarise an episode table and write its tables (and plots) into ``out_dir``.
 
@@ -366,12 +370,13 @@ def write_report(
         out_dir: folder (created if needed).
         same_sequences: forwarded to :func:`~packbench.bench.metrics.summarize`.
         plots: also draw :func:`plot_report`'s PNGs.
+        failed: ``{method: episodes without a result}``, shown in the ``n_failed`` column.
 
     Returns:
         ``(summary, paths)`` with ``paths`` keyed ``csv``, ``md``, ``tex`` and each plot's
         file stem.
     """
-    summary = summarize(df, same_sequences=same_sequences)
+    summary = summarize(df, same_sequences=same_sequences, failed=failed)
     paths = write_tables(summary, out_dir)
     if plots:
         paths.update({p.stem: p for p in plot_report(df, out_dir)})

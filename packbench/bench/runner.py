@@ -34,10 +34,11 @@ import numpy as np
 import packbench
 from packbench._io import atomic_write_json, atomic_write_text
 from packbench._progress import progress_bar
-from packbench.config import config_hash, to_dict
+from packbench.config import ConfigError, config_hash, to_dict
 from packbench.types import EpisodeResult, ItemSequence
 
-__all__ = ["EvalConfig", "run_episode", "evaluate", "episode_seed", "load_episode_records", "check_setup"]
+__all__ = ["EvalConfig", "IncompleteRunError", "run_episode", "evaluate", "episode_seed", "load_episode_records",
+           "check_setup", "is_failure"]
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,7 @@ class EvalConfig:
         episode_timeout_s: wall-clock limit per episode.
         env: EnvConfig overrides (nested dict).
         checkpoint: checkpoint for ``ours`` (None = the shipped weights).
+        retries: times an episode whose worker crashed or timed out is played again.
     """
 
     dataset: str = "blockout"
@@ -75,6 +77,21 @@ class EvalConfig:
     episode_timeout_s: float = 600.0
     env: dict = field(default_factory=dict)
     checkpoint: str | None = None
+    retries: int = 2
+
+    def __post_init__(self) -> None:
+        for name, value, lo in (("n", self.n, 1), ("buffer", self.buffer, 1), ("workers", self.workers, 0),
+                                ("retries", self.retries, 0)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+                raise ConfigError(f"EvalConfig.{name}: expected an integer >= {lo}, got {value!r}")
+        if not (isinstance(self.episode_timeout_s, (int, float)) and self.episode_timeout_s > 0):
+            raise ConfigError(f"EvalConfig.episode_timeout_s: expected seconds > 0, got {self.episode_timeout_s!r}")
+        if not self.methods:
+            raise ConfigError("EvalConfig.methods: give at least one method")
+
+
+#: EvalConfig fields that do not change any episode (left out of the run's config hash)
+_HASH_EXCLUDE = ("workers", "backend", "ray_address", "retries")
 
 
 def episode_seed(seed: int, sequence_id: int) -> int:
@@ -182,14 +199,25 @@ def load_episode_records(path: Path) -> list[dict]:
 
 
 # --------------------------------------------------------------------------- driver
-def _test_set(cfg: EvalConfig, ds, out: Path) -> tuple[list[ItemSequence], str]:
-    from packbench.datasets.sequences import (generate_sequences, read_sequences, read_sequences_for,
-                                              sequence_header, write_sequences)
+def _given_test_set(cfg: EvalConfig, ds) -> tuple[list[ItemSequence], str] | None:
+    """The ``--sequences`` file's sequences (checked against ``ds``), or None without one."""
+    from packbench.datasets.sequences import SequenceFileError, read_sequences_for
+
+    if not cfg.sequences:
+        return None
+    seqs, sha, _ = read_sequences_for(cfg.sequences, ds)
+    if not seqs:
+        raise SequenceFileError(f"{cfg.sequences}: holds no sequence; nothing to evaluate")
+    return seqs, sha
+
+
+def _test_set(cfg: EvalConfig, ds, out: Path, given: tuple | None) -> tuple[list[ItemSequence], str]:
+    from packbench.datasets.sequences import generate_sequences, read_sequences, sequence_header, write_sequences
     from packbench.env.factory import make_generator
 
     path = out / "sequences.jsonl"
-    if cfg.sequences:
-        seqs, sha, header = read_sequences_for(cfg.sequences, ds)
+    if given is not None:
+        seqs, sha = given
         if not path.exists():
             write_sequences(path, seqs, {"dataset": ds.name, "source": str(cfg.sequences)})
     elif path.exists():
@@ -262,14 +290,92 @@ def _append(path: Path, rec: dict) -> None:
         os.fsync(f.fileno())
 
 
+def is_failure(record: dict) -> bool:
+    """True for a record that is not a result: the episode raised, crashed or ran out of time.
+
+    Folders written before failures were kept apart hold such records in ``episodes.jsonl``
+    (``termination`` ``"error: ..."``, utility 0); they are treated as missing, so a re-run
+    plays them again.
+    """
+    term = str(record.get("termination", ""))
+    return term.startswith("error") or term == "timeout"
+
+
+def _clean_episodes(path: Path, log) -> list[dict]:
+    """The result records of ``episodes.jsonl``, one per (method, sequence), failures dropped.
+
+    Rewrites the file (atomically) when it held failure records or duplicates, saying so:
+    duplicates come from a folder that two runs wrote at once before run folders were locked.
+    """
+    _drop_torn_tail(path)
+    records = load_episode_records(path)
+    kept: dict[tuple[str, int], dict] = {}
+    n_fail = n_dup = n_diff = 0
+    for r in records:
+        key = (r["method"], int(r["sequence_id"]))
+        if is_failure(r):
+            n_fail += 1
+        elif key in kept:
+            n_dup += 1
+            n_diff += (kept[key]["utility"], kept[key]["placements"]) != (r["utility"], r["placements"])
+        else:
+            kept[key] = r
+    if n_fail or n_dup:
+        atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in kept.values()))
+        if n_dup:
+            log(f"{path}: dropped {n_dup} duplicate episode record(s), written by two runs at once "
+                f"({n_diff} of them with another outcome; the first record of each episode is kept)")
+        if n_fail:
+            log(f"{path}: {n_fail} failed episode(s) recorded by an older packbench are not results; running them again")
+    return list(kept.values())
+
+
+class IncompleteRunError(RuntimeError):
+    """Some episodes of a run have no result after their retries.
+
+    The run folder's tables are written over the sequences that every method finished, with
+    each method's missing episodes in ``n_failed``; ``failures.jsonl`` lists them with their
+    reasons. Re-running the same command into the folder retries them.
+
+    Attributes:
+        failures: one record per missing episode (method, sequence_id, kind, reason, attempts).
+        episodes, summary: the tables as written.
+    """
+
+    def __init__(self, message: str, failures: list[dict], episodes, summary):
+        super().__init__(message)
+        self.failures, self.episodes, self.summary = failures, episodes, summary
+
+
+def _lock(out: Path):
+    """Hold the run folder's lock, or refuse: two runs appending to one folder corrupt it."""
+    from filelock import FileLock, Timeout
+
+    lock = FileLock(str(out / ".lock"))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise ValueError(f"{out}: another packbench eval is writing to this run folder (its lock {out / '.lock'} "
+                         "is held); wait for it to finish or use another --out") from None
+    return lock
+
+
 def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=None):
     """Run every method on the same test set; write episodes, summary tables and ``run.json``.
 
+    An episode whose worker crashed or that ran past its time limit is retried up to
+    ``cfg.retries`` times; one that raised is not (it would raise again: episodes are
+    deterministic). An episode still without a result is never averaged in: it is listed in
+    ``failures.jsonl``, the tables cover the sequences every method finished, and
+    :class:`IncompleteRunError` is raised after they are written.
+
     Returns:
         ``(episodes DataFrame, summary DataFrame)``.
+
+    Raises:
+        IncompleteRunError: some episodes have no result (see above).
+        ValueError: the folder belongs to another setup, or another run holds its lock.
     """
-    from packbench.bench.metrics import episodes_to_frame, summarize
-    from packbench.bench.report import write_tables
     from packbench.datasets.store import load_dataset
     from packbench.env.factory import env_config_for
     from packbench.registry import methods as registry
@@ -277,67 +383,145 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     log = log or (lambda m: print(m, file=sys.stderr))
     t0 = time.time()
     out = Path(out_dir).expanduser().resolve()
-    out.mkdir(parents=True, exist_ok=True)
     ds = load_dataset(cfg.dataset)
+    if "buffer_size" in cfg.env and cfg.env["buffer_size"] != cfg.buffer:
+        raise ConfigError(f"env.buffer_size {cfg.env['buffer_size']!r} contradicts buffer {cfg.buffer}; "
+                          "they are one parameter (K): set one of them")
     env_overrides = {**cfg.env, "buffer_size": cfg.buffer}
     env_cfg = env_config_for(ds, env_overrides)
     method_ids = [registry.spec(m).id for m in cfg.methods]
     # construct once in the parent: a bad checkpoint fails before any work, and the setup guard
     # records the weights these very objects load
     built = {m: make_method(m, cfg.order, cfg.checkpoint, env_cfg) for m in method_ids}
-    seqs, sha = _test_set(cfg, ds, out)
-    setup = {"dataset_config_hash": ds.config_hash, "dataset_content_hash": ds.content_hash,
-             "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha, "seed": cfg.seed, "buffer": cfg.buffer,
-             "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
-    folder_methods = list(check_setup(out, setup, {m: _method_identity(built[m]) for m in method_ids}))
-    ep_path = out / "episodes.jsonl"
-    _drop_torn_tail(ep_path)
-    done = {(r["method"], int(r["sequence_id"])) for r in load_episode_records(ep_path)}
-    todo = [((m, s.sequence_id), (m, cfg.order, cfg.checkpoint, s.to_json(), episode_seed(cfg.seed, s.sequence_id),
-                                  cfg.episode_timeout_s))
-            for s in seqs for m in method_ids if (m, s.sequence_id) not in done]  # interleaved: a partial
-    # run holds every method on the same first sequences
+    given = _given_test_set(cfg, ds)  # read before anything is written: a bad file leaves no folder
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: exists and is not a folder; give --out a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    lock = _lock(out)
+    try:
+        seqs, sha = _test_set(cfg, ds, out, given)
+        setup = {"dataset_config_hash": ds.config_hash, "dataset_content_hash": ds.content_hash,
+                 "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha, "seed": cfg.seed,
+                 "buffer": cfg.buffer, "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
+        folder_methods = list(check_setup(out, setup, {m: _method_identity(built[m]) for m in method_ids}))
+        ep_path = out / "episodes.jsonl"
+        done = {(r["method"], int(r["sequence_id"])) for r in _clean_episodes(ep_path, log)}
+        todo = [((m, s.sequence_id), (m, cfg.order, cfg.checkpoint, s.to_json(),
+                                      episode_seed(cfg.seed, s.sequence_id), cfg.episode_timeout_s))
+                for s in seqs for m in method_ids if (m, s.sequence_id) not in done]  # interleaved: a
+        # partial run holds every method on the same first sequences
+        failures = _play(cfg, todo, ep_path, env_overrides, progress, log)
+        return _write_tables(cfg, out, ds, env_cfg, seqs, sha, folder_methods, method_ids, failures,
+                             len(todo), t0)
+    finally:
+        lock.release()
+
+
+def _play(cfg: EvalConfig, todo: list, ep_path: Path, env_overrides: dict, progress: bool, log) -> dict:
+    """Play ``todo``, appending each result to ``ep_path``; retry crashes and time-outs.
+
+    Returns:
+        ``{(method, sequence_id): failure record}`` of the episodes left without a result.
+    """
+    from packbench._workers import TaskFailure
+
     bar = progress_bar(len(todo), progress, "episodes", "ep")
+    attempts: dict[tuple, int] = {}
+    failed: dict[tuple, dict] = {}
 
     def on_result(key, result):
-        from packbench._workers import TaskFailure
-
+        attempts[key] = attempts.get(key, 0) + 1
         if isinstance(result, TaskFailure):
-            m, sid = key
-            result = {"method": m, "sequence_id": sid, "utility": 0.0, "n_packed": 0, "product_utility": 0.0,
-                      "decision_times": [], "termination": f"error: {result.kind}: {result.reason}"[:300],
-                      "sim_mode": env_cfg.sim.mode, "seed": episode_seed(cfg.seed, sid), "placements": []}
-            log(f"episode {key} failed: {result['termination']}")
-        _append(ep_path, result)
-        bar.update(1)
+            kind, reason = result.kind, result.reason
+        elif result["termination"] == "timeout":
+            kind, reason = "timeout", f"the episode ran past its limit of {cfg.episode_timeout_s:g} s"
+        else:
+            failed.pop(key, None)
+            _append(ep_path, result)
+            bar.update(1)
+            return
+        failed[key] = {"method": key[0], "sequence_id": int(key[1]), "kind": kind, "reason": str(reason)[:300],
+                       "attempts": attempts[key]}
+        retry = kind != "error" and attempts[key] <= cfg.retries
+        log(f"episode {key[0]} #{key[1]} failed ({kind}: {str(reason)[:200]})" + ("; retrying" if retry else ""))
+        if not retry:
+            bar.update(1)
 
-    if cfg.backend == "ray":
-        from packbench.bench.ray_backend import run_ray
+    batch = todo
+    while batch:
+        if cfg.backend == "ray":
+            from packbench.bench.ray_backend import run_ray
 
-        run_ray(todo, on_result, cfg.dataset, env_overrides, cfg.ray_address)
-    else:
-        from packbench._workers import run_tasks
+            run_ray(batch, on_result, cfg.dataset, env_overrides, cfg.ray_address)
+        else:
+            from packbench._workers import run_tasks
 
-        run_tasks("packbench.bench.runner:_episode_task", todo, on_result, workers=cfg.workers,
-                  timeout_s=cfg.episode_timeout_s * 1.5 + 60 if cfg.workers > 0 else None,
-                  init_path="packbench.bench.runner:_init_worker", init_args=(cfg.dataset, env_overrides))
+            run_tasks("packbench.bench.runner:_episode_task", batch, on_result, workers=cfg.workers,
+                      timeout_s=cfg.episode_timeout_s * 1.5 + 60 if cfg.workers > 0 else None,
+                      init_path="packbench.bench.runner:_init_worker", init_args=(cfg.dataset, env_overrides))
+        batch = [(k, a) for k, a in batch if k in failed and failed[k]["kind"] != "error"
+                 and attempts[k] <= cfg.retries]
     bar.close()
+    return failed
+
+
+def _write_tables(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, folder_methods: list[str],
+                  method_ids: list[str], failed: dict, n_run: int, t0: float):
+    """Episode and summary tables over the complete sequences, ``failures.jsonl`` and ``run.json``."""
+    from packbench.bench.metrics import complete_sequences, episodes_to_frame, summarize
+    from packbench.bench.report import write_tables
+
     # The tables cover every method in the folder (earlier runs' too), in the order they joined it.
-    records = [r for r in load_episode_records(ep_path) if r["method"] in folder_methods]
+    records = [r for r in load_episode_records(out / "episodes.jsonl") if r["method"] in folder_methods]
     records.sort(key=lambda r: (folder_methods.index(r["method"]), int(r["sequence_id"])))
     df = episodes_to_frame([record_to_result(r) for r in records])
     atomic_write_text(out / "episodes.csv", df.to_csv(index=False))
-    summary = summarize(df)
-    write_tables(summary, out)
+    have = {(r["method"], int(r["sequence_id"])) for r in records}
+    previous = _read_failures(out)
+    failures = [failed.get((m, s.sequence_id)) or previous.get((m, s.sequence_id))
+                or {"method": m, "sequence_id": s.sequence_id, "kind": "missing", "reason": "not run", "attempts": 0}
+                for m in folder_methods for s in seqs if (m, s.sequence_id) not in have]
+    if failures:
+        atomic_write_text(out / "failures.jsonl", "".join(json.dumps(f) + "\n" for f in failures))
+    else:
+        (out / "failures.jsonl").unlink(missing_ok=True)
+    complete, missing = complete_sequences(df, folder_methods)
+    summary = None
+    if not complete.empty:
+        summary = summarize(complete, failed=missing)
+        write_tables(summary, out)
     wall = round(time.time() - t0, 3)
+    _write_run_json(cfg, out, ds, env_cfg, seqs, sha, method_ids, records, n_run, len(failures), wall)
+    if failures:
+        kinds = ", ".join(f"{k} {n}" for k, n in sorted(_count(f["kind"] for f in failures).items()))
+        raise IncompleteRunError(
+            f"{out}: {len(failures)} episode(s) have no result ({kinds}; see {out / 'failures.jsonl'}); "
+            f"the tables cover the {complete['sequence_id'].nunique()} sequences every method finished. "
+            "Re-run the same command to retry them", failures, df, summary)
+    return df, summary
+
+
+def _count(items) -> dict:
+    out: dict = {}
+    for x in items:
+        out[x] = out.get(x, 0) + 1
+    return out
+
+
+def _read_failures(out: Path) -> dict[tuple[str, int], dict]:
+    return {(f["method"], int(f["sequence_id"])): f for f in load_episode_records(out / "failures.jsonl")}
+
+
+def _write_run_json(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, method_ids: list[str],
+                    records: list[dict], n_run: int, n_failed: int, wall: float) -> None:
     try:
         history = json.loads((out / "run.json").read_text()).get("history", [])
     except (FileNotFoundError, json.JSONDecodeError):
         history = []
-    history.append({"methods": method_ids, "episodes_run": len(todo), "wall_time_s": wall,
+    history.append({"methods": method_ids, "episodes_run": n_run, "episodes_failed": n_failed, "wall_time_s": wall,
                     "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     atomic_write_json(out / "run.json", {
-        "config": to_dict(cfg), "config_hash": config_hash(cfg, exclude=("workers", "backend", "ray_address")),
+        "config": to_dict(cfg), "config_hash": config_hash(cfg, exclude=_HASH_EXCLUDE),
         "env_config": to_dict(env_cfg), "env_config_hash": config_hash(env_cfg),
         "dataset": ds.name, "dataset_path": str(ds.root), "dataset_config_hash": ds.config_hash,
         "dataset_content_hash": ds.content_hash, "dataset_software": ds.software, "sequences_sha256": sha,
@@ -346,6 +530,6 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
                     "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
         "wall_time_s": wall, "methods": method_ids,
         "table_methods": list(dict.fromkeys(r["method"] for r in records)),  # sorted in folder order
+        "n_failed": n_failed,
         "history": history,  # every run into this folder: its methods, episodes and wall time
     })
-    return df, summary

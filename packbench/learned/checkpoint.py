@@ -202,5 +202,10 @@ def load_checkpoint(path: str | os.PathLike, expected_config: dict | None = None
     if hashlib.sha256(data).hexdigest() != meta.get("weights_sha256"):
         raise CheckpointError(f"{pt_path}: weights do not match the SHA-256 recorded in {json_path.name} "
                               "(torn write or edited file)")
-    state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    try:
+        state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises many types; its advice (weights_only=False) is unsafe
+        raise CheckpointError(f"{pt_path}: not a readable torch checkpoint ({type(exc).__name__}); the file is "
+                              "corrupt or not a packbench checkpoint, although its hash matches "
+                              f"{json_path.name}") from None
     return state, saved

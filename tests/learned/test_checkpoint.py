@@ -88,6 +88,19 @@ def test_load_checkpoint__refuses_torn_or_missing_files(tmp_path):
         load_checkpoint(tmp_path / "c")
 
 
+def test_load_checkpoint__a_corrupt_pt_with_a_matching_hash_is_one_clear_error(tmp_path):
+    import hashlib
+
+    pt, js = save_checkpoint(tmp_path / "c", CandidateQNet(NET), CONFIG)
+    pt.write_bytes(b"garbage, not a zip archive")
+    meta = json.loads(js.read_text())
+    meta["weights_sha256"] = hashlib.sha256(pt.read_bytes()).hexdigest()
+    js.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="not a readable torch checkpoint") as info:
+        load_checkpoint(tmp_path / "c")
+    assert "weights_only=False" not in str(info.value) and str(pt) in str(info.value)
+
+
 def test_save_checkpoint__refuses_non_tensor_state(tmp_path):
     class Bad:
         def state_dict(self):

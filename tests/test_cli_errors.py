@@ -1,0 +1,108 @@
+"""Every bad input to the CLI gets one line naming the value or file, and exit status 2."""
+
+import errno
+
+import pytest
+from click.testing import CliRunner
+
+from packbench.cli import main
+
+
+def _run(args):
+    return CliRunner().invoke(main, args)
+
+
+def _one_error(r, *needles):
+    assert r.exit_code == 2, r.output
+    assert "Traceback" not in r.output
+    assert any(needle in r.output for needle in needles), r.output
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--buffer", "0"], "--buffer"),
+    (["--buffer", "-2"], "--buffer"),
+    (["-n", "0"], "'-n'"),
+    (["--workers", "-1"], "--workers"),
+    (["--episode-timeout", "0"], "--episode-timeout"),
+    (["--retries", "-1"], "--retries"),
+    (["--set", "dg=0"], "EnvConfig.dg"),
+    (["--set", "n_candidates=0"], "EnvConfig.n_candidates"),
+    (["--set", "dtheta=-1"], "EnvConfig.dtheta"),
+    (["--set", "sim.time_step_s=0"], "SimConfig.time_step_s"),
+    (["--set", "sim.mode=fast"], "SimConfig.mode"),
+    (["--set", "sim=3"], "--set sim=3"),
+    (["--sim-mode", "full", "--set", "sim.mode=kinematic"], "contradicts --set sim.mode"),
+    (["--buffer", "2", "--set", "buffer_size=3"], "contradicts --set buffer_size"),
+])
+def test_cli_eval__out_of_range_and_contradicting_options_are_refused(blockout_dataset, tmp_path, args, needle):
+    out = tmp_path / "run"
+    r = _run(["eval", "--dataset", str(blockout_dataset.root), "--method", "blbf-candidates", "-n", "1",
+              "--workers", "0", "--out", str(out), *args])
+    _one_error(r, needle)
+    assert not out.exists()  # nothing is left behind
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--limit", "-1"], "--limit"), (["--limit", "0"], "--limit"), (["--workers", "-1"], "--workers"),
+    (["--timeout", "0"], "--timeout"),
+])
+def test_cli_prepare__out_of_range_options_are_refused(args, needle):
+    _one_error(_run(["prepare", "blockout", *args]), needle)
+
+
+def test_cli__train_and_sequences_ranges_are_checked(blockout_dataset, tmp_path):
+    _one_error(_run(["sequences", str(blockout_dataset.root), "--n", "0", "--out", str(tmp_path / "s.jsonl")]),
+               "--n")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "0"]), "--steps")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--sim-mode", "kinematic",
+                     "--set", "env.sim.mode=full"]), "contradicts")
+
+
+def test_cli__out_below_a_regular_file_is_one_line(blockout_dataset, tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    _one_error(_run(["eval", "--dataset", str(blockout_dataset.root), "--method", "blbf-candidates", "-n", "1",
+                     "--workers", "0", "--out", str(f / "run")]), str(f))
+    _one_error(_run(["sequences", str(blockout_dataset.root), "--n", "1", "--out", str(f / "s.jsonl")]), str(f))
+    _one_error(_run(["prepare", "blockout", "--workers", "0", "--no-progress", "--out", str(f / "ds")]), str(f))
+
+
+def test_cli__a_full_disk_is_one_line(blockout_dataset, tmp_path, monkeypatch):
+    import packbench.datasets.sequences as sequences
+
+    def full(*_a, **_k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "s.jsonl"))
+
+    monkeypatch.setattr(sequences, "atomic_write_text", full)
+    r = _run(["sequences", str(blockout_dataset.root), "--n", "1", "--out", str(tmp_path / "s.jsonl")])
+    _one_error(r, "No space left on device")
+    assert "free some space" in r.output
+
+
+def test_cli_eval__an_empty_sequences_file_leaves_nothing_behind(blockout_dataset, tmp_path):
+    empty = tmp_path / "empty.jsonl"
+    empty.write_text("")
+    out = tmp_path / "run"
+    r = _run(["eval", "--dataset", str(blockout_dataset.root), "--method", "blbf-candidates", "--sequences",
+              str(empty), "--workers", "0", "--out", str(out)])
+    _one_error(r, "holds no sequence", "no header")
+    assert not out.exists()
+
+
+def test_cli_report__empty_or_duplicated_episode_tables_are_one_line(blockout_dataset, tmp_path):
+    run = tmp_path / "run"
+    r = _run(["eval", "--dataset", str(blockout_dataset.root), "--method", "blbf-candidates", "-n", "2",
+              "--workers", "0", "--set", "sim.mode=kinematic", "--out", str(run), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    table = (run / "episodes.csv").read_text().splitlines()
+    (run / "episodes.csv").write_text("\n".join(table + table[1:2]) + "\n")
+    _one_error(_run(["report", str(run)]), "duplicate episodes")
+    (run / "episodes.csv").write_text("")
+    _one_error(_run(["report", str(run)]), "not an episode table")
+    (run / "episodes.csv").write_text(table[0] + "\n")
+    _one_error(_run(["report", str(run)]), "no episodes")
+
+
+def test_cli_render__a_bad_size_is_one_line(tmp_path):
+    _one_error(_run(["render", str(tmp_path), "--size", "10by10"]), "WIDTHxHEIGHT")
+    _one_error(_run(["render", str(tmp_path), "--size", "0x10"]), "16..8192")
