@@ -90,6 +90,13 @@ class StableConfig:
         knife_edge_rel: the same, relative to the object's largest extent; the larger of the
             two tolerances applies (kept small so that thin objects lying flat stay stable).
         min_probability: poses whose quasi-static probability is below this are dropped.
+        axis_aligned: keep only resting faces whose outward normal is a mesh-frame axis, so
+            every pose's rotation is a signed permutation (BlockOut: a polycube resting on a
+            diagonal hull face is physically stable but is not one of the game's poses).
+        keep_knife_edges: with ``axis_aligned``, also keep an axis-aligned face on whose support
+            polygon's edge the centre of mass projects (within the knife-edge tolerance): BlockOut's
+            Z tetromino standing on its end. Such a pose is a balance point, so it is kept
+            whatever the simulator check measures, and its evidence says why.
     """
 
     coplanar_tol_rad: float = math.radians(1.0)
@@ -97,6 +104,8 @@ class StableConfig:
     knife_edge_m: float = 1e-3
     knife_edge_rel: float = 0.005
     min_probability: float = 0.0
+    axis_aligned: bool = False
+    keep_knife_edges: bool = False
 
 
 @dataclass(frozen=True)
@@ -232,6 +241,8 @@ class PrepareConfig:
 # --------------------------------------------------------------------------- environment
 #: physics modes: ``full`` is the test protocol; ``partial`` and ``kinematic`` are for training
 SIM_MODES = ("full", "partial", "kinematic")
+#: what an object that leaves the bin does (EnvConfig.fallout)
+FALLOUT_RULES = ("end", "discard")
 
 @dataclass(frozen=True)
 class SimConfig(_Checked):
@@ -262,7 +273,6 @@ class SimConfig(_Checked):
         unstable_speed: any object faster than this (m/s) marks the simulation unstable.
         unstable_energy_factor: kinetic energy above this multiple of the potential energy
             released since the drop (plus a small floor) marks the simulation unstable.
-        bounds_tol_m: an object may exceed the container by this much before it counts as out.
     """
 
     mode: str = _range("full", choices=SIM_MODES)
@@ -284,7 +294,6 @@ class SimConfig(_Checked):
     max_sim_time_s: float = _range(2.0, 0.0, lo_open=True)
     unstable_speed: float = _range(5.0, 0.0, lo_open=True)
     unstable_energy_factor: float = _range(3.0, 0.0, lo_open=True)
-    bounds_tol_m: float = _range(0.01, 0.0)
 
 
 @dataclass(frozen=True)
@@ -302,6 +311,14 @@ class EnvConfig(_Checked):
         noise_sigma: Gaussian point noise relative to the AABB diagonal (0 = none).
         buffer_size: K (1 = strictly online).
         reward_scale: w * volume(C); per-placement reward is ``reward_scale * v / volume(C)``.
+        bounds_tol_m: the container's one tolerance, metres: a candidate's top may exceed Sz by
+            this much, and an object at rest may leave the bin's box (sides, floor, top) by this
+            much before it is out. A settled layer reads a fraction of a millimetre above its
+            ideal height (collision margins, rest gaps), so an exact top test would forbid
+            exactly fitting layers (five 6 cm BlockOut layers in the 0.30 m bin).
+        fallout: what an object that ends outside the bin does: ``end`` the episode (the
+            method's text) or ``discard`` it (the reference code: removed, not counted, the
+            episode goes on).
         sim: physics settings.
     """
 
@@ -315,6 +332,8 @@ class EnvConfig(_Checked):
     noise_sigma: float = _range(0.0, 0.0)
     buffer_size: int = _range(1, 1)
     reward_scale: float = _range(10.0, 0.0, lo_open=True)
+    bounds_tol_m: float = _range(0.005, 0.0)
+    fallout: str = _range("end", choices=FALLOUT_RULES)
     sim: SimConfig = field(default_factory=SimConfig)
 
 

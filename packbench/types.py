@@ -111,12 +111,15 @@ class PoseEvidence:
         rotation_rad: angle of the relative rotation between the initial and the final pose.
         settle_time_s: simulated seconds until at rest (or the cap).
         stable: True when both are under the verification tolerances.
+        note: why a pose is kept although ``stable`` is False (a knife-edge pose admitted by
+            ``stable.keep_knife_edges``); empty otherwise.
     """
 
     drift_m: float
     rotation_rad: float
     settle_time_s: float
     stable: bool
+    note: str = ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,12 +133,15 @@ class StablePose:
             probabilities of an object's raw poses sum to 1.
         evidence: simulator verification result, or None before verification.
         merged: indices (into the raw pose list) of the poses this one represents after dedup.
+        knife_edge: the centre of mass projects onto the edge of the support polygon (a balance
+            point, not strictly stable); only produced with ``stable.keep_knife_edges``.
     """
 
     transform: np.ndarray
     probability: float
     evidence: PoseEvidence | None = None
     merged: tuple[int, ...] = ()
+    knife_edge: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -287,6 +293,9 @@ class EpisodeResult:
         placements: the committed placements in order.
         sim_mode: ``"full"``, ``"partial"`` or ``"kinematic"``.
         seed: the sequence seed.
+        fallout: the environment's rule for an object that leaves the bin (``"end"`` or
+            ``"discard"``).
+        n_discarded: objects removed from the bin under ``fallout="discard"`` (not counted).
     """
 
     method: str
@@ -299,3 +308,5 @@ class EpisodeResult:
     placements: tuple[Placement, ...] = ()
     sim_mode: str = "full"
     seed: int = -1
+    fallout: str = "end"
+    n_discarded: int = 0

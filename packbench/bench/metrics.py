@@ -43,6 +43,8 @@ EPISODE_COLUMNS: dict[str, str] = {
     "termination": "object",
     "seed": "int64",
     "sim_mode": "object",
+    "fallout": "object",
+    "n_discarded": "int64",
 }
 
 #: Columns of the table returned by :func:`summarize`, in order.
@@ -104,6 +106,8 @@ def episodes_to_frame(results: Iterable[EpisodeResult]) -> pd.DataFrame:
                 "termination": str(r.termination),
                 "seed": int(r.seed),
                 "sim_mode": str(r.sim_mode),
+                "fallout": str(r.fallout),
+                "n_discarded": int(r.n_discarded),
             }
         )
     frame = pd.DataFrame(rows, columns=list(EPISODE_COLUMNS))
@@ -114,7 +118,7 @@ def _validate(df: pd.DataFrame) -> None:
     """Raise :class:`MetricsError` unless ``df`` is a non-empty, well-formed episode table."""
     if not isinstance(df, pd.DataFrame):
         raise MetricsError(f"episode table: expected a pandas DataFrame, got {type(df).__name__}")
-    needed = [c for c in EPISODE_COLUMNS if c not in ("seed", "sim_mode")]
+    needed = [c for c in EPISODE_COLUMNS if c not in ("seed", "sim_mode", "fallout", "n_discarded")]
     missing = [c for c in needed if c not in df.columns]
     if missing:
         raise MetricsError(

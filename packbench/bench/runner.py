@@ -113,9 +113,8 @@ def run_episode(core, method, method_id: str, sequence: ItemSequence, seed: int,
             break
         t0 = time.perf_counter()
         obs = core.observe(method.action_set, with_points=getattr(method, "needs_points", False))
-        if not any(c.mask.any() for c in obs.candidates_per_item):
+        if core.state.done:  # no buffered object has a valid candidate: the bin is full
             times.append(time.perf_counter() - t0)
-            core.state.done, core.state.reason = True, "no_candidate"
             break
         slot, row = method.select(obs)
         times.append(time.perf_counter() - t0)
@@ -125,7 +124,7 @@ def run_episode(core, method, method_id: str, sequence: ItemSequence, seed: int,
         method=method_id, sequence_id=sequence.sequence_id, utility=core.utility,
         n_packed=len(core.state.placements), product_utility=core.product_utility,
         decision_times=tuple(times), termination=reason, placements=tuple(core.state.placements),
-        sim_mode=core.cfg.sim.mode, seed=seed,
+        sim_mode=core.cfg.sim.mode, seed=seed, fallout=core.cfg.fallout, n_discarded=core.state.n_discarded,
     )
 
 
@@ -172,6 +171,7 @@ def _record(res: EpisodeResult) -> dict:
         "method": res.method, "sequence_id": res.sequence_id, "utility": res.utility, "n_packed": res.n_packed,
         "product_utility": res.product_utility, "decision_times": list(res.decision_times),
         "termination": res.termination, "sim_mode": res.sim_mode, "seed": res.seed,
+        "fallout": res.fallout, "n_discarded": res.n_discarded,
         "placements": [[p.object, p.pose, p.theta, p.x, p.y, p.z] for p in res.placements],
     }
 
@@ -182,7 +182,7 @@ def record_to_result(d: dict) -> EpisodeResult:
     return EpisodeResult(d["method"], int(d["sequence_id"]), float(d["utility"]), int(d["n_packed"]),
                          float(d["product_utility"]), tuple(d["decision_times"]), d["termination"],
                          tuple(Placement(*p) for p in d.get("placements", [])), d.get("sim_mode", "full"),
-                         int(d.get("seed", -1)))
+                         int(d.get("seed", -1)), str(d.get("fallout", "end")), int(d.get("n_discarded", 0)))
 
 
 def load_episode_records(path: Path) -> list[dict]:

@@ -23,7 +23,7 @@ import multiprocessing as mp
 import re
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -203,7 +203,7 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
     # A pose that topples in the simulator is not a resting state: its quasi-static mass goes to
     # the survivors in proportion (renormalised), so kept probabilities always sum to 1.
     total = sum(p.probability for p in verified)
-    verified = [StablePose(p.transform, p.probability / total, p.evidence, p.merged) for p in verified]
+    verified = [replace(p, probability=p.probability / total) for p in verified]
     lap("verify")
 
     kept_json, _ = cache.get_or_compute(

@@ -54,7 +54,8 @@ class DatasetError(ValueError):
 
 def pose_to_entry(p: StablePose) -> dict:
     e = p.evidence
-    return {
+    extra = {"knife_edge": True} if p.knife_edge else {}  # absent (False) for every other pose
+    return extra | {
         "transform": np.round(np.asarray(p.transform, dtype=np.float64), 12).tolist(),
         "probability": round(float(p.probability), 12),
         "merged": [int(i) for i in p.merged],
@@ -65,6 +66,7 @@ def pose_to_entry(p: StablePose) -> dict:
             "rotation_rad": round(float(e.rotation_rad), 9),
             "settle_time_s": round(float(e.settle_time_s), 6),
             "stable": bool(e.stable),
+            **({"note": e.note} if e.note else {}),
         },
     }
 
@@ -77,6 +79,7 @@ def pose_from_entry(d: dict) -> StablePose:
         probability=float(d["probability"]),
         evidence=evidence,
         merged=tuple(int(i) for i in d.get("merged", ())),
+        knife_edge=bool(d.get("knife_edge", False)),
     )
 
 

@@ -54,7 +54,9 @@ __all__ = [
 #: its 4 corners (with 1.0 it collapses to a diagonal), while single-step staircase jaggies of
 #: slopes up to 1:2 (deviation 0.45) are still smoothed away.
 RDP_EPSILON = 0.7
-#: Slack added to ``dz`` and to the container-top test, metres (float32 rounding of cm steps).
+#: Slack added to ``dz``, metres (float32 rounding of cm steps). The container-top test uses the
+#: environment's ``bounds_tol_m`` instead: one tolerance for the candidate filter and the
+#: out-of-bin test.
 HEIGHT_TOL_M = 1e-6
 
 
@@ -161,7 +163,7 @@ def _rotation_grids(H: np.ndarray, maps: list[ObjectMaps], cfg: EnvConfig):
     L = np.full((R, gx, gy), np.inf, dtype=np.float32)
     XS = np.full((R, gx), -1, dtype=np.int64)
     YS = np.full((R, gy), -1, dtype=np.int64)
-    top = cfg.container.sz + HEIGHT_TOL_M
+    top = cfg.container.sz + cfg.bounds_tol_m
     for r, (m, (xs, ys)) in enumerate(zip(maps, grids)):
         if len(xs) == 0 or len(ys) == 0:
             continue

@@ -13,7 +13,14 @@ Placement model: candidate row ``(θ, lx, ly, lz)`` puts the object (in its arri
 canonical frame, then rotated by θ about z) with the FLB corner of its rotated AABB at
 ``(lx, ly, lz)``; the simulator releases it ``release_clearance_m`` higher and lets it settle.
 Success requires every object to be inside the bin (walls, floor, top Sz, with
-``bounds_tol_m``) once at rest; otherwise the episode ends with reward 0 for that step.
+``EnvConfig.bounds_tol_m``, the same tolerance the candidate filter allows over the top) once
+at rest. Otherwise, under ``fallout="end"`` (the method's text) the episode ends with reward 0
+for that step; under ``fallout="discard"`` (the reference code) the objects that left the bin
+are removed from it, are not counted, and the episode goes on.
+
+The core alone decides when an episode ends (``state.done``, ``state.reason``): at the end of
+the sequence, when no buffered object has a valid candidate (found by :meth:`PackingCore.observe`),
+or on a failed placement.
 """
 
 from __future__ import annotations
@@ -61,6 +68,8 @@ class _EpisodeState:
     placements: list[Placement] = field(default_factory=list)
     done: bool = False
     reason: str = ""
+    n_discarded: int = 0
+    packed_bodies: dict[int, tuple] = field(default_factory=dict)  # body -> (volume, AABB volume, placement)
 
 
 class PackingCore:
@@ -202,6 +211,8 @@ class PackingCore:
             cands.append(c)
             maps.append(m)
         self.timings["candidates_s"] += time.perf_counter() - t0
+        if not any(c.mask.any() for c in cands):  # the bin is full for every buffered object
+            st.done, st.reason = True, "no_candidate"
         clouds = tuple(self.canonical_cloud(it, self.cfg.n_points, self._rng) for it in st.buffer) if with_points else ()
         info = {
             "maps": maps,
@@ -245,27 +256,46 @@ class PackingCore:
             return self._end("out_of_bounds", placement, t0)
         body = self.sim.add_object(self.dataset.path(obj.parts_file), obj.volume, T, item.object)
         res = self.sim.settle(body)
-        out = self.sim.out_of_bounds(self.container, self.cfg.sim.bounds_tol_m)
+        out = self.sim.out_of_bounds(self.container, self.cfg.bounds_tol_m)
         if res.unstable:
             return self._end("unstable", placement, t0, res.steps)
-        if out:
+        if out and self.cfg.fallout == "end":
             return self._end("out_of_bounds", placement, t0, res.steps)
-        self._update_heightmap(body, maps, (int(cands.cell[row, 0]), int(cands.cell[row, 1])), lz)
-        dt = time.perf_counter() - t0
-        self.timings["physics_s"] += dt
         st.buffer.pop(slot)
+        st.packed_bodies[body] = (obj.volume, float(np.prod(maps.size)), placement)
         st.packed_volume += obj.volume
         st.packed_aabb_volume += float(np.prod(maps.size))
         st.placements.append(placement)
+        reward_volume = obj.volume - self._discard(out)
+        if out:  # a moved object changes what any ray can see
+            self.heightmap = self.sim.heightmap(self.cfg.dh)
+        else:
+            self._update_heightmap(body, maps, (int(cands.cell[row, 0]), int(cands.cell[row, 1])), lz)
+        dt = time.perf_counter() - t0
+        self.timings["physics_s"] += dt
         self._refill()
-        reward = self.cfg.reward_scale * obj.volume / self.container.volume
+        reward = self.cfg.reward_scale * reward_volume / self.container.volume
         if not st.buffer:
             st.done, st.reason = True, "sequence_end"
         return StepOutcome(reward, st.done, st.reason, placement, dt, res.steps)
 
+    def _discard(self, bodies: list[int]) -> float:
+        """``fallout="discard"``: remove ``bodies`` (out of the bin) from the world and from the
+        packed totals; returns the volume they had contributed, m^3."""
+        st, lost = self.state, 0.0
+        for b in bodies:
+            vol, aabb, placement = st.packed_bodies.pop(b)
+            st.packed_volume -= vol
+            st.packed_aabb_volume -= aabb
+            st.placements.remove(placement)
+            lost += vol
+            st.n_discarded += 1
+            self.sim.remove_object(b)
+        return lost
+
     def _inside(self, lx: float, ly: float, lz: float, size) -> bool:
         """The placed AABB lies in the container (with ``bounds_tol_m``)."""
-        tol, c = self.cfg.sim.bounds_tol_m, self.container
+        tol, c = self.cfg.bounds_tol_m, self.container
         return (lx >= -tol and ly >= -tol and lz >= -tol and lx + size[0] <= c.sx + tol
                 and ly + size[1] <= c.sy + tol and lz + size[2] <= c.sz + tol)
 

@@ -104,9 +104,7 @@ class PackingEnv(gym.Env):
         outcome = self.core.commit(slot, row, self._obs)
         if not outcome.terminated:
             self._obs = self.core.observe("candidates")
-            if not any(c.mask.any() for c in self._obs.candidates_per_item):
-                self.core.state.done, self.core.state.reason = True, "no_candidate"
-                outcome.terminated, outcome.reason = True, "no_candidate"
+            outcome.terminated, outcome.reason = self.core.state.done, self.core.state.reason
         obs = self._pack(self._obs)
         return obs, float(outcome.reward), bool(outcome.terminated), False, self._info(outcome)
 

@@ -393,10 +393,10 @@ class PackingSim:
 
         Args:
             container: the bin to test against (default: this world's).
-            tol: tolerance in metres (default ``cfg.bounds_tol_m``).
+            tol: tolerance in metres (the environment's ``bounds_tol_m``; default 0).
         """
         c = container or self.container
-        tol = self.cfg.bounds_tol_m if tol is None else tol
+        tol = 0.0 if tol is None else tol
         lo_ok, hi_ok = np.full(3, -tol), np.array(c.size) + tol
         out = []
         for body in self._bodies:

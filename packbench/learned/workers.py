@@ -144,10 +144,8 @@ class EnvWorker:
         obs = None
         if not st.done:
             o = self.core.observe("candidates", with_points=True)
-            if o.candidates.mask.any():
+            if not st.done:  # else the bin is full: the step that led here is terminal
                 obs = self._pack(o)
-            else:  # bin full: the step that led here is terminal (never bootstrap a new episode)
-                st.done, st.reason = True, "no_candidate"
         self._obs = None if st.done else self._obs
         episode = None
         if st.done:

@@ -268,4 +268,5 @@ def dedup_poses(mesh, poses: list[StablePose], cfg: DedupConfig = DedupConfig())
         members.setdefault(i if match is None else match, []).append(i)
     prob = {k: sum(poses[i].probability for i in m) for k, m in members.items()}
     kept = sorted(members, key=lambda k: (-prob[k], k))
-    return [StablePose(frames[k][0], prob[k], poses[k].evidence, tuple(sorted(members[k]))) for k in kept]
+    return [StablePose(frames[k][0], prob[k], poses[k].evidence, tuple(sorted(members[k])), poses[k].knife_edge)
+            for k in kept]

@@ -388,7 +388,9 @@ def compute_stable_poses(mesh, cfg: StableConfig = StableConfig()) -> list[Stabl
 
     Args:
         mesh: watertight ``trimesh.Trimesh``, metres (any frame).
-        cfg: merge and knife-edge tolerances, probability floor.
+        cfg: merge and knife-edge tolerances, probability floor, and the axis-aligned
+            restriction (with admitted knife edges) of pose sets such as BlockOut's. Faces left
+            out by ``axis_aligned`` give up their probability mass (the rest is renormalised).
 
     Returns:
         One :class:`StablePose` per stable merged hull face, sorted by probability descending
@@ -399,9 +401,23 @@ def compute_stable_poses(mesh, cfg: StableConfig = StableConfig()) -> list[Stabl
     Raises:
         ValueError: the mesh is empty, non-finite, not watertight or of zero volume.
     """
+    if cfg.keep_knife_edges and not cfg.axis_aligned:
+        raise ValueError("stable.keep_knife_edges needs stable.axis_aligned (it admits balance points of "
+                         "axis-aligned sets such as BlockOut only)")
     faces = resting_faces(mesh, cfg)
     prob = _sink_probabilities(faces)
-    stable = np.flatnonzero(faces.stable).tolist()
+    chosen = faces.stable.copy()
+    knife = np.zeros_like(chosen)
+    if cfg.axis_aligned:
+        axial = np.isclose(np.abs(faces.normals).max(axis=1), 1.0, atol=1e-9)
+        chosen &= axial
+        if cfg.keep_knife_edges:
+            tol = max(cfg.knife_edge_m, cfg.knife_edge_rel * diameter(mesh.convex_hull.vertices))
+            knife = axial & ~faces.stable & (faces.margins >= -tol)
+            # a balance point receives no toppled mass: only what lands on it directly
+            prob = np.where(knife, faces.own_probability, prob)
+            chosen |= knife
+    stable = np.flatnonzero(chosen).tolist()
     total = prob[stable].sum() if stable else 0.0
     if total <= 0:
         return []
@@ -410,7 +426,8 @@ def compute_stable_poses(mesh, cfg: StableConfig = StableConfig()) -> list[Stabl
     prob = prob / prob[keep].sum()
     keep.sort(key=lambda f: (-round(float(prob[f]), 12), tuple(np.round(faces.normals[f], 9))))
     hull_v = np.asarray(mesh.convex_hull.vertices)
-    return [StablePose(resting_transform(faces.normals[f], hull_v, faces.com), float(prob[f])) for f in keep]
+    return [StablePose(resting_transform(faces.normals[f], hull_v, faces.com), float(prob[f]), knife_edge=bool(knife[f]))
+            for f in keep]
 
 
 def pose_height(mesh, transform: np.ndarray) -> float:

@@ -92,7 +92,8 @@ def verify_poses(
                 drops += [_drop(sim, parts, volume, ref, _tilted(ref, axis, cfg.tilt_rad, points), 0.0, cfg)
                           for axis in (0, 1)]
             drift, angle, settle_time, stable = zip(*drops)  # the worst drop is the evidence
-            evidence = PoseEvidence(max(drift), max(angle), max(settle_time), all(stable))
+            note = KNIFE_EDGE_NOTE if pose.knife_edge and not all(stable) else ""
+            evidence = PoseEvidence(max(drift), max(angle), max(settle_time), all(stable), note)
             out.append(replace(pose, evidence=evidence))
     return out
 
@@ -135,8 +136,14 @@ def _release_transform(transform: np.ndarray, points: np.ndarray, span: float, i
     return T
 
 
+#: evidence note of a knife-edge pose that the simulator check saw topple but that is kept
+KNIFE_EDGE_NOTE = ("knife edge: the centre of mass lies over the edge of the support face, so a drop "
+                   "may topple; kept because stable.keep_knife_edges admits the balance points of an "
+                   "axis-aligned pose set (BlockOut's Z tetromino standing on its end)")
+
+
 def keep_verified(poses: Sequence[StablePose]) -> list[StablePose]:
-    """The poses whose simulator evidence says stable, in order.
+    """The poses whose simulator evidence says stable (or that are admitted knife edges), in order.
 
     Raises:
         ValueError: naming the first pose that carries no evidence (run :func:`verify_poses`
@@ -145,4 +152,4 @@ def keep_verified(poses: Sequence[StablePose]) -> list[StablePose]:
     for k, pose in enumerate(poses):
         if pose.evidence is None:
             raise ValueError(f"keep_verified: pose {k} has no simulator evidence; run verify_poses first")
-    return [pose for pose in poses if pose.evidence.stable]
+    return [pose for pose in poses if pose.evidence.stable or pose.knife_edge]

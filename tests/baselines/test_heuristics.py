@@ -192,7 +192,7 @@ def _brute_first_fit(H, maps, cfg):
         w, l = m.shape
         for x in range(nx - w + 1):
             for y in range(ny - l + 1):
-                if _brute_lz(H, m.bottom, x, y) + m.height <= cfg.container.sz + 1e-6:
+                if _brute_lz(H, m.bottom, x, y) + m.height <= cfg.container.sz + cfg.bounds_tol_m + 1e-6:
                     return r, (x, y)
     return None
 

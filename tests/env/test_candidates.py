@@ -190,7 +190,7 @@ def test_generate_candidates__sorted_masked_padded_and_never_penetrating():
             under = H[x : x + w, y : y + l][m.covered]
             assert under.shape == m.bottom[m.covered].shape  # footprint inside the bin
             assert np.all(lz + m.bottom[m.covered] >= under - 1e-6)
-            assert lz + m.height <= cfg.container.sz + 1e-6
+            assert lz + m.height <= cfg.container.sz + cfg.bounds_tol_m + 1e-6
 
 
 def test_generate_candidates__truncation_keeps_the_lowest_prefix():
@@ -224,7 +224,7 @@ def test_resolution_complete__every_feasible_position_in_order():
     expect = set()
     for r, m in enumerate(maps):
         lz = landing_heights(H, m.bottom)
-        for x, y in zip(*np.nonzero(lz + m.height <= cfg.container.sz + 1e-6)):
+        for x, y in zip(*np.nonzero(lz + m.height <= cfg.container.sz + cfg.bounds_tol_m + 1e-6)):
             expect.add((r, int(x), int(y), float(lz[x, y])))
     got = {(int(r), x, y, float(z)) for r, (x, y), z in zip(rc.rot_index, rc.cell.tolist(), rc.actions[:, 3])}
     assert got == expect and rc.n_valid == len(rc.actions) == len(expect) and rc.mask.all()

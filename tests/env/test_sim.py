@@ -100,8 +100,8 @@ def test_sim__out_of_bounds_flags_overhang_outside_and_above():
         overhang = add_box(sim, (CUBE,) * 3, sx - 0.01, 0.1, 0.2)  # 2 cm beyond the wall
         outside = add_box(sim, (CUBE,) * 3, sx + 0.1, 0.1, CUBE / 2)
         above = add_box(sim, (CUBE,) * 3, 0.2, 0.2, 0.29)  # top at 0.32 > 0.30 + 0.01
-        assert sim.out_of_bounds() == [overhang, outside, above]
-        assert inside not in sim.out_of_bounds(tol=0.0) and flush not in sim.out_of_bounds()
+        assert sim.out_of_bounds(tol=0.01) == [overhang, outside, above]
+        assert inside not in sim.out_of_bounds(tol=0.0) and flush not in sim.out_of_bounds(tol=0.005)
 
 
 def test_sim__tall_box_sticking_out_of_the_bin_is_out_of_bounds_after_settling():

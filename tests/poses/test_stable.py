@@ -199,3 +199,25 @@ def test_pose_height__box_heights_are_its_extents():
     box = trimesh.creation.box([0.2, 0.1, 0.05])
     heights = sorted(round(pose_height(box, p.transform), 9) for p in compute_stable_poses(box))
     assert heights == [0.05, 0.05, 0.1, 0.1, 0.2, 0.2]
+
+
+def test_compute_stable_poses__axis_aligned_keeps_signed_permutations_and_admits_knife_edges():
+    import trimesh
+
+    from packbench.datasets.procedural import blockout_pieces
+
+    pieces = {s.name: trimesh.Trimesh(s.vertices, s.faces) for s in blockout_pieces(0.059)}
+    loose = compute_stable_poses(pieces["t4"], StableConfig())
+    aligned = compute_stable_poses(pieces["t4"], StableConfig(axis_aligned=True))
+    assert len(loose) == 8 and len(aligned) == 6  # two tilted hull faces of the T are left out
+    for p in aligned:
+        r = p.transform[:3, :3]
+        assert np.allclose(np.abs(r), np.round(np.abs(r))) and np.allclose(np.abs(r).sum(0), 1)
+    assert sum(p.probability for p in aligned) == pytest.approx(1.0)
+    z = compute_stable_poses(pieces["z4"], StableConfig(axis_aligned=True, keep_knife_edges=True))
+    ends = [p for p in z if p.knife_edge]
+    assert len(z) == 6 and len(ends) == 2  # the Z standing on either end: its COM over the edge
+    for p in ends:  # standing: the piece's long axis (x) is vertical
+        assert abs(p.transform[2, 0]) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="needs stable.axis_aligned"):
+        compute_stable_poses(pieces["z4"], StableConfig(keep_knife_edges=True))
