@@ -28,4 +28,6 @@ for _name, _cls, _desc in (
     methods.register(f"{_name}-v0", f"{_H}:{_cls}", f"{_desc} (resolution-complete set)", action_set="complete")
     methods.register(f"{_name}-candidates-v0", f"{_H}:{_cls}", f"{_desc} (SPEC §3 candidates)",
                      action_set="candidates")
+methods.register("surface-candidates-v0", "packbench.baselines.surface:SurfaceEval",
+                 "tuned surface evaluation, weights per dataset (SPEC §3 candidates)", action_set="candidates")
 methods.register("ours-v0", "packbench.learned.policy:LearnedPolicy", "candidate-Q policy (SPEC §4)")

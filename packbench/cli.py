@@ -268,6 +268,40 @@ def train(dataset, hours, steps, workers, backend, sim_mode, out, resume, init_f
         click.echo(f"exported {pt} and {js}")
 
 
+# --------------------------------------------------------------------------- tune
+@main.command()
+@click.option("--dataset", default="blockout", show_default=True, help="Prepared dataset name or folder.")
+@click.option("--population", type=_POS_INT, default=20, show_default=True, help="Weight vectors per iteration.")
+@click.option("--iterations", type=_POS_INT, default=10, show_default=True, help="Cross-entropy iterations.")
+@click.option("--episodes", type=_POS_INT, default=12, show_default=True,
+              help="Training sequences each weight vector plays per iteration.")
+@click.option("--sim-mode", type=click.Choice(["kinematic", "partial", "full"]), default="kinematic", show_default=True,
+              help="Physics of the tuning episodes (kinematic where it matches full physics, as on BlockOut).")
+@click.option("--workers", type=_NONNEG_INT, default=2, show_default=True, help="Worker processes (0 = in-process).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override an EnvConfig field, e.g. --set dg=1.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Weights file (default: <data root>/tuned/surface-<dataset>.json, which eval then uses).")
+def tune(dataset, population, iterations, episodes, sim_mode, workers, seed, sets, out):
+    """Tune the surface evaluation (`surface-candidates`) for a dataset by the cross-entropy
+    method, on its training sequences only. Resumes an interrupted run."""
+    from packbench.bench.tune import TuneConfig, tune_surface
+    from packbench.config import ConfigError
+    from packbench.datasets.store import DatasetError, load_dataset
+    from packbench.paths import data_root
+
+    try:
+        cfg = TuneConfig(dataset=dataset, population=population, iterations=iterations, episodes=episodes,
+                         sim_mode=sim_mode, workers=workers, seed=seed, env=parse_sets(sets))
+        out = out or data_root() / "tuned" / f"surface-{load_dataset(dataset).name}.json"
+        result = tune_surface(cfg, out)
+    except (ConfigError, DatasetError, ValueError) as exc:
+        fail(str(exc))
+    hist = result["meta"]["history"]
+    click.echo(f"wrote {out}: weights {dict(zip(result['features'], (round(w, 4) for w in result['weights'])))}, "
+               f"reach {result['reach']} cells; last iteration's mean member {hist[-1]['mean_member']:.4f}")
+
+
 # --------------------------------------------------------------------------- report / render
 @main.command()
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))

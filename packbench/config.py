@@ -27,6 +27,9 @@ __all__ = [
     "SimConfig",
     "EnvConfig",
     "SIM_MODES",
+    "FALLOUT_RULES",
+    "RangeChecked",
+    "bounded",
     "to_dict",
     "from_dict",
     "config_hash",
@@ -40,9 +43,9 @@ class ConfigError(ValueError):
     """A configuration value or recipe key is invalid."""
 
 
-def _range(default: Any, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+def bounded(default: Any, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
            choices: tuple | None = None) -> Any:
-    """A dataclass field whose value :class:`_Checked` range-checks on construction.
+    """A dataclass field whose value :class:`RangeChecked` range-checks on construction.
 
     ``lo`` / ``hi`` bound the value (``lo`` exclusive with ``lo_open``); ``choices`` lists the
     allowed values of a mode string.
@@ -50,7 +53,7 @@ def _range(default: Any, lo: float | None = None, hi: float | None = None, *, lo
     return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices})
 
 
-class _Checked:
+class RangeChecked:
     """Mixin: every field declared with :func:`_range` is checked when the config is built,
     so an impossible value (``dg=0``, ``buffer_size=-2``) is refused where it enters, whether
     from the CLI, a recipe or Python, instead of producing a meaningless number later."""
@@ -245,7 +248,7 @@ SIM_MODES = ("full", "partial", "kinematic")
 FALLOUT_RULES = ("end", "discard")
 
 @dataclass(frozen=True)
-class SimConfig(_Checked):
+class SimConfig(RangeChecked):
     """PyBullet settings (see :mod:`packbench.env.sim` for the measurements behind them).
 
     Attributes:
@@ -275,29 +278,29 @@ class SimConfig(_Checked):
             released since the drop (plus a small floor) marks the simulation unstable.
     """
 
-    mode: str = _range("full", choices=SIM_MODES)
-    time_step_s: float = _range(1.0 / 240.0, 0.0, lo_open=True)
-    friction: float = _range(0.7, 0.0)
-    restitution: float = _range(0.0, 0.0, 1.0)
-    density_kg_m3: float = _range(500.0, 0.0, lo_open=True)
-    world_scale: float = _range(10.0, 0.0, lo_open=True)
-    collision_margin_m: float = _range(1e-4, 0.0)
-    solver_iterations: int = _range(50, 1)
-    contact_erp: float = _range(0.2, 0.0, 1.0, lo_open=True)
+    mode: str = bounded("full", choices=SIM_MODES)
+    time_step_s: float = bounded(1.0 / 240.0, 0.0, lo_open=True)
+    friction: float = bounded(0.7, 0.0)
+    restitution: float = bounded(0.0, 0.0, 1.0)
+    density_kg_m3: float = bounded(500.0, 0.0, lo_open=True)
+    world_scale: float = bounded(10.0, 0.0, lo_open=True)
+    collision_margin_m: float = bounded(1e-4, 0.0)
+    solver_iterations: int = bounded(50, 1)
+    contact_erp: float = bounded(0.2, 0.0, 1.0, lo_open=True)
     friction_anchor: bool = True
-    release_clearance_m: float = _range(0.002, 0.0)
-    linear_speed_tol: float = _range(0.01, 0.0, lo_open=True)
-    angular_speed_tol: float = _range(0.2, 0.0, lo_open=True)
-    check_every: int = _range(6, 1)
-    rest_checks: int = _range(2, 1)
-    min_sim_time_s: float = _range(0.05, 0.0)
-    max_sim_time_s: float = _range(2.0, 0.0, lo_open=True)
-    unstable_speed: float = _range(5.0, 0.0, lo_open=True)
-    unstable_energy_factor: float = _range(3.0, 0.0, lo_open=True)
+    release_clearance_m: float = bounded(0.002, 0.0)
+    linear_speed_tol: float = bounded(0.01, 0.0, lo_open=True)
+    angular_speed_tol: float = bounded(0.2, 0.0, lo_open=True)
+    check_every: int = bounded(6, 1)
+    rest_checks: int = bounded(2, 1)
+    min_sim_time_s: float = bounded(0.05, 0.0)
+    max_sim_time_s: float = bounded(2.0, 0.0, lo_open=True)
+    unstable_speed: float = bounded(5.0, 0.0, lo_open=True)
+    unstable_energy_factor: float = bounded(3.0, 0.0, lo_open=True)
 
 
 @dataclass(frozen=True)
-class EnvConfig(_Checked):
+class EnvConfig(RangeChecked):
     """The packing environment (SPEC §1-§3).
 
     Attributes:
@@ -323,17 +326,17 @@ class EnvConfig(_Checked):
     """
 
     container: Container = field(default_factory=Container)
-    dh: float = _range(0.01, 0.0, lo_open=True)
-    dg: int = _range(2, 1)
-    dz: float = _range(0.01, 0.0)
-    dtheta: float = _range(math.pi / 4, 0.0, 2 * math.pi, lo_open=True)
-    n_candidates: int = _range(500, 1)
-    n_points: int = _range(1024, 1)
-    noise_sigma: float = _range(0.0, 0.0)
-    buffer_size: int = _range(1, 1)
-    reward_scale: float = _range(10.0, 0.0, lo_open=True)
-    bounds_tol_m: float = _range(0.005, 0.0)
-    fallout: str = _range("end", choices=FALLOUT_RULES)
+    dh: float = bounded(0.01, 0.0, lo_open=True)
+    dg: int = bounded(2, 1)
+    dz: float = bounded(0.01, 0.0)
+    dtheta: float = bounded(math.pi / 4, 0.0, 2 * math.pi, lo_open=True)
+    n_candidates: int = bounded(500, 1)
+    n_points: int = bounded(1024, 1)
+    noise_sigma: float = bounded(0.0, 0.0)
+    buffer_size: int = bounded(1, 1)
+    reward_scale: float = bounded(10.0, 0.0, lo_open=True)
+    bounds_tol_m: float = bounded(0.005, 0.0)
+    fallout: str = bounded("end", choices=FALLOUT_RULES)
     sim: SimConfig = field(default_factory=SimConfig)
 
 

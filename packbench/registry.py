@@ -101,10 +101,21 @@ class Registry:
         known = ", ".join(self.ids()) or "(none)"
         raise RegistryError(f"unknown {self.kind} {id_!r}; known: {known}")
 
-    def make(self, id_: str, **kwargs: Any) -> Any:
-        """Instantiate an entry; ``kwargs`` override the registered defaults."""
+    def make(self, id_: str, *, dataset: str | None = None, **kwargs: Any) -> Any:
+        """Instantiate an entry; ``kwargs`` override the registered defaults.
+
+        An entry point with a ``for_dataset(dataset, **kwargs)`` constructor (a method whose
+        parameters are tuned per dataset) is built through it, and then needs ``dataset`` (the
+        dataset's manifest name); other entries ignore ``dataset``.
+        """
         spec = self.spec(id_)
-        return spec.load()(**{**spec.kwargs, **kwargs})
+        factory = spec.load()
+        merged = {**spec.kwargs, **kwargs}
+        if hasattr(factory, "for_dataset"):
+            if dataset is None:
+                raise RegistryError(f"{self.kind} {spec.id!r} is tuned per dataset: name the dataset")
+            return factory.for_dataset(dataset, **merged)
+        return factory(**merged)
 
     def ids(self) -> list[str]:
         self._builtins()

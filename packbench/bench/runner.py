@@ -142,8 +142,12 @@ def _init_worker(dataset: str, env_overrides: dict) -> None:
     _WORKER.update(core=PackingCore(ds, env_config_for(ds, env_overrides)), methods={})
 
 
-def make_method(method_id: str, order: str | None, checkpoint: str | None, env_cfg=None):
-    """Instantiate a registered method (with an ordering policy for buffered heuristics)."""
+def make_method(method_id: str, order: str | None, checkpoint: str | None, env_cfg=None, dataset: str | None = None):
+    """Instantiate a registered method (with an ordering policy for buffered heuristics).
+
+    ``dataset`` (the dataset's manifest name) reaches methods whose parameters are tuned per
+    dataset (see :meth:`packbench.registry.Registry.make`).
+    """
     from packbench.baselines.ordering import make_order
     from packbench.registry import methods
 
@@ -153,7 +157,7 @@ def make_method(method_id: str, order: str | None, checkpoint: str | None, env_c
         kwargs.update(checkpoint=checkpoint, env_config=env_cfg)
     else:
         kwargs["order"] = make_order(order)
-    return methods.make(method_id, **kwargs)
+    return methods.make(method_id, dataset=dataset, **kwargs)
 
 
 def _episode_task(method_id: str, order: str | None, checkpoint: str | None, seq_json: dict, seed: int,
@@ -161,7 +165,7 @@ def _episode_task(method_id: str, order: str | None, checkpoint: str | None, seq
     core = _WORKER["core"]
     key = (method_id, order, checkpoint)
     if key not in _WORKER["methods"]:
-        _WORKER["methods"][key] = make_method(method_id, order, checkpoint, core.cfg)
+        _WORKER["methods"][key] = make_method(method_id, order, checkpoint, core.cfg, core.dataset.name)
     res = run_episode(core, _WORKER["methods"][key], method_id, ItemSequence.from_json(seq_json), seed, timeout_s)
     return _record(res)
 
@@ -392,7 +396,7 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     method_ids = [registry.spec(m).id for m in cfg.methods]
     # construct once in the parent: a bad checkpoint fails before any work, and the setup guard
     # records the weights these very objects load
-    built = {m: make_method(m, cfg.order, cfg.checkpoint, env_cfg) for m in method_ids}
+    built = {m: make_method(m, cfg.order, cfg.checkpoint, env_cfg, ds.name) for m in method_ids}
     given = _given_test_set(cfg, ds)  # read before anything is written: a bad file leaves no folder
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder; give --out a folder")

@@ -1,0 +1,247 @@
+"""A tuned surface evaluation: the one-step heuristic whose weights are learned per dataset.
+
+Every candidate is scored by a weighted sum of features of the container heightmap *after* the
+placement (lower is better), the way well-tuned Tetris evaluators are built: HM's increase of
+the summed heightmap plus seven terms that see what HM cannot — trapped gaps under the object,
+contact with walls and neighbours, ruggedness, pits, and space no object of the dataset can
+reach. With the weight vector ``(1, 0, ..., 0)`` it is HM. The weights are tuned by the
+cross-entropy method on training sequences only (:mod:`packbench.bench.tune`,
+``packbench tune --dataset D``) and shipped per dataset; a dataset without tuned weights is
+refused, never scored with defaults.
+
+Features (``H`` the heightmap before, ``H'`` after; volumes as fractions of the container
+volume, heights as fractions of ``Sz``; all computed on the SPEC §3 placement model, i.e. the
+object lands at ``lz`` and does not move):
+
+* ``hm``: ``Σ (H' − H)``, the volume added as seen from the top (HM's score);
+* ``landing``: the landing height ``lz``;
+* ``max_height``: ``max H'``;
+* ``buried``: the volume trapped between the object's bottom and ``H`` under its footprint;
+* ``contact``: the fraction of the object's side area (per footprint-boundary cell face,
+  ``top − bottom`` high) that touches a wall or a neighbouring column (enter with a negative
+  weight to reward it);
+* ``bumpiness``: the change of ``Σ |H'(c) − H'(c')|`` over 4-neighbouring cells;
+* ``wells``: the volume of one-cell pits of ``H'`` (cells below all four neighbours; a wall counts
+  as high);
+* ``dead_space``: the volume under ``C(c) = min over the r x r windows that contain c of the
+  window's max of H'``, minus ``H'``: space that an object of footprint r x r cells (``reach``,
+  the dataset's smallest footprint) can never fill.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from packbench.baselines.base import OrderPolicy, ScoredMethod
+from packbench.types import Candidates, Observation
+
+__all__ = ["FEATURES", "SurfaceWeights", "surface_features", "SurfaceEval", "weights_path", "shipped_weights_dir"]
+
+#: the feature names, in the order of a weight vector
+FEATURES = ("hm", "landing", "max_height", "buried", "contact", "bumpiness", "wells", "dead_space")
+_FORMAT = "packbench-surface-weights"
+
+
+@dataclass(frozen=True)
+class SurfaceWeights:
+    """Tuned weights of :class:`SurfaceEval` for one dataset.
+
+    Attributes:
+        weights: one float per :data:`FEATURES` entry.
+        reach: footprint side in cells of the ``dead_space`` feature (>= 1).
+        dataset: the dataset they were tuned on (name); ``meta``: how (tuning record).
+    """
+
+    weights: tuple[float, ...]
+    reach: int
+    dataset: str = ""
+    meta: dict | None = None
+
+    def __post_init__(self) -> None:
+        if len(self.weights) != len(FEATURES) or not all(np.isfinite(self.weights)):
+            raise ValueError(f"SurfaceWeights: need {len(FEATURES)} finite weights ({', '.join(FEATURES)}), "
+                             f"got {self.weights!r}")
+        if int(self.reach) < 1:
+            raise ValueError(f"SurfaceWeights.reach: need >= 1 cell, got {self.reach!r}")
+
+    def to_json(self) -> dict:
+        return {"format": _FORMAT, "features": list(FEATURES), "weights": [float(w) for w in self.weights],
+                "reach": int(self.reach), "dataset": self.dataset, "meta": self.meta or {}}
+
+    @classmethod
+    def read(cls, path: str | Path) -> "SurfaceWeights":
+        """Read a weights file, naming it in every error."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: cannot read surface weights ({exc})") from exc
+        if not isinstance(d, dict) or d.get("format") != _FORMAT:
+            raise ValueError(f"{path}: not a {_FORMAT} file")
+        if list(d.get("features", [])) != list(FEATURES):
+            raise ValueError(f"{path}: features {d.get('features')} differ from this packbench's {list(FEATURES)}")
+        try:
+            return cls(tuple(float(w) for w in d["weights"]), int(d["reach"]), str(d.get("dataset", "")),
+                       dict(d.get("meta") or {}))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: malformed surface weights ({exc})") from exc
+
+    def identity(self) -> str:
+        """Hash of what the scores depend on (weights and reach), for run-folder setup guards."""
+        blob = json.dumps([[round(float(w), 12) for w in self.weights], int(self.reach)]).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def shipped_weights_dir() -> Path:
+    """The package's folder of tuned weights, ``packbench/baselines/weights``."""
+    return Path(__file__).resolve().parent / "weights"
+
+
+def weights_path(dataset: str) -> Path:
+    """Where the weights for the dataset named ``dataset`` (its manifest name) are looked up: a file tuned under the data root
+    (``<data root>/tuned/surface-<dataset>.json``, written by ``packbench tune``) if present,
+    else the shipped ``packbench/baselines/weights/surface-<dataset>.json``."""
+    from packbench.paths import data_root
+
+    own = data_root() / "tuned" / f"surface-{dataset}.json"
+    return own if own.exists() else shipped_weights_dir() / f"surface-{dataset}.json"
+
+
+def _after(H: np.ndarray, maps, rows: np.ndarray, cands: Candidates) -> tuple[np.ndarray, np.ndarray]:
+    """(n, nx, ny) heightmaps after placing each row of one rotation, and (n,) ``lz``."""
+    x, y = cands.cell[rows, 0].astype(np.int64), cands.cell[rows, 1].astype(np.int64)
+    lz = cands.actions[rows, 3].astype(np.float64)
+    Hp = np.repeat(H[None], len(rows), axis=0)
+    k = np.arange(len(rows))
+    for i, j in zip(*np.nonzero(np.isfinite(maps.top))):
+        Hp[k, x + i, y + j] = np.maximum(Hp[k, x + i, y + j], lz + float(maps.top[i, j]))
+    return Hp, lz
+
+
+def _contact(H: np.ndarray, maps, rows: np.ndarray, cands: Candidates) -> np.ndarray:
+    """(n,) fraction of the object's side area touching a wall or a neighbouring column."""
+    nx, ny = H.shape
+    cov = maps.covered
+    x, y = cands.cell[rows, 0].astype(np.int64), cands.cell[rows, 1].astype(np.int64)
+    lz = cands.actions[rows, 3].astype(np.float64)
+    touch, total = np.zeros(len(rows)), 0.0
+    w, l = cov.shape
+    for i, j in zip(*np.nonzero(cov)):
+        lo, hi = float(maps.bottom[i, j]), float(maps.top[i, j])
+        side = max(hi - lo, 0.0)
+        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            a, b = i + di, j + dj
+            if 0 <= a < w and 0 <= b < l and cov[a, b]:
+                continue  # an inner face of the footprint
+            total += side
+            gx, gy = x + a, y + b
+            wall = (gx < 0) | (gx >= nx) | (gy < 0) | (gy >= ny)
+            hn = np.where(wall, np.inf, H[np.clip(gx, 0, nx - 1), np.clip(gy, 0, ny - 1)])
+            touch += np.clip(hn - (lz + lo), 0.0, side)
+    return touch / total if total > 0 else touch
+
+
+def _bumpiness(Hs: np.ndarray) -> np.ndarray:
+    return np.abs(np.diff(Hs, axis=-2)).sum(axis=(-2, -1)) + np.abs(np.diff(Hs, axis=-1)).sum(axis=(-2, -1))
+
+
+def _wells(Hs: np.ndarray) -> np.ndarray:
+    """Σ depth of one-cell pits (metres x cells); outside the bin counts as infinitely high."""
+    P = np.pad(Hs, [(0, 0), (1, 1), (1, 1)], constant_values=np.inf)
+    low = np.minimum(np.minimum(P[:, :-2, 1:-1], P[:, 2:, 1:-1]), np.minimum(P[:, 1:-1, :-2], P[:, 1:-1, 2:]))
+    return np.clip(low - Hs, 0.0, None).sum(axis=(-2, -1))
+
+
+def _dead_space(Hs: np.ndarray, reach: int, sz: float) -> np.ndarray:
+    """Σ over cells of ``min(C, Sz) − H'`` (metres x cells), C as in the module docstring."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    n, nx, ny = Hs.shape
+    r = int(min(reach, nx, ny))
+    W = sliding_window_view(Hs, (r, r), axis=(1, 2)).max(axis=(-2, -1))  # (n, nx-r+1, ny-r+1)
+    Wp = np.pad(W, [(0, 0), (r - 1, r - 1), (r - 1, r - 1)], constant_values=np.inf)
+    C = sliding_window_view(Wp, (r, r), axis=(1, 2)).min(axis=(-2, -1))  # (n, nx, ny)
+    return np.clip(np.minimum(C, sz) - Hs, 0.0, None).sum(axis=(-2, -1))
+
+
+def surface_features(H: np.ndarray, maps: list, cands: Candidates, container, dh: float, reach: int) -> np.ndarray:
+    """(N, len(FEATURES)) features of every candidate row (masked rows are NaN).
+
+    Args:
+        H: (nx, ny) container heightmap, metres.
+        maps: the slot's :class:`~packbench.env.heightmap.ObjectMaps`, by rotation index.
+        cands: the slot's candidate set.
+        container: the bin (``sz`` and ``volume`` normalise the features).
+        dh: cell size, metres.
+        reach: footprint side (cells) of the ``dead_space`` feature.
+    """
+    H = np.asarray(H, np.float64)
+    out = np.full((len(cands.mask), len(FEATURES)), np.nan)
+    cell_vol = dh * dh / container.volume
+    base_b, base_w, base_d = _bumpiness(H[None])[0], _wells(H[None])[0], _dead_space(H[None], reach, container.sz)[0]
+    for r in np.unique(cands.rot_index[cands.mask]):
+        m = maps[int(r)]
+        rows = np.flatnonzero(cands.mask & (cands.rot_index == r))
+        Hp, lz = _after(H, m, rows, cands)
+        x, y = cands.cell[rows, 0].astype(np.int64), cands.cell[rows, 1].astype(np.int64)
+        buried = np.zeros(len(rows))
+        for i, j in zip(*np.nonzero(m.covered)):
+            buried += np.maximum(0.0, lz + float(m.bottom[i, j]) - H[x + i, y + j])
+        out[rows] = np.stack([
+            (Hp.sum(axis=(1, 2)) - H.sum()) * cell_vol,
+            lz / container.sz,
+            Hp.max(axis=(1, 2)) / container.sz,
+            buried * cell_vol,
+            _contact(H, m, rows, cands),
+            (_bumpiness(Hp) - base_b) / container.sz,
+            (_wells(Hp) - base_w) * cell_vol,
+            (_dead_space(Hp, reach, container.sz) - base_d) * cell_vol,
+        ], axis=1)
+    return out
+
+
+class SurfaceEval(ScoredMethod):
+    """One-step argmin of the tuned surface evaluation (see the module docstring).
+
+    Args:
+        weights: tuned :class:`SurfaceWeights` (one per dataset).
+        action_set: ``candidates`` (the SPEC §3 set; the default) or ``complete``.
+        order: buffer ordering policy, as for every scored heuristic.
+    """
+
+    name = "surface"
+    action_set = "candidates"
+
+    def __init__(self, weights: SurfaceWeights, action_set: str | None = None, order: OrderPolicy | None = None):
+        super().__init__(action_set=action_set, order=order)
+        self.weights = weights
+        self._w = np.asarray(weights.weights, np.float64)
+
+    @classmethod
+    def for_dataset(cls, dataset: str, **kwargs) -> "SurfaceEval":
+        """The method with the tuned weights of ``dataset`` (see :func:`weights_path`).
+
+        Raises:
+            ValueError: no weights were tuned for the dataset; the message says how to tune them.
+        """
+        path = weights_path(dataset)
+        if not path.exists():
+            raise ValueError(f"surface: no tuned weights for dataset {dataset!r} (looked for {path}); tune them on "
+                             f"its training sequences with `packbench tune --dataset {dataset}`")
+        method = cls(SurfaceWeights.read(path), **kwargs)
+        method.weights_file = str(path)
+        return method
+
+    def weights_identity(self) -> str:
+        return self.weights.identity()
+
+    def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        f = surface_features(obs.heightmap, obs.info["maps"][slot], cands, obs.info["container"], obs.info["dh"],
+                             self.weights.reach)
+        s = f @ self._w
+        return np.where(np.isfinite(s), s, np.inf)
