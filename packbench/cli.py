@@ -116,6 +116,22 @@ def datasets_info(name_or_path, as_json):
         click.echo(f"rejected: {r['name']}: {r['reason']}")
 
 
+@datasets.command("verify")
+@click.argument("name_or_path")
+def datasets_verify(name_or_path):
+    """Check a whole prepared build: file digests, every mesh/parts/points file parses with sane
+    shapes and finite values, poses are rigid, volumes match the meshes. One line per problem;
+    exit 0 when clean, 2 otherwise."""
+    from packbench.datasets.verify import verify_dataset
+
+    root, problems, n = verify_dataset(name_or_path)
+    for line in problems:
+        click.echo(line)
+    if problems:
+        fail(f"{root}: {len(problems)} problem(s) found in {n} object(s)")
+    click.echo(f"ok: {root}: {n} object(s), every check passed")
+
+
 @datasets.command("list")
 def datasets_list():
     """Built-in recipes and the datasets prepared under the data root."""

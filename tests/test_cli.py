@@ -77,3 +77,26 @@ def test_cli__checkpoint_takes_a_stem_and_names_a_missing_one(tmp_path, blockout
     r = runner.invoke(main, ["eval", "--dataset", str(blockout_dataset.root), "--method", "ours", "--checkpoint",
                              str(tmp_path / "ck"), "-n", "1", "--out", str(tmp_path / "run"), "--workers", "0"])
     assert r.exit_code == 2 and "ck.json: not a" in r.output
+
+
+def test_cli__datasets_verify_exit_codes(blockout_dataset, tmp_path):
+    import shutil
+
+    runner = CliRunner()
+    r = runner.invoke(main, ["datasets", "verify", str(blockout_dataset.root)])
+    assert r.exit_code == 0 and r.output.strip() == f"ok: {blockout_dataset.root}: 8 object(s), every check passed"
+    bad = tmp_path / "bad"
+    shutil.copytree(blockout_dataset.root, bad)
+    (bad / "parts" / "l4.obj").write_text("v 0 0\n")
+    m = json.loads((bad / "manifest.json").read_text())
+    m["objects"][0]["volume_m3"] *= 10
+    (bad / "manifest.json").write_text(json.dumps(m))
+    r = runner.invoke(main, ["datasets", "verify", str(bad)])
+    lines = r.output.strip().splitlines()
+    assert r.exit_code == 2 and lines[-1] == f"error: {bad}: 4 problem(s) found in 8 object(s)"
+    assert lines[0].startswith(f"{bad}/manifest.json: its entries no longer match the content hash")
+    assert sum(line.startswith(f"{bad}/parts/l4.obj: ") for line in lines) == 2
+    r = runner.invoke(main, ["datasets", "info", str(bad)])
+    assert r.exit_code == 2 and "manifest.json: its entries no longer match" in r.output
+    r = runner.invoke(main, ["datasets", "verify", str(tmp_path / "none")])
+    assert r.exit_code == 2 and "no dataset manifest" in r.output

@@ -320,7 +320,7 @@ def prepare_dataset(
         if use_cache and rec_path.exists():
             try:
                 rec = json.loads(rec_path.read_text())
-                if rec.get("key") == okey and _files_present(out, rec):
+                if rec.get("key") == okey and _files_intact(out, rec, rec_path):
                     records[nm] = rec
                     continue
             except json.JSONDecodeError:
@@ -337,7 +337,7 @@ def prepare_dataset(
             atomic_write_json(work / f"{nm}.rejected.json", rejected[nm])
             log(f"rejected {nm}: {result.reason}")
         else:
-            records[nm] = result
+            records[nm] = _with_digests(out, result)
             atomic_write_json(work / f"{nm}.json", result)
         bar.update(1)
 
@@ -375,9 +375,37 @@ def _prepare_task(shape: Shape, cfg_d: dict, out: str, cache_dir: str | None, ok
     return result
 
 
-def _files_present(out: Path, rec: dict) -> bool:
+def _with_digests(out: Path, rec: dict) -> dict:
+    """``rec`` with its entry's ``files_sha256``: the digests of the files its object just wrote."""
+    from packbench.datasets.store import file_digests
+
+    rec["entry"]["files_sha256"] = file_digests(out, rec["entry"])
+    return rec
+
+
+def _files_intact(out: Path, rec: dict, rec_path: Path) -> bool:
+    """Whether a finished-object record can be reused: its files exist and still have the digests
+    it recorded, so a re-run rebuilds an object whose file was truncated or edited.
+
+    A record from before digests were recorded adopts those of the files as they are now and is
+    rewritten with them, so upgrading an unchanged build recomputes nothing and a later change to
+    its files is caught like any other.
+    """
+    from packbench.datasets.store import FILE_ROLES, file_digests
+
     e = rec.get("entry", {})
-    return all((out / e.get(k, "\0")).exists() for k in ("mesh", "parts", "points"))
+    if not all(isinstance(e.get(k), str) and (out / e[k]).is_file() for k in FILE_ROLES):
+        return False
+    recorded = e.get("files_sha256")
+    try:
+        now = file_digests(out, e)
+    except OSError:
+        return False
+    if recorded is None:
+        e["files_sha256"] = now
+        atomic_write_json(rec_path, rec)
+        return True
+    return recorded == now
 
 
 #: libraries whose version can change a prepared dataset's geometry, poses or physics checks
@@ -401,7 +429,8 @@ def _software_versions() -> dict:
 
 def _write_manifest(out: Path, name: str, cfg_d: dict, chash: str, sources: list, env_hints: dict,
                     entries: list, rejected: list, report: PrepareReport) -> None:
-    from packbench.datasets.store import SCHEMA_VERSION
+    """Write ``manifest.json`` with its ``content_hash`` (entries must carry ``files_sha256``)."""
+    from packbench.datasets.store import SCHEMA_VERSION, manifest_content_hash
 
     manifest = {
         "schema_version": SCHEMA_VERSION,
@@ -413,6 +442,7 @@ def _write_manifest(out: Path, name: str, cfg_d: dict, chash: str, sources: list
         [cfg_d["container"][k] for k in ("sx", "sy", "sz")],
         "config": cfg_d,
         "config_hash": chash,
+        "content_hash": "",  # set below, from the rest
         "sources": sources,
         "env_hints": env_hints,
         "software": _software_versions(),
@@ -422,4 +452,6 @@ def _write_manifest(out: Path, name: str, cfg_d: dict, chash: str, sources: list
         "objects": entries,
         "rejected": rejected,
     }
+    # Hashed as the JSON will hold it (a JSON round trip), so load_dataset recomputes the same value.
+    manifest["content_hash"] = manifest_content_hash(json.loads(json.dumps(manifest)))
     atomic_write_json(out / "manifest.json", manifest)

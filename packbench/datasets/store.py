@@ -13,16 +13,26 @@ A prepared dataset is a folder::
 Per-object entry (``manifest["objects"][k]``)::
 
     name, category, volume_m3, extents_m [3], n_hulls, mesh, parts, points (relative paths),
+    files_sha256 {mesh, parts, points: SHA-256 hex of the file's bytes},
     source {...}, licence, scale, qa {...}, n_raw_poses, n_verified_poses,
     poses: [{transform: 4x4 (mesh frame -> canonical resting frame, FLB at origin),
              probability, merged: [raw pose indices], evidence: {drift_m, rotation_rad,
              settle_time_s, stable}}]
+
+Integrity: ``manifest["content_hash"]`` (see :func:`manifest_content_hash`) covers everything
+episodes depend on: the container, the environment hints and every object's name, category,
+volume, kept poses and file paths with their digests. :func:`load_dataset` recomputes it and
+every file digest, and refuses a dataset whose manifest entries or files changed after
+``packbench prepare`` (an accidental edit, a truncated copy), naming the file. This guards
+against accidents, not against someone who rewrites the recorded hashes too.
+``packbench datasets verify`` (:mod:`packbench.datasets.verify`) checks a build in depth.
 
 No pickles anywhere: JSON, NPZ (loaded with ``allow_pickle=False``) and OBJ only.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from functools import cached_property
@@ -30,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from packbench._io import canonical_json
 from packbench.types import Container, PoseEvidence, PreparedObject, StablePose
 
 __all__ = [
@@ -40,6 +51,12 @@ __all__ = [
     "resolve_dataset_path",
     "object_to_entry",
     "object_from_entry",
+    "check_integrity",
+    "FILE_ROLES",
+    "file_digests",
+    "manifest_content_hash",
+    "read_manifest",
+    "rebuild_hint",
 ]
 
 #: Bump when the manifest layout changes incompatibly.
@@ -48,8 +65,65 @@ SCHEMA_VERSION = 1
 _REQUIRED = ("schema_version", "packbench_version", "units", "container_m", "config_hash", "objects")
 
 
+#: The per-object files whose digests the manifest records (entry keys, relative paths).
+FILE_ROLES = ("mesh", "parts", "points")
+
+
 class DatasetError(ValueError):
-    """A dataset folder or manifest is missing, malformed or of another schema version."""
+    """A dataset folder or manifest is missing, malformed, of another schema version, or its
+    manifest entries or files differ from what ``packbench prepare`` recorded."""
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_digests(root: Path, entry: dict) -> dict[str, str]:
+    """``{role: SHA-256 hex}`` of an object's mesh, parts and points files (raw bytes).
+
+    Args:
+        root: the dataset folder.
+        entry: the object's manifest entry (its ``mesh``/``parts``/``points`` relative paths).
+
+    Raises:
+        OSError: when a file cannot be read.
+    """
+    return {role: _sha256_file(Path(root) / entry[role]) for role in FILE_ROLES}
+
+
+def manifest_content_hash(manifest: dict) -> str:
+    """SHA-256 (16 hex) of what sequences and episodes depend on.
+
+    Covers the container, the environment hints, and per object (in manifest order) its name,
+    category, ``volume_m3``, kept poses (transform, probability) and its files' relative paths
+    with their digests (``files_sha256``). Values are hashed exactly as stored in the JSON
+    manifest, so the hash recomputed at load equals the one written at prepare time unless an
+    entry changed. ``config_hash`` only says which settings built a dataset: the same settings
+    under other geometry-library versions can keep slightly different poses or hulls, which would
+    silently re-map a stored test set's (object, pose) references; sequence files and run folders
+    record this hash instead.
+
+    Raises:
+        KeyError, TypeError, ValueError: a malformed manifest (missing keys, NaN values).
+    """
+    rows = [[o["name"], o.get("category"), o["volume_m3"],
+             [[p["transform"], p["probability"]] for p in o["poses"]],
+             [[o[r], o["files_sha256"][r]] for r in FILE_ROLES]] for o in manifest["objects"]]
+    body = {"container_m": manifest["container_m"], "env_hints": manifest.get("env_hints") or {}, "objects": rows}
+    return hashlib.sha256(canonical_json(body).encode()).hexdigest()[:16]
+
+
+def rebuild_hint(root: Path, manifest: dict) -> str:
+    """The ``packbench prepare`` command that rebuilds the dataset in ``root`` (unchanged objects
+    are reused from its work folder, so an intact build only gets a new manifest)."""
+    name = manifest.get("name") or Path(root).name.rsplit("-v", 1)[0]
+    src = "".join(f" --source {s['path']}" for s in manifest.get("sources") or []
+                  if isinstance(s, dict) and s.get("kind") == "folder" and s.get("path"))
+    return f"`packbench prepare {name}{src} --out {root}` (with any --limit/--set options it was built with)"
 
 
 def pose_to_entry(p: StablePose) -> dict:
@@ -144,23 +218,11 @@ class PreparedDataset:
     def config_hash(self) -> str:
         return str(self.manifest["config_hash"])
 
-    @cached_property
+    @property
     def content_hash(self) -> str:
-        """SHA-256 (16 hex) of what sequences and episodes depend on: every object's name,
-        volume, and its kept poses (transform to 1e-6, probability to 1e-9).
-
-        ``config_hash`` only says which settings built the dataset; the same settings under
-        other geometry-library versions can keep slightly different poses (seen between two
-        General builds here: 4274 vs 4269 kept poses), which would silently re-map a stored
-        test set's (object, pose) references. Sequences and run folders record this hash.
-        """
-        import hashlib
-
-        def pose(p) -> list:  # + 0.0 turns -0.0 into 0.0, so the sign of a zero cannot change the hash
-            return [(np.round(np.asarray(p.transform, float), 6) + 0.0).tolist(), round(float(p.probability), 9)]
-
-        rows = [[o.name, round(float(o.volume), 12), [pose(p) for p in o.poses]] for o in self.objects]
-        return hashlib.sha256(json.dumps(rows, separators=(",", ":")).encode()).hexdigest()[:16]
+        """The recorded SHA-256 (16 hex) of what sequences and episodes depend on (see
+        :func:`manifest_content_hash`); :func:`load_dataset` checked it against the entries."""
+        return str(self.manifest["content_hash"])
 
     @property
     def software(self) -> dict:
@@ -245,24 +307,31 @@ def resolve_dataset_path(name_or_path: str | Path) -> Path:
     return dataset_dir(str(name_or_path))
 
 
-def load_dataset(name_or_path: str | Path) -> PreparedDataset:
-    """Load and check a prepared dataset by folder or by name.
+def read_manifest(root: Path, name_or_path: str | Path | None = None) -> tuple[Path, dict, tuple[PreparedObject, ...]]:
+    """Parse and structurally check ``root/manifest.json`` (no file digests are checked).
+
+    Args:
+        root: the dataset folder.
+        name_or_path: what the user asked for, used only for the hint when there is no manifest.
+
+    Returns:
+        ``(manifest path, manifest, objects)``.
 
     Raises:
-        DatasetError: naming the folder and what is wrong (missing manifest, bad JSON, missing
-            keys, another schema version, missing object files).
+        DatasetError: naming the manifest and what is wrong (missing, bad JSON, missing keys,
+            another schema version or units, a malformed object entry, an object without poses).
     """
-    root = resolve_dataset_path(name_or_path)
     mpath = root / "manifest.json"
     if not mpath.exists():
-        hint = ""
-        if not Path(name_or_path).exists():
-            hint = f"; prepare it first: packbench prepare {name_or_path}"
-        raise DatasetError(f"{mpath}: no dataset manifest{hint}")
+        raise DatasetError(f"{mpath}: no dataset manifest{_missing_hint(name_or_path)}")
     try:
         manifest = json.loads(mpath.read_text())
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{mpath}: not valid JSON ({exc})") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{mpath}: cannot read ({exc})") from exc
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{mpath}: not a dataset manifest (a JSON object)")
     missing = [k for k in _REQUIRED if k not in manifest]
     if missing:
         raise DatasetError(f"{mpath}: manifest lacks {', '.join(missing)}")
@@ -278,9 +347,67 @@ def load_dataset(name_or_path: str | Path) -> PreparedDataset:
     except (KeyError, TypeError, ValueError) as exc:
         raise DatasetError(f"{mpath}: malformed object entry ({exc!r})") from exc
     for o in objects:
-        for rel in (o.mesh_file, o.parts_file, o.points_file):
-            if not (root / rel).exists():
-                raise DatasetError(f"{root}: object {o.name!r} lacks its file {rel}")
         if not o.poses:
             raise DatasetError(f"{mpath}: object {o.name!r} has no pose")
+    return mpath, manifest, objects
+
+
+def _missing_hint(name_or_path: str | Path | None) -> str:
+    """What to do about a missing manifest."""
+    if name_or_path is None or Path(name_or_path).exists():
+        return ""  # a folder without a manifest: the message says so
+    return f"; prepare it first: packbench prepare {name_or_path}"
+
+
+def check_integrity(root: Path, mpath: Path, manifest: dict) -> None:
+    """Refuse a build whose manifest entries or files differ from what prepare recorded.
+
+    Raises:
+        DatasetError: naming manifest.json (no recorded digests: a build from before they were
+            recorded; or entries that no longer match the recorded content hash), or naming the
+            object file that is missing or whose SHA-256 differs from its recorded digest.
+    """
+    objs = manifest["objects"]
+    if "content_hash" not in manifest or any("files_sha256" not in o for o in objs):
+        raise DatasetError(f"{mpath}: records no file digests (a build from an older packbench), so its files "
+                           f"cannot be checked; re-run {rebuild_hint(root, manifest)} to record them")
+    try:
+        now = manifest_content_hash(manifest)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DatasetError(f"{mpath}: malformed object entry ({exc!r})") from exc
+    if now != manifest["content_hash"]:
+        raise DatasetError(f"{mpath}: its entries no longer match the content hash recorded by prepare "
+                           f"({manifest['content_hash']}, now {now}): volumes, poses or file digests were "
+                           f"edited; re-run {rebuild_hint(root, manifest)}")
+    for o in objs:
+        for role in FILE_ROLES:
+            path = root / o[role]
+            try:
+                digest = _sha256_file(path)
+            except FileNotFoundError:
+                raise DatasetError(f"{path}: missing (the {role} file of object {o['name']!r}); "
+                                   f"re-run {rebuild_hint(root, manifest)}") from None
+            except OSError as exc:
+                raise DatasetError(f"{path}: cannot read ({exc})") from exc
+            if digest != o["files_sha256"][role]:
+                raise DatasetError(f"{path}: its SHA-256 differs from the one {mpath.name} recorded (the "
+                                   f"{role} file of object {o['name']!r} changed after prepare); re-run "
+                                   f"{rebuild_hint(root, manifest)} to rebuild it")
+
+
+def load_dataset(name_or_path: str | Path) -> PreparedDataset:
+    """Load and check a prepared dataset by folder or by name.
+
+    Besides the manifest's structure it recomputes the content hash and every object file's
+    SHA-256 (:func:`check_integrity`); that reads every file once (about as long as copying
+    the folder from the page cache).
+
+    Raises:
+        DatasetError: naming the file and what is wrong (missing manifest, bad JSON, missing
+            keys, another schema version, a manifest from before digests were recorded, edited
+            entries, a missing or changed object file).
+    """
+    root = resolve_dataset_path(name_or_path)
+    mpath, manifest, objects = read_manifest(root, name_or_path)
+    check_integrity(root, mpath, manifest)
     return PreparedDataset(root=root, manifest=manifest, objects=objects)

@@ -163,3 +163,56 @@ def test_prepare__mixed_broken_folder_end_to_end(tmp_path):
         assert {"watertight_method", "surface_dist_mean_rel", "volume_after"} <= set(o.qa)
     assert all(reason for reason in rejected.values())
     assert "rejected" in r.output
+
+
+def _blockout_into(out, **kw):
+    from packbench.datasets.catalog import get_recipe
+
+    recipe = get_recipe("blockout")
+    shapes, sources = recipe.shapes([], None, 0)
+    return prepare_dataset(shapes, out, recipe.prepare_config(), name=recipe.name, sources=sources,
+                           env_hints=recipe.env_hints, workers=0, progress=False, **kw)
+
+
+def test_prepare__rerun_on_a_build_from_before_digests_only_rewrites_the_manifest(blockout_dataset, tmp_path,
+                                                                                  monkeypatch):
+    import shutil
+
+    import packbench.datasets.prepare as prep
+
+    out = tmp_path / "blockout-v1"
+    shutil.copytree(blockout_dataset.root, out)
+    files = {p: p.read_bytes() for d in ("meshes", "parts", "points") for p in (out / d).iterdir()}
+    for rec in (out / ".work" / "objects").glob("*.json"):  # as an older packbench left them
+        r = json.loads(rec.read_text())
+        r["entry"].pop("files_sha256")
+        rec.write_text(json.dumps(r))
+    m = json.loads((out / "manifest.json").read_text())
+    m.pop("content_hash")
+    for o in m["objects"]:
+        o.pop("files_sha256")
+    (out / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="records no file digests"):
+        load_dataset(out)
+    monkeypatch.setattr(prep, "prepare_object", lambda *a, **k: pytest.fail("an object was recomputed"))
+    rep = _blockout_into(out)
+    assert rep.n_reused == 8 and rep.stage_seconds == {}
+    assert load_dataset(out).content_hash == blockout_dataset.content_hash
+    assert {p: p.read_bytes() for p in files} == files
+    assert all("files_sha256" in json.loads(r.read_text())["entry"] for r in (out / ".work" / "objects").glob("*.json"))
+
+
+def test_prepare__rerun_rebuilds_an_object_whose_file_was_truncated(blockout_dataset, tmp_path):
+    import shutil
+
+    out = tmp_path / "blockout-v1"
+    shutil.copytree(blockout_dataset.root, out)
+    parts = out / "parts" / "l4.obj"
+    good = parts.read_bytes()
+    parts.write_bytes(good[: len(good) // 2])
+    with pytest.raises(DatasetError, match=r"parts/l4\.obj: its SHA-256 differs"):
+        load_dataset(out)
+    rep = _blockout_into(out)
+    assert rep.n_reused == 7 and parts.read_bytes() == good
+    assert load_dataset(out).content_hash == blockout_dataset.content_hash
+
