@@ -255,18 +255,19 @@ def sequence_header(dataset, generator: str, seed: int, split: str) -> dict:
 def read_sequences(path: str | Path) -> tuple[list[ItemSequence], str, dict]:
     """Read a file written by :func:`write_sequences`; returns ``(sequences, sha256, header)``.
 
-    A file without a header (plain JSON lines of sequences) is accepted; its hash is computed.
+    The header line is required: without it neither the content hash nor the dataset build the
+    set was made from could be checked.
 
     Raises:
-        SequenceFileError: naming the file and line, for malformed JSON, a bad record, or a
-            content hash that differs from the header's.
+        SequenceFileError: naming the file (and line), for a missing header, another format
+            version, malformed JSON, a bad record, or a content hash that differs from the header's.
     """
     path = Path(path)
     try:
         raw = path.read_text().splitlines()
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise SequenceFileError(f"{path}: cannot read ({exc})") from exc
-    header: dict = {}
+    header: dict | None = None
     seqs: list[ItemSequence] = []
     for lineno, line in enumerate(raw, 1):
         if not line.strip():
@@ -275,15 +276,25 @@ def read_sequences(path: str | Path) -> tuple[list[ItemSequence], str, dict]:
             d = json.loads(line)
         except json.JSONDecodeError as exc:
             raise SequenceFileError(f"{path}:{lineno}: not JSON ({exc.msg})") from exc
-        if lineno == 1 and isinstance(d, dict) and d.get("format") == _FORMAT:
+        if header is None:
+            if not (isinstance(d, dict) and d.get("format") == _FORMAT):
+                raise SequenceFileError(
+                    f"{path}:{lineno}: no header line (a first line with \"format\": \"{_FORMAT}\"), so the "
+                    f"file's content hash and the dataset build it was made from cannot be checked; regenerate "
+                    f"it with `packbench sequences`")
+            if d.get("version") != _FORMAT_VERSION:
+                raise SequenceFileError(f"{path}:{lineno}: format version {d.get('version')!r}, but this packbench "
+                                        f"reads version {_FORMAT_VERSION}")
             header = d
             continue
         try:
             seqs.append(ItemSequence.from_json(d))
         except (KeyError, TypeError, ValueError) as exc:
             raise SequenceFileError(f"{path}:{lineno}: not a sequence record ({exc!r})") from exc
+    if header is None:
+        raise SequenceFileError(f"{path}: empty (no header line); regenerate it with `packbench sequences`")
     sha = sequences_sha256(seqs)
-    if header and header.get("sha256") != sha:
+    if header.get("sha256") != sha:
         raise SequenceFileError(f"{path}: content hash {sha[:12]}… differs from header {str(header.get('sha256'))[:12]}…")
     return seqs, sha, header
 
@@ -292,16 +303,20 @@ def read_sequences_for(path: str | Path, ds) -> tuple[list[ItemSequence], str, d
     """:func:`read_sequences`, refusing a file made from another build of the dataset ``ds``.
 
     Raises:
-        SequenceFileError: as :func:`read_sequences`, or when the header's dataset content hash
-            differs from ``ds.content_hash`` (the (object, pose) references would point elsewhere).
+        SequenceFileError: as :func:`read_sequences`; when the header records no dataset content
+            hash; or when it differs from ``ds.content_hash`` (the (object, pose) references would
+            point elsewhere).
     """
     seqs, sha, header = read_sequences(path)
     made_from = header.get("dataset_content_hash")
-    if made_from is not None and made_from != ds.content_hash:
+    if made_from is None:
+        raise SequenceFileError(f"{path}: its header records no dataset_content_hash, so it cannot be checked "
+                                f"against the build in {ds.root}; regenerate the set with `packbench sequences`")
+    if made_from != ds.content_hash:
         raise SequenceFileError(f"{path}: made from a {header.get('dataset')} build of content hash "
-                                f"{made_from}, but {ds.root} has content hash {ds.content_hash} (its poses "
-                                f"differ, so the (object, pose) references would point elsewhere); regenerate "
-                                f"the set with `packbench sequences` or evaluate on the dataset it came from")
+                                f"{made_from}, but {ds.root} has content hash {ds.content_hash} (its objects, "
+                                f"poses or files differ, so the (object, pose) references may point elsewhere); "
+                                f"regenerate the set with `packbench sequences` or evaluate on the dataset it came from")
     return seqs, sha, header
 
 

@@ -11,6 +11,7 @@ from packbench.datasets.sequences import (
     assert_disjoint,
     generate_sequences,
     read_sequences,
+    read_sequences_for,
     sequence_rng,
     write_sequences,
 )
@@ -110,3 +111,25 @@ def test_sequence_rng__independent_of_global_state():
     a = sequence_rng(1, 2).random()
     np.random.seed(123)
     assert sequence_rng(1, 2).random() == a
+
+
+def test_read_sequences__refuses_a_file_whose_header_line_was_deleted(tmp_path):
+    path = tmp_path / "t.jsonl"
+    write_sequences(path, generate_sequences(UniformGenerator(OBJECTS, Container()), 2, seed=0),
+                    {"dataset": "toy", "dataset_content_hash": "0123456789abcdef"})
+    path.write_text("\n".join(path.read_text().splitlines()[1:]) + "\n")
+    ds = type("Ds", (), {"root": tmp_path, "content_hash": "0123456789abcdef"})()
+    for read in (read_sequences, lambda p: read_sequences_for(p, ds), FileGenerator):
+        with pytest.raises(SequenceFileError, match=r"t\.jsonl:1: no header line"):
+            read(path)
+    path.write_text("")
+    with pytest.raises(SequenceFileError, match=r"t\.jsonl: empty \(no header line\)"):
+        read_sequences(path)
+
+
+def test_read_sequences_for__refuses_a_header_without_the_dataset_content_hash(tmp_path):
+    path = tmp_path / "t.jsonl"
+    write_sequences(path, generate_sequences(UniformGenerator(OBJECTS, Container()), 2, seed=0), {"seed": 0})
+    ds = type("Ds", (), {"root": tmp_path, "content_hash": "0123456789abcdef"})()
+    with pytest.raises(SequenceFileError, match=r"t\.jsonl: its header records no dataset_content_hash"):
+        read_sequences_for(path, ds)
