@@ -187,7 +187,9 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
         run = decompose if mp.current_process().daemon else decompose_with_timeout
         res = run(verts, mesh.faces, cfg.decompose, cache_dir=Path(cache_dir) / "coacd" if cache_dir else None,
                   name=shape.name)
-        parts, decomp_method = list(res.parts), res.method
+        # A cache hit returns CoACD's own (bit-identical) parts: record how they were made, so
+        # identical builds have identical manifests whatever the cache held.
+        parts, decomp_method = list(res.parts), "coacd" if res.method == "cache" else res.method
     lap("decompose")
 
     parts_hash = hashlib.sha256(b"".join(np.round(v, 9).tobytes() + f.tobytes() for v, f in parts)).hexdigest()

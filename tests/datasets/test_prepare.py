@@ -216,3 +216,16 @@ def test_prepare__rerun_rebuilds_an_object_whose_file_was_truncated(blockout_dat
     assert rep.n_reused == 7 and parts.read_bytes() == good
     assert load_dataset(out).content_hash == blockout_dataset.content_hash
 
+
+def test_prepare__qa_decomposition_is_the_same_whether_coacd_ran_or_its_cache_answered(tmp_path):
+    import manifold3d as m3d
+
+    mesh = (m3d.Manifold.cube([0.12, 0.04, 0.04]) + m3d.Manifold.cube([0.04, 0.12, 0.04])).to_mesh()
+    ell = Shape("ell", np.asarray(mesh.vert_properties, np.float64)[:, :3], np.asarray(mesh.tri_verts, np.int64),
+                {"kind": "test"}, "CC0-1.0")
+    cfg = with_overrides(PrepareConfig(), {"decompose": {"preset": "fast", "max_hulls": 4}})
+    prepare_dataset([ell], tmp_path / "a", cfg, name="toy", workers=0, progress=False)  # CoACD runs
+    prepare_dataset([ell], tmp_path / "b", cfg, name="toy", workers=0, progress=False)  # its cache answers
+    a, b = (_strip(json.loads((tmp_path / d / "manifest.json").read_text())) for d in "ab")
+    assert a["objects"][0]["qa"]["decomposition"] == "coacd"
+    assert a == b
