@@ -353,10 +353,15 @@ def read_manifest(root: Path, name_or_path: str | Path | None = None) -> tuple[P
 
 
 def _missing_hint(name_or_path: str | Path | None) -> str:
-    """What to do about a missing manifest."""
+    """What to do about a missing manifest: prepare a recipe, or look at what is known."""
     if name_or_path is None or Path(name_or_path).exists():
         return ""  # a folder without a manifest: the message says so
-    return f"; prepare it first: packbench prepare {name_or_path}"
+    from packbench.registry import datasets
+
+    if str(name_or_path) in datasets:
+        return f"; prepare it first: packbench prepare {name_or_path}"
+    return (f"; {str(name_or_path)!r} is neither a dataset folder nor a dataset recipe (recipes and prepared "
+            f"datasets: packbench datasets list)")
 
 
 def check_integrity(root: Path, mpath: Path, manifest: dict) -> None:

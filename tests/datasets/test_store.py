@@ -63,3 +63,11 @@ def test_load_dataset__refuses_a_manifest_from_before_digests_and_says_to_rerun_
                                            r"blockout --out .*blockout-v1`"):
         load_dataset(copy)
 
+
+def test_load_dataset__missing_hint_suggests_prepare_only_for_a_recipe():
+    with pytest.raises(DatasetError, match=r"prepare it first: packbench prepare kitchen$"):
+        load_dataset("kitchen")
+    with pytest.raises(DatasetError, match=r"'kitchn' is neither a dataset folder nor a dataset recipe.*"
+                                           r"packbench datasets list") as exc:
+        load_dataset("kitchn")
+    assert "packbench prepare" not in str(exc.value)
