@@ -61,12 +61,63 @@ def _yaml(name: str) -> dict:
     return load_yaml(path) if path.exists() else {}
 
 
-def _hints(data: dict, default: dict) -> dict:
+def _hints(data: dict, default: dict, name: str) -> dict:
+    """The recipe's environment hints: ``default`` updated by the ``env`` section of its YAML.
+
+    ``dtheta`` (radians) may be written as a number or as a product/quotient of numbers and
+    ``pi`` (``pi/2``, ``2*pi/3``, ``0.25*pi``); see :func:`parse_angle`.
+
+    Raises:
+        ValueError: naming ``recipes/<name>.yaml``, for a ``dtheta`` that is anything else.
+    """
     hints = dict(default)
     hints.update(data.get("env", {}))
-    if isinstance(hints.get("dtheta"), str):  # allow "pi/2" in YAML
-        hints["dtheta"] = float(eval(hints["dtheta"], {"__builtins__": {}}, {"pi": math.pi}))
+    if "dtheta" in hints:
+        try:
+            hints["dtheta"] = parse_angle(hints["dtheta"])
+        except ValueError as exc:
+            raise ValueError(f"{recipes_dir() / f'{name}.yaml'}: env.dtheta: {exc}") from None
     return hints
+
+
+def parse_angle(value: Any) -> float:
+    """A positive, finite angle in radians from a number or an expression like ``2*pi/3``.
+
+    The grammar is ``factor (("*" | "/") factor)*`` with ``factor := number | pi``; nothing is
+    evaluated as code.
+
+    Raises:
+        ValueError: for anything else, a non-positive or non-finite result, or a division by zero.
+    """
+    import ast
+    import operator
+
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise ValueError(f"{value!r} is not a number or an expression like pi/2")
+    if not isinstance(value, str):
+        out = float(value)
+    else:
+        ops = {ast.Mult: operator.mul, ast.Div: operator.truediv}
+
+        def ev(node: ast.AST) -> float:
+            if isinstance(node, ast.BinOp) and type(node.op) in ops:
+                return ops[type(node.op)](ev(node.left), ev(node.right))
+            if isinstance(node, ast.Constant) and type(node.value) in (int, float):
+                return float(node.value)
+            if isinstance(node, ast.Name) and node.id == "pi":
+                return math.pi
+            raise ValueError(f"{value!r} is not a number or a product/quotient of numbers and pi (e.g. pi/2, 2*pi/3)")
+
+        try:
+            out = ev(ast.parse(value.strip(), mode="eval").body)
+        except ZeroDivisionError:
+            raise ValueError(f"{value!r} divides by zero") from None
+        except (SyntaxError, RecursionError, MemoryError):
+            raise ValueError(f"{value!r} is not a number or a product/quotient of numbers and pi "
+                             f"(e.g. pi/2, 2*pi/3)") from None
+    if not (math.isfinite(out) and out > 0):
+        raise ValueError(f"{value!r} is not a positive, finite angle")
+    return out
 
 
 def _limit(items: list, limit: int | None) -> list:
@@ -86,7 +137,7 @@ def blockout_recipe() -> Recipe:
     """SPEC §8 BlockOut: the 8 flat polycubes of 6 cm cubes; Δθ = π/2."""
     data = _yaml("blockout")
     return Recipe("blockout", 1, "8 BlockOut polycube pieces of 6 cm cubes (SPEC §8)", _blockout_shapes,
-                  data, _hints(data, {"dtheta": math.pi / 2}))
+                  data, _hints(data, {"dtheta": math.pi / 2}, "blockout"))
 
 
 # --------------------------------------------------------------------------- general
@@ -168,7 +219,7 @@ def general_recipe() -> Recipe:
     """General: the user's real scans (``--source``), else pybullet_data's random_urdfs."""
     data = _yaml("general")
     return Recipe("general", 1, "daily-life objects: --source folders, default pybullet_data random_urdfs",
-                  _general_shapes, data, _hints(data, {"dtheta": math.pi / 4}))
+                  _general_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "general"))
 
 
 # --------------------------------------------------------------------------- kitchen
@@ -211,7 +262,7 @@ def kitchen_recipe() -> Recipe:
     """Kitchen: bowls, boards and fruit, categorised for the category emitter."""
     data = _yaml("kitchen")
     return Recipe("kitchen", 1, "bowls, flat boards and small fruit-like objects (3 categories)",
-                  _kitchen_shapes, data, _hints(data, {"dtheta": math.pi / 4}))
+                  _kitchen_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "kitchen"))
 
 
 # --------------------------------------------------------------------------- abc
@@ -230,7 +281,7 @@ def abc_recipe() -> Recipe:
     """ABC: the user's CAD parts (``--source``), else procedural mechanical parts."""
     data = _yaml("abc")
     return Recipe("abc", 1, "mechanical CAD parts: --source folders, default procedural CSG parts",
-                  _abc_shapes, data, _hints(data, {"dtheta": math.pi / 4}))
+                  _abc_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "abc"))
 
 
 def get_recipe(name: str) -> Recipe:

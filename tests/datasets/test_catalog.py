@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from packbench.datasets.catalog import get_recipe
+from packbench.datasets.catalog import blockout_recipe, get_recipe, parse_angle
 from packbench.datasets.prepare import prepare_dataset
 from packbench.datasets.store import load_dataset
 from packbench.registry import RegistryError
@@ -43,3 +43,23 @@ def test_general_source__scale_is_the_same_for_a_subset_and_records_it():
     assert src_a[0]["scale"] == pytest.approx(src_b[0]["scale"])
     assert np.allclose(a[0].vertices, b[0].vertices)
     assert a[0].scale == pytest.approx(src_a[0]["scale"])
+
+
+def test_parse_angle__accepts_numbers_and_pi_expressions_only():
+    assert parse_angle("pi/2") == pytest.approx(np.pi / 2) and parse_angle(" 2*pi/3 ") == pytest.approx(2 * np.pi / 3)
+    assert parse_angle("pi") == pytest.approx(np.pi) and parse_angle("0.25*pi") == pytest.approx(np.pi / 4)
+    assert parse_angle(1.5) == 1.5 and parse_angle(2) == 2.0
+    for bad in ("__import__('os').getcwd()", "pi**2", "1+pi", "-pi/2", "pi/0", "0", "tau", "", True, [1.0]):
+        with pytest.raises(ValueError):
+            parse_angle(bad)
+
+
+def test_blockout_recipe__refuses_a_dtheta_that_is_not_an_angle_naming_the_recipe_file(tmp_path, monkeypatch):
+    import packbench.datasets.catalog as catalog
+
+    (tmp_path / "blockout.yaml").write_text("env:\n  dtheta: \"(lambda: 1)()\"\n")
+    monkeypatch.setattr(catalog, "recipes_dir", lambda: tmp_path)
+    with pytest.raises(ValueError, match=r"blockout\.yaml: env\.dtheta: '\(lambda: 1\)\(\)' is not a number"):
+        blockout_recipe()
+    (tmp_path / "blockout.yaml").write_text("env:\n  dtheta: 2*pi/3\n")
+    assert blockout_recipe().env_hints["dtheta"] == pytest.approx(2 * np.pi / 3)
