@@ -223,7 +223,8 @@ def _test_set(cfg: EvalConfig, ds, out: Path, given: tuple | None) -> tuple[list
     if given is not None:
         seqs, sha = given
         if not path.exists():
-            write_sequences(path, seqs, {"dataset": ds.name, "source": str(cfg.sequences)})
+            write_sequences(path, seqs, {"dataset": ds.name, "dataset_content_hash": ds.content_hash,
+                                          "source": str(cfg.sequences)})
     elif path.exists():
         seqs, sha, header = read_sequences(path)
         if header.get("seed") != cfg.seed or len(seqs) != cfg.n:
