@@ -2,7 +2,7 @@
 
 from packbench.registry import datasets, generators
 
-datasets.register("blockout-v1", "packbench.datasets.catalog:blockout_recipe", "BlockOut polycubes (SPEC §8)")
+datasets.register("blockout-v2", "packbench.datasets.catalog:blockout_recipe", "BlockOut polycubes (SPEC §8)")
 datasets.register("general-v1", "packbench.datasets.catalog:general_recipe", "daily-life objects (SPEC §8)")
 datasets.register("kitchen-v1", "packbench.datasets.catalog:kitchen_recipe", "bowls, boards, fruit (SPEC §8)")
 datasets.register("abc-v1", "packbench.datasets.catalog:abc_recipe", "mechanical CAD parts (SPEC §8)")

@@ -23,6 +23,7 @@ __all__ = [
     "DedupConfig",
     "DecomposeConfig",
     "WatertightConfig",
+    "BlockoutConfig",
     "PrepareConfig",
     "SimConfig",
     "EnvConfig",
@@ -218,6 +219,20 @@ class WatertightConfig:
 
 
 @dataclass(frozen=True)
+class BlockoutConfig(RangeChecked):
+    """The procedural BlockOut source (SPEC §8).
+
+    Attributes:
+        cell_m: cube edge of the polycube cells, metres. 0.059 (the default) is what the
+            reference code's BlockOut data is built from and what the method's published
+            figures match; the method's text says 6 cm, with which five layers are exactly the
+            0.30 m bin height and any settling slop loses the fifth (``--set blockout.cell_m=0.06``).
+    """
+
+    cell_m: float = bounded(0.059, 0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
 class PrepareConfig:
     """Everything that determines a prepared dataset's content (and so its hash).
 
@@ -227,6 +242,7 @@ class PrepareConfig:
         target_extent_m: recipe scale rule — objects are scaled uniformly so that their largest
             extent equals this (0 disables rescaling).
         stable / verify / dedup / decompose / watertight: stage configs.
+        blockout: the procedural BlockOut source (read by the ``blockout`` recipe only).
         seed: seed for surface sampling and any stochastic stage.
     """
 
@@ -238,6 +254,7 @@ class PrepareConfig:
     dedup: DedupConfig = field(default_factory=DedupConfig)
     decompose: DecomposeConfig = field(default_factory=DecomposeConfig)
     watertight: WatertightConfig = field(default_factory=WatertightConfig)
+    blockout: BlockoutConfig = field(default_factory=BlockoutConfig)
     seed: int = 0
 
 

@@ -1,6 +1,6 @@
 """Versioned, lazily-imported registries (after Gymnasium's ``registration.py``).
 
-Ids look like ``name-vN`` (``blbf-v0``, ``blockout-v1``). Looking up a bare ``name`` gives its
+Ids look like ``name-vN`` (``blbf-v0``, ``blockout-v2``). Looking up a bare ``name`` gives its
 highest version. An entry point is either a callable or a ``"module.path:attr"`` string imported
 only when the entry is first made, so registering costs nothing at import time.
 """

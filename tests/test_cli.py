@@ -26,10 +26,10 @@ def test_cli__prepare_blockout_then_info_json_and_cached_rerun():
     runner = CliRunner()
     r = runner.invoke(main, ["prepare", "blockout", "--workers", "0", "--no-progress"])
     assert r.exit_code == 0, r.output
-    assert "kept poses      26" in r.output and "raw poses" in r.output
+    assert "kept poses      23" in r.output and "raw poses" in r.output
     r = runner.invoke(main, ["datasets", "info", "blockout", "--json"])
     info = json.loads(r.output)
-    assert info["n_shapes"] == 8 and info["n_poses"] == 26 and info["n_rejected"] == 0
+    assert info["n_shapes"] == 8 and info["n_poses"] == 23 and info["n_rejected"] == 0
     assert info["container_m"] == [0.32, 0.32, 0.3]
     assert info["software"]["numpy"] == np.__version__ and "manifold3d" in info["software"]
     assert len(info["content_hash"]) == 16 and info["env_hints"] == {"dtheta": pytest.approx(np.pi / 2)}
@@ -42,7 +42,7 @@ def test_cli__prepare_blockout_then_info_json_and_cached_rerun():
 def test_cli__unknown_recipe_and_missing_dataset_are_clear_errors(tmp_path):
     runner = CliRunner()
     r = runner.invoke(main, ["prepare", "nope"])
-    assert r.exit_code == 2 and "unknown dataset 'nope'" in r.output and "blockout-v1" in r.output
+    assert r.exit_code == 2 and "unknown dataset 'nope'" in r.output and "blockout-v2" in r.output
     r = runner.invoke(main, ["datasets", "info", str(tmp_path / "missing")])
     assert r.exit_code == 2 and "no dataset manifest" in r.output
     r = runner.invoke(main, ["prepare", "blockout", "--set", "dedup.pitch=3"])

@@ -112,37 +112,42 @@ def weights_path(dataset: str) -> Path:
     return own if own.exists() else shipped_weights_dir() / f"surface-{dataset}.json"
 
 
-def _after(H: np.ndarray, maps, rows: np.ndarray, cands: Candidates) -> tuple[np.ndarray, np.ndarray]:
-    """(n, nx, ny) heightmaps after placing each row of one rotation, and (n,) ``lz``."""
-    x, y = cands.cell[rows, 0].astype(np.int64), cands.cell[rows, 1].astype(np.int64)
-    lz = cands.actions[rows, 3].astype(np.float64)
-    Hp = np.repeat(H[None], len(rows), axis=0)
-    k = np.arange(len(rows))
-    for i, j in zip(*np.nonzero(np.isfinite(maps.top))):
-        Hp[k, x + i, y + j] = np.maximum(Hp[k, x + i, y + j], lz + float(maps.top[i, j]))
-    return Hp, lz
+def _cells(maps) -> tuple[np.ndarray, np.ndarray]:
+    """Footprint cells ``(i, j)`` of an object map, (c,) int64 each."""
+    i, j = np.nonzero(maps.covered)
+    return i.astype(np.int64), j.astype(np.int64)
 
 
-def _contact(H: np.ndarray, maps, rows: np.ndarray, cands: Candidates) -> np.ndarray:
+def _after(H: np.ndarray, maps, x: np.ndarray, y: np.ndarray, lz: np.ndarray) -> np.ndarray:
+    """(n, nx, ny) heightmaps after placing the object at each ``(x, y, lz)`` (cells, metres)."""
+    ci, cj = np.nonzero(np.isfinite(maps.top))
+    Hp = np.repeat(H[None], len(x), axis=0)
+    k = np.arange(len(x))[:, None]
+    gx, gy = x[:, None] + ci[None, :], y[:, None] + cj[None, :]
+    Hp[k, gx, gy] = np.maximum(Hp[k, gx, gy], lz[:, None] + maps.top[ci, cj].astype(np.float64)[None, :])
+    return Hp
+
+
+def _contact(H: np.ndarray, maps, x: np.ndarray, y: np.ndarray, lz: np.ndarray) -> np.ndarray:
     """(n,) fraction of the object's side area touching a wall or a neighbouring column."""
     nx, ny = H.shape
     cov = maps.covered
-    x, y = cands.cell[rows, 0].astype(np.int64), cands.cell[rows, 1].astype(np.int64)
-    lz = cands.actions[rows, 3].astype(np.float64)
-    touch, total = np.zeros(len(rows)), 0.0
     w, l = cov.shape
-    for i, j in zip(*np.nonzero(cov)):
-        lo, hi = float(maps.bottom[i, j]), float(maps.top[i, j])
-        side = max(hi - lo, 0.0)
-        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            a, b = i + di, j + dj
-            if 0 <= a < w and 0 <= b < l and cov[a, b]:
-                continue  # an inner face of the footprint
-            total += side
-            gx, gy = x + a, y + b
-            wall = (gx < 0) | (gx >= nx) | (gy < 0) | (gy >= ny)
-            hn = np.where(wall, np.inf, H[np.clip(gx, 0, nx - 1), np.clip(gy, 0, ny - 1)])
-            touch += np.clip(hn - (lz + lo), 0.0, side)
+    ci, cj = _cells(maps)
+    fi, fj, ai, aj = [], [], [], []
+    for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):  # boundary faces: the neighbour is not covered
+        a, b = ci + di, cj + dj
+        inner = (a >= 0) & (a < w) & (b >= 0) & (b < l)
+        inner[inner] = cov[a[inner], b[inner]]
+        fi.append(ci[~inner]), fj.append(cj[~inner]), ai.append(a[~inner]), aj.append(b[~inner])
+    fi, fj, ai, aj = (np.concatenate(v) for v in (fi, fj, ai, aj))
+    lo = maps.bottom[fi, fj].astype(np.float64)
+    side = np.maximum(maps.top[fi, fj].astype(np.float64) - lo, 0.0)
+    total = side.sum()
+    gx, gy = x[:, None] + ai[None, :], y[:, None] + aj[None, :]
+    wall = (gx < 0) | (gx >= nx) | (gy < 0) | (gy >= ny)
+    hn = np.where(wall, np.inf, H[np.clip(gx, 0, nx - 1), np.clip(gy, 0, ny - 1)])
+    touch = np.minimum(np.maximum(hn - (lz[:, None] + lo[None, :]), 0.0), side[None, :]).sum(axis=1)
     return touch / total if total > 0 else touch
 
 
@@ -158,14 +163,24 @@ def _wells(Hs: np.ndarray) -> np.ndarray:
 
 
 def _dead_space(Hs: np.ndarray, reach: int, sz: float) -> np.ndarray:
-    """Σ over cells of ``min(C, Sz) − H'`` (metres x cells), C as in the module docstring."""
-    from numpy.lib.stride_tricks import sliding_window_view
+    """Σ over cells of ``min(C, Sz) − H'`` (metres x cells), C as in the module docstring.
 
-    n, nx, ny = Hs.shape
-    r = int(min(reach, nx, ny))
-    W = sliding_window_view(Hs, (r, r), axis=(1, 2)).max(axis=(-2, -1))  # (n, nx-r+1, ny-r+1)
-    Wp = np.pad(W, [(0, 0), (r - 1, r - 1), (r - 1, r - 1)], constant_values=np.inf)
-    C = sliding_window_view(Wp, (r, r), axis=(1, 2)).min(axis=(-2, -1))  # (n, nx, ny)
+    Separable filters: the max over an r x r window is a max over r rows of a max over r
+    columns; windows that leave the bin count as infinitely high. ``W[p]`` is the max of the
+    window starting ``r // 2`` cells before ``p``; ``C[c]`` the min of ``W`` over the windows that
+    contain ``c``, i.e. over ``p`` in ``[c - (r - 1 - r // 2), c + r // 2]`` (``origin`` shifts the
+    min filter onto that range when r is even).
+    """
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+    r = int(min(reach, Hs.shape[1], Hs.shape[2]))
+    o = -1 if r % 2 == 0 else 0
+    W = Hs
+    for axis in (1, 2):
+        W = maximum_filter1d(W, r, axis=axis, mode="constant", cval=np.inf)
+    C = W
+    for axis in (1, 2):
+        C = minimum_filter1d(C, r, axis=axis, mode="constant", cval=np.inf, origin=o)
     return np.clip(np.minimum(C, sz) - Hs, 0.0, None).sum(axis=(-2, -1))
 
 
@@ -187,17 +202,18 @@ def surface_features(H: np.ndarray, maps: list, cands: Candidates, container, dh
     for r in np.unique(cands.rot_index[cands.mask]):
         m = maps[int(r)]
         rows = np.flatnonzero(cands.mask & (cands.rot_index == r))
-        Hp, lz = _after(H, m, rows, cands)
         x, y = cands.cell[rows, 0].astype(np.int64), cands.cell[rows, 1].astype(np.int64)
-        buried = np.zeros(len(rows))
-        for i, j in zip(*np.nonzero(m.covered)):
-            buried += np.maximum(0.0, lz + float(m.bottom[i, j]) - H[x + i, y + j])
+        lz = cands.actions[rows, 3].astype(np.float64)
+        Hp = _after(H, m, x, y, lz)
+        ci, cj = _cells(m)
+        under = H[x[:, None] + ci[None, :], y[:, None] + cj[None, :]]
+        buried = np.maximum(0.0, lz[:, None] + m.bottom[ci, cj].astype(np.float64)[None, :] - under).sum(axis=1)
         out[rows] = np.stack([
             (Hp.sum(axis=(1, 2)) - H.sum()) * cell_vol,
             lz / container.sz,
             Hp.max(axis=(1, 2)) / container.sz,
             buried * cell_vol,
-            _contact(H, m, rows, cands),
+            _contact(H, m, x, y, lz),
             (_bumpiness(Hp) - base_b) / container.sz,
             (_wells(Hp) - base_w) * cell_vol,
             (_dead_space(Hp, reach, container.sz) - base_d) * cell_vol,

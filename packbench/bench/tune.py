@@ -24,7 +24,7 @@ from typing import Any, Callable
 import numpy as np
 
 from packbench._io import atomic_write_json
-from packbench.config import ConfigError, RangeChecked, _range, config_hash, to_dict
+from packbench.config import ConfigError, RangeChecked, bounded, config_hash, to_dict
 
 __all__ = ["TuneConfig", "tune_surface", "smallest_footprint_cells"]
 

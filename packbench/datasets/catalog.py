@@ -125,19 +125,26 @@ def _limit(items: list, limit: int | None) -> list:
 
 
 # --------------------------------------------------------------------------- blockout
-def _blockout_shapes(sources: list[Path], limit: int | None, seed: int):
+def _blockout_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
+    from packbench.config import PrepareConfig
     from packbench.datasets.procedural import blockout_pieces
 
     if sources:
         raise ValueError("the blockout recipe is procedural and takes no --source")
-    return _limit(blockout_pieces(), limit), [{"kind": "procedural", "generator": "blockout_pieces", "cube_m": 0.06}]
+    cell = (cfg or PrepareConfig()).blockout.cell_m
+    return _limit(blockout_pieces(cell), limit), [{"kind": "procedural", "generator": "blockout_pieces",
+                                                    "cube_m": cell}]
 
 
 def blockout_recipe() -> Recipe:
-    """SPEC §8 BlockOut: the 8 flat polycubes of 6 cm cubes; Δθ = π/2."""
+    """SPEC §8 BlockOut: the 8 flat polycubes (0.059 m cells) in their 23 axis-aligned poses; Δθ = π/2.
+
+    Version 2: version 1 used exact 6 cm cells and kept 26 poses, four of them tilted onto a
+    diagonal hull face (not BlockOut poses), with the Z tetromino's end pose missing.
+    """
     data = _yaml("blockout")
-    return Recipe("blockout", 1, "8 BlockOut polycube pieces of 6 cm cubes (SPEC §8)", _blockout_shapes,
-                  data, _hints(data, {"dtheta": math.pi / 2}, "blockout"))
+    return Recipe("blockout", 2, "8 BlockOut polycubes, 0.059 m cells, 23 axis-aligned poses (SPEC §8)",
+                  _blockout_shapes, data, _hints(data, {"dtheta": math.pi / 2}, "blockout"))
 
 
 # --------------------------------------------------------------------------- general
@@ -187,7 +194,7 @@ def _folders(sources: list[Path]) -> list:
     return shapes
 
 
-def _general_shapes(sources: list[Path], limit: int | None, seed: int):
+def _general_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
     from packbench.datasets import sources as src
 
     if sources:
@@ -223,7 +230,7 @@ def general_recipe() -> Recipe:
 
 
 # --------------------------------------------------------------------------- kitchen
-def _kitchen_shapes(sources: list[Path], limit: int | None, seed: int):
+def _kitchen_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
     from packbench.datasets import sources as src
     from packbench.datasets.procedural import boards, bowls
     from packbench.types import Shape
@@ -266,7 +273,7 @@ def kitchen_recipe() -> Recipe:
 
 
 # --------------------------------------------------------------------------- abc
-def _abc_shapes(sources: list[Path], limit: int | None, seed: int):
+def _abc_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
     from packbench.datasets.procedural import mechanical_parts
 
     if sources:

@@ -286,10 +286,10 @@ def _random_scenes(action_set, k):
 @pytest.mark.parametrize("k", [1, 3])
 def test_registered_methods__valid_and_deterministic(k):
     for spec in _registered():
-        first = methods.make(spec.id)
+        first = methods.make(spec.id, dataset="blockout")
         assert first.action_set in ("complete", "candidates")
         runs = []
-        for method in (first, methods.make(spec.id)):
+        for method in (first, methods.make(spec.id, dataset="blockout")):
             method.reset(seed=11)
             picks = []
             for obs in _random_scenes(method.action_set, k):
@@ -305,7 +305,7 @@ def test_registered_methods__valid_and_deterministic(k):
 def test_registered_methods__row_minus_one_when_nothing_fits(k):
     cfg = _cfg(nx=6, ny=6)
     for spec in _registered():
-        method = methods.make(spec.id)
+        method = methods.make(spec.id, dataset="blockout")
         method.reset(seed=0)
         obs = _scene(np.zeros((6, 6)), [_box(7, 7, 0.02)] * k, cfg, method.action_set)
         slot, row = method.select(obs)

@@ -8,7 +8,7 @@ from packbench.registry import RegistryError
 
 
 def test_get_recipe__unknown_lists_known():
-    with pytest.raises(RegistryError, match="blockout-v1"):
+    with pytest.raises(RegistryError, match="blockout-v2"):
         get_recipe("nope")
 
 
@@ -63,3 +63,27 @@ def test_blockout_recipe__refuses_a_dtheta_that_is_not_an_angle_naming_the_recip
         blockout_recipe()
     (tmp_path / "blockout.yaml").write_text("env:\n  dtheta: 2*pi/3\n")
     assert blockout_recipe().env_hints["dtheta"] == pytest.approx(2 * np.pi / 3)
+
+
+def test_blockout_recipe__8_shapes_in_23_axis_aligned_poses_with_the_z_on_its_end(blockout_dataset):
+    ds = blockout_dataset
+    counts = {o.name: len(o.poses) for o in ds.objects}
+    assert counts == {"monocube": 1, "domino": 2, "i3": 2, "square": 2, "v3": 3, "l4": 5, "t4": 4, "z4": 4}
+    for o in ds.objects:
+        assert np.allclose(sorted(o.extents)[0], 0.059)
+        for p in o.poses:
+            r = np.asarray(p.transform)[:3, :3]
+            assert np.allclose(np.abs(r), np.round(np.abs(r)), atol=1e-9) and np.allclose(np.abs(r).sum(axis=0), 1)
+    (end,) = [p for p in ds.object("z4").poses if p.knife_edge]
+    assert abs(end.transform[2, 0]) == pytest.approx(1.0) and "knife edge" in end.evidence.note
+    assert ds.manifest["config"]["blockout"]["cell_m"] == 0.059 and ds.manifest["name"] == "blockout"
+
+
+def test_blockout_recipe__cell_edge_is_one_set_away():
+    from packbench.datasets.catalog import get_recipe
+
+    recipe = get_recipe("blockout")
+    cfg = recipe.prepare_config({"blockout": {"cell_m": 0.06}})
+    shapes, src = recipe.shapes([], None, 0, cfg=cfg)
+    assert src[0]["cube_m"] == 0.06
+    assert max(float(np.ptp(s.vertices, axis=0).max()) for s in shapes) == pytest.approx(0.18)

@@ -15,7 +15,7 @@ from packbench.datasets.store import DatasetError, SCHEMA_VERSION, load_dataset
 from packbench.types import Shape
 
 #: Hand counts of kept poses per BlockOut piece (derivations in tests/poses/test_dedup.py).
-BLOCKOUT_KEPT = {"monocube": 1, "domino": 2, "i3": 2, "square": 2, "v3": 4, "l4": 6, "t4": 5, "z4": 4}
+BLOCKOUT_KEPT = {"monocube": 1, "domino": 2, "i3": 2, "square": 2, "v3": 3, "l4": 5, "t4": 4, "z4": 4}
 
 
 def _box(name, extents=(0.04, 0.05, 0.06)):
@@ -34,11 +34,12 @@ def test_blockout_dataset__kept_poses_match_hand_counts(blockout_dataset):
     assert kept == BLOCKOUT_KEPT
     for o in blockout_dataset.objects:
         assert sum(p.probability for p in o.poses) == pytest.approx(1.0, abs=1e-6)
-        assert all(p.evidence is not None and p.evidence.stable for p in o.poses)
+        # every pose is simulator-stable, except the admitted knife edge (Z4 on its end)
+        assert all(p.evidence is not None and (p.evidence.stable or p.knife_edge) for p in o.poses)
         v, _ = blockout_dataset.load_mesh(o.name)
-        # the most probable pose of every piece is lying flat: one cube (6 cm) high
+        # the most probable pose of every piece is lying flat: one cube (0.059 m) high
         w0 = v @ o.poses[0].transform[:3, :3].T + o.poses[0].transform[:3, 3]
-        assert w0[:, 2].max() == pytest.approx(0.06, abs=1e-6)
+        assert w0[:, 2].max() == pytest.approx(0.059, abs=1e-6)
         for p in o.poses:  # canonical frame: resting on z=0, FLB corner at the origin, s_x <= s_y
             w = v @ p.transform[:3, :3].T + p.transform[:3, 3]
             assert np.allclose(w.min(axis=0), 0.0, atol=1e-6)
@@ -180,7 +181,7 @@ def test_prepare__rerun_on_a_build_from_before_digests_only_rewrites_the_manifes
 
     import packbench.datasets.prepare as prep
 
-    out = tmp_path / "blockout-v1"
+    out = tmp_path / "blockout-v2"
     shutil.copytree(blockout_dataset.root, out)
     files = {p: p.read_bytes() for d in ("meshes", "parts", "points") for p in (out / d).iterdir()}
     for rec in (out / ".work" / "objects").glob("*.json"):  # as an older packbench left them
@@ -205,7 +206,7 @@ def test_prepare__rerun_on_a_build_from_before_digests_only_rewrites_the_manifes
 def test_prepare__rerun_rebuilds_an_object_whose_file_was_truncated(blockout_dataset, tmp_path):
     import shutil
 
-    out = tmp_path / "blockout-v1"
+    out = tmp_path / "blockout-v2"
     shutil.copytree(blockout_dataset.root, out)
     parts = out / "parts" / "l4.obj"
     good = parts.read_bytes()

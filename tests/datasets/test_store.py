@@ -11,7 +11,7 @@ from packbench.datasets.store import DatasetError, load_dataset
 @pytest.fixture()
 def copy(blockout_dataset, tmp_path):
     """A private copy of the session's BlockOut build (work folder included), safe to tamper with."""
-    dst = tmp_path / "blockout-v1"
+    dst = tmp_path / "blockout-v2"
     shutil.copytree(blockout_dataset.root, dst)
     return dst
 
@@ -60,7 +60,7 @@ def test_load_dataset__refuses_a_truncated_object_file_naming_it(copy, role, rel
 def test_load_dataset__refuses_a_manifest_from_before_digests_and_says_to_rerun_prepare(copy):
     _edit_manifest(copy, lambda m: (m.pop("content_hash"), [o.pop("files_sha256") for o in m["objects"]]))
     with pytest.raises(DatasetError, match=r"manifest\.json: records no file digests.*re-run `packbench prepare "
-                                           r"blockout --out .*blockout-v1`"):
+                                           r"blockout --out .*blockout-v2`"):
         load_dataset(copy)
 
 

@@ -47,10 +47,11 @@ def test_core__cube_dropped_on_floor_stays_put(core, blockout_dataset):
     out = core.commit(0, row, obs)
     assert not out.terminated and out.reward > 0
     T = core.sim.object_states()[0].transform
-    # the cube's centre is 3 cm above its FLB corner in x, y, z
-    assert np.allclose(T[:3, 3], np.array([out.placement.x, out.placement.y, out.placement.z]) + 0.03, atol=2e-3)
-    assert core.heightmap.max() == pytest.approx(0.06, abs=2e-3)
-    assert core.utility == pytest.approx(0.06**3 / (0.32 * 0.32 * 0.30))
+    cube = blockout_dataset.object("monocube").extents[0]  # 0.059 m cells
+    # the cube's centre is half a cell above its FLB corner in x, y, z
+    assert np.allclose(T[:3, 3], np.array([out.placement.x, out.placement.y, out.placement.z]) + cube / 2, atol=2e-3)
+    assert core.heightmap.max() == pytest.approx(cube, abs=2e-3)
+    assert core.utility == pytest.approx(cube**3 / (0.32 * 0.32 * 0.30))
 
 
 def test_core__overhanging_placement_ends_episode(core):
