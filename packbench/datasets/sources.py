@@ -15,7 +15,9 @@ object anyway (:func:`rescale`, :func:`scale_for_bin`), recording the factor in 
 from __future__ import annotations
 
 import dataclasses
+import io
 import math
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,12 +38,19 @@ __all__ = [
     "rescale",
     "scale_for_bin",
     "MESH_SUFFIXES",
+    "URDF_SUFFIX",
+    "readable",
+    "file_provenance",
+    "SourceFileError",
+    "check_file_size",
+    "read_source_bytes",
     "REASON_NAN",
     "REASON_EMPTY",
     "REASON_SHEET",
 ]
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
+URDF_SUFFIX = ".urdf"
 REASON_NAN = "NaN/inf vertices"
 REASON_EMPTY = "empty mesh"
 REASON_SHEET = "zero-volume sheet"
@@ -122,42 +131,130 @@ class _Names:
 
 
 # --------------------------------------------------------------------------- files
-def _sniff(path: Path) -> str | None:
-    """A reason when the file's bytes cannot be what its suffix says (before trimesh sees it)."""
-    size, suffix = path.stat().st_size, path.suffix.lower()
-    if size == 0:
-        return f"{REASON_EMPTY}: {path} is an empty file"
+def readable(text: str | os.PathLike) -> str:
+    """``text`` as valid UTF-8: the bytes of a non-UTF-8 file name (which Python carries as lone
+    surrogates, PEP 383) become ``\\xNN`` escapes, so JSON and terminals get a readable form."""
+    text = os.fspath(text)
+    try:
+        return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    except UnicodeEncodeError:  # a surrogate that no file name produced
+        return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def file_provenance(path: Path, kind: str = "file") -> dict:
+    """Provenance of a source file: its path in readable form, plus ``path_bytes_hex`` (the exact
+    name bytes) when the name is not valid UTF-8, so the record stays faithful."""
+    prov = {"kind": kind, "path": readable(path)}
+    if prov["path"] != str(path):
+        prov["path_bytes_hex"] = os.fsencode(path).hex()
+    if kind == "file":
+        prov["format"] = path.suffix.lower().lstrip(".")
+    return prov
+
+
+class SourceFileError(ValueError):
+    """A source file that cannot be used; the message is the whole rejection reason."""
+
+
+def check_file_size(path: Path, max_bytes: int | None) -> None:
+    """Refuse a source file larger than ``max_bytes`` (None: any size), before it is read.
+
+    Raises:
+        SourceFileError: naming the file, its size and the config field that sets the limit.
+    """
+    size = path.stat().st_size
+    if max_bytes is not None and size > max_bytes:
+        raise SourceFileError(f"{readable(path)} is {size / 1e6:.1f} MB, above the source file limit "
+                              f"source.max_file_mb = {max_bytes / 1e6:g} (raise it with --set source.max_file_mb=N)")
+
+
+def read_source_bytes(path: Path, max_bytes: int | None) -> bytes:
+    """The bytes of a source file, after :func:`check_file_size`.
+
+    Raises:
+        SourceFileError: the file is too large. OSError: it cannot be read (permissions, I/O).
+    """
+    check_file_size(path, max_bytes)
     with open(path, "rb") as fh:
-        head = fh.read(65536)
+        return fh.read()
+
+
+def _off_keyword(head: bytes) -> bytes:
+    """The first token of an OFF file that is not inside a ``#`` comment (b"" if none)."""
+    for line in head.splitlines():
+        tokens = line.split(b"#", 1)[0].split()
+        if tokens:
+            return tokens[0]
+    return b""
+
+
+def _sniff(path: Path, data: bytes) -> str | None:
+    """A reason when the file's bytes cannot be what its suffix says (before a parser sees them)."""
+    size, suffix, head, shown = len(data), path.suffix.lower(), data[:65536], readable(path)
+    if size == 0:
+        return f"{REASON_EMPTY}: {shown} is an empty file"
     if suffix == ".stl":
         if head.lstrip().startswith(b"solid") and b"facet" in head:
             return None
         if size < 84:
-            return f"{path} is neither ASCII STL ('solid ... facet') nor binary STL ({size} bytes < 84-byte header)"
+            return f"{shown} is neither ASCII STL ('solid ... facet') nor binary STL ({size} bytes < 84-byte header)"
         n = int(np.frombuffer(head[80:84], "<u4")[0])
         if size != 84 + 50 * n:
-            return (f"{path}: truncated or mislabelled binary STL: header says {n} triangles "
+            return (f"{shown}: truncated or mislabelled binary STL: header says {n} triangles "
                     f"({84 + 50 * n} bytes), the file has {size}")
     magic = {".glb": b"glTF", ".ply": b"ply"}.get(suffix)
     if magic and not head.startswith(magic):
-        return f"{path} is not a {suffix} file (missing the {magic.decode()!r} magic)"
-    if suffix == ".off" and b"OFF" not in head.split(b"\n", 1)[0]:
-        return f"{path} is not an OFF file (first line lacks 'OFF')"
+        return f"{shown} is not a {suffix} file (missing the {magic.decode()!r} magic)"
+    if suffix == ".off" and not _off_keyword(head).endswith(b"OFF"):
+        return f"{shown} is not an OFF file (its first keyword outside '#' comments is not OFF)"
     if suffix == ".gltf" and not head.lstrip().startswith(b"{"):
-        return f"{path} is not a glTF JSON file"
+        return f"{shown} is not a glTF JSON file"
     return None
 
 
-def _load_groups(path: Path, units: str | None) -> list[tuple[str | None, np.ndarray, np.ndarray]]:
-    """Triangle groups of a file, in metres: one per top-level scene node for glTF/GLB (their
-    geometry with node transforms applied), one for every other format (all geometry)."""
+def _to_metres(unit: str) -> float:
     import trimesh
 
-    scene = trimesh.load_scene(str(path), process=False)
-    factor = 1.0
+    if unit in ("m", "meter", "meters", "metre", "metres"):
+        return 1.0
+    return float(trimesh.units.unit_conversion(unit, "meters"))
+
+
+def _load_groups(path: Path, units: str | None,
+                 max_bytes: int | None = None) -> list[tuple[str | None, np.ndarray, np.ndarray]]:
+    """Triangle groups of a file, in metres: one per top-level scene node for glTF/GLB (their
+    geometry with node transforms applied), one for every other format (all geometry).
+
+    OFF goes through :func:`packbench.datasets.meshio.read_off` (trimesh's OFF loader fails on
+    polygon faces); the rest through trimesh, fed the bytes and a readable file name (trimesh
+    names the geometry after the file and hashes that name as UTF-8, which a non-UTF-8 name
+    breaks).
+
+    Raises:
+        SourceFileError: too large, or the bytes cannot be what the suffix says.
+        OSError: unreadable. Anything a parser raises for a malformed file.
+    """
+    import trimesh
+
+    data = read_source_bytes(path, max_bytes)
+    reason = _sniff(path, data)
+    if reason:
+        raise SourceFileError(reason)
+    if path.suffix.lower() == ".off":  # OFF carries no units
+        from packbench.datasets.meshio import read_off
+
+        try:
+            v, f = read_off(data, readable(path))
+        except ValueError as exc:  # the message names the file and the line
+            raise SourceFileError(f"unreadable OFF file {exc}") from None
+        factor = _to_metres(units) if units else 1.0
+        return [(None, v * factor, f)] if len(f) else []
+    resolver = trimesh.resolvers.FilePathResolver(str(path))  # a .gltf's buffers, an .obj's materials
+    resolver.file_name = readable(path.name)  # names the geometry, which trimesh hashes as UTF-8
+    scene = trimesh.load_scene(file_obj=io.BytesIO(data), file_type=path.suffix.lower().lstrip("."),
+                               resolver=resolver, process=False)
     hint = units or getattr(scene, "units", None)
-    if hint and hint not in ("m", "meter", "meters", "metre", "metres"):
-        factor = float(trimesh.units.unit_conversion(hint, "meters"))
+    factor = _to_metres(hint) if hint else 1.0
     graph = scene.graph
     parents = graph.transforms.parents
     groups: dict[str | None, tuple[list, list]] = {}
@@ -178,59 +275,91 @@ def _load_groups(path: Path, units: str | None) -> list[tuple[str | None, np.nda
 
 
 class FolderSource:
-    """Every mesh file under ``root`` (OBJ, STL, PLY, OFF, GLB/GLTF), sorted by path.
+    """Every mesh file (OBJ, STL, PLY, OFF, GLB/GLTF) and URDF under ``root``, sorted by path.
 
-    One object per file, or one per top-level node of a glTF/GLB scene. Names derive from the
-    relative path (``a/b/mesh.obj`` -> ``a__b__mesh``; scene nodes append ``__<node>``), made
-    filesystem-safe and unique. An unreadable or mislabelled file, or one without triangles,
-    yields a :class:`Rejected` naming the file.
+    One object per mesh file, one per top-level node of a glTF/GLB scene, and one per link of
+    a URDF (see :class:`~packbench.datasets.urdf.UrdfSource`: its convex collision meshes
+    become the parts). A mesh file that a URDF in the folder references belongs to that URDF
+    and is not read on its own, and every path a URDF references must lie inside ``root``.
+    Names derive from the relative path (``a/b/mesh.obj`` -> ``a__b__mesh``; scene nodes and
+    multi-link URDFs append ``__<node>``), made filesystem-safe and unique. An unreadable,
+    oversized or mislabelled file, one without triangles, or a broken symbolic link yields a
+    :class:`Rejected` naming the file.
 
     Args:
         root: a folder (or a single mesh file).
         recursive: descend into sub-folders.
         licence: licence string recorded on every shape (SPDX id where one exists).
         units: unit of the files when they carry none (``"mm"``, ``"cm"``, ``"inches"``, ...);
-            None means metres unless the file says otherwise.
+            None means metres unless the file says otherwise (URDFs are metres by definition).
         name_prefix: prepended to every name (names are unique within one source; give
             several folders of one dataset different prefixes).
+        max_file_bytes: files larger than this are rejected before being read (None: no limit).
     """
 
     def __init__(self, root: str | Path, recursive: bool = True, licence: str = "unknown", units: str | None = None,
-                 name_prefix: str = ""):
+                 name_prefix: str = "", max_file_bytes: int | None = None):
         self.root = Path(root).expanduser().resolve()
         self.recursive, self.licence, self.units, self.prefix = recursive, licence, units, name_prefix
+        self.max_bytes = max_file_bytes
         if not self.root.exists():
-            raise FileNotFoundError(f"mesh source folder {self.root} does not exist")
+            raise FileNotFoundError(f"mesh source folder {readable(self.root)} does not exist")
+        self.base = self.root.parent if self.root.is_file() else self.root  # names and URDF paths are below it
 
     def describe(self) -> dict:
         """The manifest's description of this source."""
-        return {"kind": "folder", "path": str(self.root), "recursive": self.recursive, "licence": self.licence,
+        return {"kind": "folder", "path": readable(self.root), "recursive": self.recursive, "licence": self.licence,
                 "units": self.units or "m"}
 
     def paths(self) -> list[Path]:
+        """Mesh files, URDFs and broken links with those suffixes, sorted; minus the mesh files
+        that a URDF here references."""
         if self.root.is_file():
             return [self.root]
+        from packbench.datasets.urdf import referenced_meshes
+
         pattern = "**/*" if self.recursive else "*"
-        return sorted(p for p in self.root.glob(pattern) if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+        found = sorted(p for p in self.root.glob(pattern) if p.suffix.lower() in (*MESH_SUFFIXES, URDF_SUFFIX)
+                       and (p.is_file() or (p.is_symlink() and not p.exists())))
+        claimed: set[Path] = set()
+        for urdf in (p for p in found if p.suffix.lower() == URDF_SUFFIX and p.is_file()):
+            claimed |= referenced_meshes(urdf, self.base)
+        return [p for p in found if p.suffix.lower() == URDF_SUFFIX or not p.exists() or p.resolve() not in claimed]
 
     def __iter__(self) -> Iterator[Shape | Rejected]:
+        from packbench.datasets.urdf import urdf_items
+
         names = _Names()
         for path in self.paths():
-            rel = path.relative_to(self.root.parent if self.root.is_file() else self.root)
-            stem = self.prefix + "__".join(rel.with_suffix("").parts)
-            prov = {"kind": "file", "path": str(path), "format": path.suffix.lower().lstrip(".")}
-            reason = _sniff(path)
-            try:
-                groups = [] if reason else _load_groups(path, self.units)
-            except Exception as exc:  # noqa: BLE001 - any loader failure is a reason, not a crash
-                reason = f"unreadable {path.suffix} file {path}: {type(exc).__name__}: {exc}"
-            if reason or not groups:
-                yield Rejected(names(stem, path.suffix.lstrip(".")), prov, reason or f"{REASON_EMPTY}: no triangles in {path}")
-                continue
-            for node, v, f in groups:
-                wanted = stem if len(groups) == 1 or node is None else f"{stem}__{node}"
-                p = dict(prov, node=node) if len(groups) > 1 else prov
-                yield make_shape(names(wanted, path.suffix.lstrip(".")), v, f, p, self.licence)
+            stem = self.prefix + "__".join(path.relative_to(self.base).with_suffix("").parts)
+            suffix = path.suffix.lower()
+            if path.is_symlink() and not path.exists():
+                prov = file_provenance(path, "urdf" if suffix == URDF_SUFFIX else "file")
+                yield Rejected(names(stem, suffix.lstrip(".")), prov, f"broken symbolic link {readable(path)} -> "
+                               f"{readable(os.readlink(path))}: its target does not exist")
+            elif suffix == URDF_SUFFIX:
+                yield from urdf_items(path, stem, names, self.licence, root=self.base, max_bytes=self.max_bytes)
+            else:
+                yield from self._file_items(path, stem, names)
+
+    def _file_items(self, path: Path, stem: str, names: _Names) -> Iterator[Shape | Rejected]:
+        prov, shown, suffix = file_provenance(path), readable(path), path.suffix.lower().lstrip(".")
+        reason = None
+        try:
+            groups = _load_groups(path, self.units, self.max_bytes)
+        except SourceFileError as exc:
+            reason = str(exc)
+        except OSError as exc:  # permissions, I/O errors: this file is rejected, the batch goes on
+            reason = f"cannot read {shown}: {type(exc).__name__}: {readable(exc.strerror or str(exc))}"
+        except Exception as exc:  # noqa: BLE001 - any loader failure is a reason, not a crash
+            reason = f"unreadable .{suffix} file {shown}: {type(exc).__name__}: {readable(str(exc))}"
+        if reason or not groups:
+            yield Rejected(names(stem, suffix), prov, reason or f"{REASON_EMPTY}: no triangles in {shown}")
+            return
+        for node, v, f in groups:
+            wanted = stem if len(groups) == 1 or node is None else f"{stem}__{node}"
+            p = dict(prov, node=node) if len(groups) > 1 else prov
+            yield make_shape(names(wanted, suffix), v, f, p, self.licence)
 
 
 class ProceduralSource:

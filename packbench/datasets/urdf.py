@@ -4,19 +4,28 @@ Parsed with :mod:`xml.etree`: every link's ``<visual>`` and ``<collision>`` elem
 its ``<origin xyz rpy>`` and a mesh (``filename`` relative to the URDF, absolute, ``file://`` or
 ``package://``; per-axis ``scale``) or a box / cylinder / sphere primitive. Re-exported by
 :mod:`packbench.datasets.sources`.
+
+Every referenced mesh must lie inside a confinement folder (the source folder; by default
+each URDF's own folder): a path that escapes it (``../../x.obj``, an absolute path elsewhere,
+a symbolic link out) rejects the URDF with the path named, so a URDF cannot make packbench
+read arbitrary files. (``yourdfpy`` was considered: it parses 1000 URDFs in 0.43 s against
+0.09 s here, adds ``lxml`` and ``trimesh[easy]``, and resolves no confinement.)
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
-from packbench.datasets.sources import REASON_EMPTY, Rejected, _Names, make_shape
+from packbench.datasets.sources import (REASON_EMPTY, Rejected, SourceFileError, _Names, file_provenance, make_shape,
+                                       readable)
 from packbench.types import Shape
 
-__all__ = ["UrdfSource", "RandomUrdfsSource", "PYBULLET_DATA_LICENCE"]
+__all__ = ["UrdfSource", "RandomUrdfsSource", "PYBULLET_DATA_LICENCE", "UrdfPathError", "referenced_meshes",
+           "urdf_items"]
 
 #: pybullet_data ships inside the pybullet wheel, under Bullet Physics' zlib licence.
 PYBULLET_DATA_LICENCE = "Zlib"
@@ -34,8 +43,26 @@ def _origin(element) -> np.ndarray:
     return m
 
 
-def _resolve(filename: str, urdf: Path) -> Path:
-    """A URDF mesh filename (relative, absolute, ``file://`` or ``package://pkg/...``) as a path."""
+class UrdfPathError(SourceFileError):
+    """A URDF references a path outside its confinement folder (the message names both)."""
+
+
+def _confined(path: Path, filename: str, urdf: Path, root: Path | None) -> Path:
+    """``path`` itself, refused when it (links followed) lies outside ``root``."""
+    real = path.resolve()
+    if root is not None and not real.is_relative_to(root.resolve()):
+        raise UrdfPathError(f"{readable(urdf)}: mesh path {readable(filename)!r} escapes the source folder "
+                            f"{readable(root)} (it resolves to {readable(real)})")
+    return path
+
+
+def _resolve(filename: str, urdf: Path, root: Path | None = None) -> Path:
+    """A URDF mesh filename (relative, absolute, ``file://`` or ``package://pkg/...``) as a
+    path whose target lies inside ``root`` (None: anywhere).
+
+    Raises:
+        UrdfPathError: the path escapes ``root``. FileNotFoundError: no such file.
+    """
     name = filename.removeprefix("file://")
     if name.startswith("package://"):
         rest = name.removeprefix("package://")
@@ -43,20 +70,59 @@ def _resolve(filename: str, urdf: Path) -> Path:
         for folder in [urdf.parent, *urdf.parent.parents][:4]:
             for tail in tails:
                 if (folder / tail).is_file():
-                    return folder / tail
-        raise FileNotFoundError(f"{urdf}: cannot resolve {filename!r} near the URDF")
-    path = Path(name) if Path(name).is_absolute() else urdf.parent / name
+                    return _confined(folder / tail, filename, urdf, root)
+        raise FileNotFoundError(f"{readable(urdf)}: cannot resolve {filename!r} near the URDF")
+    path = _confined(Path(name) if Path(name).is_absolute() else urdf.parent / name, filename, urdf, root)
     if not path.is_file():
-        raise FileNotFoundError(f"{urdf}: mesh file {path} not found")
+        raise FileNotFoundError(f"{readable(urdf)}: mesh file {readable(path)} not found")
     return path
 
 
-def _geometry(element, urdf: Path, split: bool, cache: dict) -> tuple[list[tuple[np.ndarray, np.ndarray]], dict]:
+def _mesh_filenames(urdf: Path) -> list[str]:
+    import xml.etree.ElementTree as ET
+
+    return [m.get("filename", "") for m in ET.parse(urdf).getroot().iter("mesh")]
+
+
+def referenced_meshes(urdf: Path, root: Path | None) -> set[Path]:
+    """Resolved paths of the mesh files a URDF references inside ``root`` (those that resolve;
+    an unreadable URDF references none). A folder source leaves these files to the URDF."""
+    out: set[Path] = set()
+    try:
+        filenames = _mesh_filenames(urdf)
+    except Exception:  # noqa: BLE001 - the URDF itself is rejected, with its reason, when read
+        return out
+    for filename in filenames:
+        try:
+            out.add(_resolve(filename, urdf, root).resolve())
+        except (OSError, SourceFileError):
+            pass
+    return out
+
+
+def _load_mesh(path: Path, max_bytes: int | None):
+    """A referenced mesh file as one trimesh (OFF through packbench's reader: trimesh's fails on
+    polygon faces); refused above ``max_bytes``."""
+    import trimesh
+
+    from packbench.datasets.sources import check_file_size, read_source_bytes
+
+    if path.suffix.lower() == ".off":
+        from packbench.datasets.meshio import read_off
+
+        return trimesh.Trimesh(*read_off(read_source_bytes(path, max_bytes), readable(path)), process=False)
+    check_file_size(path, max_bytes)
+    return trimesh.load_mesh(str(path), process=False)
+
+
+def _geometry(element, urdf: Path, split: bool, cache: dict, root: Path | None = None,
+              max_bytes: int | None = None) -> tuple[list[tuple[np.ndarray, np.ndarray]], dict]:
     """Triangle pieces (link frame, metres) of one ``<visual>``/``<collision>`` and its record.
 
     ``split=True`` splits a mesh into connected components, after merging coincident
     vertices (a VHACD collision OBJ holds one convex hull per component). ``cache`` maps mesh
-    paths to loaded meshes (visual and collision often share a file).
+    paths to loaded meshes (visual and collision often share a file). Mesh paths must lie in
+    ``root`` (see :func:`_resolve`); files above ``max_bytes`` are refused.
     """
     import trimesh
 
@@ -65,14 +131,14 @@ def _geometry(element, urdf: Path, split: bool, cache: dict) -> tuple[list[tuple
         raise ValueError(f"{urdf}: a <{element.tag}> without <geometry>")
     g = geo[0]
     if g.tag == "mesh":
-        path = _resolve(g.get("filename", ""), urdf)
+        path = _resolve(g.get("filename", ""), urdf, root)
         scale = [float(x) for x in g.get("scale", "1 1 1").split()]
         scale = scale * 3 if len(scale) == 1 else scale  # some exporters write one factor
         if path not in cache:
-            cache[path] = trimesh.load_mesh(str(path), process=False)
+            cache[path] = _load_mesh(path, max_bytes)
         mesh = cache[path]
         pieces = trimesh.Trimesh(mesh.vertices, mesh.faces).split(only_watertight=False) if split else [mesh]
-        record = {"mesh": str(path), "scale": scale}
+        record = {"mesh": readable(path), "scale": scale}
     elif g.tag in ("box", "cylinder", "sphere"):
         pieces = [_primitive(g)]
         scale, record = [1.0, 1.0, 1.0], {g.tag: dict(g.attrib)}
@@ -116,7 +182,8 @@ def _concat(pieces: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np
     return np.concatenate([v for v, _ in pieces]), np.concatenate([f + o for (_, f), o in zip(pieces, offsets)])
 
 
-def _urdf_links(urdf: Path) -> list[tuple[str, list, list, dict]]:
+def _urdf_links(urdf: Path, root: Path | None = None,
+                max_bytes: int | None = None) -> list[tuple[str, list, list, dict]]:
     """(link name, visual pieces, collision pieces, record) of every link that has geometry."""
     import xml.etree.ElementTree as ET
 
@@ -125,7 +192,7 @@ def _urdf_links(urdf: Path) -> list[tuple[str, list, list, dict]]:
         visual, collision, record = [], [], {"visual": [], "collision": []}
         for tag, pieces, split in (("visual", visual, False), ("collision", collision, True)):
             for el in link.findall(tag):
-                got, rec = _geometry(el, urdf, split, cache)
+                got, rec = _geometry(el, urdf, split, cache, root, max_bytes)
                 pieces.extend(got)
                 record[tag].append(rec)
         if visual or collision:
@@ -133,19 +200,26 @@ def _urdf_links(urdf: Path) -> list[tuple[str, list, list, dict]]:
     return out
 
 
-def _links_key(urdf: Path) -> str:
-    """Cache key of a URDF's parsed links: its path and the size/mtime of every file beside it."""
+def _links_key(urdf: Path, root: Path | None, max_bytes: int | None) -> str:
+    """Cache key of a URDF's parsed links: its path and bytes, the confinement folder and size
+    limit, and the size/mtime of every file beside it and of every mesh it references."""
     import hashlib
 
-    h = hashlib.sha256(f"{_LINKS_CACHE_FORMAT}:{urdf.resolve()}".encode())
-    for f in sorted(urdf.parent.iterdir()):
-        if f.is_file():
-            st = f.stat()
-            h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns};".encode())
+    h = hashlib.sha256(f"{_LINKS_CACHE_FORMAT}:{urdf.resolve()}:{root}:{max_bytes}".encode())
+    h.update(urdf.read_bytes())
+    files = [f for f in sorted(urdf.parent.iterdir()) if f.is_file()]
+    try:
+        files += sorted(referenced_meshes(urdf, root))
+    except OSError:
+        pass
+    for f in files:
+        st = f.stat()
+        h.update(f"{os.fsencode(f).hex()}:{st.st_size}:{st.st_mtime_ns};".encode())
     return h.hexdigest()[:32]
 
 
-def _cached_links(urdf: Path) -> list[tuple[str, list, list, dict, bool]]:
+def _cached_links(urdf: Path, root: Path | None = None,
+                  max_bytes: int | None = None) -> list[tuple[str, list, list, dict, bool]]:
     """:func:`_urdf_links` plus each link's "collision pieces are all convex" flag, through an
     NPZ cache under ``<data root>/cache/urdf``.
 
@@ -157,7 +231,10 @@ def _cached_links(urdf: Path) -> list[tuple[str, list, list, dict, bool]]:
     from packbench._io import atomic_save_npz
     from packbench.paths import cache_root
 
-    path = cache_root() / "urdf" / f"{_links_key(urdf)}.npz"
+    from packbench.datasets.sources import check_file_size
+
+    check_file_size(urdf, max_bytes)
+    path = cache_root() / "urdf" / f"{_links_key(urdf, root, max_bytes)}.npz"
     if path.exists():
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -167,7 +244,8 @@ def _cached_links(urdf: Path) -> list[tuple[str, list, list, dict, bool]]:
                          bool(m["convex"])) for k, m in enumerate(meta)]
         except (OSError, KeyError, ValueError):
             pass  # unreadable cache entry: parse again and overwrite it
-    links = [(*lk, bool(lk[2]) and all(_is_convex(pv, pf) for pv, pf in lk[2])) for lk in _urdf_links(urdf)]
+    links = [(*lk, bool(lk[2]) and all(_is_convex(pv, pf) for pv, pf in lk[2]))
+             for lk in _urdf_links(urdf, root, max_bytes)]
     arrays, meta = {}, []
     for k, (link, visual, collision, record, convex) in enumerate(links):
         meta.append({"link": link, "n_visual": len(visual), "n_collision": len(collision), "record": record,
@@ -181,7 +259,36 @@ def _cached_links(urdf: Path) -> list[tuple[str, list, list, dict, bool]]:
 
 
 #: bump when _urdf_links changes what it returns
-_LINKS_CACHE_FORMAT = 2
+_LINKS_CACHE_FORMAT = 3
+
+
+def urdf_items(urdf: Path, stem: str, names: _Names, licence: str, root: Path | None,
+               extra: dict | None = None, max_bytes: int | None = None) -> Iterator[Shape | Rejected]:
+    """The shapes (one per link with geometry) of one URDF, or a :class:`Rejected` for it.
+
+    Args:
+        urdf: the file. stem: its object name (links append ``__<link>``). names: the source's
+            name allocator. licence: recorded on every shape.
+        root: every referenced mesh must lie inside this folder (None: anywhere).
+        extra: further provenance keys. max_bytes: size limit of each referenced mesh file.
+    """
+    prov = {**file_provenance(urdf, "urdf"), **(extra or {})}
+    try:
+        links = _cached_links(urdf, root, max_bytes)
+    except SourceFileError as exc:  # an escaping path or an oversized mesh: the message says it all
+        yield Rejected(names(stem, "urdf"), prov, str(exc))
+        return
+    except Exception as exc:  # noqa: BLE001 - a broken URDF is a reason, not a crash
+        yield Rejected(names(stem, "urdf"), prov,
+                       f"unreadable URDF {readable(urdf)}: {type(exc).__name__}: {readable(str(exc))}")
+        return
+    if not links:
+        yield Rejected(names(stem, "urdf"), prov, f"{REASON_EMPTY}: {readable(urdf)} has no link with geometry")
+    for link, visual, collision, record, convex in links:
+        v, f = _concat(visual or collision)
+        p = {**prov, "link": link, **record, "parts": "collision" if convex else None}
+        name = names(stem if len(links) == 1 else f"{stem}__{link}", "urdf")
+        yield make_shape(name, v, f, p, licence, parts=tuple(collision) if convex else None)
 
 
 class UrdfSource:
@@ -198,37 +305,32 @@ class UrdfSource:
         licence: licence string recorded on every shape.
         name_prefix: prepended to the URDF's file stem to form names.
         provenance: extra keys recorded in every shape's provenance.
+        root: the folder every referenced mesh must lie in (a URDF referencing a path outside
+            it is rejected, naming the path). Default: the folder given as ``paths_or_root``,
+            else each URDF's own folder (pass the package root for the ROS layout
+            ``urdf/x.urdf`` + ``meshes/``).
     """
 
     def __init__(self, paths_or_root: str | Path | Iterable[str | Path], licence: str = "unknown",
-                 name_prefix: str = "", provenance: dict | None = None):
+                 name_prefix: str = "", provenance: dict | None = None, root: str | Path | None = None):
+        folder = None
         if isinstance(paths_or_root, (str, Path)):
-            root = Path(paths_or_root).expanduser()
-            self.paths = sorted(root.rglob("*.urdf")) if root.is_dir() else [root]
+            given = Path(paths_or_root).expanduser()
+            folder = given if given.is_dir() else None
+            self.paths = sorted(given.rglob("*.urdf")) if folder else [given]
         else:
             self.paths = [Path(p).expanduser() for p in paths_or_root]
+        self.root = Path(root).expanduser().resolve() if root is not None else folder.resolve() if folder else None
         self.licence, self.prefix, self.extra = licence, name_prefix, dict(provenance or {})
 
     def describe(self) -> dict:
-        return {"kind": "urdf", "paths": [str(p) for p in self.paths], "licence": self.licence, **self.extra}
+        return {"kind": "urdf", "paths": [readable(p) for p in self.paths], "licence": self.licence, **self.extra}
 
     def __iter__(self) -> Iterator[Shape | Rejected]:
         names = _Names()
         for urdf in self.paths:
-            stem = self.prefix + urdf.stem
-            prov = {"kind": "urdf", "path": str(urdf), **self.extra}
-            try:
-                links = _cached_links(urdf)
-            except Exception as exc:  # noqa: BLE001 - a broken URDF is a reason, not a crash
-                yield Rejected(names(stem), prov, f"unreadable URDF {urdf}: {type(exc).__name__}: {exc}")
-                continue
-            if not links:
-                yield Rejected(names(stem), prov, f"{REASON_EMPTY}: {urdf} has no link with geometry")
-            for link, visual, collision, record, convex in links:
-                v, f = _concat(visual or collision)
-                p = {**prov, "link": link, **record, "parts": "collision" if convex else None}
-                name = names(stem if len(links) == 1 else f"{stem}__{link}")
-                yield make_shape(name, v, f, p, self.licence, parts=tuple(collision) if convex else None)
+            root = self.root or urdf.parent.resolve()
+            yield from urdf_items(urdf, self.prefix + urdf.stem, names, self.licence, root, self.extra)
 
 
 class RandomUrdfsSource(UrdfSource):

@@ -191,3 +191,107 @@ def test_procedural_source__wraps_generators_and_records_failures():
     assert [type(i).__name__ for i in items] == ["Shape", "Shape", "Rejected"]
     assert items[0].provenance == {"kind": "procedural", "generator": "cubes", "spec": {"n": 2, "size": 0.05}}
     assert "negative count" in items[2].reason and items[0].licence == "CC0-1.0"
+
+
+# --------------------------------------------------------------------------- third-party folders
+def test_folder_source__off_with_comments_and_polygon_faces_is_read(tmp_path):
+    from fixtures_mixed import cube_quads_off, prism_off
+
+    (tmp_path / "hex.off").write_text(prism_off(6, 0.03, 0.045))  # '#' lines first; hexagons + quads
+    (tmp_path / "cube.off").write_text(cube_quads_off(0.06))
+    (tmp_path / "inline.off").write_text("OFF 4 4 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 2 1\n3 0 1 3\n3 0 3 2\n3 1 2 3\n")
+    got = _shapes(FolderSource(tmp_path))
+    assert all(isinstance(s, Shape) for s in got.values()), got
+    hexagon = trimesh.Trimesh(got["hex"].vertices, got["hex"].faces, process=False)
+    assert len(hexagon.faces) == 2 * 4 + 6 * 2 and hexagon.is_watertight
+    assert hexagon.volume == pytest.approx(1.5 * np.sqrt(3) * 0.03**2 * 0.045)  # regular hexagon area x height
+    assert trimesh.Trimesh(got["cube"].vertices, got["cube"].faces).volume == pytest.approx(0.06**3)
+    assert len(got["inline"].faces) == 4
+
+
+def test_folder_source__unreadable_file_is_rejected_and_the_rest_read(tmp_path, monkeypatch):
+    import builtins
+
+    box().export(tmp_path / "good.obj")
+    box().export(tmp_path / "locked.obj")
+    real_open = builtins.open
+
+    def fake_open(file, *args, **kwargs):  # what mode 000 gives a non-root user
+        if str(file).endswith("locked.obj"):
+            raise PermissionError(13, "Permission denied", str(file))
+        return real_open(file, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "open", fake_open)
+    got = _shapes(FolderSource(tmp_path))
+    assert isinstance(got["good"], Shape)
+    assert got["locked"].reason == f"cannot read {tmp_path / 'locked.obj'}: PermissionError: Permission denied"
+
+
+def test_folder_source__non_utf8_name_is_read_with_a_readable_faithful_path(tmp_path):
+    import json
+    import os
+
+    from fixtures_mixed import NON_UTF8_NAME
+
+    box().export(tmp_path / os.fsdecode(NON_UTF8_NAME))
+    (s,) = FolderSource(tmp_path)
+    assert isinstance(s, Shape) and s.name == "caf"
+    assert s.provenance["path"] == f"{tmp_path}/caf\\xe9.obj"
+    assert bytes.fromhex(s.provenance["path_bytes_hex"]) == os.fsencode(tmp_path) + b"/" + NON_UTF8_NAME
+    json.dumps(s.provenance, ensure_ascii=False).encode("utf-8")  # no lone surrogates left
+
+
+def test_folder_source__broken_symlink_and_oversized_file_are_rejected_with_reasons(tmp_path):
+    import time
+
+    box().export(tmp_path / "good.stl")
+    (tmp_path / "dangling.obj").symlink_to(tmp_path / "moved_away.obj")
+    with open(tmp_path / "huge.obj", "wb") as fh:  # 2 GB, sparse: nothing is written or read
+        fh.truncate(2_000_000_000)
+    t0 = time.perf_counter()
+    got = _shapes(FolderSource(tmp_path, max_file_bytes=256_000_000))
+    assert time.perf_counter() - t0 < 5
+    assert isinstance(got["good"], Shape)
+    assert got["dangling"].reason.startswith(f"broken symbolic link {tmp_path / 'dangling.obj'} -> ")
+    assert "2000.0 MB, above the source file limit source.max_file_mb = 256" in got["huge"].reason
+
+
+_GADGET = ('<robot name="g"><link name="a"><visual><geometry><mesh filename="{0}"/></geometry></visual>'
+           '<collision><geometry><mesh filename="{0}"/></geometry></collision></link></robot>')
+
+
+def test_folder_source__reads_urdfs_and_leaves_their_meshes_to_them(tmp_path):
+    (tmp_path / "gadget" / "meshes").mkdir(parents=True)
+    box().export(tmp_path / "gadget" / "meshes" / "body.stl")
+    (tmp_path / "gadget" / "gadget.urdf").write_text(_GADGET.format("meshes/body.stl"))
+    l_shape().export(tmp_path / "bracket.obj")
+    got = _shapes(FolderSource(tmp_path))
+    assert sorted(got) == ["bracket", "gadget__gadget"]  # body.stl is the URDF's, not an object of its own
+    g = got["gadget__gadget"]
+    assert g.provenance["kind"] == "urdf" and len(g.parts) == 1  # the convex collision mesh is the part
+    np.testing.assert_allclose(np.ptp(g.parts[0][0], axis=0), BOX, atol=1e-9)
+
+
+def test_urdf_source__paths_outside_the_source_folder_are_rejected(tmp_path):
+    root = tmp_path / "src"
+    (root / "pkg" / "urdf").mkdir(parents=True)
+    (root / "pkg" / "meshes").mkdir()
+    box().export(tmp_path / "secret.stl")
+    box().export(root / "pkg" / "meshes" / "body.stl")
+    (root / "pkg" / "meshes" / "link.stl").symlink_to(tmp_path / "secret.stl")
+    (root / "up.urdf").write_text(_GADGET.format("../secret.stl"))
+    (root / "absolute.urdf").write_text(_GADGET.format(tmp_path / "secret.stl"))
+    (root / "linked.urdf").write_text(_GADGET.format("pkg/meshes/link.stl"))
+    (root / "pkg" / "urdf" / "ros.urdf").write_text(_GADGET.format("../meshes/body.stl"))
+    got = _shapes(FolderSource(root))
+    for name, filename in (("up", "../secret.stl"), ("absolute", str(tmp_path / "secret.stl")),
+                           ("linked", "pkg/meshes/link.stl")):
+        assert isinstance(got[name], Rejected)
+        assert got[name].reason == (f"{root / (name + '.urdf')}: mesh path {filename!r} escapes the source folder "
+                                    f"{root} (it resolves to {tmp_path / 'secret.stl'})")
+    assert isinstance(got["pkg__urdf__ros"], Shape)  # ../meshes stays inside the source folder
+    # the Python API confines a URDF to its own folder unless told the package root
+    (ros,) = UrdfSource(root / "pkg" / "urdf" / "ros.urdf")
+    assert isinstance(ros, Rejected) and "escapes the source folder" in ros.reason
+    (ros,) = UrdfSource(root / "pkg" / "urdf" / "ros.urdf", root=root / "pkg")
+    assert isinstance(ros, Shape)
