@@ -47,7 +47,7 @@ def prepare(name, sources, out, workers, limit, strict, sets, timeout, no_cache,
     try:
         recipe = get_recipe(name)
         cfg = recipe.prepare_config(parse_sets(sets))
-        shapes, source_desc = recipe.shapes(list(sources), limit, cfg.seed)
+        shapes, source_desc = recipe.shapes(list(sources), limit, cfg.seed, cfg)
     except (RegistryError, ConfigError, ValueError) as exc:
         fail(str(exc))
     out = out or datasets_root() / recipe.id

@@ -12,7 +12,7 @@ import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from packbench._io import canonical_json
 from packbench.types import Container
@@ -23,6 +23,9 @@ __all__ = [
     "DedupConfig",
     "DecomposeConfig",
     "WatertightConfig",
+    "ScaleConfig",
+    "ScaleMode",
+    "SourceConfig",
     "PrepareConfig",
     "SimConfig",
     "EnvConfig",
@@ -169,6 +172,66 @@ class WatertightConfig:
     qa_samples: int = 2000
 
 
+#: how a source's objects are sized for the bin (see :class:`ScaleConfig`)
+ScaleMode = Literal["auto", "per_object", "folder", "none"]
+
+
+@dataclass(frozen=True)
+class ScaleConfig:
+    """How the recipes size a source's objects for the bin (the README's "Scale rule").
+
+    Attributes:
+        mode: ``folder``: one factor for the whole source (relative sizes kept); ``per_object``:
+            each object gets its own largest extent, drawn uniformly in
+            ``[draw_low, draw_high] x`` the typical extent (seeded by ``seed`` and the object's
+            name); ``none``: sizes as read (metres); ``auto``: ``folder``, unless the source's
+            sizes spread more than ``max_spread`` (then ``per_object``, with a warning naming
+            the spread).
+        max_spread: ``auto``'s threshold on a source's size spread: the ratio of the 90th to
+            the 10th percentile of its objects' largest extents (percentiles of the logarithm,
+            so two objects a 100x apart spread 40x). Mixed mm / cm / m files spread ~1000x.
+        draw_low / draw_high: the per-object draw, relative to the typical extent.
+        min_extent_m: an object whose largest extent ends below this (after scaling) is
+            rejected with that reason, metres (a speck cannot settle or be voxelised).
+    """
+
+    mode: ScaleMode = "auto"
+    max_spread: float = 10.0
+    draw_low: float = 0.6
+    draw_high: float = 1.4
+    min_extent_m: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not self.max_spread >= 1.0:
+            raise ConfigError(f"scale.max_spread: must be >= 1, got {self.max_spread}")
+        if not 0.0 < self.draw_low <= self.draw_high:
+            raise ConfigError(f"scale.draw_low / draw_high: need 0 < draw_low <= draw_high, "
+                              f"got {self.draw_low} and {self.draw_high}")
+        if not self.min_extent_m >= 0.0:
+            raise ConfigError(f"scale.min_extent_m: must be >= 0, got {self.min_extent_m}")
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """Reading ``--source`` files.
+
+    Attributes:
+        max_file_mb: a source file larger than this (megabytes, 10^6 bytes) is rejected before
+            it is read, with that reason: parsing is not under the per-object time limit, and
+            a 2 GB OBJ takes minutes to fail.
+    """
+
+    max_file_mb: float = 256.0
+
+    def __post_init__(self) -> None:
+        if not self.max_file_mb > 0:
+            raise ConfigError(f"source.max_file_mb: must be > 0, got {self.max_file_mb}")
+
+    @property
+    def max_file_bytes(self) -> int:
+        return int(self.max_file_mb * 1e6)
+
+
 @dataclass(frozen=True)
 class PrepareConfig:
     """Everything that determines a prepared dataset's content (and so its hash).
@@ -179,7 +242,9 @@ class PrepareConfig:
         target_extent_m: recipe scale rule — objects are scaled uniformly so that their largest
             extent equals this (0 disables rescaling).
         stable / verify / dedup / decompose / watertight: stage configs.
-        seed: seed for surface sampling and any stochastic stage.
+        scale: how recipes size source objects for the bin, and the minimum object size.
+        source: limits on reading source files.
+        seed: seed for surface sampling, per-object size draws and any stochastic stage.
     """
 
     container: Container = field(default_factory=Container)
@@ -190,6 +255,8 @@ class PrepareConfig:
     dedup: DedupConfig = field(default_factory=DedupConfig)
     decompose: DecomposeConfig = field(default_factory=DecomposeConfig)
     watertight: WatertightConfig = field(default_factory=WatertightConfig)
+    scale: ScaleConfig = field(default_factory=ScaleConfig)
+    source: SourceConfig = field(default_factory=SourceConfig)
     seed: int = 0
 
 
@@ -321,6 +388,10 @@ def from_dict(cls: type, data: Any, where: str = "") -> Any:
 
 def _coerce(hint: Any, value: Any, where: str) -> Any:
     args = typing.get_args(hint)
+    if typing.get_origin(hint) is Literal:
+        if value not in args or isinstance(value, bool):
+            raise ConfigError(f"{where}: expected one of {', '.join(map(str, args))}, got {value!r}")
+        return value
     if value is None and type(None) in args:
         return None
     if len(args) == 2 and type(None) in args:  # Optional[X]: coerce to X

@@ -9,7 +9,9 @@ registered by versioned name in :data:`packbench.registry.datasets`; a prepared 
 
 from __future__ import annotations
 
+import hashlib
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -33,8 +35,11 @@ class Recipe:
     Attributes:
         name / version: the registry id is ``f"{name}-v{version}"``.
         description: one line for ``packbench datasets list``.
-        shapes: ``shapes(sources: list[Path], limit: int | None, seed: int) -> (iterable of
-            Shape or rejected-input records, list of source descriptions)``.
+        shapes: ``shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None)
+            -> (iterable of Shape or rejected-input records, list of source descriptions)``;
+            ``cfg`` is the resolved :class:`PrepareConfig` (its ``scale`` and ``source``
+            sections size and read the sources; None: the defaults) and ``log`` receives
+            warnings (default: stderr).
         overrides: prepare-config deviations (from ``recipes/<name>.yaml``).
         env_hints: environment hints stored in the manifest (``dtheta`` in radians).
     """
@@ -42,7 +47,7 @@ class Recipe:
     name: str
     version: int
     description: str
-    shapes: Callable[[list[Path], int | None, int], tuple[Iterable[Any], list[dict]]]
+    shapes: Callable[..., tuple[Iterable[Any], list[dict]]]
     overrides: dict = field(default_factory=dict)
     env_hints: dict = field(default_factory=dict)
 
@@ -74,7 +79,7 @@ def _limit(items: list, limit: int | None) -> list:
 
 
 # --------------------------------------------------------------------------- blockout
-def _blockout_shapes(sources: list[Path], limit: int | None, seed: int):
+def _blockout_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
     from packbench.datasets.procedural import blockout_pieces
 
     if sources:
@@ -126,22 +131,106 @@ def _scaled(shapes: list, k: float) -> list:
     return out
 
 
-def _folders(sources: list[Path]) -> list:
+def size_spread(shapes: list) -> float:
+    """How far a source's sizes spread: 90th / 10th percentile of the objects' largest extents,
+    taken on the logarithm (so one outlier barely moves it, and two objects 100x apart give 40x)."""
+    ext = [float(np.ptp(np.asarray(s.vertices), axis=0).max()) for s in shapes if hasattr(s, "vertices")]
+    logs = np.log([e for e in ext if e > 0 and math.isfinite(e)])
+    if len(logs) == 0:
+        return 1.0
+    lo, hi = np.percentile(logs, [10, 90])
+    return float(np.exp(hi - lo))
+
+
+def _drawn_extent(seed: int, name: str, typical: float, cfg: PrepareConfig) -> float:
+    """Largest extent (m) of one object under ``per_object`` scaling: uniform in
+    ``[draw_low, draw_high] * typical``, capped at 90% of the bin's smallest side. Seeded by
+    ``seed`` and the name only, so an object's size does not depend on the others or --limit."""
+    rng = np.random.default_rng(int.from_bytes(hashlib.sha256(f"{seed}:scale:{name}".encode()).digest()[:8], "little"))
+    return float(min(typical * rng.uniform(cfg.scale.draw_low, cfg.scale.draw_high), 0.9 * min(cfg.container.size)))
+
+
+def scale_source(shapes: list, cfg: PrepareConfig, seed: int, where: str, sample: list | None = None,
+                 log: Callable[[str], None] | None = None) -> tuple[list, dict]:
+    """Size one source's objects for the bin by ``cfg.scale`` (the README's "Scale rule").
+
+    Args:
+        shapes: the source's shapes (rejected-input records pass through).
+        cfg: the resolved prepare config (``scale``, ``container``).
+        seed: seeds the per-object draws.
+        where: the source, for the warning.
+        sample: the shapes the rule's statistics come from (default: ``shapes``).
+        log: receives the warning when ``auto`` picks ``per_object``, or when ``folder`` keeps
+            a wide spread (default: stderr).
+
+    Returns:
+        the scaled shapes (``Shape.scale`` records each factor) and the source description's
+        scale keys: ``scale_mode``, ``size_spread``, plus ``scale`` (the folder factor) or
+        ``typical_extent_m`` (per_object).
+    """
+    from packbench.datasets.sources import rescale, scale_for_bin
+    from packbench.types import Shape
+
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    good = [s for s in (shapes if sample is None else sample) if isinstance(s, Shape)]
+    spread = size_spread(good)
+    mode, limit = cfg.scale.mode, cfg.scale.max_spread
+    if mode == "auto":
+        mode = "per_object" if spread > limit else "folder"
+        if mode == "per_object":
+            log(f"warning: {where}: object sizes spread {spread:.0f}x (> scale.max_spread = {limit:g}; mixed units?): "
+                "sizing each object for the bin on its own (scale.mode=per_object); "
+                "--set scale.mode=folder keeps relative sizes")
+    elif mode == "folder" and spread > limit:
+        log(f"warning: {where}: object sizes spread {spread:.0f}x (> scale.max_spread = {limit:g}) under "
+            f"scale.mode=folder: the smallest may end below scale.min_extent_m = {cfg.scale.min_extent_m:g} m "
+            "and be rejected; --set scale.mode=per_object sizes each object on its own")
+    desc: dict = {"scale_mode": mode, "size_spread": round(spread, 3)}
+    if mode == "none" or not good:
+        return list(shapes), desc
+    if mode == "folder":
+        k = bin_scale(good, cfg.container)
+        return _scaled(shapes, k), {**desc, "scale": k}
+    typical = scale_for_bin(good, cfg.container)  # fill ratios V/L^3 do not depend on the units
+    out = [rescale(s, _drawn_extent(seed, s.name, typical, cfg)) if isinstance(s, Shape) else s for s in shapes]
+    return out, {**desc, "typical_extent_m": typical}
+
+
+def _read_folders(sources: list[Path], cfg: PrepareConfig, limit: int | None) -> list[tuple[Path, list]]:
+    """``(folder, items)`` for each ``--source`` folder; ``limit`` counts inputs over all of them,
+    in order, and files past it are not read."""
+    import itertools
+
     from packbench.datasets import sources as src
 
-    shapes: list = []
-    for i, root in enumerate(sources):
+    out, left = [], limit
+    for root in sources:
         prefix = f"{Path(root).name}_" if len(sources) > 1 else ""
-        shapes.extend(src.FolderSource(root, name_prefix=prefix))
-    return shapes
+        items = src.FolderSource(root, name_prefix=prefix, max_file_bytes=cfg.source.max_file_bytes)
+        got = list(items if left is None else itertools.islice(items, max(left, 0)))
+        left = None if left is None else left - len(got)
+        out.append((Path(root), got))
+    return out
 
 
-def _general_shapes(sources: list[Path], limit: int | None, seed: int):
+def _scaled_folders(sources: list[Path], limit: int | None, seed: int, cfg: PrepareConfig | None, log):
+    """Every ``--source`` folder read and sized by its own scale rule, with descriptions."""
+    from packbench.datasets.sources import readable
+
+    cfg = cfg or PrepareConfig()
+    shapes, desc = [], []
+    for root, items in _read_folders(sources, cfg, limit):
+        scaled, keys = scale_source(items, cfg, seed, f"--source {readable(root)}", log=log)
+        shapes.extend(scaled)
+        desc.append({"kind": "folder", "path": readable(root), **keys})
+    return shapes, desc
+
+
+def _general_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
     from packbench.datasets import sources as src
 
     if sources:
-        shapes = _limit(_folders(sources), limit)
-        return _scaled(shapes, bin_scale(shapes)), [{"kind": "folder", "path": str(p)} for p in sources]
+        return _scaled_folders(sources, limit, seed, cfg, log)
     out, dropped = [], []
     for s in src.RandomUrdfsSource():
         reason = src.is_degenerate(s) if hasattr(s, "vertices") else None
@@ -153,11 +242,12 @@ def _general_shapes(sources: list[Path], limit: int | None, seed: int):
             break
     # The scale comes from the first objects only, so a --limit subset is scaled exactly like
     # the full set.
-    k = bin_scale(out[:_SCALE_SAMPLE])
+    sample = out[:_SCALE_SAMPLE]
     out = _limit(out, limit)
     kept = {s.name for s in out}
     dropped = [d for d in dropped if limit is None or d.name < max(kept)]
-    return _scaled(out, k) + dropped, [{"kind": "pybullet_data.random_urdfs", "licence": "Zlib", "scale": k}]
+    scaled, keys = scale_source(out, cfg or PrepareConfig(), seed, "pybullet_data random_urdfs", sample, log)
+    return scaled + dropped, [{"kind": "pybullet_data.random_urdfs", "licence": "Zlib", **keys}]
 
 
 #: number of leading source objects the bin-scale rule looks at
@@ -172,14 +262,15 @@ def general_recipe() -> Recipe:
 
 
 # --------------------------------------------------------------------------- kitchen
-def _kitchen_shapes(sources: list[Path], limit: int | None, seed: int):
+def _kitchen_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
     from packbench.datasets import sources as src
     from packbench.datasets.procedural import boards, bowls
     from packbench.types import Shape
 
     rng = np.random.default_rng(seed)
     if sources:  # ShapeNet bowls supplied by the user (sized to 8-18 cm diameter like ours)
-        bowl_shapes = [s if not isinstance(s, Shape) else _with_category(s, "bowl") for s in _folders(sources)]
+        bowl_shapes = [s if not isinstance(s, Shape) else _with_category(s, "bowl")
+                       for _, items in _read_folders(sources, cfg or PrepareConfig(), None) for s in items]
     else:
         bowl_shapes = bowls(54, rng)
     # "Fruit": the 106 most compact objects of the General default (largest extent / smallest
@@ -215,15 +306,15 @@ def kitchen_recipe() -> Recipe:
 
 
 # --------------------------------------------------------------------------- abc
-def _abc_shapes(sources: list[Path], limit: int | None, seed: int):
+def _abc_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
     from packbench.datasets.procedural import mechanical_parts
 
     if sources:
-        shapes = _limit(_folders(sources), limit)
-        return _scaled(shapes, bin_scale(shapes)), [{"kind": "folder", "path": str(p)} for p in sources]
+        return _scaled_folders(sources, limit, seed, cfg, log)
     parts = mechanical_parts(120, np.random.default_rng(seed))
-    k = bin_scale(parts)
-    return _scaled(_limit(parts, limit), k), [{"kind": "procedural", "generator": "mechanical_parts", "scale": k}]
+    scaled, keys = scale_source(_limit(parts, limit), cfg or PrepareConfig(), seed, "procedural mechanical_parts",
+                                sample=parts, log=log)
+    return scaled, [{"kind": "procedural", "generator": "mechanical_parts", **keys}]
 
 
 def abc_recipe() -> Recipe:

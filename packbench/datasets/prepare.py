@@ -104,6 +104,23 @@ def _check_shape(shape: Shape) -> None:
         raise ValueError("faces index missing vertices")
 
 
+def _check_size(shape: Shape, cfg: PrepareConfig) -> None:
+    """Refuse an object whose largest extent will end below ``cfg.scale.min_extent_m``.
+
+    Checked before any stage runs: a speck of a millimetre cannot settle in the simulator or
+    fill a 4 mm voxel, and would otherwise be rejected later with a misleading reason.
+    """
+    if cfg.target_extent_m > 0:
+        extent = cfg.target_extent_m
+    else:
+        v, f = np.asarray(shape.vertices, np.float64), np.asarray(shape.faces)
+        extent = float(np.ptp(v[np.unique(f)], axis=0).max())
+    if extent < cfg.scale.min_extent_m:
+        scaled = f" after the source scale x{shape.scale:.4g}" if abs(shape.scale - 1.0) > 1e-12 else ""
+        raise ValueError(f"below the minimum size: largest extent {extent * 1e3:.3g} mm{scaled} < "
+                         f"scale.min_extent_m = {cfg.scale.min_extent_m * 1e3:g} mm")
+
+
 def _sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator):
     """Area-weighted uniform surface samples: points and face normals, (n, 3) float32 each."""
     tri = vertices[faces]
@@ -158,6 +175,7 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
         clock = now
 
     _check_shape(shape)
+    _check_size(shape, cfg)
     wt = make_watertight(shape, cfg.watertight)
     lap("watertight")
     mesh = trimesh.Trimesh(wt.vertices, wt.faces, process=False)

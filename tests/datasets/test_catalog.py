@@ -43,3 +43,71 @@ def test_general_source__scale_is_the_same_for_a_subset_and_records_it():
     assert src_a[0]["scale"] == pytest.approx(src_b[0]["scale"])
     assert np.allclose(a[0].vertices, b[0].vertices)
     assert a[0].scale == pytest.approx(src_a[0]["scale"])
+
+
+# --------------------------------------------------------------------------- scale rule
+def _cubes(edges, names=None):
+    import trimesh
+
+    from packbench.types import Shape
+
+    out = []
+    for i, e in enumerate(edges):
+        m = trimesh.creation.box((e, 0.8 * e, 0.6 * e))
+        out.append(Shape(names[i] if names else f"c{i}", np.asarray(m.vertices), np.asarray(m.faces)))
+    return out
+
+
+def _extent(s):
+    return float(np.ptp(s.vertices, axis=0).max())
+
+
+def test_scale_config__mode_is_a_checked_choice():
+    from click.testing import CliRunner
+
+    from packbench.cli import main
+    from packbench.config import ConfigError, PrepareConfig, with_overrides
+
+    assert with_overrides(PrepareConfig(), {"scale": {"mode": "per_object"}}).scale.mode == "per_object"
+    with pytest.raises(ConfigError, match="scale.mode: expected one of auto, per_object, folder, none, got 'flat'"):
+        with_overrides(PrepareConfig(), {"scale": {"mode": "flat"}})
+    r = CliRunner().invoke(main, ["prepare", "general", "--set", "scale.mode=flat"])
+    assert r.exit_code == 2 and r.output.strip().startswith("error: scale.mode: expected one of")
+    with pytest.raises(ConfigError, match="draw_low"):
+        with_overrides(PrepareConfig(), {"scale": {"draw_low": 2.0}})
+
+
+def test_scale_source__auto_sizes_mixed_units_per_object_and_warns_naming_the_spread():
+    from packbench.config import PrepareConfig
+    from packbench.datasets.catalog import scale_source
+
+    mixed = _cubes([40.0, 60.0, 8.0, 12.0, 0.1, 0.05])  # numbers in mm, cm and m, all read as metres
+    lines = []
+    out, desc = scale_source(mixed, PrepareConfig(), 0, "--source X", log=lines.append)
+    assert desc["scale_mode"] == "per_object" and desc["size_spread"] > 100
+    assert len(lines) == 1 and f"spread {desc['size_spread']:.0f}x" in lines[0] and "per_object" in lines[0]
+    e = desc["typical_extent_m"]
+    for s, src in zip(out, mixed):
+        assert 0.6 * e - 1e-9 <= _extent(s) <= 1.4 * e + 1e-9 and _extent(s) < 0.9 * 0.30
+        assert s.scale == pytest.approx(_extent(s) / _extent(src))  # recorded per object
+    # seeded by (seed, name): the same object gets the same size whatever else is in the folder
+    # (all these boxes share one fill ratio, hence one typical extent)
+    again, _ = scale_source(mixed[:1] + _cubes([5.0, 0.02], ["x", "y"]), PrepareConfig(), 0, "X", log=lines.append)
+    assert _extent(again[0]) == pytest.approx(_extent(out[0]))
+    other_seed, _ = scale_source(mixed, PrepareConfig(seed=1), 1, "X", log=lines.append)
+    assert [_extent(s) for s in other_seed] != [_extent(s) for s in out]
+
+
+def test_scale_source__uniform_folder_keeps_one_factor_and_none_keeps_sizes():
+    from packbench.config import PrepareConfig, with_overrides
+    from packbench.datasets.catalog import bin_scale, scale_source
+
+    ycb_like = _cubes([0.05, 0.08, 0.12, 0.2])
+    lines = []
+    out, desc = scale_source(ycb_like, PrepareConfig(), 0, "X", log=lines.append)
+    assert desc["scale_mode"] == "folder" and lines == []
+    assert desc["scale"] == pytest.approx(bin_scale(ycb_like))
+    assert [_extent(s) / _extent(o) for s, o in zip(out, ycb_like)] == pytest.approx([desc["scale"]] * 4)
+    cfg = with_overrides(PrepareConfig(), {"scale": {"mode": "none"}})
+    out, desc = scale_source(ycb_like, cfg, 0, "X", log=lines.append)
+    assert desc["scale_mode"] == "none" and [_extent(s) for s in out] == [_extent(s) for s in ycb_like]

@@ -163,3 +163,18 @@ def test_prepare__mixed_broken_folder_end_to_end(tmp_path):
         assert {"watertight_method", "surface_dist_mean_rel", "volume_after"} <= set(o.qa)
     assert all(reason for reason in rejected.values())
     assert "rejected" in r.output
+
+
+def test_prepare__object_below_the_minimum_size_is_rejected_with_that_reason(tmp_path):
+    from packbench.datasets.catalog import scale_source
+
+    mixed = [_box("big_mm", (40.0, 32.0, 24.0)), _box("small_m", (0.05, 0.04, 0.03))]
+    cfg = with_overrides(PrepareConfig(), {"scale": {"mode": "folder"}})
+    lines = []
+    shapes, _ = scale_source(mixed, cfg, 0, "X", log=lines.append)
+    assert "spread" in lines[0] and "scale.mode=folder" in lines[0]
+    rep = prepare_dataset(shapes, tmp_path / "ds", cfg, workers=0, progress=False, log=lines.append)
+    assert rep.n_shapes == 1
+    (r,) = rep.rejected
+    assert r["name"] == "small_m" and "below the minimum size: largest extent" in r["reason"]
+    assert "< scale.min_extent_m = 10 mm" in r["reason"]
