@@ -7,9 +7,11 @@ Per object::
 
 Each stage's result is cached under ``<data root>/cache/stages/<stage>/`` keyed by a hash of
 its inputs and of only the config fields it reads, so changing one tolerance recomputes only
-the stages it affects. A finished object leaves a record in ``<out>/.work/objects/``; a re-run
-with unchanged inputs and config reuses it and does no work, and a run killed mid-way resumes
-from the records (files are written atomically, the manifest last).
+the stages it affects. A finished object leaves a record in ``<out>/.work/objects/``, and so
+does a rejected one (``<name>.rejected.json``, same key); a re-run with unchanged inputs and
+config reuses both and does no work, and a run killed mid-way resumes from the records (files
+are written atomically, the manifest last). A lock (``<out>/.work/prepare.lock``) refuses a
+second ``prepare`` into the same folder while one runs.
 
 Objects run in supervised ``spawn`` worker processes (:mod:`packbench._workers`): a crash in a
 native library or a time-out rejects that object with the reason and the batch continues.
@@ -23,10 +25,11 @@ import multiprocessing as mp
 import re
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -54,6 +57,7 @@ class PrepareReport:
     n_poses: int = 0
     rejected: list[dict] = field(default_factory=list)
     n_reused: int = 0
+    n_reused_rejected: int = 0  # rejections read back from a previous run's records
     seconds: float = 0.0
     stage_seconds: dict[str, float] = field(default_factory=dict)  # objects built in this run only
 
@@ -299,14 +303,62 @@ def prepare_dataset(
         a :class:`PrepareReport`.
 
     Raises:
-        PrepareError: when nothing could be prepared, or ``strict`` and something was rejected.
+        PrepareError: when nothing could be prepared, ``strict`` and something was rejected,
+            the folder cannot be created, or another process is preparing into it.
     """
+    out = Path(out_dir).expanduser().resolve()
+    with _folder_lock(out):
+        return _prepare_locked(shapes, out, cfg, name=name, sources=sources, env_hints=env_hints, workers=workers,
+                               timeout_s=timeout_s, strict=strict, progress=progress, use_cache=use_cache, log=log)
+
+
+@contextmanager
+def _folder_lock(out: Path) -> Iterator[None]:
+    """Hold ``<out>/.work/prepare.lock`` (an OS file lock: a killed run releases it)."""
+    from filelock import FileLock, Timeout
+
+    lock_path = out / ".work" / "prepare.lock"
+    try:
+        lock_path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PrepareError(f"{out}: cannot create the dataset folder: {exc.strerror or exc}") from None
+    lock = FileLock(lock_path)
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise PrepareError(f"{out}: another prepare is writing this dataset folder (lock {lock_path} is held); "
+                           "wait for it to finish or choose another --out") from None
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def _reusable_rejection(rec: dict | None, okey: str, workers: int, timeout_s: float) -> bool:
+    """A cached rejection stands unless its key changed or it was a time-out under a shorter
+    limit than this run's (an in-process run, ``workers=0``, has no limit)."""
+    if not rec or rec.get("key") != okey or "record" not in rec:
+        return False
+    if rec.get("kind") != "timeout":
+        return True
+    return workers > 0 and rec.get("timeout_s") is not None and timeout_s <= float(rec["timeout_s"])
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text()) if path.exists() else None
+    except (json.JSONDecodeError, OSError):
+        return None  # a torn or unreadable record: recompute
+
+
+def _prepare_locked(shapes: Iterable[Any], out: Path, cfg: PrepareConfig, *, name: str, sources: list[dict] | None,
+                    env_hints: dict | None, workers: int, timeout_s: float, strict: bool, progress: bool,
+                    use_cache: bool, log: Callable[[str], None] | None) -> PrepareReport:
     from packbench._workers import TaskFailure, run_tasks
     from packbench.paths import cache_root
 
     t0 = time.perf_counter()
     log = log or (lambda msg: print(msg, file=sys.stderr))
-    out = Path(out_dir).expanduser().resolve()
     work = out / ".work" / "objects"
     cfg_d = to_dict(cfg)
     chash = config_hash(cfg)
@@ -316,6 +368,8 @@ def prepare_dataset(
     rejected: dict[str, dict] = {}
     records: dict[str, dict] = {}
     todo: list[tuple[str, tuple]] = []
+    keys: dict[str, str] = {}
+    n_reused_rejected = 0
     seen: set[str] = set()
     for item in shapes:
         if not isinstance(item, Shape):
@@ -333,26 +387,30 @@ def prepare_dataset(
         if nm != item.name:
             item = Shape(nm, item.vertices, item.faces, item.provenance, item.licence, item.parts, item.category, item.scale)
         order.append(nm)
-        okey = _key(shape_hash(item), chash, item.category, item.provenance, item.licence, packbench.__version__)
-        rec_path = work / f"{nm}.json"
-        if use_cache and rec_path.exists():
-            try:
-                rec = json.loads(rec_path.read_text())
-                if rec.get("key") == okey and _files_present(out, rec):
-                    records[nm] = rec
-                    continue
-            except json.JSONDecodeError:
-                pass
+        okey = keys[nm] = _key(shape_hash(item), chash, item.category, item.provenance, item.licence,
+                               packbench.__version__)
+        if use_cache:
+            rec = _read_json(work / f"{nm}.json")
+            if rec and rec.get("key") == okey and _files_present(out, rec):
+                records[nm] = rec
+                continue
+            rej = _read_json(work / f"{nm}.rejected.json")
+            if _reusable_rejection(rej, okey, workers, timeout_s):
+                rejected[nm] = rej["record"]
+                n_reused_rejected += 1
+                continue
         todo.append((nm, (item, cfg_d, str(out), cache_dir, okey)))
 
-    report = PrepareReport(path=out, n_reused=len(records))
+    report = PrepareReport(path=out, n_reused=len(records), n_reused_rejected=n_reused_rejected)
     bar = progress_bar(len(todo), progress, f"prepare {name}".strip(), "obj")
 
     def on_result(nm: str, result: Any) -> None:
         if isinstance(result, TaskFailure):
             src = next((a[0].provenance for k, a in todo if k == nm), {})
             rejected[nm] = {"name": nm, "source": src, "stage": "prepare", "reason": result.reason}
-            atomic_write_json(work / f"{nm}.rejected.json", rejected[nm])
+            atomic_write_json(work / f"{nm}.rejected.json", {
+                "key": keys[nm], "kind": result.kind, "timeout_s": timeout_s if workers > 0 else None,
+                "record": rejected[nm]})
             log(f"rejected {nm}: {result.reason}")
         else:
             records[nm] = result

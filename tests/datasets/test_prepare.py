@@ -178,3 +178,107 @@ def test_prepare__object_below_the_minimum_size_is_rejected_with_that_reason(tmp
     (r,) = rep.rejected
     assert r["name"] == "small_m" and "below the minimum size: largest extent" in r["reason"]
     assert "< scale.min_extent_m = 10 mm" in r["reason"]
+
+
+def test_prepare__rejections_are_cached_like_successes_and_no_cache_recomputes(tmp_path, monkeypatch):
+    import packbench.datasets.prepare as prep
+
+    calls = []
+    real = prep.prepare_object
+    monkeypatch.setattr(prep, "prepare_object", lambda shape, *a: calls.append(shape.name) or real(shape, *a))
+    speck = _box("speck", (0.004, 0.003, 0.002))  # below scale.min_extent_m
+    shapes, out = [_box("good"), speck], tmp_path / "ds"
+    first = prepare_dataset(shapes, out, workers=0, progress=False, log=lambda m: None)
+    assert sorted(calls) == ["good", "speck"] and [r["name"] for r in first.rejected] == ["speck"]
+    calls.clear()
+    again = prepare_dataset(shapes, out, workers=0, progress=False, log=lambda m: None)
+    assert calls == [] and again.n_reused == 1 and again.n_reused_rejected == 1  # no work at all
+    assert again.rejected == first.rejected
+    assert json.loads((out / "manifest.json").read_text())["rejected"] == first.rejected
+    prepare_dataset(shapes, out, workers=0, progress=False, use_cache=False, log=lambda m: None)
+    assert sorted(calls) == ["good", "speck"]
+
+
+def test_prepare__timeout_rejection_is_retried_only_under_a_longer_limit():
+    from packbench.datasets.prepare import _reusable_rejection
+
+    rec = {"key": "k", "kind": "timeout", "timeout_s": 60.0, "record": {"reason": "time limit of 60 s exceeded"}}
+    assert _reusable_rejection(rec, "k", workers=1, timeout_s=60.0)
+    assert not _reusable_rejection(rec, "k", workers=1, timeout_s=600.0)
+    assert not _reusable_rejection(rec, "k", workers=0, timeout_s=60.0)  # in-process: no limit at all
+    assert not _reusable_rejection(rec, "other", workers=1, timeout_s=60.0)
+    assert _reusable_rejection({**rec, "kind": "error"}, "k", workers=0, timeout_s=600.0)
+
+
+def test_prepare__second_prepare_into_the_same_folder_is_refused(tmp_path):
+    from click.testing import CliRunner
+
+    from packbench.cli import main
+
+    out = tmp_path / "ds"
+    (out / ".work").mkdir(parents=True)
+    holder = subprocess.Popen(  # another prepare, as far as the lock can tell
+        [sys.executable, "-c", "import sys, time; from filelock import FileLock; lock = FileLock(sys.argv[1]); "
+         "lock.acquire(); print('held', flush=True); time.sleep(60)", str(out / ".work" / "prepare.lock")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(PrepareError, match="another prepare is writing this dataset folder"):
+            prepare_dataset([_box("a")], out, workers=0, progress=False)
+        r = CliRunner().invoke(main, ["prepare", "blockout", "--out", str(out), "--workers", "0", "--no-progress"])
+        assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1
+        assert r.output.startswith(f"error: {out}: another prepare is writing this dataset folder")
+    finally:
+        holder.kill()
+        holder.wait()
+    rep = prepare_dataset([_box("a")], out, workers=0, progress=False)  # a killed holder leaves no lock behind
+    assert rep.n_shapes == 1
+
+
+def test_prepare__mixed_third_party_folder_keeps_every_valid_mesh_and_rejects_every_broken_one(tmp_path, monkeypatch):
+    """The done-when of issue 18: valid meshes in mm / cm / m as OBJ, STL, PLY, OFF (comments,
+    polygon faces), URDF and a non-UTF-8 name; broken ones (truncated, NaN, empty, not a mesh, a bad
+    index, a URDF path leaving the folder, a dangling link, an unreadable file) each rejected with
+    its reason; the batch goes on and a re-run does no work."""
+    import builtins
+
+    from click.testing import CliRunner
+    from fixtures_mixed import write_mixed_folder
+
+    from packbench.cli import main
+
+    src = tmp_path / "in"
+    expected = write_mixed_folder(src)
+    trimesh.creation.box((0.05, 0.05, 0.05)).export(src / "broken" / "locked.obj")
+    expected["broken__locked"] = ("rejected", "cannot read")
+    real_open = builtins.open
+
+    def fake_open(file, *args, **kwargs):  # what mode 000 gives a non-root user (the tests run as root)
+        if str(file).endswith("locked.obj"):
+            raise PermissionError(13, "Permission denied", str(file))
+        return real_open(file, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "open", fake_open)
+    out = tmp_path / "ds"
+    cmd = ["prepare", "general", "--source", str(src), "--out", str(out), "--workers", "0", "--no-progress"]
+    r = CliRunner().invoke(main, cmd)
+    assert r.exit_code == 0, r.output
+    assert "sizes spread" in r.output and "per_object" in r.output  # the mixed units are named
+    raw = (out / "manifest.json").read_bytes().decode("utf-8")  # valid UTF-8 JSON, no escaped surrogates
+    assert "\\udc" not in raw
+    ds = load_dataset(out)
+    kept = {o.name: o for o in ds.objects}
+    rejected = {x["name"]: x["reason"] for x in ds.manifest["rejected"]}
+    assert set(kept) == {n for n, (o, _) in expected.items() if o == "kept"}, rejected
+    for name, (outcome, detail) in expected.items():
+        if outcome == "rejected":
+            assert detail in rejected[name], (name, rejected[name])
+    for o in kept.values():  # each object sized for the bin, its factor recorded
+        assert 0.04 < max(o.extents) < 0.9 * 0.30 and o.source.get("path")
+    entries = {e["name"]: e for e in ds.manifest["objects"]}
+    assert entries["mm__box"]["scale"] < 0.01 and entries["m__cube"]["scale"] > 0.5
+    assert entries["robot__gadget"]["source"]["parts"] == "collision"
+    assert entries["cm__caf"]["source"]["path"].endswith("caf\\xe9.obj")
+    assert ds.manifest["sources"][0]["scale_mode"] == "per_object"
+    again = CliRunner().invoke(main, cmd + ["--json"])
+    assert json.loads(again.stdout)["n_reused"] == len(kept)
