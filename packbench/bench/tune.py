@@ -114,18 +114,31 @@ def smallest_footprint_cells(ds, dh: float) -> int:
     return max(1, int(math.floor(best / dh + 1e-6)))
 
 
-def _run(tasks: list, fn: str, cfg: TuneConfig, env: dict) -> dict:
+def _run(tasks: list, fn: str, cfg: TuneConfig, env: dict, retries: int = 2) -> dict:
+    """Results of ``tasks`` by key; a crashed or timed-out task is played again (``retries``)."""
     from packbench._workers import TaskFailure, run_tasks
 
     out: dict = {}
+    failed: dict = {}
 
     def on_result(key, result):
         if isinstance(result, TaskFailure):
-            raise RuntimeError(f"tuning episode {key} failed ({result.kind}: {result.reason})")
-        out[key] = result
+            failed[key] = result
+        else:
+            failed.pop(key, None)
+            out[key] = result
 
-    run_tasks(f"packbench.bench.tune:{fn}", tasks, on_result, workers=cfg.workers,
-              init_path="packbench.bench.tune:_init", init_args=(cfg.dataset, env))
+    for _ in range(retries + 1):
+        todo = [t for t in tasks if t[0] not in out]
+        if not todo:
+            break
+        run_tasks(f"packbench.bench.tune:{fn}", todo, on_result, workers=cfg.workers,
+                  init_path="packbench.bench.tune:_init", init_args=(cfg.dataset, env))
+        if any(f.kind == "error" for f in failed.values()):
+            break  # an exception repeats itself: episodes are deterministic
+    if failed:
+        key, f = next(iter(failed.items()))
+        raise RuntimeError(f"{len(failed)} tuning episode(s) have no result, e.g. {key}: {f.kind}: {f.reason}")
     return out
 
 
