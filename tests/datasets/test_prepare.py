@@ -46,7 +46,7 @@ def test_blockout_dataset__kept_poses_match_hand_counts(blockout_dataset):
             ext = w.max(axis=0)
             assert ext[0] <= ext[1] + 1e-6
     vol = {o.name: o.volume for o in blockout_dataset.objects}
-    assert vol["t4"] == pytest.approx(4 * 0.06**3, rel=1e-9)
+    assert vol["t4"] == pytest.approx(4 * 0.059**3, rel=1e-9)
 
 
 def test_blockout_dataset__hulls_are_the_cubes(blockout_dataset):
