@@ -405,7 +405,10 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     lock = _lock(out)
     try:
         seqs, sha = _test_set(cfg, ds, out, given)
-        setup = {"dataset_config_hash": ds.config_hash, "dataset_content_hash": ds.content_hash,
+        # the content hash covers every file and number episodes depend on; the config hash (which
+        # settings built the dataset) is in run.json, but a new unrelated prepare field must not
+        # orphan a folder whose data did not change
+        setup = {"dataset_content_hash": ds.content_hash,
                  "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha, "seed": cfg.seed,
                  "buffer": cfg.buffer, "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
         folder_methods = list(check_setup(out, setup, {m: _method_identity(built[m]) for m in method_ids}))
