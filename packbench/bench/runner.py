@@ -265,9 +265,14 @@ def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> dict[str,
     known = {}
     if path.exists():
         saved = json.loads(path.read_text())
-        # a key the folder never recorded (added to the setup in a later version) is not checked
-        diffs = [f"{k}: folder has {saved['setup'][k]!r}, this run {v!r}" for k, v in setup.items()
-                 if k in saved["setup"] and saved["setup"][k] != v]
+        old = saved["setup"]
+        # a key the folder never recorded (added to the setup in a later version) is not checked;
+        # the environment is compared field by field when the folder recorded it (env_config_diffs)
+        skip = {"env_config", "env_config_hash"} if "env_config" in old else {"env_config"}
+        diffs = [f"{k}: folder has {old[k]!r}, this run {v!r}" for k, v in setup.items()
+                 if k not in skip and k in old and old[k] != v]
+        if "env_config" in old and "env_config" in setup:
+            diffs += env_config_diffs(old["env_config"], setup["env_config"])
         known = saved.get("methods", {})
         diffs += [f"{m}: its weights differ from those of the folder's {m} episodes" for m, ident in identities.items()
                   if m in known and known[m] != ident]
@@ -276,6 +281,31 @@ def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> dict[str,
     methods = {**known, **identities}
     atomic_write_json(path, {"setup": setup, "methods": methods})
     return methods
+
+
+def env_config_diffs(saved: dict, current: dict) -> list[str]:
+    """How the environment of a run folder (``saved``, a plain EnvConfig dict) and this run's differ.
+
+    A field this packbench has but the folder never recorded (added in a later version) must be
+    at its default, which is what the folder's episodes ran with; a field the folder recorded
+    that no longer exists is a difference (its meaning moved: e.g. the bounds tolerance left
+    ``sim`` for the environment with another value).
+    """
+    from packbench.config import EnvConfig
+
+    def flat(d: dict, prefix: str = "") -> dict:
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
+    a, b, default = flat(saved), flat(current), flat(to_dict(EnvConfig()))
+    diffs = [f"env.{k}: folder has {a[k]!r}, this run {b[k]!r}" for k in a if k in b and a[k] != b[k]]
+    diffs += [f"env.{k}: the folder's episodes ran with it ({a[k]!r}); this packbench has no such setting"
+              for k in a if k not in b]
+    diffs += [f"env.{k}: {b[k]!r}, but the folder's episodes ran before it existed (at its default "
+              f"{default.get(k)!r})" for k in b if k not in a and b[k] != default.get(k)]
+    return diffs
 
 
 def _drop_torn_tail(path: Path) -> None:
@@ -408,7 +438,7 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         # the content hash covers every file and number episodes depend on; the config hash (which
         # settings built the dataset) is in run.json, but a new unrelated prepare field must not
         # orphan a folder whose data did not change
-        setup = {"dataset_content_hash": ds.content_hash,
+        setup = {"dataset_content_hash": ds.content_hash, "env_config": to_dict(env_cfg),
                  "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha, "seed": cfg.seed,
                  "buffer": cfg.buffer, "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
         folder_methods = list(check_setup(out, setup, {m: _method_identity(built[m]) for m in method_ids}))

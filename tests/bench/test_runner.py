@@ -89,7 +89,7 @@ def test_evaluate__adds_methods_to_a_folder_but_refuses_another_setup(ds_path, t
     run = json.loads((out / "run.json").read_text())
     assert run["methods"] == ["random-candidate-v0"] and len(run["table_methods"]) == 2
     assert [h["episodes_run"] for h in run["history"]] == [2, 2, 0]
-    with pytest.raises(ValueError, match=r"env_config_hash.*use another --out"):
+    with pytest.raises(ValueError, match=r"env.sim.mode: folder has .kinematic., this run .partial.*use another --out"):
         evaluate(_cfg(ds_path, n=2, env={"sim": {"mode": "partial"}}), out, progress=False)
     with pytest.raises(ValueError, match=r"buffer: folder has 1, this run 3"):
         evaluate(_cfg(ds_path, n=2, buffer=3), out, progress=False)
@@ -165,3 +165,17 @@ def test_render_and_report__write_readable_pngs(ds_path, tmp_path):
     _, paths = write_report(df, out)
     pngs = sorted(out.glob("*.png"))
     assert len(pngs) >= 4
+
+
+def test_env_config_diffs__new_fields_at_their_default_pass_removed_or_changed_ones_do_not():
+    from packbench.bench.runner import env_config_diffs
+    from packbench.config import EnvConfig, to_dict
+
+    now = to_dict(EnvConfig())
+    older = json.loads(json.dumps(now))
+    del older["fallout"]  # a folder written before the fall-out rule existed
+    assert env_config_diffs(older, now) == []
+    assert env_config_diffs(older, {**now, "fallout": "discard"})[0].startswith("env.fallout: 'discard'")
+    older["sim"]["bounds_tol_m"] = 0.01  # a setting that has since moved
+    assert "no such setting" in env_config_diffs(older, now)[0]
+    assert env_config_diffs(now, {**now, "dg": 1}) == ["env.dg: folder has 2, this run 1"]
