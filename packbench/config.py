@@ -84,7 +84,7 @@ class RangeChecked:
 
 # --------------------------------------------------------------------------- data preparation
 @dataclass(frozen=True)
-class StableConfig:
+class StableConfig(RangeChecked):
     """Planar-stable pose computation (SPEC §6.2).
 
     Attributes:
@@ -106,17 +106,17 @@ class StableConfig:
             whatever the simulator check measures, and its evidence says why.
     """
 
-    coplanar_tol_rad: float = math.radians(1.0)
-    coplanar_dist_m: float = 1e-4
-    knife_edge_m: float = 1e-3
-    knife_edge_rel: float = 0.005
-    min_probability: float = 0.0
+    coplanar_tol_rad: float = bounded(math.radians(1.0), 0.0)
+    coplanar_dist_m: float = bounded(1e-4, 0.0)
+    knife_edge_m: float = bounded(1e-3, 0.0)
+    knife_edge_rel: float = bounded(0.005, 0.0)
+    min_probability: float = bounded(0.0, 0.0, 1.0)
     axis_aligned: bool = False
     keep_knife_edges: bool = False
 
 
 @dataclass(frozen=True)
-class VerifyConfig:
+class VerifyConfig(RangeChecked):
     """Simulator check of each stable pose (SPEC §6.4): drop on a plane, must not topple.
 
     Attributes:
@@ -134,17 +134,17 @@ class VerifyConfig:
     """
 
     enabled: bool = True
-    max_drift_m: float = 0.01
-    max_rotation_rad: float = math.radians(8.0)
-    sim_time_s: float = 1.5
-    time_step_s: float = 1.0 / 240.0
-    drop_height_m: float = 0.002
-    friction: float = 0.7
-    tilt_rad: float = math.radians(1.0)
+    max_drift_m: float = bounded(0.01, 0.0)
+    max_rotation_rad: float = bounded(math.radians(8.0), 0.0)
+    sim_time_s: float = bounded(1.5, 0.0, lo_open=True)
+    time_step_s: float = bounded(1.0 / 240.0, 0.0, lo_open=True)
+    drop_height_m: float = bounded(0.002, 0.0)
+    friction: float = bounded(0.7, 0.0)
+    tilt_rad: float = bounded(math.radians(1.0), 0.0, math.pi / 4)
 
 
 @dataclass(frozen=True)
-class DedupConfig:
+class DedupConfig(RangeChecked):
     """Rotation-symmetric duplicate removal (SPEC §6.5, Algorithm 2).
 
     Attributes:
@@ -155,9 +155,9 @@ class DedupConfig:
             caused by a symmetric footprint) are tried per pose when matching.
     """
 
-    c: float = 0.1
-    voxel_pitch_m: float = 0.004
-    max_yaw_ties: int = 24
+    c: float = bounded(0.1, 0.0)
+    voxel_pitch_m: float = bounded(0.004, 0.0, lo_open=True)
+    max_yaw_ties: int = bounded(24, 1)
 
 
 @dataclass(frozen=True)
@@ -185,7 +185,7 @@ class DecomposeConfig:
 
 
 @dataclass(frozen=True)
-class WatertightConfig:
+class WatertightConfig(RangeChecked):
     """Watertight reconstruction of broken meshes (SPEC §6.1).
 
     Attributes:
@@ -208,17 +208,17 @@ class WatertightConfig:
         qa_samples: surface points sampled for the QA distances.
     """
 
-    backend: str = "auto"
-    resolution: int = 96
-    n_views: int = 48
-    face_budget: int = 4000
-    max_volume_drift: float = 0.25
-    max_surface_dist_rel: float = 0.05
-    min_input_coverage: float = 0.5
-    max_dropped_volume_frac: float = 0.05
-    max_input_faces: int = 200_000
-    max_pass_faces: int = 50_000
-    qa_samples: int = 2000
+    backend: str = bounded("auto", choices=("auto", "tsdf", "voxel"))
+    resolution: int = bounded(96, 8)
+    n_views: int = bounded(48, 1)
+    face_budget: int = bounded(4000, 4)
+    max_volume_drift: float = bounded(0.25, 0.0)
+    max_surface_dist_rel: float = bounded(0.05, 0.0)
+    min_input_coverage: float = bounded(0.5, 0.0, 1.0)
+    max_dropped_volume_frac: float = bounded(0.05, 0.0, 1.0)
+    max_input_faces: int = bounded(200_000, 4)
+    max_pass_faces: int = bounded(50_000, 4)
+    qa_samples: int = bounded(2000, 1)
 
 
 #: how a source's objects are sized for the bin (see :class:`ScaleConfig`)
@@ -296,7 +296,7 @@ class BlockoutConfig(RangeChecked):
 
 
 @dataclass(frozen=True)
-class PrepareConfig:
+class PrepareConfig(RangeChecked):
     """Everything that determines a prepared dataset's content (and so its hash).
 
     Attributes:
@@ -312,8 +312,8 @@ class PrepareConfig:
     """
 
     container: Container = field(default_factory=Container)
-    n_points: int = 4096
-    target_extent_m: float = 0.0
+    n_points: int = bounded(4096, 1)
+    target_extent_m: float = bounded(0.0, 0.0)
     stable: StableConfig = field(default_factory=StableConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     dedup: DedupConfig = field(default_factory=DedupConfig)

@@ -40,3 +40,17 @@ def test_config__floats_accept_yaml_exponents_and_optionals():
     for bad in ({"lr": "fast"}, {"lr": True}, {"hours": "soon"}):
         with pytest.raises(ConfigError, match="expected a number"):
             TrainConfig.from_dict({"dataset": "blockout", **bad})
+
+
+@pytest.mark.parametrize("override, needle", [
+    ({"dedup": {"c": -1}}, "DedupConfig.c"), ({"n_points": 0}, "PrepareConfig.n_points"),
+    ({"watertight": {"backend": "marching"}}, "WatertightConfig.backend"),
+    ({"verify": {"time_step_s": 0}}, "VerifyConfig.time_step_s"),
+    ({"stable": {"min_probability": 2}}, "StableConfig.min_probability"),
+    ({"blockout": {"cell_m": 0}}, "BlockoutConfig.cell_m"),
+])
+def test_prepare_config__impossible_values_are_refused_where_they_enter(override, needle):
+    from packbench.config import ConfigError, PrepareConfig, with_overrides
+
+    with pytest.raises(ConfigError, match=needle):
+        with_overrides(PrepareConfig(), override)
