@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from packbench.cli_util import checkpoint_arg as _checkpoint_arg
-from packbench.cli_util import SafeGroup, fail, one_door, parse_sets, parse_size
+from packbench.cli_util import SafeGroup, env_sets, fail, merge_flags, one_door, parse_sets, parse_size
 
 _POS_INT = click.IntRange(min=1)
 _NONNEG_INT = click.IntRange(min=0)
@@ -187,7 +187,7 @@ def sequences(name_or_path, n, seed, split, generator, out):
 @click.option("--order", type=click.Choice(["lfss", "random", "joint"]), default=None,
               help="Buffer ordering for heuristics when --buffer > 1 (default: joint scoring).")
 @click.option("--buffer", type=_POS_INT, default=None,
-              help="Buffer size K (default 1 = strictly online); the same as --set buffer_size=K.")
+              help="Buffer size K (default 1 = strictly online); the same as --set env.buffer_size=K.")
 @click.option("-n", "n", type=_POS_INT, default=2000, show_default=True, help="Number of test sequences.")
 @click.option("--sequences", type=click.Path(exists=True, dir_okay=False), default=None,
               help="JSON-lines test set (from `packbench sequences`) instead of generating one.")
@@ -198,11 +198,12 @@ def sequences(name_or_path, n, seed, split, generator, out):
 @click.option("--checkpoint", callback=_checkpoint_arg, default=None, metavar="PATH",
               help="Checkpoint for `ours`: its stem, .pt or .json (default: the shipped weights for the dataset).")
 @click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default=None,
-              help="Physics mode (default full, the test protocol); the same as --set sim.mode=MODE.")
+              help="Physics mode (default full, the test protocol); the same as --set env.sim.mode=MODE.")
 @click.option("--episode-timeout", type=_POS_SECONDS, default=600.0, show_default=True, help="Seconds per episode.")
 @click.option("--retries", type=_NONNEG_INT, default=2, show_default=True,
               help="Times an episode whose worker crashed or timed out is played again.")
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override an EnvConfig field, e.g. --set dg=1.")
+@click.option("--set", "sets", multiple=True, metavar="env.KEY=VALUE",
+              help="Override an environment setting, e.g. --set env.dg=1 (repeatable).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Run folder (default: ./runs/<dataset>-<hash>). Re-running into it resumes.")
 @click.option("--no-progress", is_flag=True)
@@ -221,9 +222,9 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
     from packbench.datasets.store import DatasetError
     from packbench.registry import RegistryError
 
-    env = parse_sets(sets)
-    one_door(env, "sim.mode", sim_mode, "--sim-mode")
-    buffer = one_door(env, "buffer_size", buffer, "--buffer", pop=True) or 1
+    env = env_sets(sets)
+    one_door(env, "sim.mode", sim_mode, "--sim-mode", prefix="env.")
+    buffer = one_door(env, "buffer_size", buffer, "--buffer", pop=True, prefix="env.") or 1
     try:
         cfg = EvalConfig(dataset=dataset, methods=tuple(methods), order=order, buffer=buffer, n=n, seed=seed,
                          sequences=sequences, workers=workers, backend=backend, ray_address=ray_address,
@@ -263,18 +264,18 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
               help="Override a TrainConfig field, e.g. --set lr=5e-5 --set teacher=blbf-candidates.")
 @click.option("--export", "export_to", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="After training, copy the best checkpoint to DIR/<dataset>.{pt,json}.")
-def train(dataset, hours, steps, workers, backend, sim_mode, out, resume, init_from, seed, sets, export_to):
+@click.pass_context
+def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, init_from, seed, sets, export_to):
     """Train the candidate-Q placement policy with asynchronous Rainbow (SPEC §4)."""
     from packbench.config import ConfigError
     from packbench.learned.train import TrainConfig, export_policy
     from packbench.learned.train import train as run_training
 
     try:
-        base = dict(dataset=dataset, hours=hours, steps=steps, workers=workers, backend=backend,
-                    resume=resume, init_from=init_from, seed=seed)
-        overrides = parse_sets(sets)
-        one_door(overrides, "sim_mode", sim_mode, "--sim-mode")
-        cfg = TrainConfig.from_dict({**base, **overrides})
+        overrides = merge_flags(ctx, parse_sets(sets), {
+            "dataset": "dataset", "hours": "hours", "steps": "steps", "workers": "workers", "backend": "backend",
+            "sim_mode": "sim_mode", "resume": "resume", "init_from": "init_from", "seed": "seed"})
+        cfg = TrainConfig.from_dict(overrides)
         summary = run_training(cfg, out)
     except (ConfigError, ValueError, ImportError, FileNotFoundError) as exc:
         fail(str(exc))
@@ -295,7 +296,8 @@ def train(dataset, hours, steps, workers, backend, sim_mode, out, resume, init_f
               help="Physics of the tuning episodes (kinematic where it matches full physics, as on BlockOut).")
 @click.option("--workers", type=_NONNEG_INT, default=2, show_default=True, help="Worker processes (0 = in-process).")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override an EnvConfig field, e.g. --set dg=1.")
+@click.option("--set", "sets", multiple=True, metavar="env.KEY=VALUE",
+              help="Override an environment setting, e.g. --set env.dg=1 (repeatable).")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Weights file (default: <data root>/tuned/surface-<dataset>.json, which eval then uses).")
 def tune(dataset, population, iterations, episodes, sim_mode, workers, seed, sets, out):
@@ -308,7 +310,7 @@ def tune(dataset, population, iterations, episodes, sim_mode, workers, seed, set
 
     try:
         cfg = TuneConfig(dataset=dataset, population=population, iterations=iterations, episodes=episodes,
-                         sim_mode=sim_mode, workers=workers, seed=seed, env=parse_sets(sets))
+                         sim_mode=sim_mode, workers=workers, seed=seed, env=env_sets(sets))
         out = out or data_root() / "tuned" / f"surface-{load_dataset(dataset).name}.json"
         result = tune_surface(cfg, out)
     except (ConfigError, DatasetError, ValueError) as exc:

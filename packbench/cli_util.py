@@ -49,13 +49,14 @@ def checkpoint_arg(ctx, param, value: str | None) -> str | None:
     return value
 
 
-def one_door(overrides: dict, path: str, value: Any, flag: str, pop: bool = False) -> Any:
+def one_door(overrides: dict, path: str, value: Any, flag: str, pop: bool = False, prefix: str = "") -> Any:
     """Write a convenience flag's ``value`` into ``overrides`` at the dotted ``path``.
 
     A flag and ``--set`` name one parameter: when both are given and disagree the command is
     refused instead of one silently winning. ``value`` None (flag not given) leaves the
     override as it is. With ``pop`` the entry is removed and returned (for parameters the
-    command passes on separately).
+    command passes on separately). ``prefix`` is how the user spells the root of ``overrides``
+    in ``--set`` (``"env."`` when ``overrides`` is the environment part).
 
     Returns:
         the parameter's value (the flag's, else the ``--set`` one's, else None).
@@ -65,17 +66,56 @@ def one_door(overrides: dict, path: str, value: Any, flag: str, pop: bool = Fals
     for p in parents:
         child = node.setdefault(p, {})
         if not isinstance(child, dict):
-            fail(f"--set {'.'.join(parents[:parents.index(p) + 1])}={child!r}: expected a group of settings "
-                 f"(e.g. --set {path}=...), not a value")
+            fail(f"--set {prefix}{'.'.join(parents[:parents.index(p) + 1])}={child!r}: expected a group of "
+                 f"settings (e.g. --set {prefix}{path}=...), not a value")
         node = child
     if value is not None and key in node and node[key] != value:
-        fail(f"{flag} {value} contradicts --set {path}={node[key]}; they set the same parameter, give one")
+        fail(f"{flag} {value} contradicts --set {prefix}{path}={node[key]}; they set the same parameter, give one")
     if value is not None:
         node[key] = value
     result = node.get(key)
     if pop:
         node.pop(key, None)
     return result
+
+
+def env_sets(sets: tuple[str, ...] | list[str]) -> dict:
+    """``--set env.KEY=VALUE`` items as an EnvConfig override dict; any other key is refused.
+
+    ``eval`` and ``tune`` take only environment settings through ``--set`` (their other
+    settings have flags), under the same ``env.`` path as ``train --set env.KEY``, so one
+    parameter is spelt one way in every command.
+    """
+    out = parse_sets(sets)
+    other = sorted(k for k in out if k != "env")
+    if other:
+        fail(f"--set {other[0]}=...: this command's --set takes environment settings, spelt env.KEY=VALUE "
+             f"(e.g. --set env.dg=1, --set env.sim.mode=partial)")
+    env = out.get("env", {})
+    if not isinstance(env, dict):
+        fail(f"--set env={env!r}: expected env.KEY=VALUE")
+    return env
+
+
+def merge_flags(ctx, overrides: dict, flags: dict[str, str]) -> dict:
+    """Flags that are fields of the command's config, merged into its ``--set`` overrides.
+
+    Each flag is a convenience door to one config field (``flags``: parameter name -> field):
+    given on the command line it must agree with a ``--set`` of that field; otherwise the
+    ``--set`` value stands, else the flag's default.
+    """
+    from click.core import ParameterSource
+
+    for name, key in flags.items():
+        value = ctx.params[name]
+        explicit = ctx.get_parameter_source(name) in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)
+        if key in overrides:
+            if explicit and overrides[key] != value:
+                fail(f"--{name.replace('_', '-')} {value} contradicts --set {key}={overrides[key]}; they set the "
+                     "same parameter, give one")
+        elif value is not None:
+            overrides[key] = value
+    return overrides
 
 
 def parse_size(ctx, param, value: str) -> tuple[int, int]:

@@ -25,14 +25,15 @@ def _one_error(r, *needles):
     (["--workers", "-1"], "--workers"),
     (["--episode-timeout", "0"], "--episode-timeout"),
     (["--retries", "-1"], "--retries"),
-    (["--set", "dg=0"], "EnvConfig.dg"),
-    (["--set", "n_candidates=0"], "EnvConfig.n_candidates"),
-    (["--set", "dtheta=-1"], "EnvConfig.dtheta"),
-    (["--set", "sim.time_step_s=0"], "SimConfig.time_step_s"),
-    (["--set", "sim.mode=fast"], "SimConfig.mode"),
-    (["--set", "sim=3"], "--set sim=3"),
-    (["--sim-mode", "full", "--set", "sim.mode=kinematic"], "contradicts --set sim.mode"),
-    (["--buffer", "2", "--set", "buffer_size=3"], "contradicts --set buffer_size"),
+    (["--set", "env.dg=0"], "EnvConfig.dg"),
+    (["--set", "env.n_candidates=0"], "EnvConfig.n_candidates"),
+    (["--set", "env.dtheta=-1"], "EnvConfig.dtheta"),
+    (["--set", "env.sim.time_step_s=0"], "SimConfig.time_step_s"),
+    (["--set", "env.sim.mode=fast"], "SimConfig.mode"),
+    (["--set", "env.sim=3"], "--set env.sim=3"),
+    (["--set", "dg=1"], "spelt env.KEY=VALUE"),
+    (["--sim-mode", "full", "--set", "env.sim.mode=kinematic"], "contradicts --set env.sim.mode"),
+    (["--buffer", "2", "--set", "env.buffer_size=3"], "contradicts --set env.buffer_size"),
 ])
 def test_cli_eval__out_of_range_and_contradicting_options_are_refused(blockout_dataset, tmp_path, args, needle):
     out = tmp_path / "run"
@@ -54,8 +55,10 @@ def test_cli__train_and_sequences_ranges_are_checked(blockout_dataset, tmp_path)
     _one_error(_run(["sequences", str(blockout_dataset.root), "--n", "0", "--out", str(tmp_path / "s.jsonl")]),
                "--n")
     _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "0"]), "--steps")
-    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--sim-mode", "kinematic",
-                     "--set", "env.sim.mode=full"]), "contradicts")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--set", "env.sim.mode=full"]),
+               "not a third door")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "10", "--set", "steps=20"]),
+               "--steps 10 contradicts --set steps=20")
 
 
 def test_cli__out_below_a_regular_file_is_one_line(blockout_dataset, tmp_path):
@@ -92,7 +95,7 @@ def test_cli_eval__an_empty_sequences_file_leaves_nothing_behind(blockout_datase
 def test_cli_report__empty_or_duplicated_episode_tables_are_one_line(blockout_dataset, tmp_path):
     run = tmp_path / "run"
     r = _run(["eval", "--dataset", str(blockout_dataset.root), "--method", "blbf-candidates", "-n", "2",
-              "--workers", "0", "--set", "sim.mode=kinematic", "--out", str(run), "--no-progress"])
+              "--workers", "0", "--set", "env.sim.mode=kinematic", "--out", str(run), "--no-progress"])
     assert r.exit_code == 0, r.output
     table = (run / "episodes.csv").read_text().splitlines()
     (run / "episodes.csv").write_text("\n".join(table + table[1:2]) + "\n")

@@ -169,10 +169,12 @@ class TrainConfig:
         for key in ("sim_mode", "eval_sim_mode"):
             if getattr(self, key) not in ("full", "partial", "kinematic"):
                 raise ConfigError(f"TrainConfig.{key}: unknown mode {getattr(self, key)!r}; known: full, partial, kinematic")
-        env_mode = (self.env.get("sim") or {}).get("mode") if isinstance(self.env.get("sim"), dict) else None
-        if env_mode is not None and env_mode != self.sim_mode:
-            raise ConfigError(f"TrainConfig: env.sim.mode {env_mode!r} contradicts sim_mode {self.sim_mode!r}; "
-                              "they are one parameter (the training physics): set one of them")
+        if isinstance(self.env.get("sim"), dict) and "mode" in self.env["sim"]:
+            raise ConfigError("TrainConfig.env.sim.mode: the training physics is set by sim_mode (--sim-mode) and "
+                              "the validation physics by eval_sim_mode; env.sim.mode is not a third door")
+        if "buffer_size" in self.env and self.env["buffer_size"] != 1:
+            raise ConfigError(f"TrainConfig.env.buffer_size: training supports buffer_size 1, got "
+                              f"{self.env['buffer_size']!r}")
         if self.env_kind not in ("auto", "local", "process") or self.backend not in ("local", "ray"):
             raise ConfigError(f"TrainConfig: env_kind {self.env_kind!r} / backend {self.backend!r} unknown")
 
