@@ -1,20 +1,12 @@
 """The deep check of a prepared build (``packbench datasets verify``)."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
 
 from packbench.datasets.store import load_dataset, manifest_content_hash
 from packbench.datasets.verify import verify_dataset
-
-
-@pytest.fixture()
-def copy(blockout_dataset, tmp_path):
-    dst = tmp_path / "blockout-v2"
-    shutil.copytree(blockout_dataset.root, dst)
-    return dst
 
 
 def _rewrite(root, edit):

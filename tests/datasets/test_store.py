@@ -1,19 +1,10 @@
 """Loading a prepared dataset: the recorded content hash and file digests are checked."""
 
 import json
-import shutil
 
 import pytest
 
 from packbench.datasets.store import DatasetError, load_dataset
-
-
-@pytest.fixture()
-def copy(blockout_dataset, tmp_path):
-    """A private copy of the session's BlockOut build (work folder included), safe to tamper with."""
-    dst = tmp_path / "blockout-v2"
-    shutil.copytree(blockout_dataset.root, dst)
-    return dst
 
 
 def _edit_manifest(root, edit):
