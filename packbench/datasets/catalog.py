@@ -10,7 +10,9 @@ registered by versioned name in :data:`packbench.registry.datasets`; a prepared 
 from __future__ import annotations
 
 import hashlib
+import importlib.resources
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,14 +20,18 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from packbench.config import PrepareConfig, load_yaml, with_overrides
+from packbench.config import ConfigError, PrepareConfig, load_yaml, with_overrides
 
 __all__ = ["Recipe", "recipes_dir", "get_recipe", "blockout_recipe", "general_recipe", "kitchen_recipe", "abc_recipe"]
 
 
 def recipes_dir() -> Path:
-    """The repository's ``recipes/`` folder (YAML deviations from the dataclass defaults)."""
-    return Path(__file__).resolve().parents[2] / "recipes"
+    """The shipped recipe YAMLs (deviations from the dataclass defaults): ``packbench/recipes``.
+
+    Found through the imported package, so a wheel install reads the same files as a checkout
+    (the repository's top-level ``recipes/`` is a link to this folder).
+    """
+    return Path(os.fspath(importlib.resources.files("packbench") / "recipes"))
 
 
 @dataclass(frozen=True)
@@ -62,8 +68,12 @@ class Recipe:
 
 
 def _yaml(name: str) -> dict:
+    """The recipe file ``<name>.yaml``; a missing one is an error (an empty recipe would build
+    another dataset under the same name)."""
     path = recipes_dir() / f"{name}.yaml"
-    return load_yaml(path) if path.exists() else {}
+    if not path.is_file():
+        raise ConfigError(f"{path}: recipe file missing; this packbench install is incomplete (reinstall it)")
+    return load_yaml(path)
 
 
 def _hints(data: dict, default: dict, name: str) -> dict:

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -63,6 +65,39 @@ def test_blockout_recipe__refuses_a_dtheta_that_is_not_an_angle_naming_the_recip
         blockout_recipe()
     (tmp_path / "blockout.yaml").write_text("env:\n  dtheta: 2*pi/3\n")
     assert blockout_recipe().env_hints["dtheta"] == pytest.approx(2 * np.pi / 3)
+
+
+def test_recipes_dir__ships_every_registered_recipe_inside_the_package():
+    import packbench
+    from packbench.datasets.catalog import recipes_dir
+    from packbench.registry import datasets
+
+    root = recipes_dir()
+    assert root.parent == Path(packbench.__file__).parent  # found through the package, not the checkout
+    for name in datasets.names():
+        assert (root / f"{name}.yaml").is_file(), name
+    assert get_recipe("general").env_hints["dg"] == 1  # the file's content, not defaults
+
+
+def test_recipe__a_missing_recipe_file_is_an_error_naming_it_not_an_empty_recipe(tmp_path, monkeypatch):
+    import packbench.datasets.catalog as catalog
+    from packbench.config import ConfigError
+
+    monkeypatch.setattr(catalog, "recipes_dir", lambda: tmp_path)
+    with pytest.raises(ConfigError, match=r"general\.yaml: recipe file missing"):
+        get_recipe("general")
+
+
+def test_cli__prepare_with_a_missing_recipe_file_is_one_error_line(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    import packbench.datasets.catalog as catalog
+    from packbench.cli import main
+
+    monkeypatch.setattr(catalog, "recipes_dir", lambda: tmp_path)
+    res = CliRunner().invoke(main, ["prepare", "general", "--limit", "1"])
+    assert res.exit_code == 2 and "general.yaml: recipe file missing" in res.output
+    assert "Traceback" not in res.output
 
 
 def test_blockout_recipe__8_shapes_in_23_axis_aligned_poses_with_the_z_on_its_end(blockout_dataset):
