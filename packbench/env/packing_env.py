@@ -14,8 +14,8 @@ termination reason and, in ``info["timings"]``, the seconds of candidate generat
 
 Example::
 
-    import gymnasium as gym, packbench.env
-    env = gym.make("packbench/Packing-v0", dataset="blockout")
+    import gymnasium as gym
+    env = gym.make("packbench:packbench/Packing-v0", dataset="blockout")  # imports packbench
     obs, info = env.reset(seed=0)
 """
 

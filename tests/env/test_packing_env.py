@@ -153,8 +153,6 @@ def test_gym_env__buffered_spaces_and_step(blockout_dataset):
 def test_gym_env__runs_in_vector_env(blockout_dataset):
     import gymnasium as gym
 
-    import packbench.env  # noqa: F401  (registers packbench/Packing-v0)
-
     envs = gym.vector.SyncVectorEnv([
         lambda: gym.make("packbench/Packing-v0", dataset=blockout_dataset, sim={"mode": "kinematic"})
         for _ in range(2)
@@ -164,6 +162,38 @@ def test_gym_env__runs_in_vector_env(blockout_dataset):
     obs, r, term, trunc, _ = envs.step(actions)
     assert r.shape == (2,) and (r > 0).all()
     envs.close()
+
+
+def _fresh_python(code: str) -> str:
+    """Run ``code`` in a new interpreter on this checkout; its stdout (asserts it succeeded)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = str(Path(__file__).resolve().parents[2])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [repo, os.environ.get("PYTHONPATH")]))}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-1500:]
+    return out.stdout
+
+
+@pytest.mark.parametrize("first", ["import gymnasium as gym", "import packbench, gymnasium as gym"])
+def test_gym_env__gymnasium_module_id_form_makes_the_env_in_either_import_order(first, blockout_dataset):
+    """``gym.make("packbench:packbench/Packing-v0")``, Gymnasium's way to load a third-party env,
+    with gymnasium imported before packbench and after it."""
+    out = _fresh_python(
+        f"{first}\n"
+        f"env = gym.make('packbench:packbench/Packing-v0', dataset={str(blockout_dataset.root)!r}, "
+        "sim={'mode': 'kinematic'})\n"
+        "obs, _ = env.reset(seed=0)\nprint(type(env.unwrapped).__name__, int(obs['mask'].sum()) > 0)\n")
+    assert out.split() == ["PackingEnv", "True"]
+
+
+def test_packbench__import_registers_the_env_without_importing_gymnasium():
+    out = _fresh_python("import sys, packbench\nassert 'gymnasium' not in sys.modules\n"
+                        "import gymnasium\nprint(gymnasium.spec(packbench.GYM_ENV_ID).entry_point)")
+    assert out.strip() == "packbench.env.packing_env:PackingEnv"
 
 
 def test_core__utility_property(blockout_dataset):
