@@ -205,7 +205,7 @@ def sequences(name_or_path, n, seed, split, generator, out):
 @click.option("--set", "sets", multiple=True, metavar="env.KEY=VALUE",
               help="Override an environment setting, e.g. --set env.dg=1 (repeatable).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Run folder (default: ./runs/<dataset>-<hash>). Re-running into it resumes.")
+              help="Run folder (default: <data root>/runs/<dataset>-<hash>). Re-running into it resumes.")
 @click.option("--no-progress", is_flag=True)
 def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backend, ray_address, checkpoint, sim_mode,
              episode_timeout, retries, sets, out, no_progress):
@@ -220,6 +220,7 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
     from packbench.config import ConfigError, config_hash
     from packbench.datasets.sequences import SequenceFileError
     from packbench.datasets.store import DatasetError
+    from packbench.paths import data_root
     from packbench.registry import RegistryError
 
     env = env_sets(sets)
@@ -231,7 +232,7 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
                          episode_timeout_s=episode_timeout, env=env, checkpoint=checkpoint, retries=retries)
     except ConfigError as exc:
         fail(str(exc))
-    out = out or Path("runs") / f"{Path(dataset).name}-{config_hash(cfg, exclude=_HASH_EXCLUDE)[:8]}"
+    out = out or data_root() / "runs" / f"{Path(dataset).name}-{config_hash(cfg, exclude=_HASH_EXCLUDE)[:8]}"
     try:
         _, summary = evaluate(cfg, out, progress=not no_progress)
     except IncompleteRunError as exc:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["data_root", "datasets_root", "cache_root", "dataset_dir"]
+__all__ = ["data_root", "datasets_root", "cache_root", "dataset_dir", "relative_to_data_root"]
 
 
 def data_root() -> Path:
@@ -16,6 +16,16 @@ def data_root() -> Path:
 
 def datasets_root() -> Path:
     return data_root() / "datasets"
+
+
+def relative_to_data_root(path: str | os.PathLike) -> str | None:
+    """``path`` as a POSIX path relative to the data root (what run folders record instead of
+    machine paths), or None when it lies outside the data root."""
+    # absolute, not resolved: a dataset linked into the data root counts as inside it
+    try:
+        return Path(os.path.abspath(Path(path).expanduser())).relative_to(os.path.abspath(data_root())).as_posix()
+    except ValueError:
+        return None
 
 
 def cache_root() -> Path:

@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -49,18 +50,22 @@ def test_cli__unknown_recipe_and_missing_dataset_are_clear_errors(tmp_path):
     assert r.exit_code == 2 and "unknown key" in r.output
 
 
-def test_cli__sequences_and_eval_end_to_end(tmp_path):
+def test_cli__sequences_and_eval_end_to_end(tmp_path, monkeypatch, _packbench_home):
     runner = CliRunner()
     assert runner.invoke(main, ["prepare", "blockout", "--workers", "0", "--no-progress"]).exit_code == 0
     seq = tmp_path / "test.jsonl"
     r = runner.invoke(main, ["sequences", "blockout", "--n", "2", "--seed", "4", "--out", str(seq)])
     assert r.exit_code == 0 and "sha256" in r.output
-    out = tmp_path / "run"
+    monkeypatch.chdir(tmp_path)
     r = runner.invoke(main, ["eval", "--dataset", "blockout", "--method", "blbf", "--method", "random-candidate",
-                             "--sequences", str(seq), "--workers", "0", "--sim-mode", "kinematic", "--out", str(out),
-                             "--no-progress"])
+                             "--sequences", str(seq), "--workers", "0", "--sim-mode", "kinematic", "--no-progress"])
     assert r.exit_code == 0, r.output
+    out = Path(r.output.strip().splitlines()[-1].removeprefix("results in "))
+    assert out.parent == _packbench_home / "runs" and out.name.startswith("blockout-")  # not ./runs
+    assert not (tmp_path / "runs").exists()
     assert "blbf-v0" in r.output and (out / "summary.md").exists()
+    run = json.loads((out / "run.json").read_text())
+    assert (run["dataset_path"], run["config"]["sequences"]) == ("datasets/blockout-v2", "test.jsonl")
     r = runner.invoke(main, ["report", str(out)])
     assert r.exit_code == 0 and (out / "utility_distribution.png").exists()
 

@@ -57,9 +57,8 @@ def render_episode(run_dir: str | Path, sequence_id: int = 0, method: str | None
     import imageio.v2 as imageio
     from PIL import Image
 
-    from packbench.bench.runner import load_episode_records
+    from packbench.bench.runner import load_episode_records, load_run_dataset
     from packbench.config import EnvConfig, from_dict
-    from packbench.datasets.store import load_dataset
 
     run_dir = Path(run_dir)
     run = json.loads((run_dir / "run.json").read_text())
@@ -73,7 +72,7 @@ def render_episode(run_dir: str | Path, sequence_id: int = 0, method: str | None
         raise ValueError(f"{run_dir}: no episode {sequence_id} of method {method!r}; methods: {', '.join(known)}")
     rec = match[0]
     env_cfg = from_dict(EnvConfig, run["env_config"])
-    ds = load_dataset(run["dataset_path"])
+    ds = load_run_dataset(run_dir)
     frames = replay_frames(ds, env_cfg, rec["placements"], size)
     stem = f"render_{rec['method']}_{sequence_id}"
     png, gif = run_dir / f"{stem}.png", run_dir / f"{stem}.gif"

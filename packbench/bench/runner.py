@@ -7,6 +7,10 @@ Layout of a run folder::
     episodes.csv        the per-episode table of every method in the folder (rewritten at the end)
     setup.json          what the episodes depend on (written first; see :func:`check_setup`)
     summary.{csv,md,tex}, run.json
+                        run.json records no machine paths: a dataset, test-set or checkpoint
+                        path is written relative to the data root, or by its file name when it
+                        lies outside it (``dataset_path`` is then null; the hashes beside
+                        identify the content; see :func:`load_run_dataset`)
 
 Re-running into the same folder skips the (method, sequence) pairs already in
 ``episodes.jsonl``; a killed run loses at most the episodes in flight. More methods may be
@@ -550,8 +554,59 @@ def _read_failures(out: Path) -> dict[tuple[str, int], dict]:
     return {(f["method"], int(f["sequence_id"])): f for f in load_episode_records(out / "failures.jsonl")}
 
 
+#: EvalConfig fields that may hold a path (``dataset`` may also be a dataset name)
+_PATH_FIELDS = ("dataset", "sequences", "checkpoint")
+
+
+def _recorded_path(value: str) -> str:
+    """A path as run.json records it: relative to the data root, else its file name only."""
+    from packbench.paths import relative_to_data_root
+
+    return relative_to_data_root(value) or Path(value).name
+
+
+def _recorded_config(cfg: EvalConfig) -> dict:
+    """``cfg`` as a dict with its paths made machine-independent (see :func:`_recorded_path`)."""
+    from packbench.datasets.store import resolve_dataset_path
+
+    d = to_dict(cfg)
+    for key in _PATH_FIELDS:
+        v = d.get(key)
+        is_name = key == "dataset" and resolve_dataset_path(v) != Path(v).expanduser()  # resolved under the root
+        if v is not None and not is_name:
+            d[key] = _recorded_path(v)
+    return d
+
+
+def load_run_dataset(run_dir: str | Path):
+    """The prepared dataset a run folder was played on, checked against its content hash.
+
+    ``run.json``'s ``dataset_path`` is relative to the data root (an absolute path in folders
+    written by older versions); a run on a dataset outside the data root recorded none, and the
+    dataset is looked up by name under the data root.
+
+    Raises:
+        FileNotFoundError: no ``run.json``.
+        DatasetError: the dataset is missing or unreadable.
+        ValueError: the dataset found holds other content than the run was played on.
+    """
+    from packbench.datasets.store import load_dataset
+    from packbench.paths import data_root
+
+    path = Path(run_dir) / "run.json"
+    run = json.loads(path.read_text())
+    rel = run.get("dataset_path")
+    ds = load_dataset(data_root() / rel if rel is not None else run["dataset"])
+    if run.get("dataset_content_hash") not in (None, ds.content_hash):
+        raise ValueError(f"{path}: played on dataset {run['dataset']!r} with content {run['dataset_content_hash']}, "
+                         f"but {ds.root} holds content {ds.content_hash}; prepare that dataset again")
+    return ds
+
+
 def _write_run_json(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, method_ids: list[str],
                     records: list[dict], n_run: int, n_failed: int, wall: float) -> None:
+    from packbench.paths import relative_to_data_root
+
     try:
         history = json.loads((out / "run.json").read_text()).get("history", [])
     except (FileNotFoundError, json.JSONDecodeError):
@@ -559,9 +614,9 @@ def _write_run_json(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, met
     history.append({"methods": method_ids, "episodes_run": n_run, "episodes_failed": n_failed, "wall_time_s": wall,
                     "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     atomic_write_json(out / "run.json", {
-        "config": to_dict(cfg), "config_hash": config_hash(cfg, exclude=_HASH_EXCLUDE),
+        "config": _recorded_config(cfg), "config_hash": config_hash(cfg, exclude=_HASH_EXCLUDE),
         "env_config": to_dict(env_cfg), "env_config_hash": config_hash(env_cfg),
-        "dataset": ds.name, "dataset_path": str(ds.root), "dataset_config_hash": ds.config_hash,
+        "dataset": ds.name, "dataset_path": relative_to_data_root(ds.root), "dataset_config_hash": ds.config_hash,
         "dataset_content_hash": ds.content_hash, "dataset_software": ds.software, "sequences_sha256": sha,
         "n_sequences": len(seqs), "packbench_version": packbench.__version__,
         "machine": {"platform": platform.platform(), "python": platform.python_version(),

@@ -149,14 +149,78 @@ def test_evaluate__ray_backend_matches_local(ds_path, tmp_path):
     pd.testing.assert_frame_equal(local[cols], ray_df[cols])
 
 
-def test_render_and_report__write_readable_pngs(ds_path, tmp_path):
+@pytest.fixture()
+def home_ds_path(blockout_dataset, _packbench_home):
+    """The BlockOut dataset copied into this test's data root."""
+    import shutil
+
+    dst = _packbench_home / "datasets" / blockout_dataset.root.name
+    shutil.copytree(blockout_dataset.root, dst)
+    return str(dst)
+
+
+def _strings(node):
+    if isinstance(node, dict):
+        for v in node.values():
+            yield from _strings(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _strings(v)
+    elif isinstance(node, str):
+        yield node
+
+
+def test_evaluate__run_folder_records_paths_relative_to_the_data_root(home_ds_path, tmp_path, _packbench_home,
+                                                                      monkeypatch):
+    import shutil
+
+    from packbench.bench.runner import load_run_dataset
+
+    evaluate(_cfg(home_ds_path, methods=("blbf-candidates",), n=1), tmp_path / "a", progress=False)
+    seq = tmp_path / "a" / "sequences.jsonl"  # a test set outside the data root
+    out = tmp_path / "b"
+    evaluate(_cfg(home_ds_path, methods=("blbf-candidates",), n=1, sequences=str(seq)), out, progress=False)
+    run = json.loads((out / "run.json").read_text())
+    assert run["dataset_path"] == "datasets/blockout-v2"
+    assert (run["config"]["dataset"], run["config"]["sequences"]) == ("datasets/blockout-v2", "sequences.jsonl")
+    for name in ("run.json", "setup.json"):
+        machine = [v for v in _strings(json.loads((out / name).read_text())) if v.startswith("/") or "/tmp" in v]
+        assert machine == [], name
+    moved = tmp_path / "moved_home"  # the data root moves (another machine): the run still finds its dataset
+    shutil.move(_packbench_home, moved)
+    monkeypatch.setenv("PACKBENCH_HOME", str(moved))
+    assert load_run_dataset(out).root == moved / "datasets" / "blockout-v2"
+
+
+def test_load_run_dataset__finds_an_outside_dataset_by_name_and_checks_its_content(ds_path, tmp_path,
+                                                                                    _packbench_home):
+    import shutil
+
+    from packbench.bench.runner import load_run_dataset
+    from packbench.datasets.store import DatasetError
+
+    out = tmp_path / "r"
+    evaluate(_cfg(ds_path, methods=("blbf-candidates",), n=1), out, progress=False)
+    run = json.loads((out / "run.json").read_text())
+    assert run["dataset_path"] is None and run["config"]["dataset"] == "blockout-v2"  # outside: its name only
+    with pytest.raises(DatasetError):  # not under this data root
+        load_run_dataset(out)
+    shutil.copytree(ds_path, _packbench_home / "datasets" / "blockout-v2")
+    assert load_run_dataset(out).content_hash == run["dataset_content_hash"]
+    run["dataset_content_hash"] = "0" * 16
+    (out / "run.json").write_text(json.dumps(run))
+    with pytest.raises(ValueError, match="played on dataset 'blockout' with content 0000000000000000"):
+        load_run_dataset(out)
+
+
+def test_render_and_report__write_readable_pngs(home_ds_path, tmp_path):
     from PIL import Image
 
     from packbench.bench.render import render_episode
     from packbench.bench.report import write_report
 
     out = tmp_path / "r"
-    df, _ = evaluate(_cfg(ds_path, n=1), out, progress=False)
+    df, _ = evaluate(_cfg(home_ds_path, n=1), out, progress=False)
     png, gif = render_episode(out, 0, "blbf-candidates", (160, 120))
     img = np.asarray(Image.open(png))
     assert img.shape[:2] == (120, 160) and img.std() > 5
