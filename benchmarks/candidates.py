@@ -1,4 +1,4 @@
-"""Benchmark candidate generation (SPEC §3) on random half-full box scenes.
+"""Benchmark candidate generation (docs/method/candidates.md) on random half-full box scenes.
 
 Each scene is timed ``--repeats`` times after a warm-up and its minimum kept, so that other
 processes preempting this one on a shared machine do not masquerade as slow scenes. Prints

@@ -1,7 +1,7 @@
 """Environment speed on a real prepared dataset (issue: candidates ≤ 3 ms, full settle ≤ 50 ms,
 partial settle ≤ 15 ms median on one core, on half-full bins).
 
-Plays BLBF (on the SPEC §3 candidates) episodes in each simulation mode and times every
+Plays BLBF (on the candidates) episodes in each simulation mode and times every
 decision made while the bin is "half full" (the middle half of each episode's placements):
 
 * candidates: landing heights + regions + convex vertices + top-N, including the cached

@@ -10,7 +10,7 @@ full" (25-60 % of its volume packed: ~15 mixed boxes), with 12-18 objects alread
 and over all placements of the episodes.
 
 Item sets: ``cubes`` (6 cm, BlockOut's cell), ``mixed`` (10 boxes with 4-15 cm sides),
-``blockout`` (SPEC §8's 8 flat polycubes, one convex part per cube: compound shapes) and
+``blockout`` (docs/method/datasets.md's 8 flat polycubes, one convex part per cube: compound shapes) and
 ``rocks`` (10 irregular convex polytopes on a flat base: they slide and tip). Wall-clock times
 on a shared machine are noisy; the CPU column is the better estimate of an idle core.
 
@@ -47,7 +47,7 @@ def box_parts(size, centre=(0.0, 0.0, 0.0)) -> list[tuple[np.ndarray, np.ndarray
     return [(v, ConvexHull(v).simplices)]
 
 
-POLYCUBES = {  # SPEC §8 BlockOut cells (x, y) of 6 cm cubes, one convex part per cube
+POLYCUBES = {  # docs/method/datasets.md BlockOut cells (x, y) of 6 cm cubes, one convex part per cube
     "mono": [(0, 0)], "domino": [(0, 0), (1, 0)], "i3": [(0, 0), (1, 0), (2, 0)],
     "square": [(0, 0), (1, 0), (0, 1), (1, 1)], "v3": [(0, 0), (1, 0), (0, 1)],
     "l4": [(0, 0), (1, 0), (2, 0), (0, 1)], "t4": [(0, 0), (1, 0), (2, 0), (1, 1)],

@@ -1,7 +1,7 @@
 """Screen candidate teachers: MTPE on candidates against MTPE/HM/BLBF hybrids, paired.
 
 A demonstrator stronger than the best heuristic would give the learned policy a better start
-(issue 6, General). This benchmark scores a few hybrids of MTPE with the other SPEC §5 rules on
+(issue 6, General). This benchmark scores a few hybrids of MTPE with the other docs/method/heuristics.md rules on
 the same validation sequences and prints each one's utility and its paired difference from
 MTPE on candidates (95%):
 

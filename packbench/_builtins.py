@@ -2,22 +2,22 @@
 
 from packbench.registry import datasets, generators
 
-datasets.register("blockout-v2", "packbench.datasets.catalog:blockout_recipe", "BlockOut polycubes (SPEC §8)")
-datasets.register("general-v1", "packbench.datasets.catalog:general_recipe", "daily-life objects (SPEC §8)")
-datasets.register("kitchen-v1", "packbench.datasets.catalog:kitchen_recipe", "bowls, boards, fruit (SPEC §8)")
-datasets.register("abc-v1", "packbench.datasets.catalog:abc_recipe", "mechanical CAD parts (SPEC §8)")
+datasets.register("blockout-v2", "packbench.datasets.catalog:blockout_recipe", "BlockOut polycubes")
+datasets.register("general-v1", "packbench.datasets.catalog:general_recipe", "daily-life objects")
+datasets.register("kitchen-v1", "packbench.datasets.catalog:kitchen_recipe", "bowls, boards, fruit")
+datasets.register("abc-v1", "packbench.datasets.catalog:abc_recipe", "mechanical CAD parts")
 
 generators.register("uniform-v0", "packbench.datasets.sequences:UniformGenerator", "shape, pose, yaw uniform")
 generators.register("category-v0", "packbench.datasets.sequences:CategoryGenerator", "Kitchen category emitter")
 generators.register("from-file-v0", "packbench.datasets.sequences:FileGenerator", "replay a JSON-lines file")
 
-# Placement methods (SPEC §5); the learned policy ``ours`` lives in packbench.learned.policy.
+# Placement methods (docs/method/heuristics.md); the learned policy ``ours`` lives in packbench.learned.policy.
 from packbench.registry import methods  # noqa: E402
 
 _H = "packbench.baselines.heuristics"
 methods.register("random-v0", f"{_H}:RandomMethod", "uniform over the resolution-complete set",
                  action_set="complete", name="random")
-methods.register("random-candidate-v0", f"{_H}:RandomMethod", "uniform over the SPEC §3 candidates",
+methods.register("random-candidate-v0", f"{_H}:RandomMethod", "uniform over the candidates",
                  action_set="candidates", name="random-candidate")
 for _name, _cls, _desc in (
     ("ff", "FirstFit", "first fit in (θ, x, y) scan order"),
@@ -26,8 +26,8 @@ for _name, _cls, _desc in (
     ("blbf", "BLBF", "bottom-most, left-most, back-most"),
 ):
     methods.register(f"{_name}-v0", f"{_H}:{_cls}", f"{_desc} (resolution-complete set)", action_set="complete")
-    methods.register(f"{_name}-candidates-v0", f"{_H}:{_cls}", f"{_desc} (SPEC §3 candidates)",
+    methods.register(f"{_name}-candidates-v0", f"{_H}:{_cls}", f"{_desc} (on the candidates)",
                      action_set="candidates")
 methods.register("surface-candidates-v0", "packbench.baselines.surface:SurfaceEval",
-                 "tuned surface evaluation, weights per dataset (SPEC §3 candidates)", action_set="candidates")
-methods.register("ours-v0", "packbench.learned.policy:LearnedPolicy", "candidate-Q policy (SPEC §4)")
+                 "tuned surface evaluation, weights per dataset (on the candidates)", action_set="candidates")
+methods.register("ours-v0", "packbench.learned.policy:LearnedPolicy", "candidate-Q policy (docs/method/policies.md)")

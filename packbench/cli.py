@@ -267,7 +267,7 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
               help="After training, copy the best checkpoint to DIR/<dataset>.{pt,json}.")
 @click.pass_context
 def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, init_from, seed, sets, export_to):
-    """Train the candidate-Q placement policy with asynchronous Rainbow (SPEC §4)."""
+    """Train the candidate-Q placement policy with asynchronous Rainbow (docs/method/policies.md)."""
     from packbench.config import ConfigError
     from packbench.learned.train import TrainConfig, export_policy
     from packbench.learned.train import train as run_training

@@ -85,7 +85,7 @@ class RangeChecked:
 # --------------------------------------------------------------------------- data preparation
 @dataclass(frozen=True)
 class StableConfig(RangeChecked):
-    """Planar-stable pose computation (SPEC §6.2).
+    """Planar-stable pose computation (docs/method/data-preparation.md#stable-poses).
 
     Attributes:
         coplanar_tol_rad: hull triangles whose normals differ by less than this angle (and that
@@ -117,7 +117,7 @@ class StableConfig(RangeChecked):
 
 @dataclass(frozen=True)
 class VerifyConfig(RangeChecked):
-    """Simulator check of each stable pose (SPEC §6.4): drop on a plane, must not topple.
+    """Simulator check of each stable pose (docs/method/data-preparation.md#simulator-check): drop on a plane, must not topple.
 
     Attributes:
         enabled: skip the check entirely when False (poses are then unverified).
@@ -145,7 +145,7 @@ class VerifyConfig(RangeChecked):
 
 @dataclass(frozen=True)
 class DedupConfig(RangeChecked):
-    """Rotation-symmetric duplicate removal (SPEC §6.5, Algorithm 2).
+    """Rotation-symmetric duplicate removal (docs/method/data-preparation.md#duplicate-poses-algorithm-2, Algorithm 2).
 
     Attributes:
         c: a pose whose voxel XOR with an already kept pose, divided by its own occupied voxel
@@ -162,7 +162,7 @@ class DedupConfig(RangeChecked):
 
 @dataclass(frozen=True)
 class DecomposeConfig:
-    """Convex decomposition with CoACD (SPEC §6.3).
+    """Convex decomposition with CoACD (docs/method/data-preparation.md#convex-decomposition).
 
     Attributes:
         preset: ``fast``, ``default`` or ``fine`` (CoACD concavity threshold and search effort).
@@ -186,7 +186,7 @@ class DecomposeConfig:
 
 @dataclass(frozen=True)
 class WatertightConfig(RangeChecked):
-    """Watertight reconstruction of broken meshes (SPEC §6.1).
+    """Watertight reconstruction of broken meshes (docs/method/data-preparation.md#watertight-reconstruction).
 
     Attributes:
         backend: ``auto`` (pass through / union parts / TSDF), ``tsdf`` or ``voxel``.
@@ -283,7 +283,7 @@ class SourceConfig:
 
 @dataclass(frozen=True)
 class BlockoutConfig(RangeChecked):
-    """The procedural BlockOut source (SPEC §8).
+    """The procedural BlockOut source (docs/method/datasets.md).
 
     Attributes:
         cell_m: cube edge of the polycube cells, metres. 0.059 (the default) is what the
@@ -385,11 +385,11 @@ class SimConfig(RangeChecked):
 
 @dataclass(frozen=True)
 class EnvConfig(RangeChecked):
-    """The packing environment (SPEC §1-§3).
+    """The packing environment (docs/method/problem.md-§3).
 
     Attributes:
         container: the bin.
-        dh: heightmap cell size, metres (SPEC Δh = 1 cm).
+        dh: heightmap cell size, metres (the method's Δh = 1 cm).
         dg: FLB grid stride in cells (Δg = 2).
         dz: region-connectivity height tolerance, metres (Δz = 1 cm).
         dtheta: in-plane rotation step, radians (π/4; π/2 for BlockOut).

@@ -41,7 +41,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Container:
-    """An open-top box ``[0, sx] x [0, sy] x [0, sz]`` in metres (SPEC §1 default 0.32x0.32x0.30)."""
+    """An open-top box ``[0, sx] x [0, sy] x [0, sz]`` in metres (docs/method/problem.md default 0.32x0.32x0.30)."""
 
     sx: float = 0.32
     sy: float = 0.32
@@ -104,7 +104,7 @@ class Shape:
 
 @dataclass(frozen=True)
 class PoseEvidence:
-    """What the simulator measured when a pose was dropped on a plane (SPEC §6.4).
+    """What the simulator measured when a pose was dropped on a plane (docs/method/data-preparation.md#simulator-check).
 
     Attributes:
         drift_m: horizontal displacement of the centre of mass after settling, metres.
@@ -179,8 +179,8 @@ class PreparedObject:
 class Item:
     """One arrival of an online sequence: which object, in which stable pose, at which yaw.
 
-    ``yaw`` (radians) is the in-plane rotation on the conveyor (SPEC §7). The observation's
-    point cloud is canonicalised (SPEC §2), so yaw changes what the sensor sees (noise,
+    ``yaw`` (radians) is the in-plane rotation on the conveyor (docs/method/protocol.md). The observation's
+    point cloud is canonicalised (docs/method/observation.md), so yaw changes what the sensor sees (noise,
     sampling) but not the set of reachable placements.
     """
 
@@ -224,7 +224,7 @@ class ItemSequence:
 
 @dataclass(frozen=True, eq=False)
 class Candidates:
-    """Candidate placements for one object (SPEC §3).
+    """Candidate placements for one object (docs/method/candidates.md).
 
     Attributes:
         actions: (N, 4) float32 rows ``(theta, lx, ly, lz)`` — radians and metres; ``lx, ly`` is
@@ -245,7 +245,7 @@ class Candidates:
 
 @dataclass(frozen=True, eq=False)
 class Observation:
-    """What a method sees before choosing (SPEC §2).
+    """What a method sees before choosing (docs/method/observation.md).
 
     Attributes:
         heightmap: (nx, ny) float32, metres above the container floor.

@@ -3,8 +3,8 @@
 A method sees an :class:`~packbench.types.Observation` and returns an action: ``(slot, row)`` —
 the buffer slot of the object to pack (0 when K = 1) and the row of that slot's candidate set
 (``observation.candidates_per_item[slot]``). Which candidate set the environment computes is
-the method's ``action_set``: ``"candidates"`` (SPEC §3 convex-vertex candidates, N = 500, padded
-and masked) or ``"complete"`` (every feasible (θ, x, y) on the grid; SPEC §5's resolution-complete
+the method's ``action_set``: ``"candidates"`` (the convex-vertex candidates, N = 500, padded
+and masked) or ``"complete"`` (every feasible (θ, x, y) on the grid; docs/method/heuristics.md's resolution-complete
 set).
 
 Heuristics are small score functions over a candidate set (lower is better); masking,
@@ -47,7 +47,7 @@ class Method(Protocol):
 
 
 class OrderPolicy(abc.ABC):
-    """Buffered ordering π_s (SPEC §4): which buffer slot to pack next."""
+    """Buffered ordering π_s (docs/method/policies.md): which buffer slot to pack next."""
 
     name: str = "order"
 

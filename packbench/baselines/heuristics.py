@@ -1,4 +1,4 @@
-"""Heuristic placement baselines (SPEC §5), each a score over a candidate set.
+"""Heuristic placement baselines (docs/method/heuristics.md), each a score over a candidate set.
 
 Frame: x grows left -> right, y grows front -> back, z up; a candidate's (lx, ly) is the FLB
 (front-left-bottom) corner of the rotated object's AABB. Every method here is deterministic
@@ -7,7 +7,7 @@ seeded in :meth:`reset`.
 
 Which set they score (``action_set``): the ``*-v0`` ids score the resolution-complete set — every
 feasible (θ, x, y) at grid stride 1, as the classic heuristics search all positions — and the
-``*-candidates-v0`` ids score SPEC §3's convex-vertex candidates, which is the comparison
+``*-candidates-v0`` ids score docs/method/candidates.md's convex-vertex candidates, which is the comparison
 "same candidates" in the paper's action-space study needs.
 """
 
@@ -26,7 +26,7 @@ class RandomMethod:
     """Uniform random choice among the valid rows of a candidate set.
 
     ``random-v0`` draws over the resolution-complete action set (all feasible θ x grid
-    positions, SPEC §5 "Random"); ``random-candidate-v0`` over the generated candidates
+    positions, docs/method/heuristics.md "Random"); ``random-candidate-v0`` over the generated candidates
     ("Random π"). With a buffer, the slot is drawn uniformly among slots with a valid row (or
     chosen by ``order``).
     """

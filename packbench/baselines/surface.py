@@ -10,7 +10,7 @@ cross-entropy method on training sequences only (:mod:`packbench.bench.tune`,
 refused, never scored with defaults.
 
 Features (``H`` the heightmap before, ``H'`` after; volumes as fractions of the container
-volume, heights as fractions of ``Sz``; all computed on the SPEC §3 placement model, i.e. the
+volume, heights as fractions of ``Sz``; all computed on the docs/method/candidates.md placement model, i.e. the
 object lands at ``lz`` and does not move):
 
 * ``hm``: ``Σ (H' − H)``, the volume added as seen from the top (HM's score);
@@ -226,7 +226,7 @@ class SurfaceEval(ScoredMethod):
 
     Args:
         weights: tuned :class:`SurfaceWeights` (one per dataset).
-        action_set: ``candidates`` (the SPEC §3 set; the default) or ``complete``.
+        action_set: ``candidates`` (the candidate set; the default) or ``complete``.
         order: buffer ordering policy, as for every scored heuristic.
     """
 

@@ -1,4 +1,4 @@
-"""Benchmark metrics over tables of episode results (SPEC §9).
+"""Benchmark metrics over tables of episode results (docs/method/protocol.md).
 
 The input of every function here is a per-episode table (one row per ``(method, sequence)``)
 with the columns of :data:`EPISODE_COLUMNS`, as produced by :func:`episodes_to_frame` from
@@ -236,7 +236,7 @@ def _method_row(method: str, g: pd.DataFrame) -> dict:
 
 
 def summarize(df: pd.DataFrame, *, same_sequences: bool = True, failed: dict[str, int] | None = None) -> pd.DataFrame:
-    """Summarise a per-episode table into one row per method (SPEC §9).
+    """Summarise a per-episode table into one row per method (docs/method/protocol.md).
 
     Args:
         df: per-episode table (:data:`EPISODE_COLUMNS`; ``seed`` and ``sim_mode`` optional).

@@ -1,4 +1,4 @@
-"""The benchmark runner (SPEC §9): every method on the same sequences, in parallel, resumable.
+"""The benchmark runner (docs/method/protocol.md): every method on the same sequences, in parallel, resumable.
 
 Layout of a run folder::
 

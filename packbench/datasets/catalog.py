@@ -1,4 +1,4 @@
-"""Built-in dataset recipes (SPEC §8): ``blockout``, ``general``, ``kitchen``, ``abc``.
+"""Built-in dataset recipes (docs/method/datasets.md): ``blockout``, ``general``, ``kitchen``, ``abc``.
 
 A :class:`Recipe` knows where its shapes come from (procedural generators, the user's
 ``--source`` folders, or the offline defaults that ship inside registry packages), the prepare
@@ -151,13 +151,13 @@ def _blockout_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None
 
 
 def blockout_recipe() -> Recipe:
-    """SPEC §8 BlockOut: the 8 flat polycubes (0.059 m cells) in their 23 axis-aligned poses; Δθ = π/2.
+    """docs/method/datasets.md BlockOut: the 8 flat polycubes (0.059 m cells) in their 23 axis-aligned poses; Δθ = π/2.
 
     Version 2: version 1 used exact 6 cm cells and kept 26 poses, four of them tilted onto a
     diagonal hull face (not BlockOut poses), with the Z tetromino's end pose missing.
     """
     data = _yaml("blockout")
-    return Recipe("blockout", 2, "8 BlockOut polycubes, 0.059 m cells, 23 axis-aligned poses (SPEC §8)",
+    return Recipe("blockout", 2, "8 BlockOut polycubes, 0.059 m cells, 23 axis-aligned poses (docs/method/datasets.md)",
                   _blockout_shapes, data, _hints(data, {"dtheta": math.pi / 2}, "blockout"))
 
 

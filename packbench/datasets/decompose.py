@@ -1,4 +1,4 @@
-"""Convex decomposition of watertight meshes into collision hulls (SPEC §6.3).
+"""Convex decomposition of watertight meshes into collision hulls (docs/method/data-preparation.md#convex-decomposition).
 
 One entry point, :func:`decompose`, picks the cheapest route that is right for a mesh:
 

@@ -1,4 +1,4 @@
-"""The per-mesh preparation pipeline (SPEC §6) and the dataset build around it.
+"""The per-mesh preparation pipeline (docs/method/data-preparation.md) and the dataset build around it.
 
 Per object::
 

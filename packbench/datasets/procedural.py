@@ -12,7 +12,7 @@ and that seed. The same seed therefore gives bit-identical vertices.
 
 Module layout (files stay small):
 
-* this module: shared helpers and :func:`blockout_pieces` (SPEC §8);
+* this module: shared helpers and :func:`blockout_pieces` (docs/method/datasets.md);
 * :mod:`packbench.datasets.procedural_kitchen`: :func:`bowls`, :func:`boards`;
 * :mod:`packbench.datasets.procedural_mech`: :func:`mechanical_parts`.
 
@@ -48,7 +48,7 @@ __all__ = [
 #: Licence of everything generated here (we author the geometry, so it is public domain).
 PROCEDURAL_LICENCE = "CC0-1.0"
 
-#: SPEC §8: BlockOut pieces as (x, y) cells of one layer of cubes, in SPEC order.
+#: docs/method/datasets.md: BlockOut pieces as (x, y) cells of one layer of cubes, in the order of docs/method/datasets.md#blockout.
 BLOCKOUT_CELLS: dict[str, tuple[tuple[int, int], ...]] = {
     "monocube": ((0, 0),),
     "domino": ((0, 0), (1, 0)),
@@ -173,7 +173,7 @@ def shape_from_manifold(
     )
 
 
-# --------------------------------------------------------------------------- BlockOut (SPEC §8)
+# --------------------------------------------------------------------------- BlockOut (docs/method/datasets.md)
 def _cube_part(x0: float, y0: float, cube: float) -> tuple[np.ndarray, np.ndarray]:
     """One axis-aligned cube ``[x0, x0+cube] x [y0, y0+cube] x [0, cube]`` as (8 verts, 12 tris)."""
     v, f = manifold_to_arrays(m3d.Manifold.cube((cube, cube, cube)).translate((x0, y0, 0.0)))
@@ -181,7 +181,7 @@ def _cube_part(x0: float, y0: float, cube: float) -> tuple[np.ndarray, np.ndarra
 
 
 def blockout_pieces(cube: float = 0.06) -> list[Shape]:
-    """The 8 flat BlockOut polycubes of SPEC §8, one watertight solid each.
+    """The 8 flat BlockOut polycubes of docs/method/datasets.md, one watertight solid each.
 
     Each piece is the manifold3d union of its cubes (cells ``(x, y)`` of :data:`BLOCKOUT_CELLS`,
     all in the layer ``0 <= z <= cube``), with the front-left-bottom corner at the origin. The
@@ -190,7 +190,7 @@ def blockout_pieces(cube: float = 0.06) -> list[Shape]:
     individual cubes (each exactly convex) so no convex decomposition is needed.
 
     Args:
-        cube: cube edge length, metres (SPEC: 0.06).
+        cube: cube edge length, metres (the recipe uses blockout.cell_m, 0.059).
 
     Returns:
         Shapes named ``monocube, domino, i3, square, v3, l4, t4, z4`` (category None).

@@ -1,4 +1,4 @@
-"""Kitchen procedural objects (SPEC §8): concave bowls and flat boards.
+"""Kitchen procedural objects (docs/method/datasets.md): concave bowls and flat boards.
 
 * Bowls are solids of revolution: a closed 2-D wall profile (outer curve, rim/lip, inner curve,
   optional foot ring) in the ``(r, z)`` half-plane, revolved about ``z`` with manifold3d. The

@@ -1,4 +1,4 @@
-"""Online problem instances: sequence generators (SPEC §7), after Jumanji's ``bin_pack/generator.py``.
+"""Online problem instances: sequence generators (docs/method/protocol.md), after Jumanji's ``bin_pack/generator.py``.
 
 A :class:`SequenceGenerator` maps a ``numpy.random.Generator`` to an :class:`ItemSequence`.
 Concrete generators:
@@ -109,7 +109,7 @@ def _yaw(rng: np.random.Generator) -> float:
 
 
 class UniformGenerator(SequenceGenerator):
-    """Shape uniform, then pose uniform (bootstrap, with replacement), then yaw uniform (SPEC §7).
+    """Shape uniform, then pose uniform (bootstrap, with replacement), then yaw uniform (docs/method/protocol.md).
 
     Args:
         objects: the dataset's prepared objects (each with at least one pose).
@@ -144,7 +144,7 @@ class UniformGenerator(SequenceGenerator):
 
 
 class CategoryGenerator(SequenceGenerator):
-    """Kitchen emitter: category uniform, object of it uniform, its most stable pose (SPEC §7).
+    """Kitchen emitter: category uniform, object of it uniform, its most stable pose (docs/method/protocol.md).
 
     Objects without a category are ignored; at least one category is required. ``categories``
     restricts and orders the categories (default: all, sorted).

@@ -1,4 +1,4 @@
-"""Watertight reconstruction of raw meshes (SPEC §6.1).
+"""Watertight reconstruction of raw meshes (docs/method/data-preparation.md#watertight-reconstruction).
 
 :func:`make_watertight` picks one route and reports it as ``WatertightResult.method``:
 

@@ -1,4 +1,4 @@
-"""Candidate placements: landing heights and convex vertices of feasible regions (SPEC §3).
+"""Candidate placements: landing heights and convex vertices of feasible regions (docs/method/candidates.md).
 
 For every in-plane rotation ``theta_r`` (with the object's :class:`~packbench.env.heightmap.ObjectMaps`
 for it) the pipeline is:
@@ -295,7 +295,7 @@ def generate_candidates(
     rdp_epsilon: float = RDP_EPSILON,
     timings: dict | None = None,
 ) -> Candidates:
-    """The SPEC §3 candidate set of one object (see the module docstring for each step).
+    """The docs/method/candidates.md candidate set of one object (see the module docstring for each step).
 
     Args:
         H: (nx, ny) float32 container heightmap, metres; must match ``cfg.container`` at ``cfg.dh``.
@@ -324,7 +324,7 @@ def generate_candidates(
 
 
 def resolution_complete(H: np.ndarray, maps: list[ObjectMaps], thetas: np.ndarray, cfg: EnvConfig) -> Candidates:
-    """Every feasible ``(theta, x, y)`` at stride 1 (SPEC §5 Random baseline and ablations).
+    """Every feasible ``(theta, x, y)`` at stride 1 (docs/method/heuristics.md Random baseline and ablations).
 
     Same row layout and order as :func:`generate_candidates` (by ``lz``, ties by rotation, x,
     y), but not truncated and not padded: ``len(actions) == n_valid``.

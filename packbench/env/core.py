@@ -1,4 +1,4 @@
-"""The packing episode logic (SPEC §1-§3), independent of gymnasium.
+"""The packing episode logic (docs/method/problem.md-§3), independent of gymnasium.
 
 :class:`PackingCore` owns one PyBullet world (:class:`~packbench.env.sim.PackingSim`), the
 container heightmap, the object-map cache and the buffer. A decision is::
@@ -115,7 +115,7 @@ class PackingCore:
         return self._points[name]
 
     def canonical_cloud(self, item: Item, n: int, rng: np.random.Generator) -> np.ndarray:
-        """(n, 3) float32 surface cloud in the canonical frame (SPEC §2), resampled each call.
+        """(n, 3) float32 surface cloud in the canonical frame (docs/method/observation.md), resampled each call.
 
         The pose transform already is the canonical frame (min-AABB yaw, FLB at origin), so
         the conveyor yaw cancels. With ``noise_sigma`` > 0, Gaussian noise of standard
@@ -200,7 +200,7 @@ class PackingCore:
         return fn(self.heightmap, maps, self.thetas, self.cfg), maps
 
     def observe(self, action_set: str = "candidates", with_points: bool = True) -> Observation:
-        """Observation of the current decision (SPEC §2), one candidate set per buffer slot."""
+        """Observation of the current decision (docs/method/observation.md), one candidate set per buffer slot."""
         st = self.state
         if st is None:
             raise RuntimeError("PackingCore.observe before reset")

@@ -13,8 +13,8 @@ def env_config_for(dataset: PreparedDataset, overrides: dict | None = None) -> E
     """EnvConfig for ``dataset``: its container and recipe hints, then ``overrides``.
 
     Hints are EnvConfig fields stored in the manifest by the recipe: BlockOut's
-    ``{"dtheta": π/2}`` (axis-aligned set, SPEC §3); General's ``{"dtheta": π/4, "dg": 1}``
-    (SPEC §9: a finer FLB grid is the one finer setting that helps; +0.76 ± 0.42 points for
+    ``{"dtheta": π/2}`` (axis-aligned set, docs/method/candidates.md); General's ``{"dtheta": π/4, "dg": 1}``
+    (docs/method/protocol.md: a finer FLB grid is the one finer setting that helps; +0.76 ± 0.42 points for
     ``ours`` on 200 validation sequences, at ~3× the decision time). An unknown hint is a
     ConfigError naming the key.
     """

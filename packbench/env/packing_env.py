@@ -3,13 +3,13 @@
 Observation (a ``Dict``), with P points, N candidates and, for K > 1, a leading buffer axis:
 
 * ``heightmap`` (nx, ny) float32, metres;
-* ``points`` (P, 3) or (K, P, 3) float32, canonical clouds (SPEC §2);
+* ``points`` (P, 3) or (K, P, 3) float32, canonical clouds (docs/method/observation.md);
 * ``candidates`` (N, 4) or (K, N, 4) float32 rows (θ, lx, ly, lz), zero padded;
 * ``mask`` (N,) or (K, N) int8, 1 for real candidates.
 
 Action: a candidate index (K = 1, ``Discrete(N)``) or ``(buffer slot, candidate index)``
 (``MultiDiscrete([K, N])``). Reward: ``reward_scale * volume / V(C)`` per successful placement, 0
-and termination on failure (SPEC §1). ``info`` carries the placement, the utility so far, the
+and termination on failure (docs/method/problem.md). ``info`` carries the placement, the utility so far, the
 termination reason and, in ``info["timings"]``, the seconds of candidate generation and physics.
 
 Example::

@@ -1,4 +1,4 @@
-"""Asynchronous acting for Rainbow training (SPEC §4): environment workers, a batched-inference
+"""Asynchronous acting for Rainbow training (docs/method/policies.md): environment workers, a batched-inference
 actor with a slow-worker watchdog, shared weights, and the actor process.
 
 Topology (``packbench train --workers W``, W >= 1)::
@@ -287,7 +287,7 @@ class Actor:
             t0 = time.perf_counter()
             stack = [torch.from_numpy(np.stack([batch[k][name] for k in learn]))
                      for name in ("heightmap", "points", "candidates", "mask")]
-            self.net.train()  # noisy layers on: exploration (SPEC §4, Rainbow)
+            self.net.train()  # noisy layers on: exploration (docs/method/policies.md, Rainbow)
             self.net.reset_noise()
             with torch.no_grad():
                 q = self.net(stack[0].float(), stack[1].float(), stack[2].float(), stack[3].bool())[1]

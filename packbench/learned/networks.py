@@ -1,4 +1,4 @@
-"""The candidate-Q network of the placement policy (SPEC §4): CNN + PointNet + candidate MLP,
+"""The candidate-Q network of the placement policy (docs/method/policies.md): CNN + PointNet + candidate MLP,
 with a dueling, distributional (C51), noisy head.
 
 Inputs (one batch of observations, all ``float32`` unless noted)::

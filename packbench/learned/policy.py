@@ -1,4 +1,4 @@
-"""The learned placement policy ``ours`` (SPEC §4): greedy candidate-Q over the SPEC §3 set.
+"""The learned placement policy ``ours`` (docs/method/policies.md): greedy candidate-Q over the candidate set.
 
 Which weights: ``checkpoint=PATH`` (a ``.pt``/``.json`` pair written by
 :func:`~packbench.learned.checkpoint.save_checkpoint`: a policy, or a training checkpoint whose

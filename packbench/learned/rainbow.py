@@ -1,4 +1,4 @@
-"""Rainbow learner for the candidate-Q placement policy (SPEC §4; Hessel et al., 2018).
+"""Rainbow learner for the candidate-Q placement policy (docs/method/policies.md; Hessel et al., 2018).
 
 All six components: double Q, prioritised replay (importance weights, see
 :mod:`packbench.learned.replay`), n-step returns (computed in the replay), dueling and
@@ -36,7 +36,7 @@ class RainbowConfig:
     """Learner hyper-parameters.
 
     Attributes:
-        gamma: discount γ (SPEC: 0.99).
+        gamma: discount γ (the method's 0.99).
         n_step: return horizon n (the replay must be built with the same n and γ).
         batch_size: transitions per update.
         lr: Adam learning rate (Rainbow: 6.25e-5; up to 1e-4 is fine here).

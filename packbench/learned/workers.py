@@ -1,4 +1,4 @@
-"""Training environments for the Rainbow actor (SPEC §4): one :class:`EnvWorker` per stream and
+"""Training environments for the Rainbow actor (docs/method/policies.md): one :class:`EnvWorker` per stream and
 the handles that run it in the actor's process, in a ``spawn`` child or as a Ray actor.
 
 An :class:`EnvWorker` plays *train* sequences on a :class:`~packbench.env.core.PackingCore`
@@ -116,7 +116,7 @@ class EnvWorker:
 
             self.teacher = methods.make(teacher, dataset=self.core.dataset.name)
             if getattr(self.teacher, "action_set", None) != "candidates":
-                raise ValueError(f"EnvWorker: teacher {teacher!r} must score the SPEC §3 candidates "
+                raise ValueError(f"EnvWorker: teacher {teacher!r} must score the candidates "
                                  f"(action_set 'candidates'), e.g. 'hm-candidates'")
         self._obs = None
         self._use_teacher = False

@@ -1,4 +1,4 @@
-"""Planar-stable resting poses with quasi-static probabilities (SPEC §6.2).
+"""Planar-stable resting poses with quasi-static probabilities (docs/method/data-preparation.md#stable-poses).
 
 Model (Goldberg et al. 1999, "Part pose statistics: estimators and experiments"): a rigid,
 uniform-density object dropped from a uniformly random orientation first touches the plane with

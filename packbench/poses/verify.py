@@ -1,4 +1,4 @@
-"""Simulator check of planar-stable poses (SPEC §6.4): drop each pose on a plane, keep the ones
+"""Simulator check of planar-stable poses (docs/method/data-preparation.md#simulator-check): drop each pose on a plane, keep the ones
 that stay put.
 
 Each pose is released ``drop_height_m`` above a flat floor (its convex parts' lowest point at

@@ -1,4 +1,4 @@
-# BlockOut (SPEC §8): the 8 flat polycubes, no rescaling, axis-aligned rotations (Δθ = π/2).
+# BlockOut (docs/method/datasets.md): the 8 flat polycubes, no rescaling, axis-aligned rotations (Δθ = π/2).
 # Cells are 0.059 m (PrepareConfig.blockout.cell_m; --set blockout.cell_m=0.06 for the method's
 # text): the reference code's cells, with which the fifth layer fits under the 0.30 m top.
 env:

@@ -1,4 +1,4 @@
-# Kitchen (SPEC §8): bowls, flat boards, small fruit-like objects; categories for the emitter.
+# Kitchen (docs/method/datasets.md): bowls, flat boards, small fruit-like objects; categories for the emitter.
 prepare:
   stable:
     min_probability: 0.05

@@ -1,4 +1,4 @@
-"""Heuristic placement baselines (SPEC §5) on hand-built scenes with real maps and candidates.
+"""Heuristic placement baselines (docs/method/heuristics.md) on hand-built scenes with real maps and candidates.
 
 Every scene is a float32 heightmap built by hand, objects are trimesh meshes rasterised with
 :func:`object_maps`, and candidate sets come from :func:`resolution_complete` /

@@ -1,4 +1,4 @@
-"""Summary metrics checked against numbers computed by hand (SPEC §9)."""
+"""Summary metrics checked against numbers computed by hand (docs/method/protocol.md)."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""Candidate actions (SPEC §3): landing heights, regions, convex vertices, sorting, masking."""
+"""Candidate actions (docs/method/candidates.md): landing heights, regions, convex vertices, sorting, masking."""
 
 import math
 

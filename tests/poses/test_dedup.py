@@ -70,7 +70,7 @@ def test_dedup_poses__icosahedron_faces_are_one():
     assert len(out) == 1 and len(out[0].merged) == 20
 
 
-# Hand counts for SPEC §8's BlockOut pieces (cells in cube units, one layer, COM = mean of the
+# Hand counts for docs/method/datasets.md's BlockOut pieces (cells in cube units, one layer, COM = mean of the
 # cube centres). Raw = stable hull faces; kept = classes under rotations of the object.
 BLOCKOUT = [
     # monocube: 6 faces, all the same
