@@ -121,6 +121,12 @@ class DecomposeConfig:
         timeout_s: per-object time limit for CoACD (in a worker process).
         preprocess: CoACD ``preprocess_mode`` (``off`` is right for watertight input).
         seed: CoACD's random seed; fixed so a decomposition is reproducible.
+        drop_detached_parts: drop the source convex parts that lie outside the watertight body
+            (less than 1% of their volume inside it): the pieces of the disconnected bodies the
+            watertight stage drops as specks. Kept, such a part is collision geometry that the
+            object's heightmaps (made from the mesh) do not show, so a placement can release it
+            inside a wall or a neighbour, and the simulation blows up. False reproduces builds
+            made before this field existed, for comparisons only.
     """
 
     preset: str = "default"
@@ -130,6 +136,7 @@ class DecomposeConfig:
     timeout_s: float = 120.0
     preprocess: str = "off"
     seed: int = 0
+    drop_detached_parts: bool = True
 
 
 @dataclass(frozen=True)

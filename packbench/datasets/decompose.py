@@ -3,7 +3,8 @@
 One entry point, :func:`decompose`, picks the cheapest route that is right for a mesh:
 
 1. ``source-parts``: the source ships convex parts (pybullet ``random_urdfs``, BlockOut cubes);
-   they are validated convex and used as they are (each replaced by its own hull).
+   they are validated convex and used as they are (each replaced by its own hull), except the
+   parts lying outside the watertight mesh (:func:`detached_parts`).
 2. ``convex-skip``: the mesh is already convex (volume within ``convex_tol`` of its hull's);
    the single part is the hull.
 3. ``cache``: a decomposition of the same geometry with the same settings is on disk.
@@ -39,7 +40,7 @@ from packbench.datasets.hulls import cap_vertices, convex_hull_of, hull_mesh, me
 from packbench.datasets.meshio import read_parts_obj, write_parts_obj
 
 __all__ = ["PRESETS", "DecompositionError", "DecompositionResult", "decompose", "decompose_with_timeout",
-           "validate_convex_parts", "use_source_parts", "content_hash"]
+           "validate_convex_parts", "use_source_parts", "detached_parts", "content_hash"]
 
 Part = tuple[np.ndarray, np.ndarray]
 
@@ -58,6 +59,9 @@ _CACHE_FORMAT = 1
 _STARTUP_TIMEOUT_S = 120.0
 # A part whose hull is smaller than this fraction of the largest part is a sliver: dropped.
 _SLIVER_REL = 1e-6
+# A source part with less than this fraction of its hull volume inside the watertight body lies
+# outside it: it belongs to a disconnected body the watertight stage dropped.
+_DETACHED_FRAC = 0.01
 
 
 class DecompositionError(RuntimeError):
@@ -175,22 +179,27 @@ def validate_convex_parts(parts, tol: float, name: str = "") -> tuple[Part, ...]
 
 
 def use_source_parts(shape_parts, cfg: DecomposeConfig, name: str = "",
-                     notes: list[str] | None = None) -> tuple[Part, ...]:
+                     notes: list[str] | None = None, body: Part | None = None) -> tuple[Part, ...]:
     """Take a source's own convex parts as collision geometry.
 
     Flat or sliver parts (hull volume under 1e-6 of the largest part; e.g. a degenerate hull in
     ``random_urdfs/168``) are dropped first; the rest must pass :func:`validate_convex_parts` with
-    ``cfg.convex_tol``, and are then replaced by their hulls, merged down to ``cfg.max_hulls`` and
-    capped to ``cfg.max_hull_vertices`` like CoACD output.
+    ``cfg.convex_tol``. With ``body`` and ``cfg.drop_detached_parts``, the parts lying outside the
+    body (:func:`detached_parts`) are dropped next, before any merging can fuse them into a kept
+    hull. The rest are replaced by their hulls, merged down to ``cfg.max_hulls`` and capped to
+    ``cfg.max_hull_vertices`` like CoACD output.
 
     Args:
         shape_parts: sequence of ``(vertices (n, 3), faces (m, 3))`` in the mesh's frame, metres.
         cfg: decomposition settings.
         name: object name for error messages.
         notes: when given, receives what was dropped or merged.
+        body: the object's watertight mesh ``(vertices (n, 3), faces (m, 3))`` in the same frame,
+            the solid its volume, poses and heightmaps come from; None skips the test.
 
     Raises:
-        DecompositionError: no usable part, or a part that is not convex (named).
+        DecompositionError: no usable part, a part that is not convex (named), or every part
+            outside ``body``.
     """
     notes = [] if notes is None else notes
     if not shape_parts:
@@ -203,8 +212,49 @@ def use_source_parts(shape_parts, cfg: DecomposeConfig, name: str = "",
     solid = [p for p, s in zip(shape_parts, sizes) if s >= _SLIVER_REL * max(sizes)]
     if len(solid) < len(shape_parts):
         notes.append(f"dropped {len(shape_parts) - len(solid)} flat source part(s)")
-    valid = validate_convex_parts(solid, cfg.convex_tol, name)
-    return _finish_parts(list(valid), cfg, notes)
+    valid = list(validate_convex_parts(solid, cfg.convex_tol, name))
+    if body is not None and cfg.drop_detached_parts:
+        outside = detached_parts(valid, body, name)
+        if outside.all():
+            raise DecompositionError(name, f"all {len(valid)} source part(s) lie outside the watertight body")
+        if outside.any():
+            notes.append(f"dropped {int(outside.sum())} source part(s) outside the watertight body")
+            valid = [p for p, out in zip(valid, outside) if not out]
+    return _finish_parts(valid, cfg, notes)
+
+
+def detached_parts(parts, body: Part, name: str = "") -> np.ndarray:
+    """Which convex parts lie outside a solid: less than 1% of their hull volume inside it.
+
+    The watertight stage keeps an object's largest body and drops the disconnected rest when it
+    is small (``WatertightConfig.max_dropped_volume_frac``); the source parts of a dropped body
+    share no volume with the kept one. Parts of the kept body lie inside it up to the
+    reconstruction's simplification, and even hulls that overfill a concavity share volume with
+    it, so 1% separates the two.
+
+    Args:
+        parts: sequence of ``(vertices (n, 3), faces)``, metres; each stands for its convex hull.
+        body: ``(vertices (n, 3), faces (m, 3))`` of a closed, outward-facing mesh, same frame.
+        name: object name for error messages.
+
+    Returns:
+        (len(parts),) bool, True for a part outside ``body``.
+
+    Raises:
+        DecompositionError: ``body`` is not a valid manifold.
+    """
+    import manifold3d as m3d
+
+    from packbench.datasets.fusion import to_manifold
+
+    solid = to_manifold(*body)
+    if solid.status() != m3d.Error.NoError or solid.volume() <= 0:
+        raise DecompositionError(name, f"the watertight mesh is not a closed manifold ({solid.status()})")
+    out = np.zeros(len(parts), bool)
+    for k, (v, _) in enumerate(parts):
+        hull = m3d.Manifold.hull_points(np.ascontiguousarray(np.asarray(v, np.float64).reshape(-1, 3)))
+        out[k] = (hull ^ solid).volume() < _DETACHED_FRAC * hull.volume()
+    return out
 
 
 def _check_mesh(vertices, faces, cfg: DecomposeConfig, name: str) -> tuple[np.ndarray, np.ndarray, float]:
@@ -364,7 +414,7 @@ def _decompose(vertices, faces, cfg: DecomposeConfig, cache_dir, name: str, sour
 
     if source_parts is not None:
         try:
-            return result(use_source_parts(source_parts, cfg, name, notes), "source-parts")
+            return result(use_source_parts(source_parts, cfg, name, notes, body=(v, f)), "source-parts")
         except DecompositionError as exc:
             notes.append(f"source parts rejected: {exc.reason}")
     hull = convex_hull_of(v)  # not None: the mesh encloses a positive volume

@@ -177,9 +177,10 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
         raise ValueError("no planar-stable pose found")
     lap("stable")
 
+    decomp_notes: list[str] = []
     if shape.parts:
         src_parts = [(np.asarray(v) * scale - com, np.asarray(f)) for v, f in shape.parts]
-        parts = use_source_parts(src_parts, cfg.decompose)
+        parts = use_source_parts(src_parts, cfg.decompose, shape.name, decomp_notes, body=(verts, mesh.faces))
         decomp_method = "source-parts"
     else:
         # Inside a supervised worker (daemonic) the whole object is already isolated and
@@ -224,6 +225,8 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
 
     qa = dict(wt.qa)
     qa.pop("seconds", None)  # timings live in timings.json: the manifest holds content only
+    if shape.parts:  # what use_source_parts dropped or merged (e.g. parts outside the watertight body)
+        qa["source_parts_notes"] = decomp_notes
     qa.update({"watertight_method": wt.method, "decomposition": decomp_method,
                "parts_volume_ratio": float(sum(trimesh.Trimesh(v, f).volume for v, f in parts) / mesh.volume)})
     obj = PreparedObject(

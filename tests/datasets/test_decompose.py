@@ -19,6 +19,7 @@ from packbench.datasets.decompose import (
     content_hash,
     decompose,
     decompose_with_timeout,
+    detached_parts,
     use_source_parts,
     validate_convex_parts,
 )
@@ -217,3 +218,26 @@ def test_run_in_child__native_crash_is_reported_with_its_signal():
 def test_decomposition_error__survives_pickling_for_process_pools():
     err = pickle.loads(pickle.dumps(DecompositionError("obj", "CoACD failed", worker_pid=7)))
     assert (str(err), err.name, err.reason, err.worker_pid) == ("obj: CoACD failed", "obj", "CoACD failed", 7)
+
+
+def test_use_source_parts__drops_parts_outside_the_watertight_body():
+    # A random_urdfs-like source: a 6 cm block, and a thin plate 1 cm beside it that the
+    # watertight stage drops as a speck. The plate's hull must not become collision geometry.
+    block = trimesh.creation.box([0.06, 0.06, 0.04])
+    plate = trimesh.creation.box([0.002, 0.05, 0.03]).apply_translation([0.041, 0.0, 0.0])
+    source = [(block.vertices, block.faces), (plate.vertices, plate.faces)]
+    notes: list[str] = []
+    parts = use_source_parts(source, FAST, "speck", notes, body=(block.vertices, block.faces))
+    assert len(parts) == 1 and np.ptp(parts[0][0], axis=0) == pytest.approx([0.06, 0.06, 0.04])
+    assert any("1 source part(s) outside the watertight body" in n for n in notes)
+    kept = use_source_parts(source, dataclasses.replace(FAST, drop_detached_parts=False), "speck",
+                            body=(block.vertices, block.faces))
+    assert len(kept) == 2  # the comparison setting reproduces the old builds
+    with pytest.raises(DecompositionError, match="speck: all 1 source part"):
+        use_source_parts(source[1:], FAST, "speck", body=(block.vertices, block.faces))
+
+
+def test_detached_parts__a_hull_overfilling_a_concavity_still_belongs_to_the_body():
+    v, f = _l_shape()  # the hull of the whole L overfills its notch: ~55% of it lies inside the L
+    far = trimesh.creation.box([0.02] * 3).apply_translation([0.2, 0.2, 0.02])
+    assert detached_parts([(v, f), (far.vertices, far.faces)], (v, f)).tolist() == [False, True]

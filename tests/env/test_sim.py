@@ -229,3 +229,44 @@ def test_sim__import_prints_nothing():
     code = "from packbench.env.sim import PackingSim; PackingSim().close()"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout == "" and out.stderr == ""
+
+
+def _speck_block(tmp_path, drop_detached: bool):
+    """Prepare a random_urdfs-like object: a 6 x 6 x 4 cm block whose source also ships a 2 mm
+    plate 2 cm off its +x face (2% of the volume, so the watertight stage drops it as a speck)."""
+    import trimesh
+
+    from packbench.config import PrepareConfig, with_overrides
+    from packbench.datasets.prepare import prepare_dataset
+    from packbench.datasets.store import load_dataset
+    from packbench.types import Shape
+
+    block = trimesh.creation.box([0.06, 0.06, 0.04])
+    plate = trimesh.creation.box([0.002, 0.05, 0.03]).apply_translation([0.051, 0.0, 0.0])
+    soup = trimesh.util.concatenate([block, plate])
+    shape = Shape("speck", np.asarray(soup.vertices), np.asarray(soup.faces), {"kind": "test"}, "CC0-1.0",
+                  parts=((block.vertices, block.faces), (plate.vertices, plate.faces)))
+    cfg = with_overrides(PrepareConfig(), {"decompose": {"drop_detached_parts": drop_detached}})
+    out = tmp_path / f"ds-{drop_detached}"
+    prepare_dataset([shape], out, cfg, name="speck", workers=0, progress=False)
+    ds = load_dataset(out)
+    return ds, ds.object("speck")
+
+
+@pytest.mark.parametrize("drop_detached", [True, False])
+def test_sim__prepared_object_flush_against_a_wall_explodes_only_with_its_detached_part(tmp_path, drop_detached):
+    # The mesh (and so every heightmap and candidate) is the block alone. Released with its +x
+    # face flush against the wall, the block settles where it was put; a kept plate hull is
+    # released 2 cm deep inside the wall, and Bullet's push-out blows the scene up.
+    ds, obj = _speck_block(tmp_path, drop_detached)
+    v, _ = ds.load_mesh("speck")
+    np.testing.assert_allclose(np.ptp(v, axis=0), (0.06, 0.06, 0.04), atol=1e-4)  # + the union's weld
+    assert obj.n_hulls == (1 if drop_detached else 2)
+    with sim_with() as sim:
+        T = pose(sim.container.sx - v[:, 0].max(), 0.1, -v[:, 2].min())  # +x face on the wall, on the floor
+        body = sim.add_object(ds.path(obj.parts_file), obj.volume, T, "speck")
+        res = sim.settle(body)
+        assert res.unstable is not drop_detached
+        if drop_detached:
+            assert res.settled and sim.out_of_bounds() == []
+            np.testing.assert_allclose(sim.object_transform(body)[:3, 3], T[:3, 3], atol=1e-3)
