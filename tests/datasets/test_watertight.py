@@ -176,8 +176,10 @@ def test_make_watertight__tolerances_reject_with_numbers():
 
 
 def test_make_watertight__unknown_backend_rejected():
-    with pytest.raises(WatertightError, match="unknown watertight backend 'marching'"):
-        make_watertight(_shape("box", box()), WatertightConfig(backend="marching"))
+    from packbench.config import ConfigError
+
+    with pytest.raises(ConfigError, match="WatertightConfig.backend: 'marching' is not one of auto, tsdf, voxel"):
+        WatertightConfig(backend="marching")
 
 
 def test_broken_folder__every_input_repaired_or_rejected(tmp_path):
