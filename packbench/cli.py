@@ -157,7 +157,8 @@ def datasets_list():
 # --------------------------------------------------------------------------- sequences
 @main.command()
 @click.argument("name_or_path")
-@click.option("--n", "n", type=_POS_INT, default=2000, show_default=True, help="Number of sequences.")
+@click.option("-n", "--n", "n", type=_POS_INT, default=2000, show_default=True,
+              help="Number of sequences (-n as in eval).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Master seed.")
 @click.option("--split", type=click.Choice(["test", "train", "validation"]), default="test", show_default=True)
 @click.option("--generator", default=None, help="uniform or category (default: category for datasets with categories).")

@@ -310,3 +310,22 @@ class EpisodeResult:
     seed: int = -1
     fallout: str = "end"
     n_discarded: int = 0
+
+    def to_json(self) -> dict:
+        """The episode-file record (plain JSON data; placements as ``[object, pose, θ, x, y, z]``)."""
+        return {
+            "method": self.method, "sequence_id": int(self.sequence_id), "utility": float(self.utility),
+            "n_packed": int(self.n_packed), "product_utility": float(self.product_utility),
+            "decision_times": [float(t) for t in self.decision_times], "termination": self.termination,
+            "sim_mode": self.sim_mode, "seed": int(self.seed), "fallout": self.fallout,
+            "n_discarded": int(self.n_discarded),
+            "placements": [[p.object, p.pose, p.theta, p.x, p.y, p.z] for p in self.placements],
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> "EpisodeResult":
+        """Inverse of :meth:`to_json`; records written before a field existed get its default."""
+        return cls(str(d["method"]), int(d["sequence_id"]), float(d["utility"]), int(d["n_packed"]),
+                   float(d["product_utility"]), tuple(float(t) for t in d["decision_times"]), str(d["termination"]),
+                   tuple(Placement(*p) for p in d.get("placements", [])), str(d.get("sim_mode", "full")),
+                   int(d.get("seed", -1)), str(d.get("fallout", "end")), int(d.get("n_discarded", 0)))

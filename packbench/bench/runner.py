@@ -171,26 +171,7 @@ def _episode_task(method_id: str, order: str | None, checkpoint: str | None, seq
     if key not in _WORKER["methods"]:
         _WORKER["methods"][key] = make_method(method_id, order, checkpoint, core.cfg, core.dataset.name)
     res = run_episode(core, _WORKER["methods"][key], method_id, ItemSequence.from_json(seq_json), seed, timeout_s)
-    return _record(res)
-
-
-def _record(res: EpisodeResult) -> dict:
-    return {
-        "method": res.method, "sequence_id": res.sequence_id, "utility": res.utility, "n_packed": res.n_packed,
-        "product_utility": res.product_utility, "decision_times": list(res.decision_times),
-        "termination": res.termination, "sim_mode": res.sim_mode, "seed": res.seed,
-        "fallout": res.fallout, "n_discarded": res.n_discarded,
-        "placements": [[p.object, p.pose, p.theta, p.x, p.y, p.z] for p in res.placements],
-    }
-
-
-def record_to_result(d: dict) -> EpisodeResult:
-    from packbench.types import Placement
-
-    return EpisodeResult(d["method"], int(d["sequence_id"]), float(d["utility"]), int(d["n_packed"]),
-                         float(d["product_utility"]), tuple(d["decision_times"]), d["termination"],
-                         tuple(Placement(*p) for p in d.get("placements", [])), d.get("sim_mode", "full"),
-                         int(d.get("seed", -1)), str(d.get("fallout", "end")), int(d.get("n_discarded", 0)))
+    return res.to_json()
 
 
 def load_episode_records(path: Path) -> list[dict]:
@@ -516,7 +497,7 @@ def _write_tables(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, folde
     # The tables cover every method in the folder (earlier runs' too), in the order they joined it.
     records = [r for r in load_episode_records(out / "episodes.jsonl") if r["method"] in folder_methods]
     records.sort(key=lambda r: (folder_methods.index(r["method"]), int(r["sequence_id"])))
-    df = episodes_to_frame([record_to_result(r) for r in records])
+    df = episodes_to_frame([EpisodeResult.from_json(r) for r in records])
     atomic_write_text(out / "episodes.csv", df.to_csv(index=False))
     have = {(r["method"], int(r["sequence_id"])) for r in records}
     previous = _read_failures(out)

@@ -243,3 +243,15 @@ def test_env_config_diffs__new_fields_at_their_default_pass_removed_or_changed_o
     older["sim"]["bounds_tol_m"] = 0.01  # a setting that has since moved
     assert "no such setting" in env_config_diffs(older, now)[0]
     assert env_config_diffs(now, {**now, "dg": 1}) == ["env.dg: folder has 2, this run 1"]
+
+
+def test_episode_result__json_round_trip_and_old_records():
+    from packbench.types import EpisodeResult, Placement
+
+    r = EpisodeResult("hm-v0", 3, 0.5, 2, 0.6, (0.01, 0.02), "no_candidate",
+                      (Placement("a", 0, 0.0, 0.0, 0.0, 0.0), Placement("b", 1, 1.57, 0.1, 0.0, 0.06)),
+                      "full", 7, "discard", 1)
+    assert EpisodeResult.from_json(json.loads(json.dumps(r.to_json()))) == r
+    old = {k: v for k, v in r.to_json().items() if k not in ("fallout", "n_discarded", "sim_mode")}
+    back = EpisodeResult.from_json(old)
+    assert (back.fallout, back.n_discarded, back.sim_mode) == ("end", 0, "full")
