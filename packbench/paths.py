@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["data_root", "datasets_root", "cache_root", "dataset_dir", "relative_to_data_root"]
+__all__ = ["data_root", "datasets_root", "cache_root", "dataset_dir", "relative_to_data_root", "portable_path"]
 
 
 def data_root() -> Path:
@@ -26,6 +26,19 @@ def relative_to_data_root(path: str | os.PathLike) -> str | None:
         return Path(os.path.abspath(Path(path).expanduser())).relative_to(os.path.abspath(data_root())).as_posix()
     except ValueError:
         return None
+
+
+def portable_path(path: str | os.PathLike) -> str:
+    """How a record names ``path`` without this machine's folders: ``<data root>/...`` inside the
+    data root, ``packbench/...`` inside the installed package, else the bare file name."""
+    rel = relative_to_data_root(path)
+    if rel is not None:
+        return f"<data root>/{rel}"
+    package_parent = Path(__file__).resolve().parent.parent
+    try:
+        return Path(os.path.abspath(Path(path).expanduser())).relative_to(package_parent).as_posix()
+    except ValueError:
+        return Path(path).name
 
 
 def cache_root() -> Path:

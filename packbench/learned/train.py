@@ -270,5 +270,11 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
 
     name = load_dataset(cfg.dataset).name
     extra = dict(meta.get("extra", {}))
-    extra.update({"exported_from": str(stem), "train_config": to_dict(cfg)})
+    from packbench.paths import portable_path
+
+    recorded = to_dict(cfg)
+    for key in ("dataset", "init_from"):  # no machine paths in shipped sidecars
+        if recorded.get(key) and (os.sep in str(recorded[key]) or Path(str(recorded[key])).exists()):
+            recorded[key] = portable_path(recorded[key])
+    extra.update({"exported_from": portable_path(stem), "train_config": recorded})
     return save_checkpoint(Path(dest or WEIGHTS_DIR) / name, net, saved, extra)

@@ -23,3 +23,16 @@ def test_atomic_write__failure_keeps_old_file_and_no_temporary(tmp_path):
         atomic_write_bytes(path, "not bytes")  # fails inside the write
     assert path.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["a.bin"]
+
+
+def test_portable_path__names_no_machine_folder(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    import packbench
+    from packbench.paths import portable_path
+
+    monkeypatch.setenv("PACKBENCH_HOME", str(tmp_path / "home"))
+    assert portable_path(tmp_path / "home" / "runs" / "x" / "ckpt") == "<data root>/runs/x/ckpt"
+    shipped = Path(packbench.__file__).parent / "learned" / "weights" / "blockout"
+    assert portable_path(shipped) == "packbench/learned/weights/blockout"
+    assert portable_path("/somewhere/else/file.pt") == "file.pt"

@@ -237,6 +237,8 @@ def test_train__short_run_beats_random_candidate_by_a_margin(boxes, tmp_path):
     assert summary["env_steps"] >= 600 and summary["best_val"] is not None
     dest = export_policy(tmp_path / "run", tmp_path / "weights")
     assert dest[0].name == "boxes.pt" and dest[0].stat().st_size < 20e6
+    sidecar = dest[1].read_text()
+    assert str(tmp_path) not in sidecar  # the shipped sidecar names no machine folder
 
     env_cfg = env_config_for(boxes, {"sim": {"mode": "kinematic"}})
     core = PackingCore(boxes, env_cfg)
