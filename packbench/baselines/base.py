@@ -41,9 +41,15 @@ class Method(Protocol):
     #: which candidate set the environment must compute: "candidates" or "complete"
     action_set: str
 
-    def reset(self, seed: int | None = None) -> None: ...
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode; ``seed`` (the episode's, equal for every method) drives any randomness."""
+        ...
 
-    def select(self, observation: Observation) -> Action: ...
+    def select(self, observation: Observation) -> Action:
+        """The action for one decision: ``(slot, row)``, the buffer slot to pack and the row of that
+        slot's candidate set (``observation.candidates_per_item[slot]``) whose mask is True; row
+        -1 when no row is valid."""
+        ...
 
 
 class OrderPolicy(abc.ABC):
@@ -91,6 +97,7 @@ class ScoredMethod(abc.ABC):
         self.order = order
 
     def reset(self, seed: int | None = None) -> None:
+        """Start an episode (resets the ordering policy, the only stateful part)."""
         if self.order is not None:
             self.order.reset(seed)
 
@@ -112,6 +119,7 @@ class ScoredMethod(abc.ABC):
         return tuple(float(np.asarray(k)[row]) for k in keys), row
 
     def select(self, obs: Observation) -> Action:
+        """The lowest-scoring valid ``(slot, row)``; see the class docstring for ties and buffers."""
         n_slots = max(1, len(obs.candidates_per_item))
         slot = self.order.choose(obs) if self.order is not None and n_slots > 1 else None
         if slot is not None:

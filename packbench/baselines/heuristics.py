@@ -38,11 +38,13 @@ class RandomMethod:
         self._rng = np.random.default_rng(0)
 
     def reset(self, seed: int | None = None) -> None:
+        """Start an episode: the draws follow ``seed``."""
         self._rng = np.random.default_rng(seed)
         if self.order is not None:
             self.order.reset(seed)
 
     def select(self, obs: Observation) -> Action:
+        """A uniformly drawn valid ``(slot, row)`` (the slot from the ordering policy if there is one)."""
         sets = obs.candidates_per_item or (obs.candidates,)
         slot = self.order.choose(obs) if self.order is not None and len(sets) > 1 else None
         if slot is None:

@@ -43,6 +43,7 @@ class RandomOrder(OrderPolicy):
         self._rng = np.random.default_rng(0)
 
     def reset(self, seed: int | None = None) -> None:
+        """Start an episode: the draws follow ``seed``."""
         # Offset stream: the order draws must not coincide with a random placement method's.
         self._rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)) if seed is not None else None)
 

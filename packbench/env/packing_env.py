@@ -82,6 +82,15 @@ class PackingEnv(gym.Env):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode (Gymnasium API).
+
+        Args:
+            seed: seeds the env's generator (the sequence when none is given, point sampling).
+            options: ``{"sequence": ItemSequence}`` to play a given sequence instead of drawing one.
+
+        Returns:
+            ``(observation dict, info)``.
+        """
         super().reset(seed=seed)
         seq = (options or {}).get("sequence")
         if seq is None:
@@ -93,6 +102,16 @@ class PackingEnv(gym.Env):
         return self._pack(self._obs), self._info(None)
 
     def step(self, action):
+        """Commit one candidate (Gymnasium API).
+
+        Args:
+            action: the candidate row (K = 1), or ``(slot, row)`` with a buffer.
+
+        Returns:
+            ``(observation, reward, terminated, truncated, info)``; ``reward`` is
+            ``reward_scale * volume / V(C)`` for a successful placement, 0 on failure;
+            ``truncated`` is always False (episodes end by the packing rules only).
+        """
         if self._obs is None:
             raise RuntimeError("PackingEnv.step before reset")
         if self.config.buffer_size == 1:
