@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["import_pybullet", "quiet_fds", "mass_properties", "Shape", "build_shape", "matrix_from_quat",
+__all__ = ["import_pybullet", "quiet_fds", "mass_properties", "CollisionShape", "build_shape", "matrix_from_quat",
            "quat_from_matrix", "colour"]
 
 Part = tuple[np.ndarray, np.ndarray]
@@ -98,7 +98,7 @@ def mass_properties(parts: Sequence[Part]) -> tuple[float, np.ndarray, np.ndarra
 
 
 @dataclass(frozen=True, eq=False)
-class Shape:
+class CollisionShape:
     """A Bullet collision shape and the mass properties of its body frame (see :func:`build_shape`).
 
     Attributes:
@@ -119,7 +119,7 @@ class Shape:
 
 
 def build_shape(p, cid: int, parts, volume: float, density: float, scale: float, path: Path,
-                name: str) -> Shape:
+                name: str) -> CollisionShape:
     """Build a compound collision shape whose frame is the object's principal inertia frame.
 
     The parts are rotated into the principal axes of their uniform-density inertia about the
@@ -160,7 +160,7 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
     if shape_id < 0:
         raise RuntimeError(f"{where}: PyBullet rejected the parts file {path}")
     points = np.concatenate([v for v, _ in body_parts])
-    return Shape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume))
+    return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume))
 
 
 def colour(name: str) -> list[float]:

@@ -61,7 +61,7 @@ from typing import Sequence
 import numpy as np
 
 from packbench.config import SimConfig
-from packbench.env._bullet import Part, Shape, build_shape, colour, import_pybullet, mass_properties
+from packbench.env._bullet import CollisionShape, Part, build_shape, colour, import_pybullet, mass_properties
 from packbench.env._bullet import matrix_from_quat, quat_from_matrix
 from packbench.types import Container
 
@@ -112,7 +112,7 @@ class ObjectState:
 @dataclass
 class _Body:
     name: str
-    shape: Shape
+    shape: CollisionShape
     dynamic: bool
 
 
@@ -139,7 +139,7 @@ class PackingSim:
         self._tmp = Path(tempfile.mkdtemp(prefix="packbench_sim_"))
         # Removed even when the object is never closed (at interpreter exit __del__ may not run).
         self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
-        self._shapes: dict[str, Shape] = {}
+        self._shapes: dict[str, CollisionShape] = {}
         self._bodies: dict[int, _Body] = {}
         p.setGravity(0, 0, -_GRAVITY * self._scale, physicsClientId=self._cid)
         p.setPhysicsEngineParameter(
@@ -204,7 +204,7 @@ class PackingSim:
         """Build (and cache) an object's collision shape now rather than at its first drop."""
         self._shape(name, parts, volume)
 
-    def _shape(self, name: str, parts, volume: float) -> Shape:
+    def _shape(self, name: str, parts, volume: float) -> CollisionShape:
         """The cached collision shape of ``name``, built on first use."""
         if name not in self._shapes:
             path = self._tmp / f"shape_{len(self._shapes)}.obj"

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from packbench.learned.workers import KEY_SIZE, EnvReply, EpisodeStats, ProcessEnv, Transition, make_env
+from packbench.learned.envs import KEY_SIZE, EnvReply, EpisodeStats, ProcessEnv, Transition, make_env
 
 __all__ = ["CloudProvider", "SharedWeights", "Actor", "ActorSpec", "ActorCounters", "actor_main"]
 

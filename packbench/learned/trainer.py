@@ -17,7 +17,7 @@ import numpy as np
 
 from packbench.config import ConfigError, to_dict, with_overrides
 from packbench.learned.demos import equivalent_rows, margin_loss
-from packbench.learned.sources import AsyncSource, MetricsLog, SyncSource, fmt
+from packbench.learned.experience import AsyncSource, MetricsLog, SyncSource, fmt
 from packbench.learned.train import RESUMABLE, TrainConfig
 
 __all__ = ["Trainer"]

@@ -17,7 +17,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from packbench.learned.actors import Actor, ActorSpec, CloudProvider, _Slot  # noqa: E402
-from packbench.learned.workers import EnvReply, EpisodeStats  # noqa: E402
+from packbench.learned.envs import EnvReply, EpisodeStats  # noqa: E402
 from packbench.learned.demos import equivalent_rows, margin_loss  # noqa: E402
 from packbench.learned.train import (  # noqa: E402
     TrainConfig, export_policy, load_run_config, train)
