@@ -9,7 +9,7 @@ MTPE on candidates (95%):
 * ``band-blbf``: centre-of-mass height in 1 cm bands, then BLBF's left / back / lz order;
 * ``sum:L``: centre-of-mass height + L x the mean heightmap increase over the bin (metres).
 
-They are not registered methods: none beat MTPE (see ``benchmarks/RESULTS.md``, session 9).
+They are not registered methods: none beat MTPE (see ``benchmarks/results/general.md``).
 
 Usage (a prepared dataset and a validation set from ``packbench sequences``)::
 
