@@ -7,7 +7,7 @@ Usage::
 
 Meshes (metres): an L-profile angle bar, a thin-walled bowl (a sphere minus a smaller sphere
 minus the top cap, with manifold3d) and a torus. Each row is one uncached run of
-:func:`packbench.datasets.decompose.decompose`; the last column is a cache hit of the same call.
+:func:`packbench.build.decompose.decompose`; the last column is a cache hit of the same call.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def meshes() -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 def main() -> None:
     from packbench.config import DecomposeConfig
-    from packbench.datasets.decompose import PRESETS, decompose
+    from packbench.build.decompose import PRESETS, decompose
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))

@@ -27,8 +27,8 @@ def main() -> None:
     args = ap.parse_args()
     home = Path(args.home or tempfile.mkdtemp(prefix="pb-prepare-bench-"))
     os.environ["PACKBENCH_HOME"] = str(home)
-    from packbench.datasets.catalog import get_recipe
-    from packbench.datasets.prepare import prepare_dataset
+    from packbench.build.catalog import get_recipe
+    from packbench.build.prepare import prepare_dataset
 
     recipe = get_recipe(args.recipe)
     cfg = recipe.prepare_config()

@@ -39,8 +39,8 @@ OLD_SUFFIX = "-detached-parts"
 
 def build(recipe_name: str, old: bool):
     """Prepare (or reuse) one build of a recipe; return the loaded dataset."""
-    from packbench.datasets.catalog import get_recipe
-    from packbench.datasets.prepare import prepare_dataset
+    from packbench.build.catalog import get_recipe
+    from packbench.build.prepare import prepare_dataset
     from packbench.datasets.store import load_dataset
     from packbench.paths import datasets_root
 

@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "datasets
 from fixtures_broken import BOX, bowl_arrays, box, open_box, open_sphere_scan, soup  # noqa: E402
 
 from packbench.config import WatertightConfig  # noqa: E402
-from packbench.datasets.watertight import WatertightError, make_watertight  # noqa: E402
+from packbench.build.watertight import WatertightError, make_watertight  # noqa: E402
 from packbench.types import Shape  # noqa: E402
 
 
@@ -74,7 +74,7 @@ def _row(label: str, shape: Shape, cfg: WatertightConfig, exact: float | None) -
 
 
 def _urdf_summary(n: int) -> str:
-    from packbench.datasets.sources import RandomUrdfsSource, Rejected
+    from packbench.build.sources import RandomUrdfsSource, Rejected
 
     shapes = [s for s in RandomUrdfsSource(limit=n) if not isinstance(s, Rejected)]
     secs, methods, rejected = [], [], 0

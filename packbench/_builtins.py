@@ -2,10 +2,10 @@
 
 from packbench.registry import datasets, generators
 
-datasets.register("blockout-v2", "packbench.datasets.catalog:blockout_recipe", "BlockOut polycubes")
-datasets.register("general-v1", "packbench.datasets.catalog:general_recipe", "daily-life objects")
-datasets.register("kitchen-v1", "packbench.datasets.catalog:kitchen_recipe", "bowls, boards, fruit")
-datasets.register("abc-v1", "packbench.datasets.catalog:abc_recipe", "mechanical CAD parts")
+datasets.register("blockout-v2", "packbench.build.catalog:blockout_recipe", "BlockOut polycubes")
+datasets.register("general-v1", "packbench.build.catalog:general_recipe", "daily-life objects")
+datasets.register("kitchen-v1", "packbench.build.catalog:kitchen_recipe", "bowls, boards, fruit")
+datasets.register("abc-v1", "packbench.build.catalog:abc_recipe", "mechanical CAD parts")
 
 generators.register("uniform-v0", "packbench.datasets.sequences:UniformGenerator", "shape, pose, yaw uniform")
 generators.register("category-v0", "packbench.datasets.sequences:CategoryGenerator", "Kitchen category emitter")

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait
 from typing import Any, Callable, Iterable
 
-__all__ = ["TaskFailure", "run_tasks"]
+__all__ = ["TaskFailure", "run_tasks", "resolve"]
 
 
 @dataclass(frozen=True)
@@ -31,15 +31,16 @@ class TaskFailure:
     kind: str  # "error" | "crash" | "timeout"
 
 
-def _resolve(fn_path: str) -> Callable:
+def resolve(fn_path: str) -> Callable:
+    """The function named by ``module:function`` (imported in this process)."""
     module, _, attr = fn_path.partition(":")
     return getattr(importlib.import_module(module), attr)
 
 
 def _worker_main(fn_path: str, conn, init_path: str | None, init_args: tuple) -> None:
     if init_path:
-        _resolve(init_path)(*init_args)
-    fn = _resolve(fn_path)
+        resolve(init_path)(*init_args)
+    fn = resolve(fn_path)
     while True:
         msg = conn.recv()
         if msg is None:
@@ -94,8 +95,8 @@ def run_tasks(
     tasks = list(tasks)
     if workers <= 0:
         if init_path:
-            _resolve(init_path)(*init_args)
-        fn = _resolve(fn_path)
+            resolve(init_path)(*init_args)
+        fn = resolve(fn_path)
         for key, args in tasks:
             try:
                 on_result(key, fn(*args))

@@ -43,8 +43,8 @@ def prepare(name, sources, out, workers, limit, strict, sets, timeout, no_cache,
     """Build the dataset NAME (blockout, general, kitchen, abc) through the full pipeline:
     watertight -> stable poses -> convex parts -> simulator check -> dedup -> points."""
     from packbench.config import ConfigError
-    from packbench.datasets.catalog import get_recipe
-    from packbench.datasets.prepare import PrepareError, prepare_dataset
+    from packbench.build.catalog import get_recipe
+    from packbench.build.prepare import PrepareError, prepare_dataset
     from packbench.paths import datasets_root
     from packbench.registry import RegistryError
 

@@ -17,6 +17,10 @@ __all__ = ["Registry", "RegistryError", "Spec", "methods", "datasets", "generato
 _ID_RE = re.compile(r"^(?P<name>[a-z0-9][a-z0-9_.\-/]*?)(?:-v(?P<version>\d+))?$")
 
 
+#: the module whose import registers the built-in datasets, generators and methods
+BUILTINS_MODULE = "packbench._builtins"
+
+
 class RegistryError(KeyError):
     """Unknown or duplicate registry id."""
 
@@ -67,8 +71,10 @@ class Registry:
 
     @staticmethod
     def _builtins() -> None:
-        # The built-in entries are registered on first lookup, not at ``import packbench``.
-        import packbench._builtins  # noqa: F401
+        # The built-in entries are registered on first lookup, not at ``import packbench``. They
+        # are named by module, like every entry point here: the registrations module uses this
+        # one, this one only loads it by name (Gymnasium's registration works the same way).
+        importlib.import_module(BUILTINS_MODULE)
 
     def register(
         self,

@@ -15,8 +15,8 @@ def blockout_dataset(tmp_path_factory):
     """The real BlockOut dataset, prepared once per test session (in-process, cached stages)."""
     import os
 
-    from packbench.datasets.catalog import get_recipe
-    from packbench.datasets.prepare import prepare_dataset
+    from packbench.build.catalog import get_recipe
+    from packbench.build.prepare import prepare_dataset
     from packbench.datasets.store import load_dataset
 
     home = tmp_path_factory.mktemp("blockout_home")

@@ -16,7 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 def _copy_source(dst: Path) -> Path:
     """The project's source files in ``dst`` (pip and setuptools write build/ and *.egg-info next
     to the sources, so the checkout itself is never built in)."""
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "build", "dist")
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
     shutil.copytree(REPO / "packbench", dst / "packbench", ignore=ignore)
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(REPO / name, dst / name)

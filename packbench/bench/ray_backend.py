@@ -14,18 +14,15 @@ from typing import Any, Callable
 __all__ = ["run_ray"]
 
 
-def _import_ray():
-    try:
-        import ray
-    except ImportError as exc:
-        raise ImportError("--backend ray needs Ray: pip install 'packbench[ray]' (or pip install ray)") from exc
-    return ray
-
-
 def run_ray(todo: list[tuple[Any, tuple]], on_result: Callable[[Any, Any], None], dataset: str,
-            env_overrides: dict, address: str | None = None, n_actors: int | None = None) -> None:
-    """Run ``todo`` (``(key, args)`` of ``_episode_task``) on Ray; ``on_result`` as in the local backend."""
-    ray = _import_ray()
+            env_overrides: dict, address: str | None = None, n_actors: int | None = None, *,
+            task_path: str, init_path: str) -> None:
+    """Run ``todo`` (``(key, args)`` of the task ``task_path``, ``"module:function"``) on Ray;
+    each actor runs ``init_path(dataset, env_overrides)`` once; ``on_result`` as in the local
+    backend (:func:`packbench._workers.run_tasks`)."""
+    from packbench._optional import import_ray
+
+    ray = import_ray()
     from packbench._workers import TaskFailure
 
     started_here = not ray.is_initialized()
@@ -35,14 +32,13 @@ def run_ray(todo: list[tuple[Any, tuple]], on_result: Callable[[Any, Any], None]
         @ray.remote
         class EpisodeActor:
             def __init__(self, dataset: str, env_overrides: dict):
-                from packbench.bench.runner import _init_worker
+                from packbench._workers import resolve
 
-                _init_worker(dataset, env_overrides)
+                resolve(init_path)(dataset, env_overrides)
+                self.task = resolve(task_path)
 
             def run(self, *args):
-                from packbench.bench.runner import _episode_task
-
-                return _episode_task(*args)
+                return self.task(*args)
 
         n = n_actors or max(1, min(len(todo), int(ray.available_resources().get("CPU", os.cpu_count() or 1))))
         actors = [EpisodeActor.remote(dataset, env_overrides) for _ in range(n)]

@@ -33,12 +33,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 import packbench
 from packbench._io import atomic_write_json, atomic_write_text
 from packbench._progress import progress_bar
 from packbench.config import ConfigError, config_hash, to_dict
+from packbench.env.episode import episode_seed, run_episode
 from packbench.types import EpisodeResult, ItemSequence
 
 __all__ = ["EvalConfig", "IncompleteRunError", "run_episode", "evaluate", "episode_seed", "load_episode_records",
@@ -96,40 +96,6 @@ class EvalConfig:
 
 #: EvalConfig fields that do not change any episode (left out of the run's config hash)
 _HASH_EXCLUDE = ("workers", "backend", "ray_address", "retries")
-
-
-def episode_seed(seed: int, sequence_id: int) -> int:
-    """Seed of one episode (point resampling, random methods); equal for every method."""
-    return int(np.random.SeedSequence(int(seed), spawn_key=(99, int(sequence_id))).generate_state(1)[0])
-
-
-def run_episode(core, method, method_id: str, sequence: ItemSequence, seed: int,
-                timeout_s: float = float("inf")) -> EpisodeResult:
-    """Play one episode of ``method`` on ``sequence`` in ``core`` (a :class:`PackingCore`)."""
-    core.reset(sequence, seed=seed)
-    method.reset(seed)
-    times: list[float] = []
-    t_start = time.perf_counter()
-    reason = core.state.reason
-    while not core.state.done:
-        if time.perf_counter() - t_start > timeout_s:
-            reason = "timeout"
-            break
-        t0 = time.perf_counter()
-        obs = core.observe(method.action_set, with_points=getattr(method, "needs_points", False))
-        if core.state.done:  # no buffered object has a valid candidate: the bin is full
-            times.append(time.perf_counter() - t0)
-            break
-        slot, row = method.select(obs)
-        times.append(time.perf_counter() - t0)
-        core.commit(int(slot), int(row), obs)
-    reason = core.state.reason or reason
-    return EpisodeResult(
-        method=method_id, sequence_id=sequence.sequence_id, utility=core.utility,
-        n_packed=len(core.state.placements), product_utility=core.product_utility,
-        decision_times=tuple(times), termination=reason, placements=tuple(core.state.placements),
-        sim_mode=core.cfg.sim.mode, seed=seed, fallout=core.cfg.fallout, n_discarded=core.state.n_discarded,
-    )
 
 
 # --------------------------------------------------------------------------- worker side
@@ -475,7 +441,8 @@ def _play(cfg: EvalConfig, todo: list, ep_path: Path, env_overrides: dict, progr
         if cfg.backend == "ray":
             from packbench.bench.ray_backend import run_ray
 
-            run_ray(batch, on_result, cfg.dataset, env_overrides, cfg.ray_address)
+            run_ray(batch, on_result, cfg.dataset, env_overrides, cfg.ray_address,
+                    task_path="packbench.bench.runner:_episode_task", init_path="packbench.bench.runner:_init_worker")
         else:
             from packbench._workers import run_tasks
 

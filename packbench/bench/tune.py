@@ -74,7 +74,7 @@ def _init(dataset: str, env: dict) -> None:
 
 def _play(weights: list[float], reach: int, seq_json: dict, seed: int) -> float:
     from packbench.baselines.surface import SurfaceEval, SurfaceWeights
-    from packbench.bench.runner import run_episode
+    from packbench.env.episode import run_episode
     from packbench.types import ItemSequence
 
     method = SurfaceEval(SurfaceWeights(tuple(weights), reach))

@@ -248,9 +248,9 @@ class RayEnv:
     """An :class:`EnvWorker` as a Ray actor (``backend="ray"``; ``pip install packbench[ray]``)."""
 
     def __init__(self, args: tuple):
-        from packbench.bench.ray_backend import _import_ray
+        from packbench._optional import import_ray
 
-        ray = self.ray = _import_ray()
+        ray = self.ray = import_ray()
         if not ray.is_initialized():
             ray.init(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
         self.actor = ray.remote(EnvWorker).remote(*args)

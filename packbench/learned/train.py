@@ -70,118 +70,13 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from packbench.config import ConfigError, from_dict, to_dict
+from packbench.config import ConfigError, to_dict
+from packbench.learned.config import RESUMABLE, TrainConfig
 
 __all__ = ["TrainConfig", "train", "load_run_config", "export_policy", "default_run_dir"]
-
-#: TrainConfig fields that may change when a run is resumed (budgets, parallelism, logging).
-RESUMABLE = ("steps", "hours", "workers", "sync_envs", "env_kind", "backend", "resume", "init_from",
-             "log_every_s", "checkpoint_every_s", "eval_every", "torch_threads")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """One training run (defaults: what worked best on the 2-core machine, see module docstring).
-
-    Attributes:
-        dataset: prepared dataset name or folder.
-        steps / hours: budget in env steps / wall-clock hours, totals over all resumes (None:
-            unlimited; training then runs until interrupted).
-        workers: environment workers stepped by the actor process; 0 = synchronous mode.
-        sync_envs: environments stepped per round in synchronous mode.
-        env_kind: where async env workers live: ``local`` (inside the actor process: fastest on
-            2 cores), ``process`` (one process each), ``auto`` (process when > 4 CPUs).
-        backend: ``local`` or ``ray`` (env workers as Ray actors; ``pip install packbench[ray]``).
-        seed: master seed (network init, train sequences, replay sampling).
-        sim_mode: training physics, ``partial`` / ``kinematic`` / ``full``.
-        env / net / rainbow: overrides of EnvConfig / NetConfig / RainbowConfig (nested dicts).
-        lr, batch_size, n_step, target_update: the Rainbow settings tuned here.
-        learner_points: points per cloud inside the learner (the actor sees all n_points).
-        replay_capacity: transitions in the replay (1e5 ~ 0.44 GB).
-        replay_ratio: sampled transitions per env step that the actor is throttled to.
-        warmup_steps: env steps before learning starts (after the demonstrations).
-        teacher: demonstrating heuristic (a ``*-candidates`` method id), or None.
-        demo_steps: env steps the teacher plays at the start; pretrain_updates: updates on
-            them before the policy acts; teacher_mix: later share of teacher episodes.
-        demo_capacity / demo_batch / margin / demo_weight / margin_every: the permanent
-            demonstration buffer and its large-margin loss (margin in return units).
-        publish_every: push weights to the actor every this many updates.
-        eval_every / eval_episodes / eval_sim_mode: validation (held-out split) cadence in
-            updates, size and physics. keep_evals: also keep every evaluated policy as
-            ``checkpoints/evals/u<updates>`` (for a second, larger selection round afterwards).
-        checkpoint_every_s / log_every_s: seconds between checkpoints / progress lines.
-        save_replay: write the replay memories with each checkpoint.
-        init_from: start from this checkpoint's weights (policy or training checkpoint).
-        resume: continue the run in ``out_dir``.
-        torch_threads: intra-op threads of the learner.
-    """
-
-    dataset: str = "blockout"
-    steps: int | None = None
-    hours: float | None = None
-    workers: int = 2
-    sync_envs: int = 4
-    env_kind: str = "auto"
-    backend: str = "local"
-    seed: int = 0
-    sim_mode: str = "partial"
-    env: dict = field(default_factory=dict)
-    net: dict = field(default_factory=dict)
-    rainbow: dict = field(default_factory=dict)
-    lr: float = 1e-4
-    batch_size: int = 32
-    n_step: int = 3
-    target_update: int = 500
-    learner_points: int = 256
-    replay_capacity: int = 50_000
-    replay_ratio: float = 4.0
-    warmup_steps: int = 500
-    teacher: str | None = "hm-candidates"
-    demo_steps: int = 3000
-    pretrain_updates: int = 1500
-    teacher_mix: float = 0.0
-    demo_capacity: int = 20_000
-    demo_batch: int = 16
-    margin: float = 0.2
-    demo_weight: float = 1.0
-    margin_every: int = 1
-    publish_every: int = 25
-    eval_every: int = 1000
-    eval_episodes: int = 32
-    eval_sim_mode: str = "full"
-    keep_evals: bool = False
-    checkpoint_every_s: float = 600.0
-    log_every_s: float = 30.0
-    save_replay: bool = True
-    init_from: str | None = None
-    resume: bool = False
-    torch_threads: int = 1
-
-    def __post_init__(self):
-        if self.steps is not None and self.steps < 1 or self.hours is not None and self.hours <= 0:
-            raise ConfigError(f"TrainConfig: steps must be >= 1 and hours > 0, got {self.steps}, {self.hours}")
-        if self.workers < 0 or self.sync_envs < 1 or self.replay_ratio <= 0:
-            raise ConfigError("TrainConfig: need workers >= 0, sync_envs >= 1 and replay_ratio > 0")
-        for key in ("sim_mode", "eval_sim_mode"):
-            if getattr(self, key) not in ("full", "partial", "kinematic"):
-                raise ConfigError(f"TrainConfig.{key}: unknown mode {getattr(self, key)!r}; known: full, partial, kinematic")
-        if isinstance(self.env.get("sim"), dict) and "mode" in self.env["sim"]:
-            raise ConfigError("TrainConfig.env.sim.mode: the training physics is set by sim_mode (--sim-mode) and "
-                              "the validation physics by eval_sim_mode; env.sim.mode is not a third door")
-        if "buffer_size" in self.env and self.env["buffer_size"] != 1:
-            raise ConfigError(f"TrainConfig.env.buffer_size: training supports buffer_size 1, got "
-                              f"{self.env['buffer_size']!r}")
-        if self.env_kind not in ("auto", "local", "process") or self.backend not in ("local", "ray"):
-            raise ConfigError(f"TrainConfig: env_kind {self.env_kind!r} / backend {self.backend!r} unknown")
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "TrainConfig":
-        return from_dict(cls, data, "TrainConfig")
-
 
 def default_run_dir(dataset: str) -> Path:
     """``<data root>/runs/<dataset>``: where ``packbench train`` writes without ``--out``."""

@@ -18,7 +18,7 @@ import numpy as np
 from packbench.config import ConfigError, to_dict, with_overrides
 from packbench.learned.demos import equivalent_rows, margin_loss
 from packbench.learned.experience import AsyncSource, MetricsLog, SyncSource, fmt
-from packbench.learned.train import RESUMABLE, TrainConfig
+from packbench.learned.config import RESUMABLE, TrainConfig
 
 __all__ = ["Trainer"]
 
@@ -186,9 +186,9 @@ class Trainer:
         cfg = self.cfg
         kind = cfg.env_kind
         if cfg.backend == "ray" and cfg.workers:
-            from packbench.bench.ray_backend import _import_ray
+            from packbench._optional import import_ray
 
-            _import_ray()  # fail here, with the install hint, not inside the actor process
+            import_ray()  # fail here, with the install hint, not inside the actor process
             kind = "ray"
         elif kind == "auto":
             kind = "process" if (_os.cpu_count() or 1) > 4 else "local"
@@ -302,7 +302,7 @@ class Trainer:
 
     def _evaluate(self, teacher: bool = False) -> float:
         """Mean utility on the held-out validation sequences (greedy policy, ``eval_sim_mode``)."""
-        from packbench.bench.runner import episode_seed, run_episode
+        from packbench.env.episode import episode_seed, run_episode
         from packbench.datasets.sequences import generate_sequences
         from packbench.env.core import PackingCore
         from packbench.env.factory import env_config_for, make_generator

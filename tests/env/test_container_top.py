@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from packbench.config import EnvConfig, SimConfig
-from packbench.datasets.prepare import prepare_dataset
-from packbench.datasets.procedural import blockout_pieces
+from packbench.build.prepare import prepare_dataset
+from packbench.build.procedural import blockout_pieces
 from packbench.datasets.store import load_dataset
 from packbench.types import Item, ItemSequence
 
@@ -57,7 +57,7 @@ def test_container_top__with_no_tolerance_the_fifth_layer_is_lost(tmp_path):
 
 def _tall(tmp_path):
     from packbench.config import PrepareConfig
-    from packbench.datasets.procedural import shape_from_manifold
+    from packbench.build.procedural import shape_from_manifold
     import manifold3d as m3d
 
     box = m3d.Manifold.cube((0.05, 0.05, 0.05))

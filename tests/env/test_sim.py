@@ -237,7 +237,7 @@ def _speck_block(tmp_path, drop_detached: bool):
     import trimesh
 
     from packbench.config import PrepareConfig, with_overrides
-    from packbench.datasets.prepare import prepare_dataset
+    from packbench.build.prepare import prepare_dataset
     from packbench.datasets.store import load_dataset
     from packbench.types import Shape
 

@@ -23,7 +23,7 @@ def make_box_dataset(root, name: str = "boxes", extents=BOXES):
     """A prepared dataset of a few boxes (closed-form shapes; the simulator check is skipped)."""
     import trimesh
 
-    from packbench.datasets.prepare import prepare_dataset
+    from packbench.build.prepare import prepare_dataset
     from packbench.datasets.store import load_dataset
     from packbench.types import Shape
 

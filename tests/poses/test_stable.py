@@ -204,7 +204,7 @@ def test_pose_height__box_heights_are_its_extents():
 def test_compute_stable_poses__axis_aligned_keeps_signed_permutations_and_admits_knife_edges():
     import trimesh
 
-    from packbench.datasets.procedural import blockout_pieces
+    from packbench.build.procedural import blockout_pieces
 
     pieces = {s.name: trimesh.Trimesh(s.vertices, s.faces) for s in blockout_pieces(0.059)}
     loose = compute_stable_poses(pieces["t4"], StableConfig())

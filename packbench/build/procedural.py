@@ -13,17 +13,13 @@ and that seed. The same seed therefore gives bit-identical vertices.
 Module layout (files stay small):
 
 * this module: shared helpers and :func:`blockout_pieces` (docs/method/datasets.md);
-* :mod:`packbench.datasets.procedural_kitchen`: :func:`bowls`, :func:`boards`;
-* :mod:`packbench.datasets.procedural_mech`: :func:`mechanical_parts`.
+* :mod:`packbench.build.procedural_kitchen`: :func:`bowls`, :func:`boards`;
+* :mod:`packbench.build.procedural_mech`: :func:`mechanical_parts`.
 
-The Kitchen and mechanical generators are re-exported here lazily (PEP 562 ``__getattr__``),
-so ``from packbench.datasets.procedural import bowls`` works without a circular import.
+The other two import the helpers of this one; nothing here imports them back.
 """
 
 from __future__ import annotations
-
-import importlib
-from typing import Any
 
 import manifold3d as m3d
 import numpy as np
@@ -34,9 +30,6 @@ __all__ = [
     "BLOCKOUT_CELLS",
     "PROCEDURAL_LICENCE",
     "blockout_pieces",
-    "bowls",
-    "boards",
-    "mechanical_parts",
     "as_generator",
     "draw_seeds",
     "q",
@@ -59,21 +52,6 @@ BLOCKOUT_CELLS: dict[str, tuple[tuple[int, int], ...]] = {
     "t4": ((0, 0), (1, 0), (2, 0), (1, 1)),
     "z4": ((0, 0), (1, 0), (1, 1), (2, 1)),
 }
-
-_LAZY = {
-    "bowls": "packbench.datasets.procedural_kitchen",
-    "boards": "packbench.datasets.procedural_kitchen",
-    "mechanical_parts": "packbench.datasets.procedural_mech",
-}
-
-
-def __getattr__(name: str) -> Any:
-    # Lazy re-export: the submodules import the helpers below, so importing them eagerly at
-    # the top of this module would be circular.
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
 
 # --------------------------------------------------------------------------- shared helpers
 def as_generator(rng: np.random.Generator | int) -> np.random.Generator:

@@ -3,7 +3,7 @@
 Parsed with :mod:`xml.etree`: every link's ``<visual>`` and ``<collision>`` elements, each with
 its ``<origin xyz rpy>`` and a mesh (``filename`` relative to the URDF, absolute, ``file://`` or
 ``package://``; per-axis ``scale``) or a box / cylinder / sphere primitive. Re-exported by
-:mod:`packbench.datasets.sources`.
+:mod:`packbench.build.sources`.
 
 Every referenced mesh must lie inside a confinement folder (the source folder; by default
 each URDF's own folder): a path that escapes it (``../../x.obj``, an absolute path elsewhere,
@@ -20,8 +20,8 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from packbench.datasets.sources import (REASON_EMPTY, Rejected, SourceFileError, _Names, file_provenance, make_shape,
-                                       readable)
+from packbench.build.inputs import (REASON_EMPTY, Names, Rejected, SourceFileError, file_provenance, make_shape,
+                                    readable)
 from packbench.types import Shape
 
 __all__ = ["UrdfSource", "RandomUrdfsSource", "PYBULLET_DATA_LICENCE", "UrdfPathError", "referenced_meshes",
@@ -105,7 +105,7 @@ def _load_mesh(path: Path, max_bytes: int | None):
     polygon faces); refused above ``max_bytes``."""
     import trimesh
 
-    from packbench.datasets.sources import check_file_size, read_source_bytes
+    from packbench.build.inputs import check_file_size, read_source_bytes
 
     if path.suffix.lower() == ".off":
         from packbench.datasets.meshio import read_off
@@ -231,7 +231,7 @@ def _cached_links(urdf: Path, root: Path | None = None,
     from packbench._io import atomic_save_npz
     from packbench.paths import cache_root
 
-    from packbench.datasets.sources import check_file_size
+    from packbench.build.inputs import check_file_size
 
     check_file_size(urdf, max_bytes)
     path = cache_root() / "urdf" / f"{_links_key(urdf, root, max_bytes)}.npz"
@@ -262,7 +262,7 @@ def _cached_links(urdf: Path, root: Path | None = None,
 _LINKS_CACHE_FORMAT = 3
 
 
-def urdf_items(urdf: Path, stem: str, names: _Names, licence: str, root: Path | None,
+def urdf_items(urdf: Path, stem: str, names: Names, licence: str, root: Path | None,
                extra: dict | None = None, max_bytes: int | None = None) -> Iterator[Shape | Rejected]:
     """The shapes (one per link with geometry) of one URDF, or a :class:`Rejected` for it.
 
@@ -327,7 +327,7 @@ class UrdfSource:
         return {"kind": "urdf", "paths": [readable(p) for p in self.paths], "licence": self.licence, **self.extra}
 
     def __iter__(self) -> Iterator[Shape | Rejected]:
-        names = _Names()
+        names = Names()
         for urdf in self.paths:
             root = self.root or urdf.parent.resolve()
             yield from urdf_items(urdf, self.prefix + urdf.stem, names, self.licence, root, self.extra)

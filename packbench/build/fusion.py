@@ -1,4 +1,4 @@
-"""Depth-fusion and voxel-fill reconstruction behind :mod:`packbench.datasets.watertight`.
+"""Depth-fusion and voxel-fill reconstruction behind :mod:`packbench.build.watertight`.
 
 :func:`reconstruct` turns any triangle set (open, non-manifold, self-intersecting) into a
 closed manifold on a grid of pitch ``h``:

@@ -141,7 +141,7 @@ def _limit(items: list, limit: int | None) -> list:
 
 # --------------------------------------------------------------------------- blockout
 def _blockout_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
-    from packbench.datasets.procedural import blockout_pieces
+    from packbench.build.procedural import blockout_pieces
 
     if sources:
         raise ValueError("the blockout recipe is procedural and takes no --source")
@@ -165,7 +165,7 @@ def blockout_recipe() -> Recipe:
 def bin_scale(shapes: list, container=None, target_count: int = 30) -> float:
     """One scale factor for a whole source, so the bin holds on the order of 20-40 objects.
 
-    Rule (documented in the README): :func:`packbench.datasets.sources.scale_for_bin` gives the
+    Rule (documented in the README): :func:`packbench.build.sources.scale_for_bin` gives the
     largest extent ``e`` at which ``target_count`` objects of the source's median fill ratio
     occupy 40% of the bin; every object is multiplied by ``e / median(largest extent)``, so
     relative sizes within the source are kept. The factor is capped so that no object exceeds
@@ -173,7 +173,7 @@ def bin_scale(shapes: list, container=None, target_count: int = 30) -> float:
     """
     import numpy as np
 
-    from packbench.datasets.sources import scale_for_bin
+    from packbench.build.sources import scale_for_bin
     from packbench.types import Container
 
     container = container or Container()
@@ -186,7 +186,7 @@ def bin_scale(shapes: list, container=None, target_count: int = 30) -> float:
 
 
 def _scaled(shapes: list, k: float) -> list:
-    from packbench.datasets.sources import rescale
+    from packbench.build.sources import rescale
 
     out = []
     for s in shapes:
@@ -235,7 +235,7 @@ def scale_source(shapes: list, cfg: PrepareConfig, seed: int, where: str, sample
         scale keys: ``scale_mode``, ``size_spread``, plus ``scale`` (the folder factor) or
         ``typical_extent_m`` (per_object).
     """
-    from packbench.datasets.sources import rescale, scale_for_bin
+    from packbench.build.sources import rescale, scale_for_bin
     from packbench.types import Shape
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
@@ -268,7 +268,7 @@ def _read_folders(sources: list[Path], cfg: PrepareConfig, limit: int | None) ->
     in order, and files past it are not read."""
     import itertools
 
-    from packbench.datasets import sources as src
+    from packbench.build import sources as src
 
     out, left = [], limit
     for root in sources:
@@ -282,7 +282,7 @@ def _read_folders(sources: list[Path], cfg: PrepareConfig, limit: int | None) ->
 
 def _scaled_folders(sources: list[Path], limit: int | None, seed: int, cfg: PrepareConfig | None, log):
     """Every ``--source`` folder read and sized by its own scale rule, with descriptions."""
-    from packbench.datasets.sources import readable
+    from packbench.build.sources import readable
 
     cfg = cfg or PrepareConfig()
     shapes, desc = [], []
@@ -294,7 +294,7 @@ def _scaled_folders(sources: list[Path], limit: int | None, seed: int, cfg: Prep
 
 
 def _general_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
-    from packbench.datasets import sources as src
+    from packbench.build import sources as src
 
     if sources:
         return _scaled_folders(sources, limit, seed, cfg, log)
@@ -330,8 +330,8 @@ def general_recipe() -> Recipe:
 
 # --------------------------------------------------------------------------- kitchen
 def _kitchen_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
-    from packbench.datasets import sources as src
-    from packbench.datasets.procedural import boards, bowls
+    from packbench.build import sources as src
+    from packbench.build.procedural_kitchen import boards, bowls
     from packbench.types import Shape
 
     rng = np.random.default_rng(seed)
@@ -374,7 +374,7 @@ def kitchen_recipe() -> Recipe:
 
 # --------------------------------------------------------------------------- abc
 def _abc_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
-    from packbench.datasets.procedural import mechanical_parts
+    from packbench.build.procedural_mech import mechanical_parts
 
     if sources:
         return _scaled_folders(sources, limit, seed, cfg, log)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import manifold3d as m3d
 import numpy as np
 
-from packbench.datasets.procedural import draw_seeds, manifold_to_arrays, q, shape_from_manifold
+from packbench.build.procedural import draw_seeds, manifold_to_arrays, q, shape_from_manifold
 from packbench.types import Shape
 
 __all__ = ["BOWL_PROFILES", "bowls", "boards", "build_bowl", "sample_bowl_params", "build_board"]

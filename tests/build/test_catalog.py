@@ -3,8 +3,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from packbench.datasets.catalog import blockout_recipe, get_recipe, parse_angle
-from packbench.datasets.prepare import prepare_dataset
+from packbench.build.catalog import blockout_recipe, get_recipe, parse_angle
+from packbench.build.prepare import prepare_dataset
 from packbench.datasets.store import load_dataset
 from packbench.registry import RegistryError
 
@@ -57,7 +57,7 @@ def test_parse_angle__accepts_numbers_and_pi_expressions_only():
 
 
 def test_blockout_recipe__refuses_a_dtheta_that_is_not_an_angle_naming_the_recipe_file(tmp_path, monkeypatch):
-    import packbench.datasets.catalog as catalog
+    import packbench.build.catalog as catalog
 
     (tmp_path / "blockout.yaml").write_text("env:\n  dtheta: \"(lambda: 1)()\"\n")
     monkeypatch.setattr(catalog, "recipes_dir", lambda: tmp_path)
@@ -69,7 +69,7 @@ def test_blockout_recipe__refuses_a_dtheta_that_is_not_an_angle_naming_the_recip
 
 def test_recipes_dir__ships_every_registered_recipe_inside_the_package():
     import packbench
-    from packbench.datasets.catalog import recipes_dir
+    from packbench.build.catalog import recipes_dir
     from packbench.registry import datasets
 
     root = recipes_dir()
@@ -80,7 +80,7 @@ def test_recipes_dir__ships_every_registered_recipe_inside_the_package():
 
 
 def test_recipe__a_missing_recipe_file_is_an_error_naming_it_not_an_empty_recipe(tmp_path, monkeypatch):
-    import packbench.datasets.catalog as catalog
+    import packbench.build.catalog as catalog
     from packbench.config import ConfigError
 
     monkeypatch.setattr(catalog, "recipes_dir", lambda: tmp_path)
@@ -91,7 +91,7 @@ def test_recipe__a_missing_recipe_file_is_an_error_naming_it_not_an_empty_recipe
 def test_cli__prepare_with_a_missing_recipe_file_is_one_error_line(tmp_path, monkeypatch):
     from click.testing import CliRunner
 
-    import packbench.datasets.catalog as catalog
+    import packbench.build.catalog as catalog
     from packbench.cli import main
 
     monkeypatch.setattr(catalog, "recipes_dir", lambda: tmp_path)
@@ -115,7 +115,7 @@ def test_blockout_recipe__8_shapes_in_23_axis_aligned_poses_with_the_z_on_its_en
 
 
 def test_blockout_recipe__cell_edge_is_one_set_away():
-    from packbench.datasets.catalog import get_recipe
+    from packbench.build.catalog import get_recipe
 
     recipe = get_recipe("blockout")
     cfg = recipe.prepare_config({"blockout": {"cell_m": 0.06}})
@@ -158,7 +158,7 @@ def test_scale_config__mode_is_a_checked_choice():
 
 def test_scale_source__auto_sizes_mixed_units_per_object_and_warns_naming_the_spread():
     from packbench.config import PrepareConfig
-    from packbench.datasets.catalog import scale_source
+    from packbench.build.catalog import scale_source
 
     mixed = _cubes([40.0, 60.0, 8.0, 12.0, 0.1, 0.05])  # numbers in mm, cm and m, all read as metres
     lines = []
@@ -179,7 +179,7 @@ def test_scale_source__auto_sizes_mixed_units_per_object_and_warns_naming_the_sp
 
 def test_scale_source__uniform_folder_keeps_one_factor_and_none_keeps_sizes():
     from packbench.config import PrepareConfig, with_overrides
-    from packbench.datasets.catalog import bin_scale, scale_source
+    from packbench.build.catalog import bin_scale, scale_source
 
     ycb_like = _cubes([0.05, 0.08, 0.12, 0.2])
     lines = []

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from packbench.datasets.sources import (
+from packbench.build.sources import (
     FolderSource,
     ProceduralSource,
     RandomUrdfsSource,
@@ -17,7 +17,7 @@ from packbench.datasets.sources import (
     rescale,
     scale_for_bin,
 )
-from packbench.datasets.watertight import make_watertight
+from packbench.build.watertight import make_watertight
 from packbench.types import Container, Shape
 
 from fixtures_broken import BOX, box, l_shape

@@ -36,6 +36,7 @@ import numpy as np
 import packbench
 from packbench._progress import progress_bar
 from packbench._io import atomic_save_npz, atomic_write_json, canonical_json
+from packbench.build.inputs import safe_name
 from packbench.config import PrepareConfig, config_hash, from_dict, to_dict
 from packbench.types import PreparedObject, Shape, StablePose
 
@@ -160,9 +161,9 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
     """
     import trimesh
 
-    from packbench.datasets.decompose import decompose, decompose_with_timeout, use_source_parts
+    from packbench.build.decompose import decompose, decompose_with_timeout, use_source_parts
     from packbench.datasets.meshio import write_mesh_obj, write_parts_obj
-    from packbench.datasets.watertight import make_watertight
+    from packbench.build.watertight import make_watertight
     from packbench.poses.dedup import dedup_poses
     from packbench.poses.stable import compute_stable_poses
     from packbench.poses.verify import keep_verified, verify_poses
@@ -265,11 +266,6 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
     return {"entry": json.loads(canonical_json(entry)), "times": times}
 
 
-_SAFE = re.compile(r"[^A-Za-z0-9_.\-]+")
-
-
-def _safe_name(name: str) -> str:
-    return _SAFE.sub("_", name).strip("._") or "object"
 
 
 def prepare_dataset(
@@ -378,12 +374,12 @@ def _prepare_locked(shapes: Iterable[Any], out: Path, cfg: PrepareConfig, *, nam
     seen: set[str] = set()
     for item in shapes:
         if not isinstance(item, Shape):
-            nm = _safe_name(str(getattr(item, "name", "input")))
+            nm = safe_name(str(getattr(item, "name", "input")))
             rejected[nm] = {"name": nm, "source": getattr(item, "source", {}), "stage": "read",
                             "reason": str(getattr(item, "reason", "unreadable input"))}
             order.append(nm)
             continue
-        nm = _safe_name(item.name)
+        nm = safe_name(item.name)
         base, k = nm, 1
         while nm in seen:
             k += 1
@@ -422,7 +418,7 @@ def _prepare_locked(shapes: Iterable[Any], out: Path, cfg: PrepareConfig, *, nam
             atomic_write_json(work / f"{nm}.json", result)
         bar.update(1)
 
-    run_tasks("packbench.datasets.prepare:_prepare_task", todo, on_result, workers=workers,
+    run_tasks("packbench.build.prepare:_prepare_task", todo, on_result, workers=workers,
               timeout_s=timeout_s if workers > 0 else None)
     bar.close()
 

@@ -245,7 +245,7 @@ def detached_parts(parts, body: Part, name: str = "") -> np.ndarray:
     """
     import manifold3d as m3d
 
-    from packbench.datasets.fusion import to_manifold
+    from packbench.build.fusion import to_manifold
 
     solid = to_manifold(*body)
     if solid.status() != m3d.Error.NoError or solid.volume() <= 0:

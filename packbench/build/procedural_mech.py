@@ -1,7 +1,7 @@
 """Procedural mechanical parts built with manifold3d CSG (the ``abc`` recipe's offline default).
 
 Each *family* is a pair ``sample(rng) -> params`` / ``build(params) -> Manifold``. Parameters are
-metres (rounded to 0.1 mm, see :func:`packbench.datasets.procedural.q`) or counts, so the
+metres (rounded to 0.1 mm, see :func:`packbench.build.procedural.q`) or counts, so the
 provenance record rebuilds the exact part with :func:`build_part`. Sizes are chosen so that the
 largest extent lies in 3-15 cm (a 0.32 m bin then holds tens of parts); circles use 12-48
 segments depending on radius, keeping a part at a few thousand triangles.
@@ -19,7 +19,7 @@ from typing import Callable
 import manifold3d as m3d
 import numpy as np
 
-from packbench.datasets.procedural import as_generator, draw_seeds, q, shape_from_manifold
+from packbench.build.procedural import as_generator, draw_seeds, q, shape_from_manifold
 from packbench.types import Shape
 
 __all__ = ["FAMILIES", "mechanical_parts", "build_part", "sample_part"]

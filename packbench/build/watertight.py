@@ -11,7 +11,7 @@
 * ``union``: the source ships convex parts (``Shape.parts``), or the mesh is several closed
   bodies (which may overlap): one manifold3d batch union.
 * ``tsdf``: everything else (open scans, holes, non-manifold CAD, self-intersections, soups):
-  depth fusion with space carving, see :mod:`packbench.datasets.fusion`.
+  depth fusion with space carving, see :mod:`packbench.build.fusion`.
 * ``voxel``: the fast backend (``cfg.backend="voxel"``): voxelise, fill, marching cubes.
 
 After every route one body is kept: bodies other than the largest are dropped as specks when
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from packbench.config import WatertightConfig
-from packbench.datasets import fusion
+from packbench.build import fusion
 from packbench.types import Shape
 
 __all__ = ["WatertightError", "WatertightResult", "make_watertight"]

@@ -25,6 +25,10 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
+from packbench.build.inputs import (MESH_SUFFIXES, REASON_EMPTY, REASON_NAN, REASON_SHEET, URDF_SUFFIX, Names,
+                                    Rejected, SourceFileError, check_file_size, file_provenance, make_shape,
+                                    read_source_bytes, readable, safe_name)
+from packbench.build.urdf import RandomUrdfsSource, UrdfSource, referenced_meshes, urdf_items
 from packbench.types import Container, Shape
 
 __all__ = [
@@ -48,136 +52,6 @@ __all__ = [
     "REASON_EMPTY",
     "REASON_SHEET",
 ]
-
-MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
-URDF_SUFFIX = ".urdf"
-REASON_NAN = "NaN/inf vertices"
-REASON_EMPTY = "empty mesh"
-REASON_SHEET = "zero-volume sheet"
-_SHEET_RATIO = 1e-6  # thinnest / widest principal extent below which a mesh is a flat sheet
-_SAFE = re.compile(r"[^A-Za-z0-9_.\-]+")
-
-
-@dataclass(frozen=True)
-class Rejected:
-    """An input that yields no shape: ``name`` (as the shape would have been called), the
-    ``source`` provenance dict and a specific ``reason`` naming the problem."""
-
-    name: str
-    source: dict
-    reason: str
-
-
-def __getattr__(name: str) -> Any:
-    """``UrdfSource`` and ``RandomUrdfsSource`` live in :mod:`packbench.datasets.urdf` (PEP 562)."""
-    if name in ("UrdfSource", "RandomUrdfsSource", "PYBULLET_DATA_LICENCE"):
-        from packbench.datasets import urdf
-
-        return getattr(urdf, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-# --------------------------------------------------------------------------- sanitising
-def make_shape(name: str, vertices: Any, faces: Any, provenance: dict, licence: str = "unknown",
-               **extra: Any) -> Shape | Rejected:
-    """Build a :class:`Shape`, or a :class:`Rejected` when the mesh cannot be used at all.
-
-    Args:
-        name: filesystem-safe object id.
-        vertices: (n, 3) metres. faces: (m, 3) vertex indices.
-        provenance, licence: recorded on the shape.
-        **extra: further :class:`Shape` fields (``parts``, ``category``, ``scale``).
-
-    Returns:
-        the shape, or ``Rejected`` with reason starting ``NaN/inf vertices``, ``empty mesh`` or
-        ``zero-volume sheet`` (other geometric faults are left to the watertight stage).
-    """
-    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    where = provenance.get("path", name)
-    if len(f) == 0 or len(v) == 0:
-        return Rejected(name, provenance, f"{REASON_EMPTY}: no triangles in {where}")
-    if f.min() < 0 or f.max() >= len(v):
-        return Rejected(name, provenance, f"{REASON_EMPTY}: faces of {where} index missing vertices")
-    used = v[np.bincount(f.ravel(), minlength=len(v)) > 0]  # (plain np.unique hashes slowly)
-    bad = ~np.isfinite(used).all(axis=1)
-    if bad.any():
-        return Rejected(name, provenance, f"{REASON_NAN}: {int(bad.sum())} of {len(used)} used vertices in {where}")
-    sv = np.linalg.svd(used - used.mean(0), compute_uv=False) if len(used) >= 3 else np.zeros(3)
-    if sv[0] <= 0 or sv[-1] <= _SHEET_RATIO * sv[0]:
-        return Rejected(name, provenance, f"{REASON_SHEET}: {where} is flat (or a line/point), it encloses nothing")
-    return Shape(name, v, f, provenance=provenance, licence=licence, **extra)
-
-
-def _safe_name(text: str) -> str:
-    return _SAFE.sub("_", text).strip("._") or "object"
-
-
-class _Names:
-    """Unique, filesystem-safe names (compared case-insensitively) in first-come order."""
-
-    def __init__(self) -> None:
-        self.used: set[str] = set()
-
-    def __call__(self, wanted: str, suffix: str = "") -> str:
-        name = _safe_name(wanted)
-        if name.lower() in self.used and suffix:
-            name = f"{name}_{_safe_name(suffix)}"
-        base, k = name, 2
-        while name.lower() in self.used:
-            name, k = f"{base}_{k}", k + 1
-        self.used.add(name.lower())
-        return name
-
-
-# --------------------------------------------------------------------------- files
-def readable(text: str | os.PathLike) -> str:
-    """``text`` as valid UTF-8: the bytes of a non-UTF-8 file name (which Python carries as lone
-    surrogates, PEP 383) become ``\\xNN`` escapes, so JSON and terminals get a readable form."""
-    text = os.fspath(text)
-    try:
-        return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
-    except UnicodeEncodeError:  # a surrogate that no file name produced
-        return text.encode("utf-8", "backslashreplace").decode("utf-8")
-
-
-def file_provenance(path: Path, kind: str = "file") -> dict:
-    """Provenance of a source file: its path in readable form, plus ``path_bytes_hex`` (the exact
-    name bytes) when the name is not valid UTF-8, so the record stays faithful."""
-    prov = {"kind": kind, "path": readable(path)}
-    if prov["path"] != str(path):
-        prov["path_bytes_hex"] = os.fsencode(path).hex()
-    if kind == "file":
-        prov["format"] = path.suffix.lower().lstrip(".")
-    return prov
-
-
-class SourceFileError(ValueError):
-    """A source file that cannot be used; the message is the whole rejection reason."""
-
-
-def check_file_size(path: Path, max_bytes: int | None) -> None:
-    """Refuse a source file larger than ``max_bytes`` (None: any size), before it is read.
-
-    Raises:
-        SourceFileError: naming the file, its size and the config field that sets the limit.
-    """
-    size = path.stat().st_size
-    if max_bytes is not None and size > max_bytes:
-        raise SourceFileError(f"{readable(path)} is {size / 1e6:.1f} MB, above the source file limit "
-                              f"source.max_file_mb = {max_bytes / 1e6:g} (raise it with --set source.max_file_mb=N)")
-
-
-def read_source_bytes(path: Path, max_bytes: int | None) -> bytes:
-    """The bytes of a source file, after :func:`check_file_size`.
-
-    Raises:
-        SourceFileError: the file is too large. OSError: it cannot be read (permissions, I/O).
-    """
-    check_file_size(path, max_bytes)
-    with open(path, "rb") as fh:
-        return fh.read()
-
 
 def _off_keyword(head: bytes) -> bytes:
     """The first token of an OFF file that is not inside a ``#`` comment (b"" if none)."""
@@ -278,7 +152,7 @@ class FolderSource:
     """Every mesh file (OBJ, STL, PLY, OFF, GLB/GLTF) and URDF under ``root``, sorted by path.
 
     One object per mesh file, one per top-level node of a glTF/GLB scene, and one per link of
-    a URDF (see :class:`~packbench.datasets.urdf.UrdfSource`: its convex collision meshes
+    a URDF (see :class:`~packbench.build.urdf.UrdfSource`: its convex collision meshes
     become the parts). A mesh file that a URDF in the folder references belongs to that URDF
     and is not read on its own, and every path a URDF references must lie inside ``root``.
     Names derive from the relative path (``a/b/mesh.obj`` -> ``a__b__mesh``; scene nodes and
@@ -316,7 +190,6 @@ class FolderSource:
         that a URDF here references."""
         if self.root.is_file():
             return [self.root]
-        from packbench.datasets.urdf import referenced_meshes
 
         pattern = "**/*" if self.recursive else "*"
         found = sorted(p for p in self.root.glob(pattern) if p.suffix.lower() in (*MESH_SUFFIXES, URDF_SUFFIX)
@@ -327,9 +200,8 @@ class FolderSource:
         return [p for p in found if p.suffix.lower() == URDF_SUFFIX or not p.exists() or p.resolve() not in claimed]
 
     def __iter__(self) -> Iterator[Shape | Rejected]:
-        from packbench.datasets.urdf import urdf_items
 
-        names = _Names()
+        names = Names()
         for path in self.paths():
             stem = self.prefix + "__".join(path.relative_to(self.base).with_suffix("").parts)
             suffix = path.suffix.lower()
@@ -342,7 +214,7 @@ class FolderSource:
             else:
                 yield from self._file_items(path, stem, names)
 
-    def _file_items(self, path: Path, stem: str, names: _Names) -> Iterator[Shape | Rejected]:
+    def _file_items(self, path: Path, stem: str, names: Names) -> Iterator[Shape | Rejected]:
         prov, shown, suffix = file_provenance(path), readable(path), path.suffix.lower().lstrip(".")
         reason = None
         try:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from packbench.datasets.procedural import BLOCKOUT_CELLS, blockout_pieces
+from packbench.build.procedural import BLOCKOUT_CELLS, blockout_pieces
 
 CUBE = 0.06
 
@@ -115,14 +115,14 @@ def test_blockout_pieces__cube_size_scales_and_rejects_nonpositive():
 # --------------------------------------------------------------------------- shared fixtures
 @pytest.fixture(scope="module")
 def all_bowls():
-    from packbench.datasets.procedural import bowls
+    from packbench.build.procedural_kitchen import bowls
 
     return bowls(54, 0)
 
 
 @pytest.fixture(scope="module")
 def all_parts():
-    from packbench.datasets.procedural import mechanical_parts
+    from packbench.build.procedural_mech import mechanical_parts
 
     return mechanical_parts(120, 0)
 
@@ -139,7 +139,7 @@ def _n_distinct(shapes, rel: float = 1e-6) -> int:
 
 
 def test_as_generator__accepts_generator_or_int_and_refuses_none():
-    from packbench.datasets.procedural import as_generator
+    from packbench.build.procedural import as_generator
 
     g = np.random.default_rng(3)
     assert as_generator(g) is g
@@ -168,7 +168,7 @@ def test_bowls__watertight_concave_and_distinct(all_bowls):
 
 
 def test_build_bowl__volume_matches_pappus_of_its_profile(all_bowls):
-    from packbench.datasets.procedural_kitchen import _SEGMENTS, _bowl_section, build_bowl
+    from packbench.build.procedural_kitchen import _SEGMENTS, _bowl_section, build_bowl
 
     for b in all_bowls[:6]:
         params = b.provenance["params"]
@@ -185,7 +185,7 @@ def test_build_bowl__volume_matches_pappus_of_its_profile(all_bowls):
 
 
 def test_bowls__deterministic_and_seed_dependent():
-    from packbench.datasets.procedural import bowls
+    from packbench.build.procedural_kitchen import bowls
 
     a, b, c = bowls(4, 11), bowls(4, np.random.default_rng(11)), bowls(4, 12)
     for x, y in zip(a, b):
@@ -196,8 +196,8 @@ def test_bowls__deterministic_and_seed_dependent():
 
 
 def test_bowls__provenance_rebuilds_the_mesh(all_bowls):
-    from packbench.datasets.procedural import manifold_to_arrays
-    from packbench.datasets.procedural_kitchen import build_bowl
+    from packbench.build.procedural import manifold_to_arrays
+    from packbench.build.procedural_kitchen import build_bowl
 
     for b in all_bowls[:5]:
         assert b.provenance["generator"] == "kitchen.bowl" and isinstance(b.provenance["seed"], int)
@@ -208,7 +208,7 @@ def test_bowls__provenance_rebuilds_the_mesh(all_bowls):
 
 # --------------------------------------------------------------------------- boards
 def test_boards__twenty_flat_boxes_in_range():
-    from packbench.datasets.procedural import boards
+    from packbench.build.procedural_kitchen import boards
 
     shapes = boards(20, 0)
     assert len(shapes) == 20 and all(s.category == "board" for s in shapes)
@@ -234,7 +234,7 @@ def test_boards__twenty_flat_boxes_in_range():
 
 # --------------------------------------------------------------------------- mechanical parts
 def test_mechanical_parts__at_least_100_distinct_single_solids(all_parts):
-    from packbench.datasets.procedural_mech import FAMILIES
+    from packbench.build.procedural_mech import FAMILIES
 
     assert len(all_parts) == 120
     assert len({p.name for p in all_parts}) == 120
@@ -248,7 +248,7 @@ def test_mechanical_parts__at_least_100_distinct_single_solids(all_parts):
 
 
 def test_mechanical_parts__deterministic_and_seed_dependent():
-    from packbench.datasets.procedural import mechanical_parts
+    from packbench.build.procedural_mech import mechanical_parts
 
     a, b, c = mechanical_parts(18, 5), mechanical_parts(18, 5), mechanical_parts(18, 6)
     for x, y in zip(a, b):
@@ -259,8 +259,8 @@ def test_mechanical_parts__deterministic_and_seed_dependent():
 
 
 def test_build_part__provenance_rebuilds_every_family(all_parts):
-    from packbench.datasets.procedural import manifold_to_arrays
-    from packbench.datasets.procedural_mech import FAMILIES, build_part
+    from packbench.build.procedural import manifold_to_arrays
+    from packbench.build.procedural_mech import FAMILIES, build_part
 
     for p in all_parts[: len(FAMILIES)]:
         v, _ = manifold_to_arrays(build_part(p.category, p.provenance["params"]))
@@ -274,7 +274,7 @@ def _ngon_area(r: float, n: int) -> float:
 
 
 def test_build_part__closed_form_volumes():
-    from packbench.datasets.procedural_mech import _segs, build_part
+    from packbench.build.procedural_mech import _segs, build_part
 
     # Cross-sections go through Clipper2's fixed-point arithmetic: ~1e-7 relative, hence 1e-6.
     l_prof = {"a": 0.04, "b": 0.03, "t": 0.004, "t2": 0.005, "lip": 0.006, "length": 0.1}
@@ -299,7 +299,7 @@ def test_build_part__closed_form_volumes():
 def test_shape_from_manifold__rejects_two_bodies():
     import manifold3d as m3d
 
-    from packbench.datasets.procedural import shape_from_manifold
+    from packbench.build.procedural import shape_from_manifold
 
     two = m3d.Manifold.cube((0.01, 0.01, 0.01)) + m3d.Manifold.cube((0.01, 0.01, 0.01)).translate((0.05, 0, 0))
     with pytest.raises(ValueError, match="'pair'.*2 disconnected bodies"):

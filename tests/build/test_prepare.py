@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from packbench.config import PrepareConfig, with_overrides
-from packbench.datasets.prepare import PrepareError, prepare_dataset
+from packbench.build.prepare import PrepareError, prepare_dataset
 from packbench.datasets.store import DatasetError, SCHEMA_VERSION, load_dataset
 from packbench.types import Shape
 
@@ -167,7 +167,7 @@ def test_prepare__mixed_broken_folder_end_to_end(tmp_path):
 
 
 def _blockout_into(out, **kw):
-    from packbench.datasets.catalog import get_recipe
+    from packbench.build.catalog import get_recipe
 
     recipe = get_recipe("blockout")
     shapes, sources = recipe.shapes([], None, 0)
@@ -179,7 +179,7 @@ def test_prepare__rerun_on_a_build_from_before_digests_only_rewrites_the_manifes
                                                                                   monkeypatch):
     import shutil
 
-    import packbench.datasets.prepare as prep
+    import packbench.build.prepare as prep
 
     out = tmp_path / "blockout-v2"
     shutil.copytree(blockout_dataset.root, out)
@@ -233,7 +233,7 @@ def test_prepare__qa_decomposition_is_the_same_whether_coacd_ran_or_its_cache_an
 
 
 def test_prepare__object_below_the_minimum_size_is_rejected_with_that_reason(tmp_path):
-    from packbench.datasets.catalog import scale_source
+    from packbench.build.catalog import scale_source
 
     mixed = [_box("big_mm", (40.0, 32.0, 24.0)), _box("small_m", (0.05, 0.04, 0.03))]
     cfg = with_overrides(PrepareConfig(), {"scale": {"mode": "folder"}})
@@ -248,7 +248,7 @@ def test_prepare__object_below_the_minimum_size_is_rejected_with_that_reason(tmp
 
 
 def test_prepare__rejections_are_cached_like_successes_and_no_cache_recomputes(tmp_path, monkeypatch):
-    import packbench.datasets.prepare as prep
+    import packbench.build.prepare as prep
 
     calls = []
     real = prep.prepare_object
@@ -267,7 +267,7 @@ def test_prepare__rejections_are_cached_like_successes_and_no_cache_recomputes(t
 
 
 def test_prepare__timeout_rejection_is_retried_only_under_a_longer_limit():
-    from packbench.datasets.prepare import _reusable_rejection
+    from packbench.build.prepare import _reusable_rejection
 
     rec = {"key": "k", "kind": "timeout", "timeout_s": 60.0, "record": {"reason": "time limit of 60 s exceeded"}}
     assert _reusable_rejection(rec, "k", workers=1, timeout_s=60.0)

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from packbench.config import DecomposeConfig
-from packbench.datasets.decompose import (
+from packbench.build.decompose import (
     DecompositionError,
     _run_in_child,
     content_hash,
