@@ -291,12 +291,13 @@ NOTES: dict[str, str] = {
     "NetConfig.n_candidates": "Set from `env.n_candidates`.",
     "NetConfig.v_max": "Set from `env.reward_scale`.",
     "NetConfig.seed": "Set from the run's `seed`.",
-    "RainbowConfig.lr": "`--set rainbow.lr` takes precedence. RainbowConfig's own default, 6.25e-05, applies "
-                        "to a `Learner` built directly in Python.",
-    "RainbowConfig.batch_size": "`--set rainbow.batch_size` takes precedence.",
-    "RainbowConfig.n_step": "`--set rainbow.n_step` takes precedence.",
-    "RainbowConfig.target_update": "`--set rainbow.target_update` takes precedence. RainbowConfig's own "
-                                   "default, 2000, applies to a `Learner` built directly in Python.",
+    "RainbowConfig.lr": "Set as `--set lr` (`--set rainbow.lr` is refused: one door). RainbowConfig's own "
+                        "default, 6.25e-05, applies to a `Learner` built directly in Python.",
+    "RainbowConfig.batch_size": "Set as `--set batch_size` (`--set rainbow.batch_size` is refused).",
+    "RainbowConfig.n_step": "Set as `--set n_step` (`--set rainbow.n_step` is refused).",
+    "RainbowConfig.target_update": "Set as `--set target_update` (`--set rainbow.target_update` is refused). "
+                                   "RainbowConfig's own default, 2000, applies to a `Learner` built directly in "
+                                   "Python.",
     "TuneConfig.elite": "No flag: `TuneConfig(elite=...)` in Python.",
     "TuneConfig.noise": "No flag: `TuneConfig(noise=...)` in Python.",
     "TuneConfig.init_std": "No flag: `TuneConfig(init_std=...)` in Python.",

@@ -59,6 +59,8 @@ def test_cli__train_and_sequences_ranges_are_checked(blockout_dataset, tmp_path)
                "not a third door")
     _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "10", "--set", "steps=20"]),
                "--steps 10 contradicts --set steps=20")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--set", "rainbow.lr=1e-3"]),
+               "not a second door")
 
 
 def test_cli__out_below_a_regular_file_is_one_line(blockout_dataset, tmp_path):

@@ -93,6 +93,10 @@ class TrainConfig:
     torch_threads: int = 1
 
     def __post_init__(self):
+        doubled = sorted(set(self.rainbow) & {"lr", "batch_size", "n_step", "target_update"})
+        if doubled:
+            raise ConfigError(f"TrainConfig.rainbow.{doubled[0]}: set it as TrainConfig.{doubled[0]} "
+                              f"(--set {doubled[0]}=...); rainbow.{doubled[0]} is not a second door")
         if self.steps is not None and self.steps < 1 or self.hours is not None and self.hours <= 0:
             raise ConfigError(f"TrainConfig: steps must be >= 1 and hours > 0, got {self.steps}, {self.hours}")
         if self.workers < 0 or self.sync_envs < 1 or self.replay_ratio <= 0:
