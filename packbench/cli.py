@@ -307,18 +307,17 @@ def tune(dataset, population, iterations, episodes, sim_mode, workers, seed, set
     method, on its training sequences only. Resumes an interrupted run."""
     from packbench.bench.tune import TuneConfig, tune_surface
     from packbench.config import ConfigError
-    from packbench.datasets.store import DatasetError, load_dataset
-    from packbench.paths import data_root
+    from packbench.datasets.store import DatasetError
 
     try:
         cfg = TuneConfig(dataset=dataset, population=population, iterations=iterations, episodes=episodes,
                          sim_mode=sim_mode, workers=workers, seed=seed, env=env_sets(sets))
-        out = out or data_root() / "tuned" / f"surface-{load_dataset(dataset).name}.json"
         result = tune_surface(cfg, out)
     except (ConfigError, DatasetError, ValueError) as exc:
         fail(str(exc))
     hist = result["meta"]["history"]
-    click.echo(f"wrote {out}: weights {dict(zip(result['features'], (round(w, 4) for w in result['weights'])))}, "
+    weights = dict(zip(result["features"], (round(w, 4) for w in result["weights"])))
+    click.echo(f"wrote {result['path']}: weights {weights}, "
                f"reach {result['reach']} cells; last iteration's mean member {hist[-1]['mean_member']:.4f}")
 
 

@@ -392,7 +392,7 @@ class SimConfig(RangeChecked):
 
 @dataclass(frozen=True)
 class EnvConfig(RangeChecked):
-    """The packing environment (docs/method/problem.md-§3).
+    """The packing environment (docs/method/problem.md, observation.md, candidates.md).
 
     Attributes:
         container: the bin.

@@ -1,4 +1,4 @@
-"""Buffered ordering policies π_s (docs/method/policies.md-§5), composable with any placement method."""
+"""Buffered ordering policies π_s (docs/method/policies.md, heuristics.md), composable with any placement method."""
 
 from __future__ import annotations
 

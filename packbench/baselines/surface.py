@@ -103,9 +103,9 @@ def shipped_weights_dir() -> Path:
 
 
 def weights_path(dataset: str) -> Path:
-    """Where the weights for the dataset named ``dataset`` (its manifest name) are looked up: a file tuned under the data root
-    (``<data root>/tuned/surface-<dataset>.json``, written by ``packbench tune``) if present,
-    else the shipped ``packbench/baselines/weights/surface-<dataset>.json``."""
+    """Where the weights for the dataset named ``dataset`` (its manifest name) are looked up: a
+    file tuned under the data root (``<data root>/tuned/surface-<dataset>.json``, written by
+    ``packbench tune``) if present, else the shipped ``packbench/baselines/weights/surface-<dataset>.json``."""
     from packbench.paths import data_root
 
     own = data_root() / "tuned" / f"surface-{dataset}.json"
@@ -249,9 +249,7 @@ class SurfaceEval(ScoredMethod):
         if not path.exists():
             raise ValueError(f"surface: no tuned weights for dataset {dataset!r} (looked for {path}); tune them on "
                              f"its training sequences with `packbench tune --dataset {dataset}`")
-        method = cls(SurfaceWeights.read(path), **kwargs)
-        method.weights_file = str(path)
-        return method
+        return cls(SurfaceWeights.read(path), **kwargs)
 
     def weights_identity(self) -> str:
         return self.weights.identity()

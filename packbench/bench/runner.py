@@ -29,10 +29,10 @@ import os
 import platform
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
 
 import packbench
 from packbench._io import atomic_write_json, atomic_write_text
@@ -483,19 +483,12 @@ def _write_tables(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, folde
     wall = round(time.time() - t0, 3)
     _write_run_json(cfg, out, ds, env_cfg, seqs, sha, method_ids, records, n_run, len(failures), wall)
     if failures:
-        kinds = ", ".join(f"{k} {n}" for k, n in sorted(_count(f["kind"] for f in failures).items()))
+        kinds = ", ".join(f"{k} {n}" for k, n in sorted(Counter(f["kind"] for f in failures).items()))
         raise IncompleteRunError(
             f"{out}: {len(failures)} episode(s) have no result ({kinds}; see {out / 'failures.jsonl'}); "
             f"the tables cover the {complete['sequence_id'].nunique()} sequences every method finished. "
             "Re-run the same command to retry them", failures, df, summary)
     return df, summary
-
-
-def _count(items) -> dict:
-    out: dict = {}
-    for x in items:
-        out[x] = out.get(x, 0) + 1
-    return out
 
 
 def _read_failures(out: Path) -> dict[tuple[str, int], dict]:

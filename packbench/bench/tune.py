@@ -142,17 +142,18 @@ def _run(tasks: list, fn: str, cfg: TuneConfig, env: dict, retries: int = 2) -> 
     return out
 
 
-def tune_surface(cfg: TuneConfig, out: str | Path, log: Callable[[str], None] | None = None) -> dict:
+def tune_surface(cfg: TuneConfig, out: str | Path | None = None, log: Callable[[str], None] | None = None) -> dict:
     """Tune :class:`~packbench.baselines.surface.SurfaceEval` weights for ``cfg.dataset``.
 
     Args:
         cfg: the run.
-        out: the weights file to write (JSON, :class:`~packbench.baselines.surface.SurfaceWeights`);
+        out: the weights file to write (JSON, :class:`~packbench.baselines.surface.SurfaceWeights`;
+            default ``<data root>/tuned/surface-<dataset name>.json``, which ``eval`` then uses);
             ``<out>.state.json`` beside it holds the resumable state.
         log: progress lines (default: stderr).
 
     Returns:
-        the written weights file's JSON.
+        the written weights file's JSON, with ``path``: where it was written.
 
     Raises:
         ConfigError: ``<out>.state.json`` belongs to a run with other settings.
@@ -164,9 +165,11 @@ def tune_surface(cfg: TuneConfig, out: str | Path, log: Callable[[str], None] | 
     from packbench.datasets.store import load_dataset
     from packbench.env.factory import env_config_for, make_generator
 
+    from packbench.paths import data_root
+
     log = log or (lambda m: print(m, file=sys.stderr))
-    out = Path(out)
     ds = load_dataset(cfg.dataset)
+    out = Path(out) if out is not None else data_root() / "tuned" / f"surface-{ds.name}.json"
     env = {**(cfg.env or {}), "sim": {**((cfg.env or {}).get("sim") or {}), "mode": cfg.sim_mode}}
     env_cfg = env_config_for(ds, env)
     reach = smallest_footprint_cells(ds, env_cfg.dh)
@@ -215,7 +218,7 @@ def tune_surface(cfg: TuneConfig, out: str | Path, log: Callable[[str], None] | 
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     weights = SurfaceWeights(tuple(float(x) for x in w), int(state["reach"]), ds.name, meta)
     atomic_write_json(out, weights.to_json())
-    return weights.to_json()
+    return {**weights.to_json(), "path": str(out)}
 
 
 def _load_state(path: Path, key: str) -> dict | None:

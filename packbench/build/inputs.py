@@ -18,7 +18,9 @@ import numpy as np
 
 from packbench.types import Shape
 
-__all__ = ["MESH_SUFFIXES", "URDF_SUFFIX", "REASON_NAN", "REASON_EMPTY", "REASON_SHEET", "Rejected", "make_shape", "Names", "readable", "file_provenance", "SourceFileError", "check_file_size", "read_source_bytes", "safe_name"]
+__all__ = ["MESH_SUFFIXES", "URDF_SUFFIX", "REASON_NAN", "REASON_EMPTY", "REASON_SHEET", "Rejected", "make_shape",
+           "Names", "readable", "file_provenance", "SourceFileError", "check_file_size", "read_source_bytes",
+           "safe_name"]
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
 URDF_SUFFIX = ".urdf"

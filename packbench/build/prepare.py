@@ -22,7 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing as mp
-import re
 import sys
 import time
 from contextlib import contextmanager

@@ -18,8 +18,6 @@ import dataclasses
 import io
 import math
 import os
-import re
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
@@ -27,7 +25,7 @@ import numpy as np
 
 from packbench.build.inputs import (MESH_SUFFIXES, REASON_EMPTY, REASON_NAN, REASON_SHEET, URDF_SUFFIX, Names,
                                     Rejected, SourceFileError, check_file_size, file_provenance, make_shape,
-                                    read_source_bytes, readable, safe_name)
+                                    read_source_bytes, readable)
 from packbench.build.urdf import RandomUrdfsSource, UrdfSource, referenced_meshes, urdf_items
 from packbench.types import Container, Shape
 

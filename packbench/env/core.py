@@ -1,4 +1,4 @@
-"""The packing episode logic (docs/method/problem.md-§3), independent of gymnasium.
+"""The packing episode logic (docs/method/problem.md, observation.md, candidates.md), independent of gymnasium.
 
 :class:`PackingCore` owns one PyBullet world (:class:`~packbench.env.sim.PackingSim`), the
 container heightmap, the object-map cache and the buffer. A decision is::
@@ -63,13 +63,21 @@ class _EpisodeState:
     sequence: ItemSequence
     next_index: int = 0
     buffer: list[Item] = field(default_factory=list)
-    packed_volume: float = 0.0
-    packed_aabb_volume: float = 0.0
     placements: list[Placement] = field(default_factory=list)
     done: bool = False
     reason: str = ""
     n_discarded: int = 0
     packed_bodies: dict[int, tuple] = field(default_factory=dict)  # body -> (volume, AABB volume, placement)
+
+    @property
+    def packed_volume(self) -> float:
+        """m^3 of the objects in the bin (summed in packing order)."""
+        return sum((v for v, _, _ in self.packed_bodies.values()), 0.0)
+
+    @property
+    def packed_aabb_volume(self) -> float:
+        """m^3 of the packed objects' initial AABBs."""
+        return sum((a for _, a, _ in self.packed_bodies.values()), 0.0)
 
 
 class PackingCore:
@@ -263,8 +271,6 @@ class PackingCore:
             return self._end("out_of_bounds", placement, t0, res.steps)
         st.buffer.pop(slot)
         st.packed_bodies[body] = (obj.volume, float(np.prod(maps.size)), placement)
-        st.packed_volume += obj.volume
-        st.packed_aabb_volume += float(np.prod(maps.size))
         st.placements.append(placement)
         reward_volume = obj.volume - self._discard(out)
         if out:  # a moved object changes what any ray can see
@@ -284,9 +290,7 @@ class PackingCore:
         packed totals; returns the volume they had contributed, m^3."""
         st, lost = self.state, 0.0
         for b in bodies:
-            vol, aabb, placement = st.packed_bodies.pop(b)
-            st.packed_volume -= vol
-            st.packed_aabb_volume -= aabb
+            vol, _, placement = st.packed_bodies.pop(b)
             st.placements.remove(placement)
             lost += vol
             st.n_discarded += 1

@@ -1,4 +1,4 @@
-"""Object top/bottom heightmaps per pose and in-plane rotation (docs/method/observation.md-§3), and their cache.
+"""Object top/bottom heightmaps per pose and in-plane rotation (docs/method/observation.md, candidates.md), and their cache.
 
 The container heightmap ``H`` is produced by :mod:`packbench.env.sim`; this module rasterises
 the *object* onto the same grid so that :mod:`packbench.env.candidates` can compute landing

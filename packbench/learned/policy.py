@@ -15,7 +15,7 @@ rotation set, N, points, dataset schema version) differs from the environment, n
 differing key. Inference is greedy (noisy layers off, ``eval()``), single-threaded
 (``torch.set_num_threads(1)``: evaluation runs one policy per worker process), deterministic.
 
-Buffered K > 1 (the ordering policy π_s is a later issue): every slot's candidates are scored
+Buffered K > 1 (the learned ordering policy π_s is not implemented yet): every slot's candidates are scored
 in one batched forward and the best Q over all slots wins (ties: the earlier slot, then the
 earlier row) — the placement Q doubles as a greedy ordering score.
 """

@@ -1,4 +1,4 @@
-"""Compact, prioritised, n-step replay memory for the candidate-Q learner (docs/method/policies.md, issue 6).
+"""Compact, prioritised, n-step replay memory for the candidate-Q learner (docs/method/training.md).
 
 Layout (why it is small): every environment step is stored **once**, in a ring of slots; the
 n-step transition of slot ``t`` points at slot ``t + n`` of the same worker as its next state,

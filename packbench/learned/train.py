@@ -38,7 +38,7 @@ teacher HM-on-candidates scores 0.515):
   BlockOut (0.532 test) but the weakest candidate heuristic on General (0.218, where MTPE on
   candidates scores 0.230 and BLBF on candidates 0.228). Pick it with ``packbench eval`` on a
   few hundred sequences before training (``--set teacher=mtpe-candidates``).
-* **Footprint statistics** (``NetConfig.footprint_features``, session 4): six exact heightmap
+* **Footprint statistics** (``NetConfig.footprint_features``): six exact heightmap
   numbers per candidate (mean height under its footprint, the gap to ``lz``, the four
   neighbouring strips). Continuing the shipped BlockOut policy with them (zero-initialised
   columns, so it starts as the old policy; 5000 teacher steps, 2000 pretraining updates, then

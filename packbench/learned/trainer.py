@@ -174,7 +174,7 @@ class Trainer:
         return cfg.hours is None or self._wall(time.monotonic()) < cfg.hours * 3600.0
 
     def _wall(self, now: float) -> float:
-        """Training wall seconds, summed over this session and every resumed one before it."""
+        """Training wall seconds, summed over this run and every run it resumed."""
         return self._wall_base + now - self._t0
 
     # ------------------------------------------------------------------ loop

@@ -1,4 +1,4 @@
-"""Buffered ordering policies π_s (docs/method/policies.md-§5): LFSS, random order, joint scoring, composition."""
+"""Buffered ordering policies π_s (docs/method/policies.md, heuristics.md): LFSS, random order, joint scoring, composition."""
 
 import math
 

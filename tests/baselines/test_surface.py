@@ -8,8 +8,7 @@ import pytest
 from packbench.baselines.heuristics import HeightmapMin, heightmap_increase
 from packbench.baselines.surface import (FEATURES, SurfaceEval, SurfaceWeights, _dead_space, _wells,
                                          surface_features)
-from packbench.config import EnvConfig, SimConfig
-from packbench.types import Container, Item, ItemSequence
+from packbench.types import Item, ItemSequence
 
 HM_ONLY = tuple(1.0 if f == "hm" else 0.0 for f in FEATURES)
 

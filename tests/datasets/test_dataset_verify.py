@@ -3,7 +3,6 @@
 import json
 
 import numpy as np
-import pytest
 
 from packbench.datasets.store import load_dataset, manifest_content_hash
 from packbench.datasets.verify import verify_dataset
