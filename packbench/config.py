@@ -357,7 +357,15 @@ class SimConfig(RangeChecked):
             corrected per step).
         friction_anchor: Bullet's friction anchors (contacts keep their first touch point, which
             stops the slow creep of resting objects).
+        cone_friction: Bullet's implicit friction cone (exact Coulomb limit) instead of its two
+            clamped friction directions (a pyramid); the cone costs about 30% more per step.
+        merge_parts: fuse an object's convex parts whose union is convex before building its
+            collision shape (the same solid with fewer hulls and contact points).
         release_clearance_m: gap between the object's bottom and the landing height at release.
+        rescan_tol_m: after a placement the heightmap is re-cast only under objects that moved
+            more than this (metres of hull-vertex displacement since their last scan) or
+            arrived or left; 0 re-casts under any change (equal to a full rescan).
+        rescan_full_fraction: re-cast the whole map when more than this fraction of it is due.
         linear_speed_tol: an object is at rest below this speed (m/s) ...
         angular_speed_tol: ... and below this angular speed (rad/s).
         check_every: test the rest condition every this many steps.
@@ -379,7 +387,11 @@ class SimConfig(RangeChecked):
     solver_iterations: int = bounded(50, 1)
     contact_erp: float = bounded(0.2, 0.0, 1.0, lo_open=True)
     friction_anchor: bool = True
+    cone_friction: bool = False
+    merge_parts: bool = True
     release_clearance_m: float = bounded(0.002, 0.0)
+    rescan_tol_m: float = bounded(1e-4, 0.0)
+    rescan_full_fraction: float = bounded(0.5, 0.0, 1.0)
     linear_speed_tol: float = bounded(0.01, 0.0, lo_open=True)
     angular_speed_tol: float = bounded(0.2, 0.0, lo_open=True)
     check_every: int = bounded(6, 1)

@@ -273,10 +273,7 @@ class PackingCore:
         st.packed_bodies[body] = (obj.volume, float(np.prod(maps.size)), placement)
         st.placements.append(placement)
         reward_volume = obj.volume - self._discard(out)
-        if out:  # a moved object changes what any ray can see
-            self.heightmap = self.sim.heightmap(self.cfg.dh)
-        else:
-            self._update_heightmap(body, maps, (int(cands.cell[row, 0]), int(cands.cell[row, 1])), lz)
+        self._update_heightmap(maps, (int(cands.cell[row, 0]), int(cands.cell[row, 1])), lz, bool(out))
         dt = time.perf_counter() - t0
         self.timings["physics_s"] += dt
         self._refill()
@@ -303,17 +300,18 @@ class PackingCore:
         return (lx >= -tol and ly >= -tol and lz >= -tol and lx + size[0] <= c.sx + tol
                 and ly + size[1] <= c.sy + tol and lz + size[2] <= c.sz + tol)
 
-    def _update_heightmap(self, body: int, maps, cell: tuple[int, int], lz: float) -> None:
-        mode = self.cfg.sim.mode
-        if mode == "kinematic":  # the object is exactly where the candidate put it
+    def _update_heightmap(self, maps, cell: tuple[int, int], lz: float, fell_out: bool) -> None:
+        sim = self.cfg.sim
+        if sim.mode == "kinematic" and not fell_out:  # the object is exactly where the candidate put it
             w, l = maps.shape
             i, j = cell
             sub = self.heightmap[i:i + w, j:j + l]
             np.maximum(sub, (lz + maps.top).astype(np.float32), out=sub)
-        elif mode == "partial":  # settled objects are frozen: only the new one's footprint changes
-            self.heightmap = self.sim.heightmap(self.cfg.dh, self.sim.cell_rect(body, self.cfg.dh), self.heightmap)
-        else:  # test protocol: rescan the whole bin, anything may have moved
+        elif sim.mode == "kinematic":  # a removed object: the map from the rays, the rescans' reference
             self.heightmap = self.sim.heightmap(self.cfg.dh)
+        else:  # re-cast where objects arrived, left or moved (frozen ones never move in partial mode)
+            self.heightmap, _ = self.sim.rescan(self.cfg.dh, self.heightmap, sim.rescan_tol_m,
+                                                sim.rescan_full_fraction)
 
     def _end(self, reason: str, placement: Placement | None, t0: float | None = None, steps: int = 0) -> StepOutcome:
         st = self.state

@@ -141,12 +141,14 @@ class PackingSim:
         self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
         self._shapes: dict[str, CollisionShape] = {}
         self._bodies: dict[int, _Body] = {}
+        self._scanned: dict[int, tuple[tuple, np.ndarray]] = {}  # poses of the last heightmap scan
         p.setGravity(0, 0, -_GRAVITY * self._scale, physicsClientId=self._cid)
         p.setPhysicsEngineParameter(
             fixedTimeStep=cfg.time_step_s,
             numSolverIterations=cfg.solver_iterations,
             contactERP=cfg.contact_erp,
             deterministicOverlappingPairs=1,
+            enableConeFriction=int(cfg.cone_friction),
             physicsClientId=self._cid,
         )
         self._static = self._build_container(walls)
@@ -172,9 +174,11 @@ class PackingSim:
             self.close()
 
     def reset(self) -> None:
-        """Remove every object (the container and the cached shapes stay)."""
+        """Remove every object (the container and the cached shapes stay); the empty bin's
+        all-zero map becomes the reference of :meth:`rescan`."""
         for body in list(self._bodies):
             self.remove_object(body)
+        self._scanned = {}
 
     # ------------------------------------------------------------------ scene
     def _build_container(self, walls: bool) -> list[int]:
@@ -209,7 +213,7 @@ class PackingSim:
         if name not in self._shapes:
             path = self._tmp / f"shape_{len(self._shapes)}.obj"
             self._shapes[name] = build_shape(self._p, self._cid, parts, volume, self.cfg.density_kg_m3,
-                                             self._scale, path, name)
+                                             self._scale, path, name, self.cfg.merge_parts)
         return self._shapes[name]
 
     def add_object(
@@ -347,14 +351,14 @@ class PackingSim:
         at_rest = calm >= cfg.rest_checks
         return SettleResult(steps, steps * dt, at_rest, False, vmax, "", (calm_since if calm else steps) * dt)
 
-    def _kinematics(self, bodies: Sequence[int]) -> tuple[np.ndarray, ...]:
+    def _kinematics(self, bodies: Sequence[int], velocities: bool = True) -> tuple[np.ndarray, ...]:
         """Body-frame poses and velocities in real units: pos (n,3) m, rot (n,3,3), lin (n,3)
-        m/s, ang (n,3) rad/s."""
+        m/s, ang (n,3) rad/s (zeros with ``velocities=False``)."""
         p, cid = self._p, self._cid
         pos, quat, lin, ang = [], [], [], []
         for b in bodies:
             x, q = p.getBasePositionAndOrientation(b, physicsClientId=cid)
-            v, w = p.getBaseVelocity(b, physicsClientId=cid)
+            v, w = p.getBaseVelocity(b, physicsClientId=cid) if velocities else ((0.0,) * 3, (0.0,) * 3)
             pos.append(x), quat.append(q), lin.append(v), ang.append(w)
         s = self._scale
         return (np.array(pos).reshape(-1, 3) / s, matrix_from_quat(np.array(quat).reshape(-1, 4)),
@@ -384,9 +388,7 @@ class PackingSim:
 
     def aabb(self, body: int) -> tuple[np.ndarray, np.ndarray]:
         """Exact world AABB ``(lo (3,), hi (3,))`` of a body's hull vertices, metres."""
-        pos, rot = self._kinematics([body])[:2]
-        pts = self._bodies[body].shape.points @ rot[0].T + pos[0]
-        return pts.min(axis=0), pts.max(axis=0)
+        return self._aabbs([body])[0]
 
     def out_of_bounds(self, container: Container | None = None, tol: float | None = None) -> list[int]:
         """Bodies whose AABB leaves the bin by more than ``tol`` metres (sides, floor, or top).
@@ -398,11 +400,19 @@ class PackingSim:
         c = container or self.container
         tol = 0.0 if tol is None else tol
         lo_ok, hi_ok = np.full(3, -tol), np.array(c.size) + tol
+        bodies = list(self._bodies)
+        boxes = self._aabbs(bodies)
+        return [b for b, (lo, hi) in zip(bodies, boxes) if np.any(lo < lo_ok) or np.any(hi > hi_ok)]
+
+    def _aabbs(self, bodies: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Exact world AABBs of several bodies, with one pose query per body."""
+        if not bodies:
+            return []
+        pos, rot = self._kinematics(bodies, velocities=False)[:2]
         out = []
-        for body in self._bodies:
-            lo, hi = self.aabb(body)
-            if np.any(lo < lo_ok) or np.any(hi > hi_ok):
-                out.append(body)
+        for k, b in enumerate(bodies):
+            pts = self._bodies[b].shape.points @ rot[k].T + pos[k]
+            out.append((pts.min(axis=0), pts.max(axis=0)))
         return out
 
     def max_penetration(self) -> float:
@@ -413,7 +423,9 @@ class PackingSim:
     def cell_rect(self, body: int, dh: float, pad_m: float = 1e-3) -> tuple[int, int, int, int]:
         """Heightmap cells ``(i0, i1, j0, j1)`` (half-open, clipped to the bin) whose centres lie
         under a body's AABB grown by ``pad_m`` metres: the only rays the body can intercept."""
-        lo, hi = self.aabb(body)
+        return self._rect(*self.aabb(body), dh, pad_m)
+
+    def _rect(self, lo: np.ndarray, hi: np.ndarray, dh: float, pad_m: float = 1e-3) -> tuple[int, int, int, int]:
         nx, ny = self.container.grid_shape(dh)
         i0, j0 = (max(0, math.ceil((v - pad_m) / dh - 0.5)) for v in lo[:2])
         i1, j1 = (math.floor((v + pad_m) / dh - 0.5) + 1 for v in hi[:2])
@@ -427,7 +439,8 @@ class PackingSim:
         Args:
             dh: cell size, metres.
             rect: ``(i0, i1, j0, j1)`` half-open cell block to rescan (e.g. from
-                :meth:`cell_rect`); other cells are copied from ``base``. None: the whole bin.
+                :meth:`cell_rect`); other cells are copied from ``base``. None: the whole bin
+                (which also makes the current poses the reference of :meth:`rescan`).
             base: (nx, ny) previous heightmap (required with ``rect``; not modified).
 
         Returns:
@@ -435,15 +448,82 @@ class PackingSim:
         """
         nx, ny = self.container.grid_shape(dh)
         if rect is None:
-            out, (i0, i1, j0, j1) = np.zeros((nx, ny), np.float32), (0, nx, 0, ny)
-        else:
-            if base is None or np.shape(base) != (nx, ny):
-                raise ValueError(f"PackingSim.heightmap: rect needs a base map of shape {(nx, ny)}")
-            out, (i0, i1, j0, j1) = np.array(base, dtype=np.float32), rect
-        if i1 <= i0 or j1 <= j0:
+            self._scanned = self._poses()
+            return self._cast(np.ones((nx, ny), bool), np.zeros((nx, ny), np.float32), dh)
+        if base is None or np.shape(base) != (nx, ny):
+            raise ValueError(f"PackingSim.heightmap: rect needs a base map of shape {(nx, ny)}")
+        i0, i1, j0, j1 = rect
+        cells = np.zeros((nx, ny), bool)
+        cells[i0:i1, j0:j1] = True
+        return self._cast(cells, np.array(base, dtype=np.float32), dh)
+
+    def rescan(self, dh: float, base: np.ndarray, moved_tol_m: float = 0.0,
+               full_fraction: float = 0.5) -> tuple[np.ndarray, int]:
+        """The heightmap after objects were added, removed or moved, re-casting only the cells
+        an object left or entered since the last scan.
+
+        The reference poses are those of the previous :meth:`rescan` or full :meth:`heightmap`
+        of this world, and ``base`` must be the map it returned. An object counts as moved when
+        its pose changed and some hull vertex moved more than ``moved_tol_m`` (0: any change);
+        the cells under its AABB before and after (grown by 1 mm) are re-cast, and it becomes
+        the reference. Cells no moved object covers see only unchanged geometry, so with
+        ``moved_tol_m`` = 0 the result equals a full rescan exactly; with a tolerance, each
+        object is seen at a pose within that distance of its true one.
+
+        Args:
+            dh: cell size, metres.
+            base: (nx, ny) map of the previous scan (not modified).
+            moved_tol_m: vertex displacement (metres) below which an object is not re-cast.
+            full_fraction: re-cast the whole bin when more than this fraction of its cells is
+                due (one batch is cheaper than many masked cells).
+
+        Returns:
+            ``(heightmap (nx, ny) float32 metres, number of cells re-cast)``.
+        """
+        nx, ny = self.container.grid_shape(dh)
+        if np.shape(base) != (nx, ny):
+            raise ValueError(f"PackingSim.rescan: base must have shape {(nx, ny)}, got {np.shape(base)}")
+        now = self._poses()
+        cells = np.zeros((nx, ny), bool)
+        moved = set()
+
+        def mark(pts):
+            i0, i1, j0, j1 = self._rect(pts.min(axis=0), pts.max(axis=0), dh)
+            cells[i0:i1, j0:j1] = True
+
+        for b, (pose, pts) in now.items():
+            ref = self._scanned.get(b)
+            if ref is not None and (ref[0] == pose or (moved_tol_m > 0
+                                                       and float(np.abs(pts - ref[1]).max()) <= moved_tol_m)):
+                continue
+            moved.add(b)
+            mark(pts)
+            if ref is not None:
+                mark(ref[1])
+        for b, (_, pts) in self._scanned.items():
+            if b not in now:  # removed since the last scan
+                mark(pts)
+        if cells.mean() > full_fraction:
+            return self.heightmap(dh), nx * ny
+        self._scanned = {b: now[b] if b in moved else self._scanned[b] for b in now}
+        return self._cast(cells, np.array(base, dtype=np.float32), dh), int(cells.sum())
+
+    def _poses(self) -> dict[int, tuple[tuple, np.ndarray]]:
+        """Every object's raw pose (Bullet's position + quaternion) and world hull vertices."""
+        p, cid, s = self._p, self._cid, self._scale
+        poses = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in self._bodies]
+        if not poses:
+            return {}
+        rot = matrix_from_quat(np.array([q for _, q in poses]))
+        pos = np.array([x for x, _ in poses]) / s
+        return {b: (poses[k], o.shape.points @ rot[k].T + pos[k]) for k, (b, o) in enumerate(self._bodies.items())}
+
+    def _cast(self, cells: np.ndarray, out: np.ndarray, dh: float) -> np.ndarray:
+        """Ray-cast the cells where ``cells`` (nx, ny) is True into ``out`` (modified, returned)."""
+        ii, jj = np.nonzero(cells)
+        if len(ii) == 0:
             return out
-        x, y = np.meshgrid((np.arange(i0, i1) + 0.5) * dh, (np.arange(j0, j1) + 0.5) * dh, indexing="ij")
-        xy = np.stack([x.ravel(), y.ravel()], axis=1) * self._scale
+        xy = np.stack([(ii + 0.5) * dh, (jj + 0.5) * dh], axis=1) * self._scale
         top, bottom = (2.0 * self.container.sz + 1.0) * self._scale, -0.01 * self._scale
         heights = np.zeros(len(xy))
         p, cid, floor = self._p, self._cid, self._static[0]
@@ -456,7 +536,7 @@ class PackingSim:
                 raise RuntimeError(f"PackingSim.heightmap: PyBullet answered {len(hits)} of {len(chunk)} "
                                    "rays")
             heights[k:k + len(chunk)] = [h[3][2] if h[0] not in (-1, floor) else 0.0 for h in hits]
-        out[i0:i1, j0:j1] = np.maximum(heights / self._scale, 0.0).reshape(i1 - i0, j1 - j0)
+        out[ii, jj] = np.maximum(heights / self._scale, 0.0)
         return out
 
     def render(self, width: int = 320, height: int = 240) -> np.ndarray:

@@ -39,6 +39,12 @@ __all__ = ["verify_poses", "keep_verified", "rotation_angle"]
 Part = tuple[np.ndarray, np.ndarray]
 
 
+#: The physics pose verification runs with. Verification decides which poses a dataset keeps, so
+#: it stays on the settings the recipes were built with (Bullet's friction cone, parts as
+#: decomposed) when the packing defaults change: a rebuild then gives the same content hash.
+VERIFY_SIM = SimConfig(cone_friction=True, merge_parts=False)
+
+
 def rotation_angle(r0: np.ndarray, r1: np.ndarray) -> float:
     """Angle (radians, in [0, pi]) of the rotation taking (3, 3) ``r0`` to (3, 3) ``r1``."""
     c = (np.trace(np.asarray(r0).T @ np.asarray(r1)) - 1.0) / 2.0
@@ -50,7 +56,7 @@ def verify_poses(
     volume: float,
     poses: Sequence[StablePose],
     cfg: VerifyConfig = VerifyConfig(),
-    sim_cfg: SimConfig = SimConfig(),
+    sim_cfg: SimConfig = VERIFY_SIM,
 ) -> list[StablePose]:
     """Drop every pose on a plane in PyBullet and attach the measured evidence.
 
