@@ -42,8 +42,8 @@ def meshes() -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 
 def main() -> None:
-    from packbench.config import DecomposeConfig
     from packbench.build.decompose import PRESETS, decompose
+    from packbench.config import DecomposeConfig
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))

@@ -30,7 +30,8 @@ def main() -> None:
     net = CandidateQNet(cfg).eval()
     g = torch.Generator().manual_seed(0)
     nx, ny = cfg.container.grid_shape(cfg.dh)
-    print(f"{'valid':>6s} {'median ms':>10s} {'p90 ms':>8s}   (N={cfg.n_candidates}, points={cfg.n_points}, batch 1, 1 thread)")
+    print(f"{'valid':>6s} {'median ms':>10s} {'p90 ms':>8s}   "
+          f"(N={cfg.n_candidates}, points={cfg.n_points}, batch 1, 1 thread)")
     for n_valid in (int(v) for v in args.valid.split(",")):
         hmap = torch.rand((1, nx, ny), generator=g) * 0.3
         pts = torch.rand((1, cfg.n_points, 3), generator=g) * 0.1

@@ -68,9 +68,9 @@ def learner_rate(ds, transitions: list, batch: int, points: int, seconds: float)
     """(updates/s, margin steps/s, mean valid candidates) on a replay of real transitions."""
     import torch
 
+    from packbench.learned.demos import margin_loss
     from packbench.learned.networks import NetConfig
     from packbench.learned.rainbow import Learner, RainbowConfig
-    from packbench.learned.demos import margin_loss
 
     rb = fill_replay(ds, transitions, points)
     learner = Learner(NetConfig(), RainbowConfig(batch_size=batch))

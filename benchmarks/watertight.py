@@ -30,11 +30,11 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "datasets"))
-from fixtures_broken import BOX, bowl_arrays, box, open_box, open_sphere_scan, soup  # noqa: E402
-
-from packbench.config import WatertightConfig  # noqa: E402
 from packbench.build.watertight import WatertightError, make_watertight  # noqa: E402
+from packbench.config import WatertightConfig  # noqa: E402
 from packbench.types import Shape  # noqa: E402
+
+from fixtures_broken import BOX, bowl_arrays, box, open_box, open_sphere_scan, soup  # noqa: E402
 
 
 def _cases(quick: bool):
@@ -47,7 +47,8 @@ def _cases(quick: bool):
     union = 2 * np.prod(BOX) - (BOX[0] - 0.05) * (BOX[1] - 0.03) * (BOX[2] - 0.02)
     yield "closed box", Shape("box", b.vertices, b.faces), WatertightConfig(), float(np.prod(BOX))
     yield "open box", Shape("open", ob.vertices, ob.faces), WatertightConfig(), float(np.prod(BOX))
-    yield "open box (voxel)", Shape("open", ob.vertices, ob.faces), WatertightConfig(backend="voxel"), float(np.prod(BOX))
+    yield ("open box (voxel)", Shape("open", ob.vertices, ob.faces), WatertightConfig(backend="voxel"),
+           float(np.prod(BOX)))
     yield "bowl (tsdf)", Shape("bowl", bv, bf), WatertightConfig(backend="tsdf"), float(trimesh.Trimesh(bv, bf).volume)
     yield "two overlapping boxes", Shape("two", two.vertices, two.faces), WatertightConfig(), float(union)
     yield "triangle soup", Shape("soup", *soup()), WatertightConfig(), None
@@ -65,7 +66,8 @@ def _row(label: str, shape: Shape, cfg: WatertightConfig, exact: float | None) -
     try:
         r = make_watertight(shape, cfg)
     except WatertightError as exc:
-        return f"| {label} | rejected | {len(shape.faces)} | - | - | - | {time.process_time() - cpu:.2f} | {str(exc)[:60]} |"
+        cpu = time.process_time() - cpu
+        return f"| {label} | rejected | {len(shape.faces)} | - | - | - | {cpu:.2f} | {str(exc)[:60]} |"
     cpu = time.process_time() - cpu
     q = r.qa
     err = (q["volume_after"] / exact - 1) if exact else q.get("volume_drift", float("nan"))

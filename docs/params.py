@@ -242,8 +242,8 @@ UNITS: dict[str, str] = {
 #: Meanings of fields whose docstring entry is shared with other fields and says too little
 #: about each one alone (the docstring's text is used for every other field).
 MEANINGS: dict[str, str] = {
-    "EnvConfig.reward_scale": "Reward scale w·V(C): a successful placement of volume v earns `reward_scale * v / V(C)`, "
-                              "so an episode's return is `reward_scale` times its utility.",
+    "EnvConfig.reward_scale": "Reward scale w·V(C): a successful placement of volume v earns "
+                              "`reward_scale * v / V(C)`, so an episode's return is `reward_scale` times its utility.",
     "ScaleConfig.draw_low": "Lower end of the per-object draw of the largest extent, relative to the typical extent.",
     "ScaleConfig.draw_high": "Upper end of the per-object draw of the largest extent, relative to the typical extent.",
     "TrainConfig.steps": "Budget in environment steps, total over all resumes (none: no step limit).",
@@ -434,6 +434,8 @@ def _nested(cls: type, f: dataclasses.Field) -> bool:
 
 @dataclass(frozen=True)
 class Row:
+    """One row of a parameter table: a config field, its config path (and CLI flag), default, unit, meaning."""
+
     group: str
     field: str
     parameter: str
@@ -627,6 +629,10 @@ def write() -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Print the tables, ``--write`` them into docs/, or ``--check`` them.
+
+    ``--check`` exits 1 when a generated block is stale or a config field is in no block.
+    """
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--write", action="store_true", help="regenerate the blocks in docs/ in place")

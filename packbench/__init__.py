@@ -1,6 +1,8 @@
-"""packbench: simulation-ready packing datasets from raw meshes, and benchmarks of online,
-physically realizable 3D packing policies (after Zhao et al., "Learning Physically Realizable
-Skills for Online Packing of General 3D Shapes", ACM TOG 2023).
+"""packbench: simulation-ready packing datasets, and benchmarks of online 3D packing policies.
+
+From raw meshes to prepared datasets, and benchmarks of online, physically realizable packing
+policies (after Zhao et al., "Learning Physically Realizable Skills for Online Packing of General
+3D Shapes", ACM TOG 2023).
 
 Importing packbench is cheap: torch, pybullet, coacd and trimesh are imported only where used.
 It also registers the gymnasium environment ``packbench/Packing-v0``, so Gymnasium's own

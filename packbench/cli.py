@@ -1,5 +1,8 @@
-"""Command-line interface: a thin click group. Each command builds configs and calls the library;
-heavy modules are imported inside the commands so ``packbench --help`` is instant."""
+"""Command-line interface: a thin click group.
+
+Each command builds configs and calls the library; heavy modules are imported inside the
+commands so ``packbench --help`` is instant.
+"""
 
 from __future__ import annotations
 
@@ -8,8 +11,8 @@ from pathlib import Path
 
 import click
 
-from packbench.cli_util import checkpoint_arg as _checkpoint_arg
 from packbench.cli_util import SafeGroup, env_sets, fail, merge_flags, one_door, parse_sets, parse_size
+from packbench.cli_util import checkpoint_arg as _checkpoint_arg
 
 _POS_INT = click.IntRange(min=1)
 _NONNEG_INT = click.IntRange(min=0)
@@ -40,11 +43,13 @@ def main() -> None:
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 def prepare(name, sources, out, workers, limit, strict, sets, timeout, no_cache, no_progress, as_json):
-    """Build the dataset NAME (blockout, general, kitchen, abc) through the full pipeline:
-    watertight -> stable poses -> convex parts -> simulator check -> dedup -> points."""
-    from packbench.config import ConfigError
+    """Build the dataset NAME (blockout, general, kitchen, abc) through the full pipeline.
+
+    watertight -> stable poses -> convex parts -> simulator check -> dedup -> points.
+    """
     from packbench.build.catalog import get_recipe
     from packbench.build.prepare import PrepareError, prepare_dataset
+    from packbench.config import ConfigError
     from packbench.paths import datasets_root
     from packbench.registry import RegistryError
 
@@ -123,9 +128,11 @@ def datasets_info(name_or_path, as_json):
 @datasets.command("verify")
 @click.argument("name_or_path")
 def datasets_verify(name_or_path):
-    """Check a whole prepared build: file digests, every mesh/parts/points file parses with sane
-    shapes and finite values, poses are rigid, volumes match the meshes. One line per problem;
-    exit 0 when clean, 2 otherwise."""
+    """Check a whole prepared build; one line per problem, exit 0 when clean, 2 otherwise.
+
+    File digests, every mesh/parts/points file parses with sane shapes and finite values, poses
+    are rigid, volumes match the meshes.
+    """
     from packbench.datasets.verify import verify_dataset
 
     root, problems, n = verify_dataset(name_or_path)
@@ -303,8 +310,10 @@ def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, i
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Weights file (default: <data root>/tuned/surface-<dataset>.json, which eval then uses).")
 def tune(dataset, population, iterations, episodes, sim_mode, workers, seed, sets, out):
-    """Tune the surface evaluation (`surface-candidates`) for a dataset by the cross-entropy
-    method, on its training sequences only. Resumes an interrupted run."""
+    """Tune the surface evaluation (`surface-candidates`) for a dataset by the cross-entropy method.
+
+    Uses the dataset's training sequences only. Resumes an interrupted run.
+    """
     from packbench.bench.tune import TuneConfig, tune_surface
     from packbench.config import ConfigError
     from packbench.datasets.store import DatasetError
@@ -328,9 +337,8 @@ def report(run_dir):
     """Tables and PNG plots (utility distribution, utility vs objects, decision time) of a run."""
     import pandas as pd
 
-    from packbench.bench.report import format_table, write_report
-
     from packbench.bench.metrics import MetricsError, complete_sequences
+    from packbench.bench.report import format_table, write_report
 
     path = run_dir / "episodes.csv"
     if not path.exists():

@@ -35,8 +35,10 @@ def parse_sets(sets: tuple[str, ...] | list[str]) -> dict:
 
 
 def checkpoint_arg(ctx, param, value: str | None) -> str | None:
-    """Click callback: accept a checkpoint as its stem, ``.pt`` or ``.json``; refuse, naming the
-    file, one whose weights file is missing."""
+    """Click callback: accept a checkpoint as its stem, ``.pt`` or ``.json``.
+
+    One whose weights file is missing is refused, naming the file.
+    """
     if value is None:
         return None
     from packbench.learned.checkpoint import checkpoint_paths  # torch-free at import
@@ -139,6 +141,7 @@ class SafeGroup(click.Group):
     """
 
     def invoke(self, ctx):
+        """Run the command; an ``OSError`` naming a file or an errno becomes ``error: ...``, exit 2."""
         try:
             return super().invoke(ctx)
         except OSError as exc:

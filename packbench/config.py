@@ -58,9 +58,11 @@ def bounded(default: Any, lo: float | None = None, hi: float | None = None, *, l
 
 
 class RangeChecked:
-    """Mixin: every field declared with :func:`_range` is checked when the config is built,
-    so an impossible value (``dg=0``, ``buffer_size=-2``) is refused where it enters, whether
-    from the CLI, a recipe or Python, instead of producing a meaningless number later."""
+    """Mixin: every field declared with :func:`_range` is checked when the config is built.
+
+    An impossible value (``dg=0``, ``buffer_size=-2``) is thus refused where it enters, whether
+    from the CLI, a recipe or Python, instead of producing a meaningless number later.
+    """
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
@@ -117,7 +119,9 @@ class StableConfig(RangeChecked):
 
 @dataclass(frozen=True)
 class VerifyConfig(RangeChecked):
-    """Simulator check of each stable pose (docs/method/data-preparation.md#simulator-check): drop on a plane, must not topple.
+    """Simulator check of each stable pose: dropped on a plane, it must not topple.
+
+    The check is docs/method/data-preparation.md#simulator-check.
 
     Attributes:
         enabled: skip the check entirely when False (poses are then unverified).
@@ -285,6 +289,7 @@ class SourceConfig:
 
     @property
     def max_file_bytes(self) -> int:
+        """``max_file_mb`` in bytes."""
         return int(self.max_file_mb * 1e6)
 
 

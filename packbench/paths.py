@@ -15,12 +15,15 @@ def data_root() -> Path:
 
 
 def datasets_root() -> Path:
+    """Where prepared datasets live, one folder per dataset name: ``<data root>/datasets``."""
     return data_root() / "datasets"
 
 
 def relative_to_data_root(path: str | os.PathLike) -> str | None:
-    """``path`` as a POSIX path relative to the data root (what run folders record instead of
-    machine paths), or None when it lies outside the data root."""
+    """``path`` as a POSIX path relative to the data root, or None when it lies outside it.
+
+    Run folders record this instead of a machine's absolute path.
+    """
     # absolute, not resolved: a dataset linked into the data root counts as inside it
     try:
         return Path(os.path.abspath(Path(path).expanduser())).relative_to(os.path.abspath(data_root())).as_posix()
@@ -29,8 +32,12 @@ def relative_to_data_root(path: str | os.PathLike) -> str | None:
 
 
 def portable_path(path: str | os.PathLike) -> str:
-    """How a record names ``path`` without this machine's folders: ``<data root>/...`` inside the
-    data root, ``packbench/...`` inside the installed package, else the bare file name."""
+    """How a record names ``path`` without this machine's folders.
+
+    Returns:
+        ``<data root>/...`` inside the data root, ``packbench/...`` inside the installed package,
+        else the bare file name.
+    """
     rel = relative_to_data_root(path)
     if rel is not None:
         return f"<data root>/{rel}"

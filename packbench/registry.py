@@ -40,6 +40,7 @@ class Spec:
 
     @property
     def id(self) -> str:
+        """The registry id, ``"<name>-v<version>"`` (e.g. ``"blbf-v0"``)."""
         return f"{self.name}-v{self.version}"
 
     def load(self) -> Callable[..., Any]:
@@ -124,10 +125,12 @@ class Registry:
         return factory(**merged)
 
     def ids(self) -> list[str]:
+        """Every registered id (built-ins included), sorted."""
         self._builtins()
         return sorted(s.id for s in self._specs.values())
 
     def names(self) -> list[str]:
+        """Every registered name without its version, sorted and unique."""
         self._builtins()
         return sorted({s.name for s in self._specs.values()})
 

@@ -52,10 +52,10 @@ def check_method(method: Any, dataset: Any, n_sequences: int = 2, buffer: int = 
     Raises:
         AssertionError: naming the broken part of the contract.
     """
-    from packbench.env.episode import episode_seed
     from packbench.datasets.sequences import generate_sequences
     from packbench.datasets.store import PreparedDataset, load_dataset
     from packbench.env.core import PackingCore
+    from packbench.env.episode import episode_seed
     from packbench.env.factory import env_config_for, make_generator
 
     ds = dataset if isinstance(dataset, PreparedDataset) else load_dataset(dataset)

@@ -104,7 +104,8 @@ def test_docs__command_line_defaults_equal_the_dataclass_defaults(params, comman
             continue
         f = fields[name]
         want = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        assert defaults[param] == want, f"{command} {flag}: CLI default {defaults[param]!r}, {g.cls.__name__}.{name} {want!r}"
+        assert defaults[param] == want, \
+            f"{command} {flag}: CLI default {defaults[param]!r}, {g.cls.__name__}.{name} {want!r}"
         checked += 1
     assert checked >= 3
 

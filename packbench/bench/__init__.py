@@ -1,0 +1,1 @@
+"""Benchmarks: the runner (every method on the same sequences), metrics, reports, renders, tuning."""

@@ -17,9 +17,11 @@ __all__ = ["run_ray"]
 def run_ray(todo: list[tuple[Any, tuple]], on_result: Callable[[Any, Any], None], dataset: str,
             env_overrides: dict, address: str | None = None, n_actors: int | None = None, *,
             task_path: str, init_path: str) -> None:
-    """Run ``todo`` (``(key, args)`` of the task ``task_path``, ``"module:function"``) on Ray;
-    each actor runs ``init_path(dataset, env_overrides)`` once; ``on_result`` as in the local
-    backend (:func:`packbench._workers.run_tasks`)."""
+    """Run ``todo`` on Ray: ``(key, args)`` pairs of the task ``task_path`` (``"module:function"``).
+
+    Each actor runs ``init_path(dataset, env_overrides)`` once; ``on_result`` is called as in the
+    local backend (:func:`packbench._workers.run_tasks`).
+    """
     from packbench._optional import import_ray
 
     ray = import_ray()

@@ -59,6 +59,7 @@ class Recipe:
 
     @property
     def id(self) -> str:
+        """The registry id, ``"<name>-v<version>"`` (e.g. ``"blockout-v1"``)."""
         return f"{self.name}-v{self.version}"
 
     def prepare_config(self, extra: dict | None = None) -> PrepareConfig:
@@ -68,8 +69,10 @@ class Recipe:
 
 
 def _yaml(name: str) -> dict:
-    """The recipe file ``<name>.yaml``; a missing one is an error (an empty recipe would build
-    another dataset under the same name)."""
+    """The recipe file ``<name>.yaml``.
+
+    A missing one is an error: an empty recipe would build another dataset under the same name.
+    """
     path = recipes_dir() / f"{name}.yaml"
     if not path.is_file():
         raise ConfigError(f"{path}: recipe file missing; this packbench install is incomplete (reinstall it)")
@@ -199,8 +202,11 @@ def _scaled(shapes: list, k: float) -> list:
 
 
 def size_spread(shapes: list) -> float:
-    """How far a source's sizes spread: 90th / 10th percentile of the objects' largest extents,
-    taken on the logarithm (so one outlier barely moves it, and two objects 100x apart give 40x)."""
+    """How far a source's sizes spread: 90th / 10th percentile of the objects' largest extents.
+
+    The percentiles are taken on the logarithm, so one outlier barely moves it, and two objects
+    100x apart give 40x.
+    """
     ext = [float(np.ptp(np.asarray(s.vertices), axis=0).max()) for s in shapes if hasattr(s, "vertices")]
     logs = np.log([e for e in ext if e > 0 and math.isfinite(e)])
     if len(logs) == 0:
@@ -210,9 +216,12 @@ def size_spread(shapes: list) -> float:
 
 
 def _drawn_extent(seed: int, name: str, typical: float, cfg: PrepareConfig) -> float:
-    """Largest extent (m) of one object under ``per_object`` scaling: uniform in
-    ``[draw_low, draw_high] * typical``, capped at 90% of the bin's smallest side. Seeded by
-    ``seed`` and the name only, so an object's size does not depend on the others or --limit."""
+    """Largest extent (m) of one object under ``per_object`` scaling.
+
+    Uniform in ``[draw_low, draw_high] * typical``, capped at 90% of the bin's smallest side.
+    Seeded by ``seed`` and the name only, so an object's size does not depend on the others or
+    ``--limit``.
+    """
     rng = np.random.default_rng(int.from_bytes(hashlib.sha256(f"{seed}:scale:{name}".encode()).digest()[:8], "little"))
     return float(min(typical * rng.uniform(cfg.scale.draw_low, cfg.scale.draw_high), 0.9 * min(cfg.container.size)))
 
@@ -264,8 +273,10 @@ def scale_source(shapes: list, cfg: PrepareConfig, seed: int, where: str, sample
 
 
 def _read_folders(sources: list[Path], cfg: PrepareConfig, limit: int | None) -> list[tuple[Path, list]]:
-    """``(folder, items)`` for each ``--source`` folder; ``limit`` counts inputs over all of them,
-    in order, and files past it are not read."""
+    """``(folder, items)`` for each ``--source`` folder.
+
+    ``limit`` counts inputs over all of them, in order, and files past it are not read.
+    """
     import itertools
 
     from packbench.build import sources as src

@@ -1,4 +1,6 @@
-"""Convex decomposition of watertight meshes into collision hulls (docs/method/data-preparation.md#convex-decomposition).
+"""Convex decomposition of watertight meshes into collision hulls.
+
+The method is docs/method/data-preparation.md#convex-decomposition.
 
 One entry point, :func:`decompose`, picks the cheapest route that is right for a mesh:
 
@@ -276,7 +278,8 @@ def _check_mesh(vertices, faces, cfg: DecomposeConfig, name: str) -> tuple[np.nd
         if not mesh.is_watertight:  # duplicated vertices (STL-style) are fine once merged
             mesh = trimesh.Trimesh(v, f, process=True)
             if not mesh.is_watertight:
-                raise DecompositionError(name, "mesh is not watertight; run the watertight stage or set preprocess='on'")
+                raise DecompositionError(
+                    name, "mesh is not watertight; run the watertight stage or set preprocess='on'")
             v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
     return v, f, volume
 

@@ -86,6 +86,7 @@ class SurfaceDistance:
         self.tree = cKDTree(self.samples)
 
     def __call__(self, pts: np.ndarray) -> np.ndarray:
+        """(n,) distances in metres of the (n, 3) points ``pts`` to the nearest sample."""
         return self.tree.query(pts, workers=1)[0]
 
 
@@ -125,7 +126,8 @@ def reconstruct(v: np.ndarray, f: np.ndarray, h: float, cfg, method: str):
     """Closed manifold of the input's enclosed volume (module docstring).
 
     Args:
-        v: (V, 3) float64 vertices, metres; f: (F, 3) int64 faces.
+        v: (V, 3) float64 vertices, metres.
+        f: (F, 3) int64 faces.
         h: grid pitch, metres.
         cfg: :class:`packbench.config.WatertightConfig` (n_views, face_budget, max_input_faces).
         method: ``tsdf`` or ``voxel``.
@@ -154,7 +156,8 @@ def reconstruct(v: np.ndarray, f: np.ndarray, h: float, cfg, method: str):
         samples = [to_input.samples] + ([caps.samples] if caps else [])
         inside = _fill(np.concatenate(samples), lo, h, dims)
     if not inside.any():
-        raise EmptyReconstruction("reconstruction is empty: the input encloses no volume (triangle soup or open sheet?)")
+        raise EmptyReconstruction(
+            "reconstruction is empty: the input encloses no volume (triangle soup or open sheet?)")
     dist = None if method == "voxel" else (to_input if caps is None else _MinDistance(to_input, caps))
     man = None
     for k in (1, 2, 3, 4):  # coarser re-extraction when simplify cannot meet the budget
@@ -247,7 +250,8 @@ def _carve(v: np.ndarray, f: np.ndarray, lo: np.ndarray, h: float, dims: tuple[i
     gu, gv = ((a.reshape(-1, 1) - half) * h for a in np.meshgrid(np.arange(npx), np.arange(npx), indexing="ij"))
     # one contiguous float32 column per axis: three axpy's beat an (n,3)@(3,3) BLAS call here
     axes = [(a - c).astype(np.float32) for a, c in zip(_grid_axes(lo, h, dims), centre)]
-    xyz = [np.broadcast_to(a.reshape([-1 if i == j else 1 for j in range(3)]), dims).ravel() for i, a in enumerate(axes)]
+    xyz = [np.broadcast_to(a.reshape([-1 if i == j else 1 for j in range(3)]), dims).ravel()
+           for i, a in enumerate(axes)]
     alive = np.arange(xyz[0].size)
     corners = np.array(np.meshgrid(*zip(v.min(0), v.max(0)), indexing="ij")).reshape(3, -1).T - centre
     for d in _fibonacci(n_views):
@@ -264,7 +268,8 @@ def _carve(v: np.ndarray, f: np.ndarray, lo: np.ndarray, h: float, dims: tuple[i
         depth[np.flatnonzero(ray)[ir]] = np.einsum("ij,j->i", origins[ir] - loc, d)
         depth = depth.reshape(npx, npx)
         near = np.full_like(depth, -np.inf)  # min over each pixel's 2x2 block, once per view
-        near[:-1, :-1] = np.minimum(np.minimum(depth[:-1, :-1], depth[1:, :-1]), np.minimum(depth[:-1, 1:], depth[1:, 1:]))
+        near[:-1, :-1] = np.minimum(np.minimum(depth[:-1, :-1], depth[1:, :-1]),
+                                    np.minimum(depth[:-1, 1:], depth[1:, 1:]))
         u, w, z = (_dot(xyz, a) for a in (e1 / h, e2 / h, d))
         cell = (u + half).astype(np.int32) * npx + (w + half).astype(np.int32)
         free = radius - z < near.ravel()[cell] - 0.05 * h  # 0.05 h: points on the surface stay in
@@ -302,8 +307,11 @@ def _fill(samples: np.ndarray, lo: np.ndarray, h: float, dims: tuple[int, ...]) 
 
 
 def _field(inside: np.ndarray, lo: np.ndarray, h: float, dist) -> np.ndarray:
-    """Signed field, negative inside: ± ``dist(points)`` (metres) with the sign of ``inside``
-    where the sign changes, or, with ``dist=None``, the smoothed ±1 occupancy."""
+    """Signed field, negative inside.
+
+    ± ``dist(points)`` (metres) with the sign of ``inside`` where the sign changes, or, with
+    ``dist=None``, the smoothed ±1 occupancy.
+    """
     if dist is None:
         from scipy.ndimage import gaussian_filter
 

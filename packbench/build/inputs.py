@@ -33,8 +33,13 @@ _SAFE = re.compile(r"[^A-Za-z0-9_.\-]+")
 
 @dataclass(frozen=True)
 class Rejected:
-    """An input that yields no shape: ``name`` (as the shape would have been called), the
-    ``source`` provenance dict and a specific ``reason`` naming the problem."""
+    """An input that yields no shape, and why.
+
+    Attributes:
+        name: what the shape would have been called.
+        source: the provenance dict.
+        reason: the specific problem, one line.
+    """
 
     name: str
     source: dict
@@ -48,8 +53,10 @@ def make_shape(name: str, vertices: Any, faces: Any, provenance: dict, licence: 
 
     Args:
         name: filesystem-safe object id.
-        vertices: (n, 3) metres. faces: (m, 3) vertex indices.
-        provenance, licence: recorded on the shape.
+        vertices: (n, 3) metres.
+        faces: (m, 3) vertex indices.
+        provenance: where the mesh came from (recorded on the shape and on a rejection).
+        licence: recorded on the shape.
         **extra: further :class:`Shape` fields (``parts``, ``category``, ``scale``).
 
     Returns:
@@ -74,6 +81,11 @@ def make_shape(name: str, vertices: Any, faces: Any, provenance: dict, licence: 
 
 
 def safe_name(text: str) -> str:
+    """``text`` as a file name: runs of characters outside ``[A-Za-z0-9_.-]`` become ``_``.
+
+    Leading/trailing dots and underscores are dropped (no hidden files); an empty result is
+    ``"object"``.
+    """
     return _SAFE.sub("_", text).strip("._") or "object"
 
 
@@ -84,6 +96,11 @@ class Names:
         self.used: set[str] = set()
 
     def __call__(self, wanted: str, suffix: str = "") -> str:
+        """A new name for ``wanted``, made safe with :func:`safe_name` and reserved.
+
+        When it is taken, ``_<suffix>`` is tried first (e.g. the file type: ``mug`` and
+        ``mug_obj``), then ``_2``, ``_3``, ...
+        """
         name = safe_name(wanted)
         if name.lower() in self.used and suffix:
             name = f"{name}_{safe_name(suffix)}"
@@ -96,8 +113,11 @@ class Names:
 
 # --------------------------------------------------------------------------- files
 def readable(text: str | os.PathLike) -> str:
-    """``text`` as valid UTF-8: the bytes of a non-UTF-8 file name (which Python carries as lone
-    surrogates, PEP 383) become ``\\xNN`` escapes, so JSON and terminals get a readable form."""
+    r"""``text`` as valid UTF-8, so JSON and terminals get a readable form.
+
+    The bytes of a non-UTF-8 file name (which Python carries as lone surrogates, PEP 383) become
+    ``\xNN`` escapes.
+    """
     text = os.fspath(text)
     try:
         return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
@@ -106,8 +126,11 @@ def readable(text: str | os.PathLike) -> str:
 
 
 def file_provenance(path: Path, kind: str = "file") -> dict:
-    """Provenance of a source file: its path in readable form, plus ``path_bytes_hex`` (the exact
-    name bytes) when the name is not valid UTF-8, so the record stays faithful."""
+    """Provenance of a source file: its path in readable form.
+
+    Adds ``path_bytes_hex`` (the exact name bytes) when the name is not valid UTF-8, so the
+    record stays faithful.
+    """
     prov = {"kind": kind, "path": readable(path)}
     if prov["path"] != str(path):
         prov["path_bytes_hex"] = os.fsencode(path).hex()

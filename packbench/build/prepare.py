@@ -33,8 +33,8 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 import packbench
-from packbench._progress import progress_bar
 from packbench._io import atomic_save_npz, atomic_write_json, canonical_json
+from packbench._progress import progress_bar
 from packbench.build.inputs import safe_name
 from packbench.config import PrepareConfig, config_hash, from_dict, to_dict
 from packbench.types import PreparedObject, Shape, StablePose
@@ -161,8 +161,8 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
     import trimesh
 
     from packbench.build.decompose import decompose, decompose_with_timeout, use_source_parts
-    from packbench.datasets.meshio import write_mesh_obj, write_parts_obj
     from packbench.build.watertight import make_watertight
+    from packbench.datasets.meshio import write_mesh_obj, write_parts_obj
     from packbench.poses.dedup import dedup_poses
     from packbench.poses.stable import compute_stable_poses
     from packbench.poses.verify import keep_verified, verify_poses
@@ -335,8 +335,11 @@ def _folder_lock(out: Path) -> Iterator[None]:
 
 
 def _reusable_rejection(rec: dict | None, okey: str, workers: int, timeout_s: float) -> bool:
-    """A cached rejection stands unless its key changed or it was a time-out under a shorter
-    limit than this run's (an in-process run, ``workers=0``, has no limit)."""
+    """Whether a cached rejection stands.
+
+    It does unless its key changed or it was a time-out under a shorter limit than this run's (an
+    in-process run, ``workers=0``, has no limit).
+    """
     if not rec or rec.get("key") != okey or "record" not in rec:
         return False
     if rec.get("kind") != "timeout":
@@ -385,7 +388,8 @@ def _prepare_locked(shapes: Iterable[Any], out: Path, cfg: PrepareConfig, *, nam
             nm = f"{base}_{k}"
         seen.add(nm)
         if nm != item.name:
-            item = Shape(nm, item.vertices, item.faces, item.provenance, item.licence, item.parts, item.category, item.scale)
+            item = Shape(nm, item.vertices, item.faces, item.provenance, item.licence, item.parts, item.category,
+                         item.scale)
         order.append(nm)
         okey = keys[nm] = _key(shape_hash(item), chash, item.category, item.provenance, item.licence,
                                packbench.__version__)
@@ -460,8 +464,9 @@ def _with_digests(out: Path, rec: dict) -> dict:
 
 
 def _files_intact(out: Path, rec: dict, rec_path: Path) -> bool:
-    """Whether a finished-object record can be reused: its files exist and still have the digests
-    it recorded, so a re-run rebuilds an object whose file was truncated or edited.
+    """Whether a finished-object record can be reused: its files exist with the recorded digests.
+
+    A re-run therefore rebuilds an object whose file was truncated or edited.
 
     A record from before digests were recorded adopts those of the files as they are now and is
     rewritten with them, so upgrading an unchanged build recomputes nothing and a later change to

@@ -41,7 +41,7 @@ __all__ = [
 #: Licence of everything generated here (we author the geometry, so it is public domain).
 PROCEDURAL_LICENCE = "CC0-1.0"
 
-#: docs/method/datasets.md: BlockOut pieces as (x, y) cells of one layer of cubes, in the order of docs/method/datasets.md#blockout.
+#: BlockOut pieces as (x, y) cells of one layer of cubes, in the order of docs/method/datasets.md#blockout.
 BLOCKOUT_CELLS: dict[str, tuple[tuple[int, int], ...]] = {
     "monocube": ((0, 0),),
     "domino": ((0, 0), (1, 0)),

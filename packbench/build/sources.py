@@ -23,9 +23,21 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from packbench.build.inputs import (MESH_SUFFIXES, REASON_EMPTY, REASON_NAN, REASON_SHEET, URDF_SUFFIX, Names,
-                                    Rejected, SourceFileError, check_file_size, file_provenance, make_shape,
-                                    read_source_bytes, readable)
+from packbench.build.inputs import (
+    MESH_SUFFIXES,
+    REASON_EMPTY,
+    REASON_NAN,
+    REASON_SHEET,
+    URDF_SUFFIX,
+    Names,
+    Rejected,
+    SourceFileError,
+    check_file_size,
+    file_provenance,
+    make_shape,
+    read_source_bytes,
+    readable,
+)
 from packbench.build.urdf import RandomUrdfsSource, UrdfSource, referenced_meshes, urdf_items
 from packbench.types import Container, Shape
 
@@ -94,8 +106,10 @@ def _to_metres(unit: str) -> float:
 
 def _load_groups(path: Path, units: str | None,
                  max_bytes: int | None = None) -> list[tuple[str | None, np.ndarray, np.ndarray]]:
-    """Triangle groups of a file, in metres: one per top-level scene node for glTF/GLB (their
-    geometry with node transforms applied), one for every other format (all geometry).
+    """Triangle groups of a file, in metres.
+
+    One per top-level scene node for glTF/GLB (their geometry with node transforms applied), one
+    for every other format (all geometry).
 
     OFF goes through :func:`packbench.datasets.meshio.read_off` (trimesh's OFF loader fails on
     polygon faces); the rest through trimesh, fed the bytes and a readable file name (trimesh
@@ -184,8 +198,10 @@ class FolderSource:
                 "units": self.units or "m"}
 
     def paths(self) -> list[Path]:
-        """Mesh files, URDFs and broken links with those suffixes, sorted; minus the mesh files
-        that a URDF here references."""
+        """Mesh files, URDFs and broken links with those suffixes, sorted.
+
+        The mesh files that a URDF here references are left out (the URDF reads them).
+        """
         if self.root.is_file():
             return [self.root]
 
@@ -246,6 +262,7 @@ class ProceduralSource:
         self.name = getattr(generator_fn, "__name__", type(generator_fn).__name__)
 
     def describe(self) -> dict:
+        """The source's record for the manifest: generator name, specs and licence."""
         return {"kind": "procedural", "generator": self.name, "specs": self.specs, "licence": self.licence}
 
     def __iter__(self) -> Iterator[Shape | Rejected]:
@@ -255,7 +272,8 @@ class ProceduralSource:
                 out = self.fn(**spec)
                 shapes = [out] if isinstance(out, Shape) else list(out)
             except Exception as exc:  # noqa: BLE001 - generator failures are recorded, not raised
-                yield Rejected(f"{self.name}_{i}", prov, f"generator {self.name}({spec}) raised {type(exc).__name__}: {exc}")
+                why = f"generator {self.name}({spec}) raised {type(exc).__name__}: {exc}"
+                yield Rejected(f"{self.name}_{i}", prov, why)
                 continue
             for s in shapes:
                 licence = self.licence if s.licence == "unknown" else s.licence

@@ -20,8 +20,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from packbench.build.inputs import (REASON_EMPTY, Names, Rejected, SourceFileError, file_provenance, make_shape,
-                                    readable)
+from packbench.build.inputs import REASON_EMPTY, Names, Rejected, SourceFileError, file_provenance, make_shape, readable
 from packbench.types import Shape
 
 __all__ = ["UrdfSource", "RandomUrdfsSource", "PYBULLET_DATA_LICENCE", "UrdfPathError", "referenced_meshes",
@@ -57,8 +56,9 @@ def _confined(path: Path, filename: str, urdf: Path, root: Path | None) -> Path:
 
 
 def _resolve(filename: str, urdf: Path, root: Path | None = None) -> Path:
-    """A URDF mesh filename (relative, absolute, ``file://`` or ``package://pkg/...``) as a
-    path whose target lies inside ``root`` (None: anywhere).
+    """A URDF mesh filename as a path whose target lies inside ``root`` (None: anywhere).
+
+    The filename may be relative, absolute, ``file://`` or ``package://pkg/...``.
 
     Raises:
         UrdfPathError: the path escapes ``root``. FileNotFoundError: no such file.
@@ -85,8 +85,11 @@ def _mesh_filenames(urdf: Path) -> list[str]:
 
 
 def referenced_meshes(urdf: Path, root: Path | None) -> set[Path]:
-    """Resolved paths of the mesh files a URDF references inside ``root`` (those that resolve;
-    an unreadable URDF references none). A folder source leaves these files to the URDF."""
+    """Resolved paths of the mesh files a URDF references inside ``root``.
+
+    Only those that resolve; an unreadable URDF references none. A folder source leaves these
+    files to the URDF.
+    """
     out: set[Path] = set()
     try:
         filenames = _mesh_filenames(urdf)
@@ -101,8 +104,10 @@ def referenced_meshes(urdf: Path, root: Path | None) -> set[Path]:
 
 
 def _load_mesh(path: Path, max_bytes: int | None):
-    """A referenced mesh file as one trimesh (OFF through packbench's reader: trimesh's fails on
-    polygon faces); refused above ``max_bytes``."""
+    """A referenced mesh file as one trimesh; refused above ``max_bytes``.
+
+    OFF goes through packbench's reader: trimesh's fails on polygon faces.
+    """
     import trimesh
 
     from packbench.build.inputs import check_file_size, read_source_bytes
@@ -201,8 +206,11 @@ def _urdf_links(urdf: Path, root: Path | None = None,
 
 
 def _links_key(urdf: Path, root: Path | None, max_bytes: int | None) -> str:
-    """Cache key of a URDF's parsed links: its path and bytes, the confinement folder and size
-    limit, and the size/mtime of every file beside it and of every mesh it references."""
+    """Cache key of a URDF's parsed links.
+
+    Its path and bytes, the confinement folder and size limit, and the size/mtime of every file
+    beside it and of every mesh it references.
+    """
     import hashlib
 
     h = hashlib.sha256(f"{_LINKS_CACHE_FORMAT}:{urdf.resolve()}:{root}:{max_bytes}".encode())
@@ -220,8 +228,9 @@ def _links_key(urdf: Path, root: Path | None, max_bytes: int | None) -> str:
 
 def _cached_links(urdf: Path, root: Path | None = None,
                   max_bytes: int | None = None) -> list[tuple[str, list, list, dict, bool]]:
-    """:func:`_urdf_links` plus each link's "collision pieces are all convex" flag, through an
-    NPZ cache under ``<data root>/cache/urdf``.
+    """:func:`_urdf_links` plus each link's "collision pieces are all convex" flag, cached.
+
+    The cache is NPZ files under ``<data root>/cache/urdf``.
 
     Parsing and splitting the meshes of pybullet's 1000 random_urdfs with trimesh costs ~13 s;
     reading them back from the cache ~1 s, which is what keeps a cached ``prepare`` re-run fast.
@@ -229,9 +238,8 @@ def _cached_links(urdf: Path, root: Path | None = None,
     import json
 
     from packbench._io import atomic_save_npz
-    from packbench.paths import cache_root
-
     from packbench.build.inputs import check_file_size
+    from packbench.paths import cache_root
 
     check_file_size(urdf, max_bytes)
     path = cache_root() / "urdf" / f"{_links_key(urdf, root, max_bytes)}.npz"
@@ -267,10 +275,13 @@ def urdf_items(urdf: Path, stem: str, names: Names, licence: str, root: Path | N
     """The shapes (one per link with geometry) of one URDF, or a :class:`Rejected` for it.
 
     Args:
-        urdf: the file. stem: its object name (links append ``__<link>``). names: the source's
-            name allocator. licence: recorded on every shape.
+        urdf: the file.
+        stem: its object name (links append ``__<link>``).
+        names: the source's name allocator.
+        licence: recorded on every shape.
         root: every referenced mesh must lie inside this folder (None: anywhere).
-        extra: further provenance keys. max_bytes: size limit of each referenced mesh file.
+        extra: further provenance keys.
+        max_bytes: size limit of each referenced mesh file (None: no limit).
     """
     prov = {**file_provenance(urdf, "urdf"), **(extra or {})}
     try:
@@ -324,6 +335,7 @@ class UrdfSource:
         self.licence, self.prefix, self.extra = licence, name_prefix, dict(provenance or {})
 
     def describe(self) -> dict:
+        """The source's record for the manifest: the URDF paths (readable), licence and extra provenance."""
         return {"kind": "urdf", "paths": [readable(p) for p in self.paths], "licence": self.licence, **self.extra}
 
     def __iter__(self) -> Iterator[Shape | Rejected]:

@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from packbench.config import WatertightConfig
 from packbench.build import fusion
+from packbench.config import WatertightConfig
 from packbench.types import Shape
 
 __all__ = ["WatertightError", "WatertightResult", "make_watertight"]
@@ -87,7 +87,8 @@ def make_watertight(shape: Shape, cfg: WatertightConfig | None = None) -> Watert
     reason = _beyond_tolerance(qa, cfg)
     if reason:
         raise WatertightError(f"{shape.name}: {reason}")
-    return WatertightResult(np.ascontiguousarray(out[0], np.float64), np.ascontiguousarray(out[1], np.int64), method, qa)
+    vertices, faces = np.ascontiguousarray(out[0], np.float64), np.ascontiguousarray(out[1], np.int64)
+    return WatertightResult(vertices, faces, method, qa)
 
 
 def _route(shape: Shape, v: np.ndarray, f: np.ndarray, cleanup: dict, cfg: WatertightConfig):

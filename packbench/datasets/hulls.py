@@ -16,7 +16,7 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def convex_hull_of(points: np.ndarray):
-    """scipy ConvexHull of ``points``, or None when they span no volume (flat, too few)."""
+    """The SciPy ``ConvexHull`` of ``points``, or None when they span no volume (flat, too few)."""
     from scipy.spatial import ConvexHull, QhullError
 
     try:

@@ -140,6 +140,7 @@ class UniformGenerator(SequenceGenerator):
         return Item(obj.name, pose, _yaw(rng))
 
     def __call__(self, rng: np.random.Generator) -> ItemSequence:
+        """Draw items (object, pose, yaw) until the volume budget is spent; uses only ``rng``."""
         return ItemSequence(self.budget.draw(rng, self._pick, self._volume.__getitem__), dataset=self.dataset)
 
 
@@ -187,6 +188,7 @@ class CategoryGenerator(SequenceGenerator):
         return Item(obj.name, self._best_pose[obj.name], _yaw(rng))
 
     def __call__(self, rng: np.random.Generator) -> ItemSequence:
+        """Draw items (category, object, its most stable pose, yaw) until the volume budget is spent."""
         return ItemSequence(self.budget.draw(rng, self._pick, self._volume.__getitem__), dataset=self.dataset)
 
 
@@ -205,6 +207,7 @@ class FileGenerator(SequenceGenerator):
         self._next = 0
 
     def __call__(self, rng: np.random.Generator | None = None) -> ItemSequence:
+        """The file's next sequence, from the first again after the last; ``rng`` is not used."""
         seq = self.sequences[self._next % len(self.sequences)]
         self._next += 1
         return seq
@@ -246,8 +249,10 @@ def write_sequences(path: str | Path, sequences: Sequence[ItemSequence], meta: d
 
 
 def sequence_header(dataset, generator: str, seed: int, split: str) -> dict:
-    """Header of a generated set: what it was made from (including the dataset build's
-    ``content_hash``, which ``packbench eval --sequences`` checks) and how."""
+    """Header of a generated set: what it was made from, and how.
+
+    It includes the dataset build's ``content_hash``, which ``packbench eval --sequences`` checks.
+    """
     return {"dataset": dataset.name, "dataset_config_hash": dataset.config_hash,
             "dataset_content_hash": dataset.content_hash, "generator": generator, "seed": seed, "split": split}
 
@@ -295,7 +300,8 @@ def read_sequences(path: str | Path) -> tuple[list[ItemSequence], str, dict]:
         raise SequenceFileError(f"{path}: empty (no header line); regenerate it with `packbench sequences`")
     sha = sequences_sha256(seqs)
     if header.get("sha256") != sha:
-        raise SequenceFileError(f"{path}: content hash {sha[:12]}… differs from header {str(header.get('sha256'))[:12]}…")
+        raise SequenceFileError(
+            f"{path}: content hash {sha[:12]}… differs from header {str(header.get('sha256'))[:12]}…")
     return seqs, sha, header
 
 
@@ -316,7 +322,8 @@ def read_sequences_for(path: str | Path, ds) -> tuple[list[ItemSequence], str, d
         raise SequenceFileError(f"{path}: made from a {header.get('dataset')} build of content hash "
                                 f"{made_from}, but {ds.root} has content hash {ds.content_hash} (its objects, "
                                 f"poses or files differ, so the (object, pose) references may point elsewhere); "
-                                f"regenerate the set with `packbench sequences` or evaluate on the dataset it came from")
+                                f"regenerate the set with `packbench sequences` "
+                                f"or evaluate on the dataset it came from")
     return seqs, sha, header
 
 

@@ -70,8 +70,11 @@ FILE_ROLES = ("mesh", "parts", "points")
 
 
 class DatasetError(ValueError):
-    """A dataset folder or manifest is missing, malformed, of another schema version, or its
-    manifest entries or files differ from what ``packbench prepare`` recorded."""
+    """A dataset folder or manifest is missing, malformed, or differs from what was prepared.
+
+    Raised for another schema version too, and when manifest entries or files differ from what
+    ``packbench prepare`` recorded.
+    """
 
 
 def _sha256_file(path: Path) -> str:
@@ -118,8 +121,10 @@ def manifest_content_hash(manifest: dict) -> str:
 
 
 def rebuild_hint(root: Path, manifest: dict) -> str:
-    """The ``packbench prepare`` command that rebuilds the dataset in ``root`` (unchanged objects
-    are reused from its work folder, so an intact build only gets a new manifest)."""
+    """The ``packbench prepare`` command that rebuilds the dataset in ``root``.
+
+    Unchanged objects are reused from its work folder, so an intact build only gets a new manifest.
+    """
     name = manifest.get("name") or Path(root).name.rsplit("-v", 1)[0]
     src = "".join(f" --source {s['path']}" for s in manifest.get("sources") or []
                   if isinstance(s, dict) and s.get("kind") == "folder" and s.get("path"))
@@ -127,6 +132,11 @@ def rebuild_hint(root: Path, manifest: dict) -> str:
 
 
 def pose_to_entry(p: StablePose) -> dict:
+    """Serialise a :class:`StablePose` to its manifest entry (plain JSON data).
+
+    The transform and probability are rounded to 12 decimals, the evidence's distances and
+    angles to 9 and its settle time to 6; ``knife_edge`` is written only when true.
+    """
     e = p.evidence
     extra = {"knife_edge": True} if p.knife_edge else {}  # absent (False) for every other pose
     return extra | {
@@ -146,6 +156,7 @@ def pose_to_entry(p: StablePose) -> dict:
 
 
 def pose_from_entry(d: dict) -> StablePose:
+    """Parse a manifest pose entry (see :func:`pose_to_entry`); ``transform`` is (4, 4), metres."""
     ev = d.get("evidence")
     evidence = None if ev is None else PoseEvidence(**ev)
     return StablePose(
@@ -211,20 +222,25 @@ class PreparedDataset:
 
     @property
     def name(self) -> str:
+        """The dataset's name from the manifest (the folder name when the manifest has none)."""
         return str(self.manifest.get("name", self.root.name))
 
     @property
     def container(self) -> Container:
+        """The bin the dataset was prepared for (inner size, metres)."""
         return Container.from_list(self.manifest["container_m"])
 
     @property
     def config_hash(self) -> str:
+        """SHA-256 (16 hex) of the resolved prepare config the dataset was built with, as recorded."""
         return str(self.manifest["config_hash"])
 
     @property
     def content_hash(self) -> str:
-        """The recorded SHA-256 (16 hex) of what sequences and episodes depend on (see
-        :func:`manifest_content_hash`); :func:`load_dataset` checked it against the entries."""
+        """The recorded SHA-256 (16 hex) of what sequences and episodes depend on.
+
+        See :func:`manifest_content_hash`; :func:`load_dataset` checked it against the entries.
+        """
         return str(self.manifest["content_hash"])
 
     @property
@@ -242,15 +258,18 @@ class PreparedDataset:
         return {o.name: i for i, o in enumerate(self.objects)}
 
     def object(self, name: str) -> PreparedObject:
+        """The object called ``name``; an unknown name raises :class:`DatasetError`."""
         try:
             return self.objects[self._index[name]]
         except KeyError:
             raise DatasetError(f"{self.root}: no object named {name!r}") from None
 
     def index_of(self, name: str) -> int:
+        """Position of the object ``name`` in :attr:`objects` (manifest order); ``KeyError`` if unknown."""
         return self._index[name]
 
     def path(self, relative: str) -> Path:
+        """A file of the dataset: ``relative`` (as the manifest records it) under :attr:`root`."""
         return self.root / relative
 
     def load_points(self, name: str) -> np.ndarray:
@@ -272,6 +291,7 @@ class PreparedDataset:
 
     @property
     def n_poses(self) -> int:
+        """Total number of stable poses over all objects."""
         return sum(len(o.poses) for o in self.objects)
 
     def summary(self) -> dict:

@@ -129,8 +129,11 @@ def _read_obj(path: Path, reader, out: list[str]):
 
 
 def _check_mesh(path: Path, name: str, e: dict, volume: float, out: list[str]):
-    """The visual mesh: parses, closed outward solid whose volume, extents and centre of mass
-    match the entry. Returns ``(vertices, faces)`` or None when unusable."""
+    """Check the visual mesh; ``(vertices, faces)``, or None when unusable.
+
+    It must parse and be a closed outward solid whose volume, extents and centre of mass match
+    the entry.
+    """
     from packbench.datasets.hulls import signed_volume
     from packbench.datasets.meshio import read_mesh_obj
 

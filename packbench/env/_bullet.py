@@ -127,7 +127,8 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
     per hull, which PyBullet loads as a compound of convex hulls (scaled by ``scale``).
 
     Args:
-        p: the pybullet module; cid: its client id.
+        p: the pybullet module.
+        cid: its client id.
         parts: ``[(vertices (n, 3) metres, faces), ...]`` in the mesh frame, or a parts OBJ path.
         volume: object volume, m^3; mass = density * volume (the parts only shape the inertia).
         density: kg/m^3.

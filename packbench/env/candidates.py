@@ -143,14 +143,16 @@ def _check_inputs(H: np.ndarray, maps: list[ObjectMaps], thetas: np.ndarray, cfg
         raise ValueError(f"candidates: heightmap must be (nx, ny), got shape {H.shape}")
     expect = cfg.container.grid_shape(cfg.dh)
     if tuple(H.shape) != tuple(expect):
-        raise ValueError(f"candidates: heightmap shape {H.shape} does not match the container grid {expect} at dh={cfg.dh}")
+        raise ValueError(
+            f"candidates: heightmap shape {H.shape} does not match the container grid {expect} at dh={cfg.dh}")
     if len(maps) != len(thetas) or len(maps) == 0:
         raise ValueError(f"candidates: need one ObjectMaps per rotation, got {len(maps)} maps for {len(thetas)} angles")
     for r, m in enumerate(maps):
         if abs(m.dh - cfg.dh) > 1e-12:
             raise ValueError(f"candidates: maps of rotation {r} were made at dh={m.dh}, config has dh={cfg.dh}")
         if abs(m.theta - float(thetas[r])) > 1e-9:
-            raise ValueError(f"candidates: maps of rotation {r} were made at theta={m.theta:.6f}, not {float(thetas[r]):.6f}")
+            raise ValueError(
+                f"candidates: maps of rotation {r} were made at theta={m.theta:.6f}, not {float(thetas[r]):.6f}")
 
 
 def _rotation_grids(H: np.ndarray, maps: list[ObjectMaps], cfg: EnvConfig):

@@ -23,8 +23,11 @@ def env_config_for(dataset: PreparedDataset, overrides: dict | None = None) -> E
 
 
 def make_generator(dataset: PreparedDataset, name: str | None = None, **kwargs) -> tuple[SequenceGenerator, str]:
-    """The dataset's sequence generator: ``uniform`` or ``category`` (default: category when
-    every object has a category, as Kitchen does; uniform otherwise). Returns (generator, id)."""
+    """The dataset's sequence generator and its id, ``(generator, id)``.
+
+    ``uniform`` or ``category`` (default: category when every object has a category, as Kitchen
+    does; uniform otherwise).
+    """
     if name is None:
         name = "category" if dataset.objects and all(o.category for o in dataset.objects) else "uniform"
     common = dict(container=dataset.container, dataset=dataset.name, **kwargs)

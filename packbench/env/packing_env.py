@@ -72,7 +72,8 @@ class PackingEnv(gym.Env):
             "points": spaces.Box(-np.inf, np.inf, lead + (cfg.n_points, 3), np.float32),
             "candidates": spaces.Box(
                 np.zeros(lead + (cfg.n_candidates, 4), np.float32),
-                np.broadcast_to(np.array([2 * np.pi, *cfg.container.size], np.float32), lead + (cfg.n_candidates, 4)).copy(),
+                np.broadcast_to(np.array([2 * np.pi, *cfg.container.size], np.float32),
+                                lead + (cfg.n_candidates, 4)).copy(),
                 dtype=np.float32,
             ),
             "mask": spaces.MultiBinary(lead + (cfg.n_candidates,)),
@@ -82,14 +83,21 @@ class PackingEnv(gym.Env):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Start an episode (Gymnasium API).
+        """Start an episode (Gymnasium API): an empty bin and the first object(s) of a sequence.
 
         Args:
-            seed: seeds the env's generator (the sequence when none is given, point sampling).
+            seed: seeds ``np_random``, which draws the sequence (when none is given) and the
+                seed of the episode's point resampling and noise.
             options: ``{"sequence": ItemSequence}`` to play a given sequence instead of drawing one.
 
         Returns:
-            ``(observation dict, info)``.
+            ``(obs, info)``. ``obs`` is the ``Dict`` of the module docstring: the empty bin's
+            heightmap (zeros), the canonical cloud(s) of the buffered object(s) and their
+            candidates and mask. ``info`` holds ``utility`` (0.0), ``n_packed`` (0), ``sim_mode``
+            and ``timings`` (``candidate_seconds``); no ``placement`` or ``reason`` yet.
+
+        Raises:
+            TypeError: ``options["sequence"]`` is not an :class:`ItemSequence`.
         """
         super().reset(seed=seed)
         seq = (options or {}).get("sequence")
@@ -102,15 +110,35 @@ class PackingEnv(gym.Env):
         return self._pack(self._obs), self._info(None)
 
     def step(self, action):
-        """Commit one candidate (Gymnasium API).
+        """Place one object at one candidate, simulate it to rest, observe the next decision (Gymnasium API).
 
         Args:
-            action: the candidate row (K = 1), or ``(slot, row)`` with a buffer.
+            action: the candidate row (K = 1), or ``(slot, row)`` with a buffer of K > 1. A row
+                whose mask is 0 ends the episode (reason ``no_candidate``), it is not clipped.
 
         Returns:
-            ``(observation, reward, terminated, truncated, info)``; ``reward`` is
-            ``reward_scale * volume / V(C)`` for a successful placement, 0 on failure;
-            ``truncated`` is always False (episodes end by the packing rules only).
+            ``(obs, reward, terminated, truncated, info)``:
+
+            * ``obs``: the next decision's ``Dict``; after termination the last one with an
+              all-zero mask.
+            * ``reward``: ``reward_scale * v / V(C)`` for a successful placement of an object of
+              volume ``v`` (m^3) in a bin of volume ``V(C)``, so an episode's return is
+              ``reward_scale`` times its utility; 0 for a failed one. Under ``fallout="discard"``
+              the volume of objects knocked out of the bin is subtracted (the reward can be
+              negative).
+            * ``terminated``: the episode is over; ``info["reason"]`` says why: ``sequence_end``
+              (every object placed), ``no_candidate`` (the action was not a valid row, or no
+              buffered object has a valid candidate left), ``out_of_bounds`` (an object rests
+              outside the bin; ``fallout="end"``) or ``unstable`` (the simulation blew up: a
+              speed or energy limit, or NaN).
+            * ``truncated``: always False; episodes end by the packing rules only.
+            * ``info``: ``utility`` (packed volume / V(C)), ``n_packed``, ``sim_mode``, ``timings``
+              (``candidate_seconds``, ``physics_seconds``), ``placement`` (the committed
+              :class:`~packbench.types.Placement`, None for an invalid row) and ``reason``
+              (``""`` while the episode runs).
+
+        Raises:
+            RuntimeError: called before :meth:`reset` or after the episode ended.
         """
         if self._obs is None:
             raise RuntimeError("PackingEnv.step before reset")
@@ -128,11 +156,13 @@ class PackingEnv(gym.Env):
         return obs, float(outcome.reward), bool(outcome.terminated), False, self._info(outcome)
 
     def render(self):
+        """A (240, 320, 3) uint8 image of the bin in ``rgb_array`` mode; None without a render mode."""
         if self.render_mode == "rgb_array":
             return self.core.sim.render()
         return None
 
     def close(self):
+        """Disconnect the simulator; the env cannot be used afterwards."""
         self.core.close()
 
     # ------------------------------------------------------------------ helpers
@@ -185,9 +215,11 @@ class Timings:
         self._values[key] = value
 
     def get(self, key: str, default: float | None = None) -> float | None:
+        """The measurement ``key`` in seconds, or ``default`` when it was not taken."""
         return self._values.get(key, default)
 
     def as_dict(self) -> dict:
+        """A plain ``{name: seconds}`` copy (for logs and JSON)."""
         return dict(self._values)
 
     def __repr__(self) -> str:

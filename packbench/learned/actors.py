@@ -1,5 +1,7 @@
-"""Asynchronous acting for Rainbow training (docs/method/policies.md): environment workers, a batched-inference
-actor with a slow-worker watchdog, shared weights, and the actor process.
+"""Asynchronous acting for Rainbow training (docs/method/policies.md).
+
+Environment workers, a batched-inference actor with a slow-worker watchdog, shared weights, and
+the actor process.
 
 Topology (``packbench train --workers W``, W >= 1)::
 
@@ -69,6 +71,11 @@ class CloudProvider:
         return self._clouds[key]
 
     def __call__(self, keys: np.ndarray) -> np.ndarray:
+        """(B, n, 3) float32 clouds for (B, 3) int keys ``(object index, pose index, 0)``.
+
+        The first min(6, n) points of each cloud are the per-axis extremes; the rest are drawn
+        from the other stored points with this provider's generator.
+        """
         keys = np.asarray(keys, np.int64).reshape(-1, KEY_SIZE)
         out = np.empty((len(keys), self.n, 3), np.float32)
         for b, (obj, pose, _) in enumerate(keys):
@@ -96,6 +103,11 @@ class SharedWeights:
         self.lock = ctx.Lock()
 
     def publish(self, state_dict: dict) -> int:
+        """Copy ``state_dict`` (same keys and shapes as at construction) into shared memory.
+
+        Returns:
+            the new version, one more than before; actors holding an older one will pull.
+        """
         with self.lock:
             for k, v in state_dict.items():
                 self.tensors[k].copy_(v.detach())
@@ -296,6 +308,7 @@ class Actor:
         return rows
 
     def close(self) -> None:
+        """Close every environment handle, best effort (a dead worker has nothing to release)."""
         for slot in self.slots:
             try:
                 slot.handle.close()

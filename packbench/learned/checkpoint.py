@@ -1,5 +1,7 @@
-"""Checkpoints: ``<path>.pt`` (a ``state_dict``, tensors and plain numbers only) plus
-``<path>.json`` (config, step counters, versions, the weights' SHA-256), both written atomically.
+"""Checkpoints: ``<path>.pt`` plus ``<path>.json``, both written atomically.
+
+The ``.pt`` holds a ``state_dict`` (tensors and plain numbers only), the ``.json`` the config, step
+counters, versions and the weights' SHA-256.
 
 Loading uses ``torch.load(weights_only=True)``, so a checkpoint can never execute code, and the
 saved config is compared with the config of the environment it is about to be used in: a
@@ -150,9 +152,11 @@ def _same(a: Any, b: Any) -> bool:
 
 
 def config_differences(saved: dict, expected: dict, prefix: str = "") -> list[tuple[str, Any, Any]]:
-    """``(dotted key, saved value, expected value)`` for every key of ``expected`` that
-    ``saved`` lacks or holds differently (floats compared to 1e-9 relative). Keys only in
-    ``saved`` are ignored: the caller states what must match."""
+    """``(dotted key, saved value, expected value)`` for every key where ``saved`` differs from ``expected``.
+
+    A key of ``expected`` that ``saved`` lacks counts as different; floats are compared to 1e-9
+    relative. Keys only in ``saved`` are ignored: the caller states what must match.
+    """
     diffs: list[tuple[str, Any, Any]] = []
     for key, exp in expected.items():
         full = f"{prefix}.{key}" if prefix else str(key)

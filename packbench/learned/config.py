@@ -103,7 +103,8 @@ class TrainConfig:
             raise ConfigError("TrainConfig: need workers >= 0, sync_envs >= 1 and replay_ratio > 0")
         for key in ("sim_mode", "eval_sim_mode"):
             if getattr(self, key) not in ("full", "partial", "kinematic"):
-                raise ConfigError(f"TrainConfig.{key}: unknown mode {getattr(self, key)!r}; known: full, partial, kinematic")
+                raise ConfigError(
+                    f"TrainConfig.{key}: unknown mode {getattr(self, key)!r}; known: full, partial, kinematic")
         if isinstance(self.env.get("sim"), dict) and "mode" in self.env["sim"]:
             raise ConfigError("TrainConfig.env.sim.mode: the training physics is set by sim_mode (--sim-mode) and "
                               "the validation physics by eval_sim_mode; env.sim.mode is not a third door")
@@ -115,4 +116,5 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "TrainConfig":
+        """Build from a (possibly partial) dict, e.g. a run's ``config.json``; unknown keys are an error."""
         return from_dict(cls, data, "TrainConfig")

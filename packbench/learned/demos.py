@@ -1,5 +1,7 @@
-"""Learning from demonstrations (DQfD, Hester et al. 2018) for the placement policy: the
-large-margin loss over candidate Q values and the test for rows that repeat the expert's placement.
+"""Learning from demonstrations (DQfD, Hester et al. 2018) for the placement policy.
+
+The large-margin loss over candidate Q values and the test for rows that repeat the expert's
+placement.
 
 A heuristic teacher (``TrainConfig.teacher``, an ``*-candidates`` method) plays the first
 ``demo_steps`` steps of a run; its choices fill a permanent demonstration buffer on which
@@ -16,7 +18,8 @@ def margin_loss(q, mask, expert, margin: float, same=None):
 
     Args:
         q: (B, N) Q values, ``-inf`` on masked rows.
-        mask: (B, N) bool valid rows; expert: (B,) int64 demonstrated rows (valid).
+        mask: (B, N) bool valid rows.
+        expert: (B,) int64 demonstrated rows (valid).
         margin: the margin m, in return units.
         same: optional (B, N) bool, rows that place the object exactly like the expert's row
             (see :func:`equivalent_rows`); they are left out of the max, because no Q can
@@ -47,8 +50,11 @@ def equivalent_rows(candidates, mask, points, expert, tol: float = 1e-3):
     margin, not confused: the TD loss still tells them apart.)
 
     Args:
-        candidates: (B, N, 4) rows (θ, lx, ly, lz); mask: (B, N) bool; points: (B, P, 3)
-            canonical clouds (their extents give the footprint); expert: (B,) rows.
+        candidates: (B, N, 4) rows (θ, lx, ly, lz).
+        mask: (B, N) bool valid rows.
+        points: (B, P, 3) canonical clouds (their extents give the footprint).
+        expert: (B,) int64 demonstrated rows.
+        tol: agreement tolerance, metres.
     """
     import torch
 

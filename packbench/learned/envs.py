@@ -1,5 +1,7 @@
-"""Training environments for the Rainbow actor (docs/method/policies.md): one :class:`EnvWorker` per stream and
-the handles that run it in the actor's process, in a ``spawn`` child or as a Ray actor.
+"""Training environments for the Rainbow actor (docs/method/policies.md).
+
+One :class:`EnvWorker` per stream and the handles that run it in the actor's process, in a
+``spawn`` child or as a Ray actor.
 
 An :class:`EnvWorker` plays *train* sequences on a :class:`~packbench.env.core.PackingCore`
 (partial simulation by default) and answers ``reset`` / ``step`` with an :class:`EnvReply`: the
@@ -163,6 +165,7 @@ class EnvWorker:
                 "key": np.array([self.ds.index_of(item.object), item.pose, 0], np.int32)}
 
     def close(self) -> None:
+        """Disconnect the simulator."""
         self.core.close()
 
 
@@ -196,17 +199,26 @@ class LocalEnv:
         self.sent = 0.0
 
     def submit(self, msg: tuple) -> None:
+        """Send one request: ``("reset", index, use_teacher)`` or ``("step", row)``.
+
+        Every handle answers one request at a time: submit, wait for :meth:`ready`, then
+        :meth:`take` the :class:`EnvReply`. ``sent`` records the monotonic time of the request
+        (the actor's watchdog measures slow workers by it). Here the request runs at once.
+        """
         self.sent = time.monotonic()
         self._reply = self.env.reset(msg[1], msg[2]) if msg[0] == "reset" else self.env.step(msg[1])
 
     def ready(self) -> bool:
+        """Whether the reply to the last request can be taken without waiting."""
         return self._reply is not None
 
     def take(self) -> EnvReply:
+        """The reply to the last request (call once per :meth:`submit`, after :meth:`ready`)."""
         reply, self._reply = self._reply, None
         return reply
 
     def close(self) -> None:
+        """Close the worker's simulator."""
         self.env.close()
 
 
@@ -222,16 +234,20 @@ class ProcessEnv:
         self.stream, self.sent = int(args[3]), 0.0
 
     def submit(self, msg: tuple) -> None:
+        """Send a request to the child (protocol as :meth:`LocalEnv.submit`)."""
         self.sent = time.monotonic()
         self.conn.send(msg)
 
     def ready(self) -> bool:
+        """Whether the child's reply has arrived."""
         return self.conn.poll()
 
     def take(self) -> EnvReply:
+        """The child's reply (blocks until it arrives)."""
         return self.conn.recv()
 
     def close(self) -> None:
+        """Ask the child to stop, kill it if it has not within 2 s, and close the pipe."""
         try:
             if self.proc.is_alive():
                 self.conn.send(None)
@@ -257,17 +273,21 @@ class RayEnv:
         self.stream, self.sent, self.ref = int(args[3]), 0.0, None
 
     def submit(self, msg: tuple) -> None:
+        """Send a request to the Ray actor (protocol as :meth:`LocalEnv.submit`)."""
         self.sent = time.monotonic()
         self.ref = self.actor.reset.remote(msg[1], msg[2]) if msg[0] == "reset" else self.actor.step.remote(msg[1])
 
     def ready(self) -> bool:
+        """Whether the actor's reply is ready."""
         return bool(self.ray.wait([self.ref], timeout=0)[0])
 
     def take(self) -> EnvReply:
+        """The actor's reply (blocks until it is ready)."""
         ref, self.ref = self.ref, None
         return self.ray.get(ref)
 
     def close(self) -> None:
+        """Kill the Ray actor."""
         self.ray.kill(self.actor)
 
 

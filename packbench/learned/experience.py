@@ -1,6 +1,8 @@
-"""Where the trainer's experience and metrics go: the synchronous and asynchronous experience
-sources (:class:`SyncSource` acts in the learner's process, :class:`AsyncSource` drives the actor
-process of :mod:`packbench.learned.actors`) and the run's ``metrics.csv`` / TensorBoard log.
+"""Where the trainer's experience and metrics go.
+
+The synchronous and asynchronous experience sources (:class:`SyncSource` acts in the learner's
+process, :class:`AsyncSource` drives the actor process of :mod:`packbench.learned.actors`) and the
+run's ``metrics.csv`` / TensorBoard log.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ __all__ = ["MetricsLog", "SyncSource", "AsyncSource", "fmt"]
 
 
 def fmt(v: float | None) -> str:
+    """A metric for the progress line: four decimals, ``-`` when not measured yet."""
     return "-" if v is None else f"{v:.4f}"
 
 
@@ -36,6 +39,10 @@ class MetricsLog:
             self.tb = None
 
     def write(self, row: dict) -> None:
+        """Append one row (missing columns empty, extra keys ignored) and fsync it.
+
+        Numeric values also go to TensorBoard, at step ``row["env_steps"]``.
+        """
         new = not self.path.exists()
         with open(self.path, "a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=self.COLUMNS, extrasaction="ignore")
@@ -50,6 +57,7 @@ class MetricsLog:
                     self.tb.add_scalar(k, v, int(row["env_steps"]))
 
     def close(self) -> None:
+        """Flush and close the TensorBoard writer (the CSV is closed after every row)."""
         if self.tb is not None:
             self.tb.close()
 
@@ -64,9 +72,15 @@ class SyncSource:
         self.actor = Actor(spec, net=net)
 
     def set(self, teacher_prob: float, allowed_steps: int) -> None:
+        """Set the probability that a new episode is the teacher's.
+
+        ``allowed_steps`` is not needed here: the learner calls :meth:`poll` only when no
+        update is due, which keeps the replay ratio by itself.
+        """
         self.actor.teacher_prob = teacher_prob
 
     def poll(self, timeout: float) -> list[dict]:
+        """Run one actor round and return it as one message (the format of :meth:`AsyncSource.poll`)."""
         a = self.actor
         t, e = a.round()
         return [{"transitions": t, "episodes": e, "next_index": a.next_index, "next_stream": a.next_stream,
@@ -76,6 +90,7 @@ class SyncSource:
         """Nothing to do: the actor acts with the learner's online network itself."""
 
     def close(self) -> None:
+        """Close the actor's environments."""
         self.actor.close()
 
 
@@ -98,10 +113,25 @@ class AsyncSource:
         self.proc.start()
 
     def set(self, teacher_prob: float, allowed_steps: int) -> None:
+        """Share the teacher probability and the env-step budget with the actor process.
+
+        Args:
+            teacher_prob: probability that a new episode is played by the teacher.
+            allowed_steps: environment steps the run may have taken in total; steps taken before
+                a resume (``base_steps``) are subtracted, since the actor counts from zero.
+        """
         self.teacher_prob.value = float(teacher_prob)
         self.budget.value = int(max(0, allowed_steps - self.base))
 
     def poll(self, timeout: float) -> list[dict]:
+        """Up to 64 actor messages, waiting up to ``timeout`` seconds for the first.
+
+        Each message is ``{"transitions", "episodes", "next_index", "next_stream", "counters",
+        "weights_version"}``. An empty list means nothing arrived in time.
+
+        Raises:
+            RuntimeError: the actor process has died.
+        """
         import queue
 
         out = []
@@ -116,9 +146,11 @@ class AsyncSource:
         return out
 
     def publish(self, learner) -> None:
+        """Publish the learner's online network to the actor (it pulls at its next round)."""
         self.shared.publish(learner.online.state_dict())
 
     def close(self) -> None:
+        """Stop the actor process: signal, drain the queue up to 15 s, then kill."""
         import queue
 
         self.stop.set()

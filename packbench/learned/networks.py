@@ -1,5 +1,6 @@
-"""The candidate-Q network of the placement policy (docs/method/policies.md): CNN + PointNet + candidate MLP,
-with a dueling, distributional (C51), noisy head.
+"""The candidate-Q network of the placement policy (docs/method/policies.md).
+
+CNN + PointNet + candidate MLP, with a dueling, distributional (C51), noisy head.
 
 Inputs (one batch of observations, all ``float32`` unless noted)::
 
@@ -172,6 +173,11 @@ class NoisyLinear(nn.Module):
             self.eps_out.copy_(self._f(torch.randn(self.out_features, generator=gen)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., in) -> (..., out); the mean weights in eval mode, the noisy ones in train mode.
+
+        The noise is the one last drawn by :meth:`reset_noise`, so repeated calls between two
+        draws use the same noisy weights.
+        """
         if not self.training:
             return F.linear(x, self.weight_mu, self.bias_mu)
         # Materialise the noisy (out, in) weight once: it is far smaller than the per-candidate
@@ -317,8 +323,10 @@ class CandidateQNet(nn.Module):
         j1 = torch.maximum((geom[..., 8] * ny).round().long().clamp(max=ny), j0 + 1)
 
         def mean(a0, a1, c0, c1):
-            """Mean height over cells [a0, a1) x [c0, c1) (bounds clamped into the map; an
-            empty rectangle, i.e. beyond a wall, gives the wall height sz)."""
+            """Mean height over cells [a0, a1) x [c0, c1), bounds clamped into the map.
+
+            An empty rectangle, i.e. beyond a wall, gives the wall height sz.
+            """
             a0, a1, c0, c1 = a0.clamp(0, nx), a1.clamp(0, nx), c0.clamp(0, ny), c1.clamp(0, ny)
             g = lambda i, j: sat.gather(1, i * (ny + 1) + j)  # noqa: E731
             total = g(a1, c1) - g(a0, c1) - g(a1, c0) + g(a0, c0)
@@ -383,9 +391,10 @@ class CandidateQNet(nn.Module):
 
 
 def widen_state_dict(state: dict, net: nn.Module) -> dict:
-    """``state`` (a :class:`CandidateQNet` state dict) fitted to ``net`` where ``net`` takes more
-    per-candidate inputs: the extra input columns of its first candidate layer are zero, so the
-    widened network computes exactly what the saved one did until training uses them.
+    """``state`` (a :class:`CandidateQNet` state dict) fitted to a ``net`` with more per-candidate inputs.
+
+    The extra input columns of its first candidate layer are zero, so the widened network
+    computes exactly what the saved one did until training uses them.
 
     Only trailing input columns of ``cand_mlp.0.weight`` may differ (the footprint statistics
     are appended last); any other shape difference is left for ``load_state_dict`` to report.

@@ -150,8 +150,11 @@ class Learner:
             self.online.train(was_training)
 
     def act(self, obs: Any, explore: bool = True) -> np.ndarray:
-        """(B,) int64 argmax over valid candidates (noisy-net exploration when ``explore``);
-        -1 for an observation without any valid candidate."""
+        """(B,) int64 argmax over valid candidates; -1 for an observation without any.
+
+        With ``explore`` fresh parameter noise is drawn and used (Rainbow's exploration);
+        without, the noise-free means.
+        """
         q = self.q_values(obs, explore)
         idx = q.argmax(dim=1)
         return torch.where(torch.isfinite(q).any(dim=1), idx, -1).cpu().numpy()
@@ -249,8 +252,10 @@ class Learner:
         return {"net": to_dict(self.net_cfg), "rainbow": to_dict(self.cfg)}
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to resume: both nets, Adam, counters and noise generators
-        (tensors, numbers and dicts only: loadable with ``weights_only=True``)."""
+        """Everything needed to resume: both nets, Adam, counters and noise generators.
+
+        Tensors, numbers and dicts only: loadable with ``weights_only=True``.
+        """
         return {
             "online": self.online.state_dict(),
             "target": self.target.state_dict(),

@@ -162,7 +162,8 @@ class ReplayBuffer:
             raise ValueError(f"ReplayBuffer: need capacity >= 2 and n_step >= 1, got {capacity}, {n_step}")
         self.capacity, self.n_candidates, self.n_points = int(capacity), int(n_candidates), int(n_points)
         self.map_shape = tuple(int(s) for s in map_shape)
-        self.n_step, self.gamma, self.alpha, self.priority_eps = int(n_step), float(gamma), float(alpha), float(priority_eps)
+        self.n_step, self.gamma = int(n_step), float(gamma)
+        self.alpha, self.priority_eps = float(alpha), float(priority_eps)
         self.points_provider, self.key_size = points_provider, int(key_size)
         self.rng = np.random.default_rng(seed)
         cap, self.row_capacity = self.capacity, max(int(rows_per_slot) * self.capacity, self.n_candidates)
@@ -212,9 +213,11 @@ class ReplayBuffer:
             worker: id of the environment stream the step belongs to.
             heightmap: (nx, ny) metres, the state *before* the action.
             points: (P, 3) cloud, or a (key_size,) int key when a provider is configured.
-            candidates: (N, 4) rows; mask: (N,) bool.
+            candidates: (N, 4) rows.
+            mask: (N,) bool valid rows.
             action: index of the chosen candidate (must be valid under ``mask``).
-            reward: reward of this step; done: the episode ended with this step.
+            reward: reward of this step.
+            done: the episode ended with this step.
         """
         mask = np.asarray(mask, bool)
         candidates = np.asarray(candidates)
@@ -338,8 +341,10 @@ class ReplayBuffer:
             indices=idx.astype(np.int64))
 
     def _gather(self, slots: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Decode slots into float32 (heightmap, points, candidates, mask); rows with
-        ``use`` False come back as zeros with an all-False mask."""
+        """Decode slots into float32 (heightmap, points, candidates, mask).
+
+        Rows with ``use`` False come back as zeros with an all-False mask.
+        """
         b, n = len(slots), self.n_candidates
         hmap = self.heightmap[slots].astype(np.float32)
         hmap[~use] = 0.0

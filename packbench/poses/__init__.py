@@ -1,0 +1,1 @@
+"""Resting poses of an object: planar-stable poses, their simulator check, rotation-symmetric dedup."""

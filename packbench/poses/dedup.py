@@ -1,4 +1,6 @@
-"""Removal of rotation-symmetric duplicate poses (docs/method/data-preparation.md#duplicate-poses-algorithm-2, Algorithm 2).
+"""Removal of rotation-symmetric duplicate poses.
+
+The method is Algorithm 2 of docs/method/data-preparation.md#duplicate-poses-algorithm-2.
 
 Two resting poses of one object are duplicates when the posed shapes differ only by a rotation
 about the vertical axis (and a translation): a cube's six faces, the two ends of a cylinder. The

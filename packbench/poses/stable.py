@@ -112,8 +112,11 @@ def convex_hull_2d(points: np.ndarray) -> np.ndarray:
 
 
 def _edge_geometry(points, normals, centroids, edge_face, p0, p1) -> tuple[np.ndarray, np.ndarray]:
-    """Per boundary segment: inward distance of its face's point to the segment's line, and
-    distance to the segment itself (both metres, shape (E,))."""
+    """Per boundary segment, two (E,) distances in metres.
+
+    The inward distance of its face's point to the segment's line, and the distance to the
+    segment itself.
+    """
     pt, n, cen = points[edge_face], normals[edge_face], centroids[edge_face]
     d = p1 - p0
     dd = np.einsum("ij,ij->i", d, d)
@@ -151,7 +154,8 @@ def support_polygon_margin(points, normals, centroids, edge_face, p0, p1) -> np.
         normals: (F, 3) unit normals of the polygon planes.
         centroids: (F, 3) a point strictly inside each polygon (orients the segments).
         edge_face: (E,) int, the polygon each segment belongs to (every polygon needs >= 3).
-        p0, p1: (E, 3) segment end points, metres.
+        p0: (E, 3) segment start points, metres.
+        p1: (E, 3) segment end points, metres.
 
     Returns:
         (F,) margins: positive inside (distance to the nearest edge line), negative outside
@@ -223,8 +227,10 @@ def _solid_angles(tris: np.ndarray, com: np.ndarray) -> np.ndarray:
 
 
 def diameter(points: np.ndarray) -> float:
-    """Largest distance between two of the points (the object's largest extent in any
-    direction, unlike an AABB extent independent of the frame), metres; O(n^2) in blocks."""
+    """Largest distance between two of the points, metres; O(n^2) in blocks.
+
+    The object's largest extent in any direction: unlike an AABB extent, independent of the frame.
+    """
     pts = np.asarray(points, dtype=np.float64)
     best = 0.0
     for i in range(0, len(pts), 512):
@@ -250,7 +256,8 @@ def _face_planes(hull, label: np.ndarray, com: np.ndarray):
     if flat.any():
         counts = np.bincount(label, minlength=n_faces)[flat][:, None]
         plain_n = np.zeros((n_faces, 3))
-        np.add.at(plain_n, label, np.asarray(hull.face_normals) + np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]))
+        np.add.at(plain_n, label,
+                  np.asarray(hull.face_normals) + np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]))
         plain_c = np.zeros((n_faces, 3))
         np.add.at(plain_c, label, tris.mean(axis=1))
         normals[flat] = plain_n[flat]
@@ -426,8 +433,8 @@ def compute_stable_poses(mesh, cfg: StableConfig = StableConfig()) -> list[Stabl
     prob = prob / prob[keep].sum()
     keep.sort(key=lambda f: (-round(float(prob[f]), 12), tuple(np.round(faces.normals[f], 9))))
     hull_v = np.asarray(mesh.convex_hull.vertices)
-    return [StablePose(resting_transform(faces.normals[f], hull_v, faces.com), float(prob[f]), knife_edge=bool(knife[f]))
-            for f in keep]
+    return [StablePose(resting_transform(faces.normals[f], hull_v, faces.com), float(prob[f]),
+                       knife_edge=bool(knife[f])) for f in keep]
 
 
 def pose_height(mesh, transform: np.ndarray) -> float:

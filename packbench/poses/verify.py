@@ -1,5 +1,6 @@
-"""Simulator check of planar-stable poses (docs/method/data-preparation.md#simulator-check): drop each pose on a plane, keep the ones
-that stay put.
+"""Simulator check of planar-stable poses: drop each pose on a plane, keep the ones that stay put.
+
+The check is docs/method/data-preparation.md#simulator-check.
 
 Each pose is released ``drop_height_m`` above a flat floor (its convex parts' lowest point at
 that height, the centre of mass over the middle of the floor), simulated for exactly
@@ -71,8 +72,8 @@ def verify_poses(
         return list(poses)
     if not poses:
         return []
-    from packbench.env.sim import PackingSim
     from packbench.datasets.meshio import read_parts_obj
+    from packbench.env.sim import PackingSim
 
     if isinstance(parts, (str, os.PathLike)):
         parts = read_parts_obj(parts)
@@ -99,8 +100,12 @@ def verify_poses(
 
 
 def _drop(sim, parts, volume, ref: np.ndarray, start: np.ndarray, lift: float, cfg: VerifyConfig):
-    """Release at ``start`` lifted by ``lift`` metres; return (drift m, rotation rad, settle
-    time s, stable) relative to the nominal resting transform ``ref``."""
+    """Release at ``start`` lifted by ``lift`` metres and simulate.
+
+    Returns:
+        ``(drift m, rotation rad, settle time s, stable)`` relative to the nominal resting
+        transform ``ref``.
+    """
     body = sim.add_object(parts, volume, start, "object", clearance_m=lift)
     res = sim.settle(body)
     final = sim.object_transform(body)
@@ -113,8 +118,10 @@ def _drop(sim, parts, volume, ref: np.ndarray, start: np.ndarray, lift: float, c
 
 
 def _tilted(ref: np.ndarray, axis: int | None, tilt: float, points: np.ndarray) -> np.ndarray:
-    """``ref`` rotated by ``tilt`` about the world axis ``axis`` (0 = x, 1 = y) through the
-    centre of mass and lowered back onto ``z = 0``; ``axis=None`` returns ``ref``."""
+    """``ref`` rotated by ``tilt`` about the world axis ``axis`` (0 = x, 1 = y) through the centre of mass.
+
+    The result is lowered back onto ``z = 0``; ``axis=None`` returns ``ref``.
+    """
     if axis is None:
         return ref
     c, s = math.cos(tilt), math.sin(tilt)
@@ -126,8 +133,10 @@ def _tilted(ref: np.ndarray, axis: int | None, tilt: float, points: np.ndarray) 
 
 
 def _release_transform(transform: np.ndarray, points: np.ndarray, span: float, index: int) -> np.ndarray:
-    """The pose moved so its parts' lowest point is on ``z = 0`` and its centre of mass is over
-    the middle of the floor (the parts may reach slightly below the watertight mesh)."""
+    """The pose moved so its parts' lowest point is on ``z = 0``, centre of mass over the floor's middle.
+
+    The parts may reach slightly below the watertight mesh, hence the parts, not the mesh.
+    """
     T = np.array(transform, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"verify_poses: pose {index} transform must be a finite 4x4 matrix")

@@ -157,8 +157,8 @@ def test_scale_config__mode_is_a_checked_choice():
 
 
 def test_scale_source__auto_sizes_mixed_units_per_object_and_warns_naming_the_spread():
-    from packbench.config import PrepareConfig
     from packbench.build.catalog import scale_source
+    from packbench.config import PrepareConfig
 
     mixed = _cubes([40.0, 60.0, 8.0, 12.0, 0.1, 0.05])  # numbers in mm, cm and m, all read as metres
     lines = []
@@ -178,8 +178,8 @@ def test_scale_source__auto_sizes_mixed_units_per_object_and_warns_naming_the_sp
 
 
 def test_scale_source__uniform_folder_keeps_one_factor_and_none_keeps_sizes():
-    from packbench.config import PrepareConfig, with_overrides
     from packbench.build.catalog import bin_scale, scale_source
+    from packbench.config import PrepareConfig, with_overrides
 
     ycb_like = _cubes([0.05, 0.08, 0.12, 0.2])
     lines = []

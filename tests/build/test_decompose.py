@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from packbench.config import DecomposeConfig
 from packbench.build.decompose import (
     DecompositionError,
     _run_in_child,
@@ -23,6 +22,7 @@ from packbench.build.decompose import (
     use_source_parts,
     validate_convex_parts,
 )
+from packbench.config import DecomposeConfig
 from packbench.datasets.meshio import read_parts_obj
 
 FAST = DecomposeConfig(preset="fast")

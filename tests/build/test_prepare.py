@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from packbench.config import PrepareConfig, with_overrides
 from packbench.build.prepare import PrepareError, prepare_dataset
-from packbench.datasets.store import DatasetError, SCHEMA_VERSION, load_dataset
+from packbench.config import PrepareConfig, with_overrides
+from packbench.datasets.store import SCHEMA_VERSION, DatasetError, load_dataset
 from packbench.types import Shape
 
 #: Hand counts of kept poses per BlockOut piece (derivations in tests/poses/test_dedup.py).
@@ -122,7 +122,8 @@ def test_prepare__rerun_reuses_records_and_tolerance_change_recomputes_only_its_
 def test_prepare__killed_run_resumes_to_the_same_manifest(tmp_path):
     env = {**os.environ, "PACKBENCH_HOME": str(tmp_path / "home")}
     ref = tmp_path / "ref"
-    cmd = [sys.executable, "-m", "packbench.cli", "prepare", "blockout", "--no-progress", "--workers", "1", "--no-cache"]
+    cmd = [sys.executable, "-m", "packbench.cli", "prepare", "blockout",
+           "--no-progress", "--workers", "1", "--no-cache"]
     subprocess.run(cmd + ["--out", str(ref)], env=env, check=True, capture_output=True)
     out = tmp_path / "killed"
     proc = subprocess.Popen(cmd + ["--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -143,9 +144,10 @@ def test_prepare__mixed_broken_folder_end_to_end(tmp_path):
     """Good meshes are prepared; broken ones are repaired (with QA numbers) or rejected with a
     reason; nothing crashes; the CLI exits 0 because something was prepared."""
     from click.testing import CliRunner
-    from fixtures_broken import write_broken_folder
 
     from packbench.cli import main
+
+    from fixtures_broken import write_broken_folder
 
     expected = write_broken_folder(tmp_path / "in", with_scan=False)
     out = tmp_path / "ds"
@@ -310,9 +312,10 @@ def test_prepare__mixed_third_party_folder_keeps_every_valid_mesh_and_rejects_ev
     import builtins
 
     from click.testing import CliRunner
-    from fixtures_mixed import write_mixed_folder
 
     from packbench.cli import main
+
+    from fixtures_mixed import write_mixed_folder
 
     src = tmp_path / "in"
     expected = write_mixed_folder(src)

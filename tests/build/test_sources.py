@@ -71,7 +71,8 @@ def test_folder_source__unreadable_files_rejected_with_reasons(tmp_path):
     full = box().export(file_type="stl")
     (tmp_path / "cut.stl").write_bytes(full[:200])
     (tmp_path / "empty.obj").write_text("")
-    (tmp_path / "cloud.ply").write_bytes(trimesh.PointCloud(np.random.default_rng(0).random((10, 3))).export(file_type="ply"))
+    cloud = trimesh.PointCloud(np.random.default_rng(0).random((10, 3)))
+    (tmp_path / "cloud.ply").write_bytes(cloud.export(file_type="ply"))
     (tmp_path / "fake.ply").write_text("solid fake\n")
     got = _shapes(FolderSource(tmp_path))
     assert all(isinstance(r, Rejected) for r in got.values()), got

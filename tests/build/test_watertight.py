@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from packbench.config import WatertightConfig
 from packbench.build.sources import FolderSource, Rejected
 from packbench.build.watertight import WatertightError, make_watertight
+from packbench.config import WatertightConfig
 from packbench.types import Shape
 
 from fixtures_broken import BOX, bowl_arrays, box, open_box, open_sphere_scan, soup, write_broken_folder

@@ -34,7 +34,8 @@ def test_verify_dataset__finds_what_digests_cannot_see_one_line_per_problem(copy
     load_dataset(copy)  # consistent hashes: loading alone cannot tell
     _, problems, _ = verify_dataset(copy)
     mpath = f"{copy}/manifest.json"
-    expect = [f"{copy}/meshes/i3.obj: the mesh encloses 0.000616137 m^3 but the manifest's volume_m3 of 'i3' is 0.00616137",
+    expect = [f"{copy}/meshes/i3.obj: the mesh encloses 0.000616137 m^3 "
+              f"but the manifest's volume_m3 of 'i3' is 0.00616137",
               f"{mpath}: object 't4': volume_m3 -1.0 is not a positive number",
               f"{mpath}: object 'l4' pose 0: transform is not a rigid motion",
               f"{mpath}: object 'domino': kept pose probabilities sum to",

@@ -243,7 +243,8 @@ def test_generate_candidates__rejects_mismatched_inputs():
     with pytest.raises(ValueError, match="theta"):
         generate_candidates(np.zeros((10, 8), np.float32), [box], np.ones(1), _cfg(10, 8))
     with pytest.raises(ValueError, match="dh"):
-        generate_candidates(np.zeros((5, 4), np.float32), [box], np.zeros(1), EnvConfig(container=Container(0.1, 0.08, 0.3), dh=0.02))
+        cfg = EnvConfig(container=Container(0.1, 0.08, 0.3), dh=0.02)
+        generate_candidates(np.zeros((5, 4), np.float32), [box], np.zeros(1), cfg)
 
 
 def _reference_vertices(L, dz, eps):
@@ -263,7 +264,8 @@ def _reference_vertices(L, dz, eps):
         edges.append((a[ok], b[ok]))
     rows = np.concatenate([e[0] for e in edges])
     cols = np.concatenate([e[1] for e in edges])
-    _, lab = connected_components(coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(L.size, L.size)), directed=False)
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(L.size, L.size))
+    _, lab = connected_components(graph, directed=False)
     out = set()
     for k in np.unique(lab[fin.ravel()]):
         cells = np.flatnonzero(lab == k)

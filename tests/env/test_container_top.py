@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from packbench.config import EnvConfig, SimConfig
 from packbench.build.prepare import prepare_dataset
 from packbench.build.procedural import blockout_pieces
+from packbench.config import EnvConfig, SimConfig
 from packbench.datasets.store import load_dataset
 from packbench.types import Item, ItemSequence
 
@@ -56,9 +56,10 @@ def test_container_top__with_no_tolerance_the_fifth_layer_is_lost(tmp_path):
 
 
 def _tall(tmp_path):
-    from packbench.config import PrepareConfig
-    from packbench.build.procedural import shape_from_manifold
     import manifold3d as m3d
+
+    from packbench.build.procedural import shape_from_manifold
+    from packbench.config import PrepareConfig
 
     box = m3d.Manifold.cube((0.05, 0.05, 0.05))
     shape = shape_from_manifold("cube5", box, generator="test", params={}, seed=None, category=None)

@@ -7,8 +7,14 @@ import pytest
 import torch
 
 from packbench.config import to_dict
-from packbench.learned.checkpoint import (CheckpointError, CheckpointMismatchError, checkpoint_paths,
-                                          load_checkpoint, read_checkpoint_meta, save_checkpoint)
+from packbench.learned.checkpoint import (
+    CheckpointError,
+    CheckpointMismatchError,
+    checkpoint_paths,
+    load_checkpoint,
+    read_checkpoint_meta,
+    save_checkpoint,
+)
 from packbench.learned.networks import CandidateQNet, NetConfig
 from packbench.learned.rainbow import Learner
 

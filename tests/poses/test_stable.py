@@ -34,7 +34,8 @@ def test_compute_stable_poses__cube_has_six_equal_poses():
     assert len(poses) == 6
     np.testing.assert_allclose([p.probability for p in poses], 1 / 6, atol=1e-12)
     normals = np.round([rest_normal(p) for p in poses], 9)
-    assert sorted(map(tuple, np.abs(normals).tolist())) == sorted([(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)] * 2)
+    axes = [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)]
+    assert sorted(map(tuple, np.abs(normals).tolist())) == sorted(axes * 2)
 
 
 def test_compute_stable_poses__box_probabilities_match_solid_angles():
@@ -166,7 +167,8 @@ def test_compute_stable_poses__rejects_invalid_meshes():
     with pytest.raises(ValueError, match="not watertight"):
         compute_stable_poses(open_box)
     nan_box = trimesh.creation.box([0.1, 0.1, 0.1])
-    nan_box = trimesh.Trimesh(np.where(np.arange(8)[:, None] == 0, np.nan, nan_box.vertices), nan_box.faces, process=False)
+    nan_vertices = np.where(np.arange(8)[:, None] == 0, np.nan, nan_box.vertices)
+    nan_box = trimesh.Trimesh(nan_vertices, nan_box.faces, process=False)
     with pytest.raises(ValueError, match="non-finite"):
         compute_stable_poses(nan_box)
     with pytest.raises(ValueError, match="empty"):
