@@ -270,3 +270,129 @@ def test_sim__prepared_object_flush_against_a_wall_explodes_only_with_its_detach
         if drop_detached:
             assert res.settled and sim.out_of_bounds() == []
             np.testing.assert_allclose(sim.object_transform(body)[:3, 3], T[:3, 3], atol=1e-3)
+
+
+def test_merge_convex_parts__polycubes_fuse_to_their_boxes():
+    from packbench.env._bullet import merge_convex_parts
+
+    def cubes(cells):
+        return [box((CUBE,) * 3, (CUBE * i, CUBE * j, 0.0)) for i, j in cells]
+
+    i3, square = cubes([(0, 0), (1, 0), (2, 0)]), cubes([(0, 0), (1, 0), (0, 1), (1, 1)])
+    l4 = cubes([(0, 0), (1, 0), (2, 0), (0, 1)])
+    assert [len(merge_convex_parts(p)) for p in (i3, square, l4)] == [1, 1, 2]
+    (fused,) = merge_convex_parts(i3)
+    assert len(fused[0]) == 8  # the 3-cube bar's eight corners, no interior face points
+    np.testing.assert_allclose(np.ptp(fused[0], axis=0), (3 * CUBE, CUBE, CUBE))
+    for parts in (i3, square, l4):  # the same solid: mass properties unchanged
+        for a, b in zip(mass_properties(parts), mass_properties(merge_convex_parts(parts))):
+            np.testing.assert_allclose(a, b, atol=1e-15)
+
+
+def test_merge_convex_parts__keeps_non_convex_overlapping_and_edge_touching_parts_apart():
+    from packbench.env._bullet import merge_convex_parts
+
+    ell = [box((0.12, 0.06, 0.06), (0.06, 0.03, 0.03)), box((0.06, 0.06, 0.06), (0.03, 0.09, 0.03))]
+    overlapping = [box((0.06,) * 3), box((0.06,) * 3, (0.03, 0.0, 0.0))]  # hull 0.09 wide < 2 cubes
+    diagonal = [box((0.06,) * 3), box((0.06,) * 3, (0.06, 0.06, 0.0))]  # touch along an edge only
+    apart = [box((0.06,) * 3), box((0.06,) * 3, (0.07, 0.0, 0.0))]
+    for parts in (ell, overlapping, diagonal, apart):
+        assert len(merge_convex_parts(parts)) == 2
+
+
+def test_sim__fused_parts_collide_like_the_separate_cubes():
+    # A cube dropped into the notch of an L of three cubes reaches the floor with or without fusion.
+    cells = [(0, 0), (1, 0), (0, 1)]
+    parts = [box((CUBE,) * 3, (CUBE * i, CUBE * j, 0.0)) for i, j in cells]
+    com = np.mean([(CUBE * i, CUBE * j, 0.0) for i, j in cells], axis=0)
+    parts = [(v - com, f) for v, f in parts]
+    for merge in (False, True):
+        with sim_with("partial", merge_parts=merge) as sim:
+            v3 = sim.add_object(parts, 3 * CUBE**3, pose(0.1 + com[0], 0.1 + com[1], CUBE / 2), "v3")
+            sim.settle(v3)
+            cube = add_box(sim, (0.05,) * 3, 0.1 + CUBE, 0.1 + CUBE, 0.025)
+            assert sim.settle(cube).settled
+            assert sim.object_states()[1].position[2] == pytest.approx(0.025, abs=1e-3)
+
+
+def _pile(sim, n=8):
+    """Drop ``n`` boxes of assorted sizes one by one, settling each; yields after each settle."""
+    rng = np.random.default_rng(3)
+    for k in range(n):
+        size = tuple(rng.uniform(0.04, 0.09, 3))
+        x, y = rng.uniform(0.06, 0.26, 2)
+        add_box(sim, size, x, y, 0.1 + size[2] / 2 + 0.08 * (k // 4), name=f"b{k}")
+        yield sim.settle(sim.bodies[-1])
+
+
+def test_sim__rescan_at_zero_tolerance_equals_a_full_rescan_after_settles_and_removals():
+    with sim_with() as sim:
+        hm = sim.heightmap(0.01)
+        for _ in _pile(sim):
+            hm, cast = sim.rescan(0.01, hm, 0.0)
+            np.testing.assert_array_equal(hm, sim.heightmap(0.01))
+            hm, cast = sim.rescan(0.01, hm, 0.0)  # nothing moved since: nothing to re-cast
+            assert cast == 0
+        sim.remove_object(sim.bodies[2])
+        hm, cast = sim.rescan(0.01, hm, 0.0)
+        assert 0 < cast < hm.size
+        np.testing.assert_array_equal(hm, sim.heightmap(0.01))
+
+
+def test_sim__rescan_recasts_only_new_objects_when_nothing_else_moved():
+    with sim_with("partial") as sim:  # frozen objects never move
+        hm = sim.heightmap(0.01)
+        for _ in _pile(sim, 5):
+            hm, cast = sim.rescan(0.01, hm, 0.0)
+            i0, i1, j0, j1 = sim.cell_rect(sim.bodies[-1], 0.01)
+            assert cast == (i1 - i0) * (j1 - j0)
+            np.testing.assert_array_equal(hm, sim.heightmap(0.01))
+
+
+def test_sim__rescan_with_a_tolerance_sees_each_object_within_it():
+    tol = 1e-3
+    with sim_with() as sim:
+        p, cid = sim._p, sim._cid
+        hm = sim.heightmap(0.01)
+        total, stale = 0, 0
+        for _ in _pile(sim):
+            hm, cast = sim.rescan(0.01, hm, tol, full_fraction=1.0)
+            total += cast
+            # Each object is seen where it was last scanned, less than tol from where it is now:
+            # the map equals a full scan of the scene with every object put back there.
+            state = p.saveState(physicsClientId=cid)
+            for b, ((x, q), pts) in sim._scanned.items():
+                stale += int(not np.array_equal(pts, sim._poses()[b][1]))
+                assert np.abs(pts - sim._poses()[b][1]).max() <= tol
+                p.resetBasePositionAndOrientation(b, x, q, physicsClientId=cid)
+            # (Bullet's reported and set poses agree to ~1e-6 m, far inside tol)
+            np.testing.assert_allclose(hm, sim.heightmap(0.01), atol=1e-5)
+            p.restoreState(state, physicsClientId=cid)  # (the full scan's reference poses stay the same)
+        assert stale > 0  # some objects did move a little and were not re-cast
+        assert total < 8 * hm.size / 2  # far fewer rays than a full rescan per placement
+
+
+def test_sim__settle_ends_after_rest_checks_calm_checks_at_its_cadence():
+    for checks in (2, 4):
+        with sim_with(rest_checks=checks) as sim:
+            body = add_box(sim, (CUBE,) * 3, 0.16, 0.16, CUBE / 2 + 0.03)  # 3 cm fall
+            res = sim.settle(body)
+            cfg = sim.cfg
+            assert res.settled and not res.unstable
+            assert res.steps % cfg.check_every == 0 and res.sim_time_s >= cfg.min_sim_time_s
+            # the calm streak: rest_checks checks, check_every steps apart, ending at the last step
+            streak = res.sim_time_s - res.rest_time_s
+            assert streak == pytest.approx((checks - 1) * cfg.check_every * cfg.time_step_s)
+            lin, ang = sim.velocities(body)
+            assert np.linalg.norm(lin) < cfg.linear_speed_tol and np.linalg.norm(ang) < cfg.angular_speed_tol
+            if checks == 2:
+                steps2 = res.steps
+    assert res.steps == steps2 + 2 * sim.cfg.check_every  # two more calm checks, no other change
+
+
+def test_sim__settle_caps_at_max_sim_time_and_reports_unsettled():
+    with sim_with(max_sim_time_s=0.05, min_sim_time_s=0.0) as sim:
+        body = add_box(sim, (CUBE,) * 3, 0.16, 0.16, 0.25)  # still falling after 0.05 s
+        res = sim.settle(body)
+        assert not res.settled and not res.unstable
+        assert res.sim_time_s == pytest.approx(0.05, abs=sim.cfg.time_step_s * sim.cfg.check_every)
