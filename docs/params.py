@@ -157,6 +157,7 @@ UNITS: dict[str, str] = {
     "SimConfig.angular_speed_tol": "rad/s",
     "SimConfig.check_every": "steps",
     "SimConfig.rest_checks": "checks",
+    "SimConfig.rescan_full_fraction": "fraction of the cells",
     "SimConfig.unstable_speed": "m/s",
     "SimConfig.unstable_energy_factor": "factor",
     "TrainConfig.steps": "env steps",

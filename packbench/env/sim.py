@@ -4,46 +4,33 @@ Everything entering or leaving :class:`PackingSim` is in metres, seconds and rad
 the 4x4 transform of an object's mesh frame (centre of mass at its origin) in the world; the bin
 spans ``[0, Sx] x [0, Sy] x [0, Sz]``, the floor's top face is ``z = 0``, the walls are 5 cm thick
 and Sz + 10 cm tall, and the floor extends well beyond them (a fallen object lands and is then
-reported out of bounds).
+reported out of bounds). Every setting is a :class:`~packbench.config.SimConfig` field; the
+measurements behind the defaults are in ``benchmarks/results/environment.md``.
 
-Choices, measured on the 2-core dev machine (CPU time of one process; piles from
-``benchmarks/sim.py``, dt = 1/240 s unless stated):
-
-* **Collision margin 0.1 mm, world scale 10.** Bullet inflates a convex hull by its margin
-  (0.001 units by default): in metres a 6 cm cube rests 1.0 mm above the floor and a two-cube
-  stack 3.0 mm high, an error that accumulates up a pile. With ``collision_margin_m`` = 1e-4 the
-  same cube rests 0.09 mm high, at either scale. Lengths inside PyBullet are still multiplied by
-  ``world_scale`` = 10, with gravity scaled alike (-98.1 units/s^2) so time, masses and friction
-  stay real, because Bullet keeps speculative contacts up to 0.02 *units* away: 2 cm in metres,
-  2 mm at x10. In a 57-cube pile that is 888 vs 743 contact points and 3.2 vs 2.45 ms per step
-  (rocks: 1.26 vs 1.06 ms). (The reference code scales by 100 but keeps g = 10: gravity 98x too
-  weak, so everything falls in slow motion.)
-* **50 solver iterations, contact ERP 0.2** (Bullet's defaults). Deepest penetration in a settled
-  pile: 0.07 mm (57 cubes) / 0.11 mm (38 rocks) at 50 iterations, 0.18 / 0.45 mm at 30,
-  0.39 / 0.39 mm at 20, for 2.45 / 1.97 / 1.36 ms per step (cubes). dt = 1/120 s gave 1.7 mm.
-* **Friction anchors on.** Without them resting objects creep: one second after a placement was
-  declared settled, 23 % of rock placements had moved by > 1 mm more (p90 3.5 mm, worst 25 mm);
-  with anchors 3 % (p90 0.6 mm, worst 1.9 mm), at the same cost.
-* **Settle rule**: step ``check_every`` = 6 steps at a time; the scene is at rest once every
-  checked body is below ``linear_speed_tol`` = 1 cm/s and ``angular_speed_tol`` = 0.2 rad/s on
-  ``rest_checks`` = 2 consecutive checks, after at least ``min_sim_time_s``; ``max_sim_time_s``
-  caps it. Checked bodies: every dynamic one in ``full`` mode, only the new one in ``partial``
-  mode, none in ``kinematic`` mode. Stricter tolerances (3 mm/s, 0.02 rad/s) left 20 % of rock
-  placements unsettled at the 2 s cap without reducing the later creep; sleeping (Bullet's
-  deactivation) saves nothing, because a pile is one contact island that every drop wakes.
-* **Partial mode** freezes each placed body (mass 0) and moves it to Bullet's static collision
-  group: mass 0 alone still collides frozen pairs every step, 0.4 ms per step in a 30-rock bin.
-* **Instability**: a speed above ``unstable_speed`` or a kinetic energy above
-  ``unstable_energy_factor`` x (potential energy released since the drop + the energy of a 5 mm
-  drop of the new body) means Bullet is injecting energy (deep initial overlap, solver blow-up).
-* **Bodies** are single rigid bodies in maximal coordinates. The collision shape is the compound
-  of the object's convex parts, loaded from one OBJ with an ``o`` group per hull (PyBullet's
-  ``createCollisionShapeArray`` takes no vertex lists, so a compound of in-memory hulls must go
-  through a file) and cached per object name; the body frame is the principal inertia frame at
-  the centre of mass, so the uniform-density inertia is exact rather than Bullet's AABB guess.
-* **Heightmap** by ``rayTestBatch`` at cell centres in chunks of 8192 rays (a batch of exactly
-  16384 returns 16383 answers, larger ones raise): 1024 rays cost ~1 ms in an empty bin, 5-8 ms
-  with 15-55 boxes and ~16 ms with 38 rocks (Bullet's convex ray cast is ~2 us per hull crossed).
+* **Scale.** Lengths inside PyBullet are metres times ``world_scale`` (10), gravity scaled alike
+  so time, masses and friction stay real: Bullet's speculative-contact distance is fixed in its
+  own units (0.02), which would be 2 cm of phantom contacts at scale 1. Hull margins are
+  ``collision_margin_m`` (0.1 mm) instead of Bullet's inflated default.
+* **Solver.** 50 iterations and contact ERP 0.2 (Bullet's defaults) keep penetrations in a
+  settled pile below ~0.1 mm; friction anchors stop resting objects from creeping. Friction is
+  Bullet's two clamped directions unless ``cone_friction`` asks for the exact cone.
+* **Bodies** are single rigid bodies in maximal coordinates whose frame is the principal inertia
+  frame at the centre of mass (exact uniform-density inertia). The collision shape is the
+  compound of the object's convex parts, written as one OBJ with an ``o`` group per hull
+  (PyBullet takes no in-memory vertex lists for a compound) and cached per object name; parts
+  whose union is convex are fused first (``merge_parts``): the same solid, fewer contacts.
+* **Settle rule** (:meth:`PackingSim.settle`): step ``check_every`` steps at a time; the scene
+  is at rest once every checked body is below ``linear_speed_tol`` and ``angular_speed_tol`` on
+  ``rest_checks`` consecutive checks, after at least ``min_sim_time_s``; ``max_sim_time_s`` caps
+  it. Checked bodies: every dynamic one in ``full`` mode, only the new one in ``partial`` mode
+  (which then freezes it: mass 0 and Bullet's static collision group, so frozen pairs are never
+  collided), none in ``kinematic`` mode.
+* **Instability**: a speed above ``unstable_speed``, or a kinetic energy above
+  ``unstable_energy_factor`` x (potential energy released since the drop + that of a 5 mm drop
+  of the new body), means Bullet is injecting energy (deep initial overlap, solver blow-up).
+* **Heightmap** by top-down ``rayTestBatch`` through the cell centres, in chunks of 8192 rays
+  (a batch of exactly 16384 loses one answer). :meth:`PackingSim.rescan` re-casts only the cells
+  under objects that arrived, left or moved more than ``rescan_tol_m`` since their last scan.
 """
 
 from __future__ import annotations
