@@ -46,12 +46,12 @@ class Hybrid(ScoredMethod):
     def score(self, obs, slot, cands):
         com = self._com(obs, slot, cands)
         if self.kind == "sum":
-            return com + self.lam * heightmap_increase(obs.heightmap, obs.info["maps"][slot], cands) / obs.heightmap.size
+            return com + self.lam * heightmap_increase(obs.heightmap, obs.items[slot].maps, cands) / obs.heightmap.size
         return np.floor((com + 1e-6) / self.band)
 
     def tie_keys(self, obs, slot, cands):
         if self.kind == "band-hm":
-            hm = heightmap_increase(obs.heightmap, obs.info["maps"][slot], cands)
+            hm = heightmap_increase(obs.heightmap, obs.items[slot].maps, cands)
             return [hm, self._com(obs, slot, cands), cands.rot_index, cands.cell[:, 0], cands.cell[:, 1]]
         if self.kind == "band-blbf":
             return BLBF.tie_keys(self, obs, slot, cands)

@@ -33,6 +33,7 @@ __all__ = [
     "Item",
     "ItemSequence",
     "Candidates",
+    "ItemInfo",
     "Observation",
     "Placement",
     "EpisodeResult",
@@ -244,25 +245,64 @@ class Candidates:
 
 
 @dataclass(frozen=True, eq=False)
+class ItemInfo:
+    """What the environment tells a method about one buffered item, besides its candidates.
+
+    Attributes:
+        maps: the object's heightmaps in its arrival pose, one per rotation of the grid, indexed
+            by a candidate row's ``rot_index``: :class:`packbench.env.heightmap.ObjectMaps`
+            (``bottom`` / ``top`` (w, l) float32 metres from the AABB bottom, ``height``,
+            ``size``, ``transform``, ...; docs/method/observation.md#object-heightmaps).
+        com_z: centre-of-mass height above the AABB bottom in the arrival pose, metres (a
+            rotation about z does not change it).
+        volume: the object's volume, m^3.
+    """
+
+    maps: tuple[Any, ...]
+    com_z: float
+    volume: float
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Observation:
     """What a method sees before choosing (docs/method/observation.md).
 
+    The per-item tuples are aligned: slot ``k`` of the buffer is ``buffer[k]``, its candidate set
+    ``candidates_per_item[k]``, its facts ``items[k]`` and (when the method asked for points)
+    its cloud ``points_per_item[k]``. With K = 1 every tuple holds one entry.
+
     Attributes:
-        heightmap: (nx, ny) float32, metres above the container floor.
-        points: (P, 3) float32 canonical surface cloud of the incoming object (FLB at origin).
-        candidates: candidate set of the incoming object (or of each buffered object).
-        buffer: for K > 1, the buffered items; ``candidates_per_item`` then holds one
-            :class:`Candidates` per buffer slot and ``points_per_item`` one cloud per slot.
-        info: extra, method-visible facts (object volume, AABB extents, ...).
+        heightmap: (nx, ny) float32, metres above the container floor, cells of ``dh``.
+        points: (P, 3) float32 canonical surface cloud of slot 0 (FLB at origin), metres;
+            (0, 3) when the method does not use points.
+        candidates: the candidate set of slot 0.
+        container: the bin, metres.
+        dh: heightmap cell size, metres.
+        buffer: the buffered items, in arrival order.
+        candidates_per_item: one :class:`Candidates` per buffer slot.
+        points_per_item: one (P, 3) float32 cloud per buffer slot (empty without points).
+        items: one :class:`ItemInfo` per buffer slot.
+        candidate_seconds: wall seconds spent computing the candidate sets of this decision.
+
+    Raises:
+        ValueError: ``items`` and ``candidates_per_item`` are not aligned.
     """
 
     heightmap: np.ndarray
     points: np.ndarray
     candidates: Candidates
+    container: Container
+    dh: float
     buffer: tuple[Item, ...] = ()
     candidates_per_item: tuple[Candidates, ...] = ()
     points_per_item: tuple[np.ndarray, ...] = ()
-    info: dict = field(default_factory=dict)
+    items: tuple[ItemInfo, ...] = ()
+    candidate_seconds: float = 0.0
+
+    def __post_init__(self) -> None:
+        if len(self.items) != len(self.candidates_per_item):
+            raise ValueError(f"Observation: {len(self.items)} item infos for {len(self.candidates_per_item)} "
+                             "candidate sets; give one per buffer slot")
 
 
 @dataclass(frozen=True)

@@ -10,12 +10,15 @@ set).
 Heuristics are small score functions over a candidate set (lower is better); masking,
 tie-breaking and the argmin are written once here, in :class:`ScoredMethod`.
 
-Observation ``info`` keys the environment provides per buffer slot ``k``:
+What the environment provides per buffer slot ``k`` besides the candidates
+(:class:`~packbench.types.ItemInfo`, ``observation.items[k]``):
 
-* ``maps[k]``: list of :class:`~packbench.env.heightmap.ObjectMaps`, indexed by rotation index;
-* ``com_z[k]``: the object's centre-of-mass height above its AABB bottom, metres;
-* ``volume[k]``: the object's volume, m^3;
-* ``container``: the :class:`~packbench.types.Container`; ``dh``: cell size, metres.
+* ``maps``: the object's :class:`~packbench.env.heightmap.ObjectMaps`, indexed by rotation index;
+* ``com_z``: the object's centre-of-mass height above its AABB bottom, metres;
+* ``volume``: the object's volume, m^3;
+
+and for the whole decision ``observation.container`` (the bin) and ``observation.dh`` (cell
+size, metres).
 """
 
 from __future__ import annotations

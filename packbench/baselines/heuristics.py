@@ -13,6 +13,8 @@ feasible (θ, x, y) at grid stride 1, as the classic heuristics search all posit
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from packbench.baselines.base import Action, ScoredMethod
@@ -86,11 +88,14 @@ class MTPE(ScoredMethod):
     name = "mtpe"
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
-        return cands.actions[:, 3].astype(np.float64) + float(obs.info["com_z"][slot])
+        return cands.actions[:, 3].astype(np.float64) + obs.items[slot].com_z
 
 
-def heightmap_increase(H: np.ndarray, maps: list, cands: Candidates) -> np.ndarray:
+def heightmap_increase(H: np.ndarray, maps: Sequence, cands: Candidates) -> np.ndarray:
     """Increase of the summed container heightmap (m x cells) for every candidate row.
+
+    ``maps`` are the slot's :class:`~packbench.env.heightmap.ObjectMaps` by rotation index
+    (``observation.items[slot].maps``).
 
     The map after placement is ``max(H, lz + top)`` over the footprint and H elsewhere; the
     increase of the whole map's sum is therefore the footprint sum of ``max(0, lz + top - H)``.
@@ -118,7 +123,7 @@ class HeightmapMin(ScoredMethod):
     name = "hm"
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
-        return heightmap_increase(obs.heightmap, obs.info["maps"][slot], cands)
+        return heightmap_increase(obs.heightmap, obs.items[slot].maps, cands)
 
 
 class BLBF(ScoredMethod):
@@ -142,7 +147,7 @@ class BLBF(ScoredMethod):
         return np.floor((cands.actions[:, 3].astype(np.float64) + HEIGHT_TOL_M) / self.height_tol)
 
     def tie_keys(self, obs: Observation, slot: int, cands: Candidates) -> list[np.ndarray]:
-        maps = obs.info["maps"][slot]
+        maps = obs.items[slot].maps
         length = np.array([maps[int(r)].shape[1] if r >= 0 else 0 for r in range(len(maps))] + [0])
         back = cands.cell[:, 1].astype(np.int64) + length[cands.rot_index.astype(np.int64)]
         return [cands.cell[:, 0], -back, cands.actions[:, 3], cands.rot_index]

@@ -28,7 +28,7 @@ class LFSS(OrderPolicy):
         live = _live(obs)
         if not live:
             return 0
-        vol = np.array([float(obs.info["volume"][k]) for k in live])
+        vol = np.array([obs.items[k].volume for k in live])
         # "Equal" is relative 1e-9: mesh volumes of equal-sized pieces differ in the last bits
         # (BlockOut's square 8.639999e-4 vs L4 8.640000e-4 m^3), which must not beat arrival order.
         return live[int(np.flatnonzero(vol >= vol.max() * (1.0 - 1e-9))[0])]

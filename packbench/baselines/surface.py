@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,7 +185,7 @@ def _dead_space(Hs: np.ndarray, reach: int, sz: float) -> np.ndarray:
     return np.clip(np.minimum(C, sz) - Hs, 0.0, None).sum(axis=(-2, -1))
 
 
-def surface_features(H: np.ndarray, maps: list, cands: Candidates, container, dh: float, reach: int) -> np.ndarray:
+def surface_features(H: np.ndarray, maps: Sequence, cands: Candidates, container, dh: float, reach: int) -> np.ndarray:
     """(N, len(FEATURES)) features of every candidate row (masked rows are NaN).
 
     Args:
@@ -255,7 +256,6 @@ class SurfaceEval(ScoredMethod):
         return self.weights.identity()
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
-        f = surface_features(obs.heightmap, obs.info["maps"][slot], cands, obs.info["container"], obs.info["dh"],
-                             self.weights.reach)
+        f = surface_features(obs.heightmap, obs.items[slot].maps, cands, obs.container, obs.dh, self.weights.reach)
         s = f @ self._w
         return np.where(np.isfinite(s), s, np.inf)

@@ -95,7 +95,7 @@ def _features(seq_json: dict, seed: int, reach: int) -> list[list[float]]:
         if core.state.done:
             break
         c = obs.candidates
-        f = surface_features(obs.heightmap, obs.info["maps"][0], c, obs.info["container"], obs.info["dh"], reach)
+        f = surface_features(obs.heightmap, obs.items[0].maps, c, obs.container, obs.dh, reach)
         rows.append(f[c.mask])
         core.commit(*hm.select(obs), obs)
     return np.concatenate(rows).tolist() if rows else []

@@ -32,7 +32,7 @@ import numpy as np
 
 from packbench.config import EnvConfig
 from packbench.datasets.store import PreparedDataset
-from packbench.types import Candidates, Item, ItemSequence, Observation, Placement
+from packbench.types import Candidates, Item, ItemInfo, ItemSequence, Observation, Placement
 
 __all__ = ["PackingCore", "StepOutcome"]
 
@@ -222,24 +222,19 @@ class PackingCore:
         if not any(c.mask.any() for c in cands):  # the bin is full for every buffered object
             st.done, st.reason = True, "no_candidate"
         clouds = tuple(self.canonical_cloud(it, self.cfg.n_points, self._rng) for it in st.buffer) if with_points else ()
-        info = {
-            "maps": maps,
-            "com_z": [self.com_height(it) for it in st.buffer],
-            "volume": [self.dataset.object(it.object).volume for it in st.buffer],
-            "container": self.container,
-            "dh": self.cfg.dh,
-            "thetas": self.thetas,
-            "candidate_seconds": time.perf_counter() - t0,
-        }
-        empty = _empty_candidates(self.cfg.n_candidates)
+        items = tuple(ItemInfo(tuple(m), self.com_height(it), self.dataset.object(it.object).volume)
+                      for it, m in zip(st.buffer, maps))
         return Observation(
             heightmap=self.heightmap.copy(),
             points=clouds[0] if clouds else np.zeros((0, 3), np.float32),
-            candidates=cands[0] if cands else empty,
+            candidates=cands[0] if cands else _empty_candidates(self.cfg.n_candidates),
+            container=self.container,
+            dh=self.cfg.dh,
             buffer=tuple(st.buffer),
             candidates_per_item=tuple(cands),
             points_per_item=clouds,
-            info=info,
+            items=items,
+            candidate_seconds=time.perf_counter() - t0,
         )
 
     def commit(self, slot: int, row: int, obs: Observation) -> StepOutcome:
@@ -254,7 +249,7 @@ class PackingCore:
         cands = sets[slot]
         theta, lx, ly, lz = (float(v) for v in cands.actions[row])
         rot = int(cands.rot_index[row])
-        maps = obs.info["maps"][slot][rot]
+        maps = obs.items[slot].maps[rot]
         obj = self.dataset.object(item.object)
         T = maps.transform.copy()
         T[:3, 3] += (lx, ly, lz)

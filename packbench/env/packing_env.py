@@ -159,7 +159,7 @@ class PackingEnv(gym.Env):
 
     def _info(self, outcome) -> dict:
         st = self.core.state
-        timings = Timings(candidate_seconds=self._obs.info["candidate_seconds"] if self._obs else 0.0)
+        timings = Timings(candidate_seconds=self._obs.candidate_seconds if self._obs else 0.0)
         info = {"utility": self.core.utility, "n_packed": len(st.placements), "sim_mode": self.config.sim.mode,
                 "timings": timings}
         if outcome is not None:

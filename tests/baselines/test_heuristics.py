@@ -17,7 +17,7 @@ from packbench.config import EnvConfig
 from packbench.env.candidates import generate_candidates, resolution_complete
 from packbench.env.heightmap import object_maps, rotation_grid
 from packbench.registry import methods
-from packbench.types import Container, Item, Observation
+from packbench.types import Container, Item, ItemInfo, Observation
 
 DH = 0.01
 
@@ -40,11 +40,10 @@ def _scene(H, meshes, cfg, action_set="complete", com_z=None):
     cands = tuple(fn(H, mp, thetas, cfg) for mp in maps)
     if com_z is None:
         com_z = [float(m.center_mass[2] - m.bounds[0, 2]) for m in meshes]
-    info = {"maps": maps, "com_z": list(com_z), "volume": [float(m.volume) for m in meshes],
-            "container": cfg.container, "dh": DH, "thetas": thetas}
+    items = tuple(ItemInfo(tuple(mp), float(z), float(m.volume)) for mp, z, m in zip(maps, com_z, meshes))
     return Observation(heightmap=H, points=np.zeros((0, 3), np.float32), candidates=cands[0],
-                       buffer=tuple(Item(f"obj{k}", 0) for k in range(len(meshes))),
-                       candidates_per_item=cands, info=info)
+                       container=cfg.container, dh=DH, buffer=tuple(Item(f"obj{k}", 0) for k in range(len(meshes))),
+                       candidates_per_item=cands, items=items)
 
 
 def _pick(method, obs):
@@ -122,7 +121,7 @@ def test_hm__fills_exact_hole_rather_than_stacking(action_set):
     obs = _scene(H, [_box(4, 4, 0.06)], _cfg(), action_set)
     assert _pick(HeightmapMin(), obs)[2:] == ((4, 4), 0.0)
     c = obs.candidates
-    inc = heightmap_increase(obs.heightmap, obs.info["maps"][0], c)
+    inc = heightmap_increase(obs.heightmap, obs.items[0].maps, c)
     hole = c.mask & (c.cell[:, 0] == 4) & (c.cell[:, 1] == 4)
     assert inc[hole].min() == pytest.approx(16 * 0.06, abs=1e-5)
     # stacking costs at least 8 void cells x 1 cm more than the object's own 16 x 6 cm
@@ -150,7 +149,7 @@ def test_heightmap_increase__equals_brute_force_map_sum_difference(seed):
     for action_set in ("complete", "candidates"):
         obs = _scene(H, meshes, cfg, action_set)
         for slot, c in enumerate(obs.candidates_per_item):
-            maps = obs.info["maps"][slot]
+            maps = obs.items[slot].maps
             inc = heightmap_increase(obs.heightmap, maps, c)
             assert np.all(np.isinf(inc[~c.mask]))
             rows = rng.choice(np.flatnonzero(c.mask), size=min(15, int(c.mask.sum())), replace=False)
@@ -176,7 +175,7 @@ def test_mtpe__compares_centre_of_mass_across_buffer_slots():
     H[5:7, 5:7] = 0.0  # a pit only the thin tower fits
     tower, slab = _box(2, 2, 0.12), _box(8, 8, 0.02)  # com 6 cm at lz 0 vs com 1 cm at lz 3 cm
     obs = _scene(H, [tower, slab], _cfg())
-    assert obs.info["com_z"] == pytest.approx([0.06, 0.01])
+    assert [it.com_z for it in obs.items] == pytest.approx([0.06, 0.01])
     slot, _, _, lz = _pick(MTPE(), obs)
     assert slot == 1 and lz == pytest.approx(0.03)  # 0.04 < 0.06 despite the higher landing
     # com_z comes from the observation: a tower with its mass at 2 cm now wins (0.02 < 0.04)
@@ -214,7 +213,7 @@ def test_ff__matches_brute_force_scan(seed):
     cfg = _cfg()
     mesh = _box(*rng.integers(2, 6, 2), 0.02 + 0.02 * rng.random())
     obs = _scene(H, [mesh], cfg)
-    expect = _brute_first_fit(obs.heightmap, obs.info["maps"][0], cfg)
+    expect = _brute_first_fit(obs.heightmap, obs.items[0].maps, cfg)
     assert expect is not None
     assert _pick(FirstFit(), obs)[1:3] == expect
     # on the candidate set: the first candidate row in the same (rot, x, y) order

@@ -1,6 +1,7 @@
 """Buffered ordering policies π_s (docs/method/policies.md, heuristics.md): LFSS, random order, joint scoring, composition."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from packbench.config import EnvConfig
 from packbench.env.candidates import generate_candidates, resolution_complete
 from packbench.env.heightmap import object_maps, rotation_grid
 from packbench.registry import methods
-from packbench.types import Container, Item, Observation
+from packbench.types import Container, Item, ItemInfo, Observation
 
 DH = 0.01
 
@@ -35,18 +36,18 @@ def _scene(H, meshes, cfg=None, action_set="complete"):
     maps = [[object_maps(m.vertices, m.faces, None, float(t), DH) for t in thetas] for m in meshes]
     fn = resolution_complete if action_set == "complete" else generate_candidates
     cands = tuple(fn(H, mp, thetas, cfg) for mp in maps)
-    info = {"maps": maps, "com_z": [float(m.center_mass[2] - m.bounds[0, 2]) for m in meshes],
-            "volume": [float(m.volume) for m in meshes], "container": cfg.container, "dh": DH, "thetas": thetas}
+    items = tuple(ItemInfo(tuple(mp), float(m.center_mass[2] - m.bounds[0, 2]), float(m.volume))
+                  for mp, m in zip(maps, meshes))
     return Observation(heightmap=H, points=np.zeros((0, 3), np.float32), candidates=cands[0],
-                       buffer=tuple(Item(f"obj{k}", 0) for k in range(len(meshes))),
-                       candidates_per_item=cands, info=info)
+                       container=cfg.container, dh=DH, buffer=tuple(Item(f"obj{k}", 0) for k in range(len(meshes))),
+                       candidates_per_item=cands, items=items)
 
 
 def _single(obs, slot):
     """The same scene with only buffer slot ``slot`` (K = 1)."""
     c = obs.candidates_per_item[slot]
-    info = {**obs.info, **{k: [obs.info[k][slot]] for k in ("maps", "com_z", "volume")}}
-    return Observation(obs.heightmap, obs.points, c, (obs.buffer[slot],), (c,), (), info)
+    return replace(obs, candidates=c, buffer=(obs.buffer[slot],), candidates_per_item=(c,), points_per_item=(),
+                   items=(obs.items[slot],))
 
 
 _FLOOR = np.zeros((8, 8), np.float32)
@@ -62,12 +63,12 @@ def test_lfss__equal_volumes_go_to_earlier_slot():
     # the same largest object in slots 1 and 3 (an exact tie): the earlier arrival
     big = _box(4, 3, 0.03)
     obs = _scene(_FLOOR, [_box(2, 2, 0.02), big, _box(3, 3, 0.03), big])
-    assert obs.info["volume"][1] == obs.info["volume"][3]
+    assert obs.items[1].volume == obs.items[3].volume
     assert LFSS().choose(obs) == 1
     # equal up to float noise: trimesh gives 3.6e-05 for 4x3x3 cells, 3.5999999999999994e-05 for
     # 3x4x3; like BlockOut's square vs L4, that must not beat arrival order
     near = _scene(_FLOOR, [_box(2, 2, 0.02), _box(3, 4, 0.03), _box(4, 3, 0.03)])
-    assert near.info["volume"][1] < near.info["volume"][2] == pytest.approx(near.info["volume"][1])
+    assert near.items[1].volume < near.items[2].volume == pytest.approx(near.items[1].volume)
     assert LFSS().choose(near) == 1
 
 
@@ -147,7 +148,7 @@ def test_joint__each_method_picks_its_best_slot():
     assert MTPE(order=make_order("joint")).select(obs)[0] == 1
     # HM (m x cells): the tower in the pit adds 4 x 12 cm = 0.48; the 8-wide slab always spans
     # the pit, so it adds 64 x 2 cm plus the 4 x 3 cm void it covers = 1.40
-    inc = [heightmap_increase(obs.heightmap, obs.info["maps"][k], c).min()
+    inc = [heightmap_increase(obs.heightmap, obs.items[k].maps, c).min()
            for k, c in enumerate(obs.candidates_per_item)]
     assert inc == pytest.approx([0.48, 1.40], abs=1e-5)
     assert HeightmapMin().select(obs)[0] == 0

@@ -37,9 +37,9 @@ def _obs_after(core, items):
 
 def test_surface__hm_weights_choose_exactly_what_hm_chooses(core):
     obs = _obs_after(core, [("l4", 0), ("square", 0), ("t4", 0), ("z4", 1)])
-    c, maps = obs.candidates, obs.info["maps"][0]
-    f = surface_features(obs.heightmap, maps, c, obs.info["container"], obs.info["dh"], 5)
-    cell_vol = obs.info["dh"] ** 2 / obs.info["container"].volume
+    c, maps = obs.candidates, obs.items[0].maps
+    f = surface_features(obs.heightmap, maps, c, obs.container, obs.dh, 5)
+    cell_vol = obs.dh ** 2 / obs.container.volume
     assert np.allclose(f[c.mask, 0], heightmap_increase(obs.heightmap, maps, c)[c.mask] * cell_vol)
     assert np.isnan(f[~c.mask]).all()
     assert SurfaceEval(SurfaceWeights(HM_ONLY, 5)).select(obs) == HeightmapMin(action_set="candidates").select(obs)
@@ -48,7 +48,7 @@ def test_surface__hm_weights_choose_exactly_what_hm_chooses(core):
 def test_surface__contact_is_the_share_of_side_area_against_walls_or_columns(core):
     obs = _obs_after(core, [("monocube", 0)])
     c = obs.candidates
-    f = surface_features(obs.heightmap, obs.info["maps"][0], c, obs.info["container"], obs.info["dh"], 5)
+    f = surface_features(obs.heightmap, obs.items[0].maps, c, obs.container, obs.dh, 5)
     corner = c.mask & (c.cell[:, 0] == 0) & (c.cell[:, 1] == 0)
     assert corner.any() and np.allclose(f[corner, FEATURES.index("contact")], 0.5)  # two of four sides
     assert np.allclose(f[corner, FEATURES.index("landing")], 0.0)

@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -61,10 +63,10 @@ def test_core__overhanging_placement_ends_episode(core):
     cands = obs.candidates
     # forge a candidate that overhangs the +x wall by half the piece
     bad = cands.actions.copy()
-    size_x = obs.info["maps"][0][int(cands.rot_index[0])].size[0]
+    size_x = obs.items[0].maps[int(cands.rot_index[0])].size[0]
     bad[0] = (bad[0, 0], 0.32 - size_x / 2, bad[0, 2], 0.0)
     forged = type(cands)(bad, cands.mask, cands.rot_index, cands.cell, cands.n_valid)
-    obs2 = type(obs)(obs.heightmap, obs.points, forged, obs.buffer, (forged,), obs.points_per_item, obs.info)
+    obs2 = replace(obs, candidates=forged, candidates_per_item=(forged,))
     out = core.commit(0, 0, obs2)
     assert out.terminated and out.reason == "out_of_bounds" and out.reward == 0.0
 
@@ -95,7 +97,7 @@ def test_core__placements_never_penetrate_heightfield(core, blockout_dataset):
         obs = core.observe()
         slot, row = m.select(obs)
         c = obs.candidates
-        maps = obs.info["maps"][0][int(c.rot_index[row])]
+        maps = obs.items[0].maps[int(c.rot_index[row])]
         i, j = c.cell[row]
         w, l = maps.shape
         under = obs.heightmap[i:i + w, j:j + l]
@@ -113,7 +115,7 @@ def test_core__modes_are_recorded_and_kinematic_is_exact(blockout_dataset):
         row = int(np.flatnonzero(obs.candidates.mask)[0])
         out = core.commit(0, row, obs)
         T = core.sim.object_states()[0].transform
-        maps = obs.info["maps"][0][int(obs.candidates.rot_index[row])]
+        maps = obs.items[0].maps[int(obs.candidates.rot_index[row])]
         expect = maps.transform.copy()
         expect[:3, 3] += obs.candidates.actions[row, 1:4]
         assert np.allclose(T, expect, atol=1e-6)
@@ -219,5 +221,23 @@ def test_core__utility_property(blockout_dataset):
 
     try:
         check()
+    finally:
+        core.close()
+
+
+def test_core_observe__gives_one_typed_item_info_per_buffer_slot(blockout_dataset):
+    from packbench.types import ItemInfo
+
+    cfg = env_config_for(blockout_dataset, {"sim": {"mode": "kinematic"}, "buffer_size": 2})
+    core = PackingCore(blockout_dataset, cfg)
+    try:
+        core.reset(ItemSequence((Item("square", 0, 0.0), Item("l4", 1, 0.0))), seed=0)
+        obs = core.observe("candidates", with_points=False)
+        assert len(obs.items) == len(obs.candidates_per_item) == 2
+        for item, info in zip(obs.buffer, obs.items):
+            obj = blockout_dataset.object(item.object)
+            assert isinstance(info, ItemInfo) and len(info.maps) == len(core.thetas)
+            assert info.com_z == obj.poses[item.pose].transform[2, 3] and info.volume == obj.volume
+        assert obs.container == cfg.container and obs.dh == cfg.dh and obs.candidate_seconds > 0
     finally:
         core.close()
