@@ -64,7 +64,7 @@ def play(ds, method_id: str, n: int, seed: int) -> list[dict]:
     from packbench.env.factory import env_config_for, make_generator
 
     core = PackingCore(ds, env_config_for(ds, {"sim": {"mode": "full"}}))
-    method = make_method(method_id, None, None, core.cfg)
+    method = make_method(method_id, core.dataset, core.cfg)
     gen, _ = make_generator(ds)
     out = []
     try:

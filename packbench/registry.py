@@ -107,12 +107,19 @@ class Registry:
         known = ", ".join(self.ids()) or "(none)"
         raise RegistryError(f"unknown {self.kind} {id_!r}; known: {known}")
 
-    def make(self, id_: str, *, dataset: str | None = None, **kwargs: Any) -> Any:
+    def make(self, id_: str, *, dataset: Any = None, **kwargs: Any) -> Any:
         """Instantiate an entry; ``kwargs`` override the registered defaults.
 
-        An entry point with a ``for_dataset(dataset, **kwargs)`` constructor (a method whose
-        parameters are tuned per dataset) is built through it, and then needs ``dataset`` (the
-        dataset's manifest name); other entries ignore ``dataset``.
+        Args:
+            id_: ``name-vN`` or a bare name (its highest version).
+            dataset: the :class:`~packbench.datasets.store.PreparedDataset` a method will act
+                on. An entry point with a ``for_dataset(dataset, **kwargs)`` constructor (a
+                method whose parameters are tuned or trained per dataset: ``surface``, ``ours``)
+                is built through it and then needs ``dataset``; other entries ignore it.
+            **kwargs: constructor arguments.
+
+        Raises:
+            RegistryError: unknown id, or a per-dataset entry without ``dataset``.
         """
         spec = self.spec(id_)
         factory = spec.load()

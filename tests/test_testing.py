@@ -8,7 +8,7 @@ from packbench.testing import check_env, check_method
 
 @pytest.mark.parametrize("method_id", [s.id for s in methods])
 def test_check_method__every_registered_method_keeps_the_contract(blockout_dataset, method_id):
-    check_method(methods.make(method_id, dataset=blockout_dataset.name), blockout_dataset, n_sequences=1)
+    check_method(methods.make(method_id, dataset=blockout_dataset), blockout_dataset, n_sequences=1)
 
 
 def test_check_method__names_a_method_that_picks_a_masked_row(blockout_dataset):

@@ -37,7 +37,14 @@ Action = tuple[int, int]
 
 @runtime_checkable
 class Method(Protocol):
-    """Anything that packs: ``reset`` once per episode, ``select`` once per decision."""
+    """Anything that packs: ``reset`` once per episode, ``select`` once per decision.
+
+    How the benchmark runner builds one (:func:`packbench.bench.runner.make_method`): through
+    the registry, with the dataset it is evaluated on (``for_dataset(dataset, **kwargs)`` when
+    the class has that constructor), and with the run settings its class names in an optional
+    ``run_settings`` tuple, passed by keyword: ``"order"`` (an :class:`OrderPolicy` or None),
+    ``"checkpoint"`` (a path or None), ``"env_config"`` (the :class:`~packbench.config.EnvConfig`).
+    """
 
     #: registry id, e.g. ``"blbf-v0"``
     name: str
@@ -91,6 +98,7 @@ class ScoredMethod(abc.ABC):
 
     name = "scored"
     action_set = "complete"
+    run_settings = ("order",)
 
     def __init__(self, action_set: str | None = None, order: OrderPolicy | None = None):
         if action_set is not None:

@@ -33,6 +33,8 @@ class RandomMethod:
     chosen by ``order``).
     """
 
+    run_settings = ("order",)
+
     def __init__(self, action_set: str = "complete", order=None, name: str = "random"):
         self.action_set = action_set
         self.order = order

@@ -240,16 +240,19 @@ class SurfaceEval(ScoredMethod):
         self._w = np.asarray(weights.weights, np.float64)
 
     @classmethod
-    def for_dataset(cls, dataset: str, **kwargs) -> "SurfaceEval":
-        """The method with the tuned weights of ``dataset`` (see :func:`weights_path`).
+    def for_dataset(cls, dataset, **kwargs) -> "SurfaceEval":
+        """The method with the tuned weights of ``dataset`` (a
+        :class:`~packbench.datasets.store.PreparedDataset`; by its manifest name, see
+        :func:`weights_path`).
 
         Raises:
             ValueError: no weights were tuned for the dataset; the message says how to tune them.
         """
-        path = weights_path(dataset)
+        name = dataset.name
+        path = weights_path(name)
         if not path.exists():
-            raise ValueError(f"surface: no tuned weights for dataset {dataset!r} (looked for {path}); tune them on "
-                             f"its training sequences with `packbench tune --dataset {dataset}`")
+            raise ValueError(f"surface: no tuned weights for dataset {name!r} (looked for {path}); tune them on "
+                             f"its training sequences with `packbench tune --dataset {name}`")
         return cls(SurfaceWeights.read(path), **kwargs)
 
     def weights_identity(self) -> str:

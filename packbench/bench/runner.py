@@ -112,22 +112,37 @@ def _init_worker(dataset: str, env_overrides: dict) -> None:
     _WORKER.update(core=PackingCore(ds, env_config_for(ds, env_overrides)), methods={})
 
 
-def make_method(method_id: str, order: str | None, checkpoint: str | None, env_cfg=None, dataset: str | None = None):
-    """Instantiate a registered method (with an ordering policy for buffered heuristics).
+#: the run settings a method may ask for in its ``run_settings`` (see ``baselines.base.Method``)
+RUN_SETTINGS = ("order", "checkpoint", "env_config")
 
-    ``dataset`` (the dataset's manifest name) reaches methods whose parameters are tuned per
-    dataset (see :meth:`packbench.registry.Registry.make`).
+
+def make_method(method_id: str, dataset, env_cfg, order: str | None = None, checkpoint: str | None = None):
+    """Instantiate a registered method for a run on ``dataset``.
+
+    Args:
+        method_id: registry id.
+        dataset: the :class:`~packbench.datasets.store.PreparedDataset` it is evaluated on (a
+            method tuned or trained per dataset picks its parameters from it).
+        env_cfg: the environment config of the run.
+        order: buffer ordering id (``lfss``, ``random``, ``joint``; None = joint).
+        checkpoint: checkpoint path for a learned method (None = its shipped weights).
+
+    The method receives the settings its class names in ``run_settings`` (any of
+    :data:`RUN_SETTINGS`), by keyword.
+
+    Raises:
+        ValueError: the class asks for a setting the runner does not have.
     """
     from packbench.baselines.ordering import make_order
     from packbench.registry import methods
 
-    spec = methods.spec(method_id)
-    kwargs: dict[str, Any] = {}
-    if spec.name == "ours":
-        kwargs.update(checkpoint=checkpoint, env_config=env_cfg)
-    else:
-        kwargs["order"] = make_order(order)
-    return methods.make(method_id, dataset=dataset, **kwargs)
+    factory = methods.spec(method_id).load()
+    wanted = tuple(getattr(factory, "run_settings", ()))
+    unknown = [k for k in wanted if k not in RUN_SETTINGS]
+    if unknown:
+        raise ValueError(f"method {method_id!r} asks for run settings {unknown}; the runner has {list(RUN_SETTINGS)}")
+    settings = {"order": make_order(order), "checkpoint": checkpoint, "env_config": env_cfg}
+    return methods.make(method_id, dataset=dataset, **{k: settings[k] for k in wanted})
 
 
 def _episode_task(method_id: str, order: str | None, checkpoint: str | None, seq_json: dict, seed: int,
@@ -135,7 +150,7 @@ def _episode_task(method_id: str, order: str | None, checkpoint: str | None, seq
     core = _WORKER["core"]
     key = (method_id, order, checkpoint)
     if key not in _WORKER["methods"]:
-        _WORKER["methods"][key] = make_method(method_id, order, checkpoint, core.cfg, core.dataset.name)
+        _WORKER["methods"][key] = make_method(method_id, core.dataset, core.cfg, order, checkpoint)
     res = run_episode(core, _WORKER["methods"][key], method_id, ItemSequence.from_json(seq_json), seed, timeout_s)
     return res.to_json()
 
@@ -378,7 +393,10 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     method_ids = [registry.spec(m).id for m in cfg.methods]
     # construct once in the parent: a bad checkpoint fails before any work, and the setup guard
     # records the weights these very objects load
-    built = {m: make_method(m, cfg.order, cfg.checkpoint, env_cfg, ds.name) for m in method_ids}
+    built = {m: make_method(m, ds, env_cfg, cfg.order, cfg.checkpoint) for m in method_ids}
+    if cfg.checkpoint is not None and not any("checkpoint" in getattr(type(b), "run_settings", ()) for b in built.values()):
+        raise ConfigError(f"checkpoint {cfg.checkpoint!r}: none of the methods {', '.join(method_ids)} takes a "
+                          "checkpoint (a learned method such as 'ours' does)")
     given = _given_test_set(cfg, ds)  # read before anything is written: a bad file leaves no folder
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder; give --out a folder")

@@ -114,7 +114,7 @@ class EnvWorker:
         if teacher:
             from packbench.registry import methods
 
-            self.teacher = methods.make(teacher, dataset=self.core.dataset.name)
+            self.teacher = methods.make(teacher, dataset=self.core.dataset)
             if getattr(self.teacher, "action_set", None) != "candidates":
                 raise ValueError(f"EnvWorker: teacher {teacher!r} must score the candidates "
                                  f"(action_set 'candidates'), e.g. 'hm-candidates'")

@@ -2,12 +2,10 @@
 
 Which weights: ``checkpoint=PATH`` (a ``.pt``/``.json`` pair written by
 :func:`~packbench.learned.checkpoint.save_checkpoint`: a policy, or a training checkpoint whose
-``online`` network is used), else the shipped weights ``packbench/learned/weights/<dataset>.pt``.
-The runner constructs ``ours`` with the environment config only, so the dataset is found this
-way: ``dataset=NAME`` when given; else the shipped checkpoints whose saved config fits the
-environment — one fit is loaded at construction (so a bad setup fails before any episode), and
-when several fit (e.g. General and Kitchen share Δθ = π/4) the first ``select`` picks the one
-whose recorded object names contain the arriving object.
+``online`` network is used), else the shipped weights of the dataset the policy is evaluated
+on, ``packbench/learned/weights/<dataset name>.pt``. The registry and the runner build ``ours``
+through :meth:`LearnedPolicy.for_dataset`, which receives that dataset; a dataset without
+shipped weights is an error (train them, or pass a checkpoint).
 
 Every load runs :func:`~packbench.learned.checkpoint.load_checkpoint` with
 ``weights_only=True`` and refuses a checkpoint whose saved config (container, Δh, Δθ and the
@@ -29,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from packbench.config import EnvConfig, to_dict
+from packbench.datasets.store import PreparedDataset
 from packbench.types import Observation
 
 __all__ = ["LearnedPolicy", "policy_config", "shipped_weights", "WEIGHTS_DIR"]
@@ -74,75 +73,76 @@ def shipped_weights(weights_dir: Path | None = None) -> dict[str, Path]:
     return {p.stem: p.with_suffix("") for p in sorted(root.glob("*.json")) if p.with_suffix(".pt").exists()}
 
 
-def _fits(stem: Path, expected: dict) -> list:
-    from packbench.learned.checkpoint import config_differences, read_checkpoint_meta
-
-    return config_differences(read_checkpoint_meta(stem).get("config", {}), expected)
-
-
 class LearnedPolicy:
     """Registered method ``ours``.
 
     Args:
-        checkpoint: checkpoint stem or file; None = the shipped weights for the dataset.
-        env_config: the environment the policy acts in (default :class:`EnvConfig`).
+        checkpoint: checkpoint stem or file (``.pt`` or ``.json``).
+        env_config: the environment the policy acts in; the checkpoint must fit it.
         device: torch device for inference.
-        dataset: dataset name selecting the shipped weights (None: found as described in the
-            module docstring).
         name: method name reported in results.
-        weights_dir: where shipped weights live (tests point this elsewhere).
 
     Raises:
-        CheckpointMismatchError: the checkpoint (or every shipped one) does not fit the
-            environment; the message names each differing key with both values.
-        FileNotFoundError: no checkpoint at ``checkpoint`` / no shipped weights for ``dataset``.
+        CheckpointMismatchError: the checkpoint does not fit the environment; the message names
+            each differing key with both values.
+        CheckpointError: no readable checkpoint at ``checkpoint``.
     """
 
     action_set = "candidates"
     needs_points = True
+    #: the run settings the benchmark runner passes to :meth:`for_dataset` (see ``Method``)
+    run_settings = ("checkpoint", "env_config")
 
-    def __init__(self, checkpoint: str | Path | None = None, env_config: EnvConfig | None = None,
-                 device: str = "cpu", dataset: str | None = None, name: str = "ours",
-                 weights_dir: str | Path | None = None):
+    def __init__(self, checkpoint: str | Path, env_config: EnvConfig, device: str = "cpu", name: str = "ours"):
         import torch
-
-        from packbench.learned.checkpoint import CheckpointMismatchError
 
         torch.set_num_threads(1)
         self.name, self.device = name, torch.device(device)
-        self.env_config = env_config or EnvConfig()
+        self.env_config = env_config
         self.expected = policy_config(self.env_config)
-        self.net = None
-        self.source: Path | None = None
-        self._choices: dict[str, Path] = {}
-        if checkpoint is not None:
-            self._load(Path(checkpoint))
-            return
-        shipped = shipped_weights(weights_dir)
-        if dataset is not None:
-            if dataset not in shipped:
-                raise FileNotFoundError(f"{Path(weights_dir or WEIGHTS_DIR)}: no shipped weights for dataset "
-                                        f"{dataset!r} (have: {', '.join(shipped) or 'none'}); train one with "
-                                        f"`packbench train --dataset {dataset}` or pass a checkpoint")
-            shipped = {dataset: shipped[dataset]}
-        diffs = {k: _fits(p, self.expected) for k, p in shipped.items()}
-        fit = {k: shipped[k] for k, d in diffs.items() if not d}
-        if not fit:
-            why = "; ".join(f"{k}: " + ", ".join(f"{key} saved {s!r} expected {e!r}" for key, s, e in d)
-                            for k, d in diffs.items()) or "no shipped weights at all"
-            raise CheckpointMismatchError(f"{Path(weights_dir or WEIGHTS_DIR)}: no shipped checkpoint fits "
-                                          f"this environment ({why})")
-        if len(fit) == 1:
-            self._load(next(iter(fit.values())))
-        else:
-            self._choices = fit
+        self._load(Path(checkpoint))
+
+    @classmethod
+    def for_dataset(cls, dataset: PreparedDataset, checkpoint: str | Path | None = None,
+                    env_config: EnvConfig | None = None, weights_dir: str | Path | None = None,
+                    **kwargs) -> "LearnedPolicy":
+        """The policy evaluated on ``dataset``: ``checkpoint`` if given, else the dataset's shipped weights.
+
+        Args:
+            dataset: the prepared dataset the policy acts on; its manifest name selects the
+                shipped weights ``<weights_dir>/<name>.{pt,json}``.
+            checkpoint: an explicit checkpoint (e.g. trained on another dataset with the same
+                container, Δh, Δθ, N and P); None = the shipped weights.
+            env_config: the environment; None = the dataset's own (its container and recipe hints).
+            weights_dir: where shipped weights live (default :data:`WEIGHTS_DIR`; tests point it elsewhere).
+            **kwargs: ``device``, ``name``.
+
+        Raises:
+            CheckpointError: no checkpoint was given and none is shipped for the dataset.
+            CheckpointMismatchError: the checkpoint does not fit the environment.
+        """
+        if env_config is None:
+            from packbench.env.factory import env_config_for
+
+            env_config = env_config_for(dataset)
+        if checkpoint is None:
+            from packbench.learned.checkpoint import CheckpointError
+
+            root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
+            shipped = shipped_weights(root)
+            if dataset.name not in shipped:
+                raise CheckpointError(f"{root}: no shipped weights for dataset {dataset.name!r} (have: "
+                                      f"{', '.join(shipped) or 'none'}); train them with `packbench train "
+                                      f"--dataset {dataset.name}` or pass a checkpoint")
+            checkpoint = shipped[dataset.name]
+        return cls(checkpoint, env_config, **kwargs)
 
     @classmethod
     def from_network(cls, net, env_config: EnvConfig, name: str = "ours") -> "LearnedPolicy":
         """Wrap an in-memory :class:`CandidateQNet` (used for evaluation during training)."""
         self = cls.__new__(cls)
         self.name, self.device, self.env_config = name, next(net.parameters()).device, env_config
-        self.expected, self.net, self.source, self._choices = policy_config(env_config), net, None, {}
+        self.expected, self.net, self.source = policy_config(env_config), net, None
         return self
 
     def _load(self, path: Path) -> None:
@@ -158,16 +158,6 @@ class LearnedPolicy:
         self.source = Path(path)
         self.meta = read_checkpoint_meta(path)
 
-    def _choose(self, obj: str) -> None:
-        from packbench.learned.checkpoint import read_checkpoint_meta
-
-        for stem in self._choices.values():
-            if obj in read_checkpoint_meta(stem).get("extra", {}).get("dataset_objects", []):
-                self._load(stem)
-                return
-        raise ValueError(f"none of the shipped checkpoints fitting this environment "
-                         f"({', '.join(self._choices)}) was trained on object {obj!r}; pass dataset= or checkpoint=")
-
     def reset(self, seed: int | None = None) -> None:
         """Nothing to reset: the greedy policy is deterministic."""
 
@@ -180,8 +170,6 @@ class LearnedPolicy:
         live = [k for k, c in enumerate(sets) if c.mask.any()]
         if not live:
             return 0, -1
-        if self.net is None:
-            self._choose(obs.buffer[0].object)
         dev = self.device
         hm = torch.from_numpy(np.repeat(obs.heightmap[None].astype(np.float32), len(live), axis=0)).to(dev)
         pts = torch.from_numpy(np.stack([clouds[k] for k in live]).astype(np.float32)).to(dev)
@@ -198,26 +186,21 @@ class LearnedPolicy:
         return live[best // q.shape[1]], best % q.shape[1]
 
     def weights_identity(self) -> str:
-        """What this policy's decisions depend on besides its id: a short hash of the recorded
-        SHA-256 of every checkpoint it may use (the loaded one, or each shipped one it picks from by
-        object). Run folders compare it so episodes of different weights are never mixed."""
+        """What this policy's decisions depend on besides its id: a short hash of the loaded
+        checkpoint's recorded SHA-256 (of the parameters for a wrapped in-memory network). Run
+        folders compare it so episodes of different weights are never mixed."""
         import hashlib
 
-        from packbench.learned.checkpoint import read_checkpoint_meta
-
         if self.source is not None:
-            shas = [self.meta["weights_sha256"]]
-        elif self._choices:
-            shas = sorted(read_checkpoint_meta(stem)["weights_sha256"] for stem in self._choices.values())
-        else:  # wrapped in-memory network: hash its parameters
+            sha = self.meta["weights_sha256"]
+        else:
             h = hashlib.sha256()
             for t in self.net.state_dict().values():
                 h.update(t.detach().cpu().numpy().tobytes())
-            shas = [h.hexdigest()]
-        return hashlib.sha256("\n".join(shas).encode()).hexdigest()[:16]
+            sha = h.hexdigest()
+        return hashlib.sha256(sha.encode()).hexdigest()[:16]
 
     def describe(self) -> dict:
         """Where the weights came from (for run records)."""
         return {"checkpoint": str(self.source) if self.source else None,
-                "choices": {k: str(v) for k, v in self._choices.items()},
                 "meta_extra": json.loads(json.dumps(getattr(self, "meta", {}).get("extra", {})))}

@@ -316,7 +316,7 @@ class Trainer:
             self._eval_core = PackingCore(self.ds, env)
             self._val = generate_sequences(make_generator(self.ds)[0], cfg.eval_episodes, cfg.seed, "validation")
         core = self._eval_core
-        method = (methods.make(cfg.teacher, dataset=core.dataset.name) if teacher
+        method = (methods.make(cfg.teacher, dataset=core.dataset) if teacher
                   else LearnedPolicy.from_network(self.learner.online, core.cfg))
         utils = [run_episode(core, method, "eval", s, episode_seed(cfg.seed, s.sequence_id)).utility for s in self._val]
         self.learner.online.train()

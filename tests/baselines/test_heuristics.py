@@ -6,6 +6,7 @@ Every scene is a float32 heightmap built by hand, objects are trimesh meshes ras
 """
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -268,6 +269,10 @@ _EXPECTED = {"random", "random-candidate", "ff", "ff-candidates", "mtpe", "mtpe-
              "hm", "hm-candidates", "blbf", "blbf-candidates"}
 
 
+#: what a per-dataset method sees of the dataset here: its name selects the tuned surface weights
+_BLOCKOUT = SimpleNamespace(name="blockout")
+
+
 def _registered():
     specs = [s for s in methods if s.name != "ours"]
     assert _EXPECTED <= {s.name for s in specs}
@@ -285,10 +290,10 @@ def _random_scenes(action_set, k):
 @pytest.mark.parametrize("k", [1, 3])
 def test_registered_methods__valid_and_deterministic(k):
     for spec in _registered():
-        first = methods.make(spec.id, dataset="blockout")
+        first = methods.make(spec.id, dataset=_BLOCKOUT)
         assert first.action_set in ("complete", "candidates")
         runs = []
-        for method in (first, methods.make(spec.id, dataset="blockout")):
+        for method in (first, methods.make(spec.id, dataset=_BLOCKOUT)):
             method.reset(seed=11)
             picks = []
             for obs in _random_scenes(method.action_set, k):
@@ -304,7 +309,7 @@ def test_registered_methods__valid_and_deterministic(k):
 def test_registered_methods__row_minus_one_when_nothing_fits(k):
     cfg = _cfg(nx=6, ny=6)
     for spec in _registered():
-        method = methods.make(spec.id, dataset="blockout")
+        method = methods.make(spec.id, dataset=_BLOCKOUT)
         method.reset(seed=0)
         obs = _scene(np.zeros((6, 6)), [_box(7, 7, 0.02)] * k, cfg, method.action_set)
         slot, row = method.select(obs)

@@ -1,6 +1,7 @@
 """The tuned surface evaluation: features in closed form, HM as a special case, tuning."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -83,7 +84,7 @@ def test_surface__a_dataset_without_tuned_weights_is_refused():
     from packbench.registry import methods
 
     with pytest.raises(ValueError, match="packbench tune --dataset nowhere"):
-        methods.make("surface-candidates", dataset="nowhere")
+        methods.make("surface-candidates", dataset=SimpleNamespace(name="nowhere"))
 
 
 def test_tune_surface__writes_weights_resumes_and_refuses_other_settings(blockout_dataset, tmp_path):

@@ -136,6 +136,41 @@ def test_method_identity__is_empty_for_heuristics():
     assert _method_identity(make_method("hm", None, None)) == ""
 
 
+def test_make_method__passes_the_dataset_and_only_the_settings_a_method_names(blockout_dataset):
+    pytest.importorskip("torch")
+    from packbench.baselines.ordering import LFSS
+    from packbench.bench.runner import make_method
+    from packbench.env.factory import env_config_for
+    from packbench.learned.policy import WEIGHTS_DIR
+
+    env_cfg = env_config_for(blockout_dataset, {"buffer_size": 3})
+    assert isinstance(make_method("hm", blockout_dataset, env_cfg, "lfss", "ignored.pt").order, LFSS)
+    ours = make_method("ours", blockout_dataset, env_cfg, "lfss")
+    # the weights of the dataset it is evaluated on, checked against the run's environment
+    assert ours.source == WEIGHTS_DIR / "blockout" and ours.env_config is env_cfg
+
+
+def test_make_method__ours_on_a_dataset_without_weights_is_refused(blockout_dataset):
+    pytest.importorskip("torch")
+    from dataclasses import replace
+
+    from packbench.bench.runner import make_method
+    from packbench.env.factory import env_config_for
+    from packbench.learned.checkpoint import CheckpointError
+
+    renamed = replace(blockout_dataset, manifest={**blockout_dataset.manifest, "name": "unshipped"})
+    with pytest.raises(CheckpointError, match="no shipped weights for dataset 'unshipped'"):
+        make_method("ours", renamed, env_config_for(blockout_dataset))
+
+
+def test_evaluate__refuses_a_checkpoint_no_method_takes(ds_path, tmp_path):
+    from packbench.config import ConfigError
+
+    with pytest.raises(ConfigError, match="none of the methods blbf-candidates-v0 takes a checkpoint"):
+        evaluate(_cfg(ds_path, methods=("blbf-candidates",), checkpoint="policy.pt"), tmp_path / "r", progress=False)
+    assert not (tmp_path / "r").exists()
+
+
 def test_episode_seed__differs_by_sequence_not_method():
     assert episode_seed(0, 1) != episode_seed(0, 2)
     assert episode_seed(0, 1) == episode_seed(0, 1)

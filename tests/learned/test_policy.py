@@ -1,5 +1,5 @@
-"""The learned method ``ours``: loading (explicit, shipped, by dataset), refusal of mismatched
-checkpoints, valid and deterministic actions, buffered slot choice."""
+"""The learned method ``ours``: loading (explicit, or the shipped weights of the dataset it acts
+on), refusal of mismatched checkpoints, valid and deterministic actions, buffered slot choice."""
 
 from __future__ import annotations
 
@@ -120,27 +120,27 @@ def test_learned_policy__loads_the_online_net_of_a_training_checkpoint(boxes, tm
         assert torch.equal(policy.net.state_dict()[k], v)
 
 
-def test_learned_policy__finds_shipped_weights_by_config_then_by_object(boxes, tmp_path):
+def test_learned_policy__for_dataset_loads_the_weights_named_after_the_dataset(boxes, tmp_path):
+    from packbench.learned.checkpoint import CheckpointError
+    from packbench.registry import methods
+
     env_cfg = env_for(boxes)
     weights = tmp_path / "weights"
-    with pytest.raises(CheckpointMismatchError, match="no shipped weights at all"):
-        LearnedPolicy(env_config=env_cfg, weights_dir=weights)
-    save_policy(weights / "other", replace(env_cfg, dtheta=math.pi / 4))
-    with pytest.raises(CheckpointMismatchError, match=r"other: env\.dtheta"):
-        LearnedPolicy(env_config=env_cfg, weights_dir=weights)
+    save_policy(weights / "aaa", env_cfg, boxes, seed=2)  # fits the environment too, and holds its objects
+    with pytest.raises(CheckpointError, match="no shipped weights for dataset 'boxes' \\(have: aaa\\)"):
+        LearnedPolicy.for_dataset(boxes, env_config=env_cfg, weights_dir=weights)
     save_policy(weights / "boxes", env_cfg, boxes, seed=1)
-    one = LearnedPolicy(env_config=env_cfg, weights_dir=weights)
-    assert one.source.name == "boxes"
-    with pytest.raises(FileNotFoundError, match="no shipped weights for dataset 'nope'"):
-        LearnedPolicy(env_config=env_cfg, weights_dir=weights, dataset="nope")
-    # Two checkpoints fit the environment: the arriving object decides at the first select.
-    save_policy(weights / "aaa", env_cfg, None, seed=2)
-    two = LearnedPolicy(env_config=env_cfg, weights_dir=weights)
-    assert two.net is None
-    core, _ = first_observation(boxes, env_cfg)
-    two.select(core.observe("candidates"))
-    assert two.source.name == "boxes"
-    core.close()
+    assert LearnedPolicy.for_dataset(boxes, env_config=env_cfg, weights_dir=weights).source.name == "boxes"
+    made = methods.make("ours", dataset=boxes, env_config=env_cfg, weights_dir=weights)
+    assert made.source.name == "boxes" and made.env_config == env_cfg
+    # without an environment the dataset's own is used (container and hints), and must fit
+    assert LearnedPolicy.for_dataset(boxes, weights_dir=weights).env_config.dtheta == env_cfg.dtheta
+    save_policy(weights / "boxes", replace(env_cfg, dtheta=math.pi / 4), boxes)
+    with pytest.raises(CheckpointMismatchError, match=r"env\.dtheta"):
+        LearnedPolicy.for_dataset(boxes, env_config=env_cfg, weights_dir=weights)
+    # an explicit checkpoint wins over the shipped one
+    other = save_policy(tmp_path / "other", env_cfg, seed=3)
+    assert LearnedPolicy.for_dataset(boxes, other, env_cfg, weights_dir=weights).source == other
 
 
 def test_weights_identity__follows_the_weights_not_the_path(boxes, tmp_path):
@@ -154,21 +154,13 @@ def test_weights_identity__follows_the_weights_not_the_path(boxes, tmp_path):
     assert _method_identity(LearnedPolicy(tmp_path / "copy", env_cfg)) == first
     save_policy(tmp_path / "a", env_cfg, seed=2)  # retrained in place
     assert _method_identity(LearnedPolicy(tmp_path / "a", env_cfg)) != first
-    # Several shipped checkpoints fit: the identity covers each one the policy may pick.
-    weights = tmp_path / "weights"
-    save_policy(weights / "boxes", env_cfg, boxes, seed=1)
-    one = _method_identity(LearnedPolicy(env_config=env_cfg, weights_dir=weights))
-    assert one == first
-    save_policy(weights / "aaa", env_cfg, None, seed=3)
-    two = LearnedPolicy(env_config=env_cfg, weights_dir=weights)
-    assert two.net is None and _method_identity(two) not in ("", first)
 
 
 def test_learned_policy__is_registered_as_ours(boxes, tmp_path):
     from packbench.registry import methods
 
     env_cfg = env_for(boxes)
-    m = methods.make("ours", checkpoint=str(save_policy(tmp_path / "p", env_cfg)), env_config=env_cfg)
+    m = methods.make("ours", dataset=boxes, checkpoint=str(save_policy(tmp_path / "p", env_cfg)), env_config=env_cfg)
     assert isinstance(m, LearnedPolicy) and m.action_set == "candidates" and m.needs_points
 
 

@@ -243,7 +243,7 @@ def test_train__short_run_beats_random_candidate_by_a_margin(boxes, tmp_path):
     env_cfg = env_config_for(boxes, {"sim": {"mode": "kinematic"}})
     core = PackingCore(boxes, env_cfg)
     seqs = generate_sequences(make_generator(boxes)[0], 12, 123, "test")
-    ours = LearnedPolicy(env_config=env_cfg, weights_dir=tmp_path / "weights")
+    ours = LearnedPolicy.for_dataset(boxes, env_config=env_cfg, weights_dir=tmp_path / "weights")
     rnd = methods.make("random-candidate")
     u = {name: np.mean([run_episode(core, m, name, s, episode_seed(123, s.sequence_id)).utility for s in seqs])
          for name, m in (("ours", ours), ("random", rnd))}
