@@ -69,17 +69,20 @@ def make(name: str):
     raise SystemExit(f"unknown method {name!r}: use mtpe-c, band-hm[:BAND], band-blbf[:BAND] or sum:L")
 
 
-def _init(dataset: str, mode: str) -> None:
-    from packbench.bench.runner import _init_worker
+_CORE: list = []
 
-    _init_worker(dataset, {"sim": {"mode": mode}})  # the benchmark runner's worker set-up
+
+def _init(dataset: str, mode: str) -> None:
+    from packbench.env.factory import make_core
+
+    _CORE[:] = [make_core(dataset, {"sim": {"mode": mode}})]  # the benchmark runner's worker set-up
 
 
 def _episode(job: tuple[str, ItemSequence]) -> tuple[str, int, float]:
-    from packbench.bench.runner import _WORKER, episode_seed, run_episode
+    from packbench.bench.runner import episode_seed, run_episode
 
     name, seq = job
-    res = run_episode(_WORKER["core"], make(name), name, seq, episode_seed(0, seq.sequence_id))
+    res = run_episode(_CORE[0], make(name), name, seq, episode_seed(0, seq.sequence_id))
     return name, seq.sequence_id, res.utility
 
 

@@ -7,6 +7,10 @@ one task at a time; the parent knows which task each worker holds, kills a worke
 exceeds its limit, replaces a worker that died, and reports that task as failed with the reason.
 
 ``workers=0`` runs tasks in the calling process (no isolation; handy in tests and debuggers).
+
+A task whose worker crashed or ran past its limit may be played again (``retries``); one that
+raised is not, since the tasks this pool runs (episodes, tuning games) are deterministic and
+would raise again. :func:`play_with_retries` holds that rule once for every backend.
 """
 
 from __future__ import annotations
@@ -15,20 +19,28 @@ import importlib
 import multiprocessing as mp
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from multiprocessing.connection import wait
 from typing import Any, Callable, Iterable
 
-__all__ = ["TaskFailure", "run_tasks", "resolve"]
+__all__ = ["TaskFailure", "run_tasks", "play_with_retries", "resolve"]
 
 
 @dataclass(frozen=True)
 class TaskFailure:
-    """A task that raised, crashed its worker, or ran past its time limit."""
+    """A task that raised, crashed its worker, or ran past its time limit.
+
+    Attributes:
+        key: the task's key.
+        reason: one line saying what happened.
+        kind: ``"error"`` (the task raised), ``"crash"`` (its worker died) or ``"timeout"``.
+        attempts: how many times the task was played (retries included).
+    """
 
     key: Any
     reason: str
-    kind: str  # "error" | "crash" | "timeout"
+    kind: str
+    attempts: int = 1
 
 
 def resolve(fn_path: str) -> Callable:
@@ -37,10 +49,17 @@ def resolve(fn_path: str) -> Callable:
     return getattr(importlib.import_module(module), attr)
 
 
-def _worker_main(fn_path: str, conn, init_path: str | None, init_args: tuple) -> None:
-    if init_path:
-        resolve(init_path)(*init_args)
+def _task_function(fn_path: str, init_path: str | None, init_args: tuple) -> Callable:
+    """``fn(*args)``, or ``fn(init(*init_args), *args)`` with an init function (run here, once)."""
     fn = resolve(fn_path)
+    if not init_path:
+        return fn
+    context = resolve(init_path)(*init_args)
+    return lambda *args: fn(context, *args)
+
+
+def _worker_main(fn_path: str, conn, init_path: str | None, init_args: tuple) -> None:
+    fn = _task_function(fn_path, init_path, init_args)
     while True:
         msg = conn.recv()
         if msg is None:
@@ -80,23 +99,85 @@ def run_tasks(
     timeout_s: float | None = None,
     init_path: str | None = None,
     init_args: tuple = (),
+    retries: int = 0,
+    failure_of: Callable[[Any, Any], TaskFailure | None] | None = None,
+    on_retry: Callable[[Any, TaskFailure], None] | None = None,
 ) -> None:
     """Run ``fn(*args)`` for each ``(key, args)`` and call ``on_result(key, result_or_failure)``.
 
     Args:
         fn_path: ``"module:function"`` importable in a fresh interpreter.
-        tasks: ``(key, args)`` pairs; args must be picklable.
-        on_result: called in the parent, in completion order, with the result or a
-            :class:`TaskFailure`.
+        tasks: ``(key, args)`` pairs with distinct keys; args must be picklable.
+        on_result: called in the parent, in completion order, once per task, with the result
+            or a :class:`TaskFailure` (after its retries).
         workers: number of worker processes (0 = in-process, no isolation or time limit).
         timeout_s: per-task wall-clock limit in seconds (None = no limit).
-        init_path: optional ``"module:function"`` run once in each worker before tasks.
+        init_path: optional ``"module:function"`` run once in each worker (with ``init_args``)
+            before its tasks; its return value is then passed to every task as its first
+            argument (``fn(context, *args)``), e.g. the worker's simulation core.
+        retries: times a task whose worker crashed or timed out is played again.
+        failure_of / on_retry: see :func:`play_with_retries`.
     """
-    tasks = list(tasks)
+
+    def run_batch(batch: list, callback: Callable[[Any, Any], None]) -> None:
+        _run_once(fn_path, batch, callback, workers, timeout_s, init_path, init_args)
+
+    play_with_retries(run_batch, tasks, on_result, retries, failure_of, on_retry)
+
+
+def play_with_retries(
+    run_batch: Callable[[list, Callable[[Any, Any], None]], None],
+    tasks: Iterable[tuple[Any, tuple]],
+    on_result: Callable[[Any, Any], None],
+    retries: int = 0,
+    failure_of: Callable[[Any, Any], TaskFailure | None] | None = None,
+    on_retry: Callable[[Any, TaskFailure], None] | None = None,
+) -> None:
+    """Play ``tasks`` on a backend and play again those that crashed or timed out.
+
+    Args:
+        run_batch: the backend: ``run_batch(batch, callback)`` runs ``(key, args)`` pairs and
+            calls ``callback(key, result_or_failure)`` once for each (the local pool, Ray).
+        tasks: ``(key, args)`` pairs with distinct keys.
+        on_result: called once per task with its result, or its last :class:`TaskFailure`
+            (``attempts`` counts the plays).
+        retries: times a task is played again after a ``"crash"`` or ``"timeout"``; an
+            ``"error"`` (the task raised) is final.
+        failure_of: turns a returned result into a failure, or None to keep it: a task that
+            measured its own time limit (an episode's ``"timeout"`` termination) is retried
+            like one the pool stopped.
+        on_retry: called with the failure before each replay (for logs).
+    """
+    if retries < 0:
+        raise ValueError(f"retries must be >= 0, got {retries}")
+    batch = list(tasks)
+    args_of = dict(batch)
+    attempts: dict[Any, int] = {}
+    while batch:
+        again: list[Any] = []
+
+        def callback(key: Any, result: Any) -> None:
+            attempts[key] = attempts.get(key, 0) + 1
+            if failure_of is not None and not isinstance(result, TaskFailure):
+                result = failure_of(key, result) or result
+            if isinstance(result, TaskFailure):
+                result = replace(result, attempts=attempts[key])
+                if result.kind != "error" and attempts[key] <= retries:
+                    if on_retry is not None:
+                        on_retry(key, result)
+                    again.append(key)
+                    return
+            on_result(key, result)
+
+        run_batch(batch, callback)
+        batch = [(k, args_of[k]) for k in again]
+
+
+def _run_once(fn_path: str, tasks: list, on_result: Callable[[Any, Any], None], workers: int,
+              timeout_s: float | None, init_path: str | None, init_args: tuple) -> None:
+    """One pass over ``tasks`` (see :func:`run_tasks`), without retries."""
     if workers <= 0:
-        if init_path:
-            resolve(init_path)(*init_args)
-        fn = resolve(fn_path)
+        fn = _task_function(fn_path, init_path, init_args)
         for key, args in tasks:
             try:
                 on_result(key, fn(*args))

@@ -29,10 +29,10 @@ import os
 import platform
 import sys
 import time
+import weakref
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import packbench
 from packbench._io import atomic_write_json, atomic_write_text
@@ -99,17 +99,9 @@ _HASH_EXCLUDE = ("workers", "backend", "ray_address", "retries")
 
 
 # --------------------------------------------------------------------------- worker side
-_WORKER: dict[str, Any] = {}
-
-
-def _init_worker(dataset: str, env_overrides: dict) -> None:
-    from packbench.datasets.store import load_dataset
-    from packbench.env.core import PackingCore
-    from packbench.env.factory import env_config_for
-
-    ds = load_dataset(dataset)
-    _WORKER.clear()
-    _WORKER.update(core=PackingCore(ds, env_config_for(ds, env_overrides)), methods={})
+#: methods a worker process built, per core (``packbench.env.factory.make_core`` gives each
+#: worker its core; the key adds the method id, order and checkpoint)
+_METHODS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 #: the run settings a method may ask for in its ``run_settings`` (see ``baselines.base.Method``)
@@ -145,13 +137,13 @@ def make_method(method_id: str, dataset, env_cfg, order: str | None = None, chec
     return methods.make(method_id, dataset=dataset, **{k: settings[k] for k in wanted})
 
 
-def _episode_task(method_id: str, order: str | None, checkpoint: str | None, seq_json: dict, seed: int,
+def _episode_task(core, method_id: str, order: str | None, checkpoint: str | None, seq_json: dict, seed: int,
                   timeout_s: float) -> dict:
-    core = _WORKER["core"]
+    built = _METHODS.setdefault(core, {})
     key = (method_id, order, checkpoint)
-    if key not in _WORKER["methods"]:
-        _WORKER["methods"][key] = make_method(method_id, core.dataset, core.cfg, order, checkpoint)
-    res = run_episode(core, _WORKER["methods"][key], method_id, ItemSequence.from_json(seq_json), seed, timeout_s)
+    if key not in built:
+        built[key] = make_method(method_id, core.dataset, core.cfg, order, checkpoint)
+    res = run_episode(core, built[key], method_id, ItemSequence.from_json(seq_json), seed, timeout_s)
     return res.to_json()
 
 
@@ -394,7 +386,8 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     # construct once in the parent: a bad checkpoint fails before any work, and the setup guard
     # records the weights these very objects load
     built = {m: make_method(m, ds, env_cfg, cfg.order, cfg.checkpoint) for m in method_ids}
-    if cfg.checkpoint is not None and not any("checkpoint" in getattr(type(b), "run_settings", ()) for b in built.values()):
+    takes_checkpoint = [m for m, b in built.items() if "checkpoint" in getattr(type(b), "run_settings", ())]
+    if cfg.checkpoint is not None and not takes_checkpoint:
         raise ConfigError(f"checkpoint {cfg.checkpoint!r}: none of the methods {', '.join(method_ids)} takes a "
                           "checkpoint (a learned method such as 'ours' does)")
     given = _given_test_set(cfg, ds)  # read before anything is written: a bad file leaves no folder
@@ -433,42 +426,38 @@ def _play(cfg: EvalConfig, todo: list, ep_path: Path, env_overrides: dict, progr
     from packbench._workers import TaskFailure
 
     bar = progress_bar(len(todo), progress, "episodes", "ep")
-    attempts: dict[tuple, int] = {}
     failed: dict[tuple, dict] = {}
 
+    def failure_of(key, record: dict) -> TaskFailure | None:
+        if record["termination"] != "timeout":
+            return None
+        return TaskFailure(key, f"the episode ran past its limit of {cfg.episode_timeout_s:g} s", "timeout")
+
+    def said(key, f: TaskFailure) -> str:
+        return f"episode {key[0]} #{key[1]} failed ({f.kind}: {str(f.reason)[:200]})"
+
     def on_result(key, result):
-        attempts[key] = attempts.get(key, 0) + 1
         if isinstance(result, TaskFailure):
-            kind, reason = result.kind, result.reason
-        elif result["termination"] == "timeout":
-            kind, reason = "timeout", f"the episode ran past its limit of {cfg.episode_timeout_s:g} s"
+            failed[key] = {"method": key[0], "sequence_id": int(key[1]), "kind": result.kind,
+                           "reason": str(result.reason)[:300], "attempts": result.attempts}
+            log(said(key, result))
         else:
-            failed.pop(key, None)
             _append(ep_path, result)
-            bar.update(1)
-            return
-        failed[key] = {"method": key[0], "sequence_id": int(key[1]), "kind": kind, "reason": str(reason)[:300],
-                       "attempts": attempts[key]}
-        retry = kind != "error" and attempts[key] <= cfg.retries
-        log(f"episode {key[0]} #{key[1]} failed ({kind}: {str(reason)[:200]})" + ("; retrying" if retry else ""))
-        if not retry:
-            bar.update(1)
+        bar.update(1)
 
-    batch = todo
-    while batch:
-        if cfg.backend == "ray":
-            from packbench.bench.ray_backend import run_ray
+    retry = dict(retries=cfg.retries, failure_of=failure_of, on_retry=lambda k, f: log(said(k, f) + "; retrying"))
+    task, init, init_args = "packbench.bench.runner:_episode_task", "packbench.env.factory:make_core", (
+        cfg.dataset, env_overrides)
+    if cfg.backend == "ray":
+        from packbench.bench.ray_backend import run_ray
 
-            run_ray(batch, on_result, cfg.dataset, env_overrides, cfg.ray_address,
-                    task_path="packbench.bench.runner:_episode_task", init_path="packbench.bench.runner:_init_worker")
-        else:
-            from packbench._workers import run_tasks
+        run_ray(todo, on_result, init_args, cfg.ray_address, task_path=task, init_path=init, **retry)
+    else:
+        from packbench._workers import run_tasks
 
-            run_tasks("packbench.bench.runner:_episode_task", batch, on_result, workers=cfg.workers,
-                      timeout_s=cfg.episode_timeout_s * 1.5 + 60 if cfg.workers > 0 else None,
-                      init_path="packbench.bench.runner:_init_worker", init_args=(cfg.dataset, env_overrides))
-        batch = [(k, a) for k, a in batch if k in failed and failed[k]["kind"] != "error"
-                 and attempts[k] <= cfg.retries]
+        run_tasks(task, todo, on_result, workers=cfg.workers,
+                  timeout_s=cfg.episode_timeout_s * 1.5 + 60 if cfg.workers > 0 else None,
+                  init_path=init, init_args=init_args, **retry)
     bar.close()
     return failed
 

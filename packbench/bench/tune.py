@@ -19,7 +19,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
@@ -60,34 +60,23 @@ class TuneConfig(RangeChecked):
 
 
 # --------------------------------------------------------------------------- worker side
-_STATE: dict[str, Any] = {}
-
-
-def _init(dataset: str, env: dict) -> None:
-    from packbench.datasets.store import load_dataset
-    from packbench.env.core import PackingCore
-    from packbench.env.factory import env_config_for
-
-    ds = load_dataset(dataset)
-    _STATE.update(core=PackingCore(ds, env_config_for(ds, env)))
-
-
-def _play(weights: list[float], reach: int, seq_json: dict, seed: int) -> float:
+# Each worker's first argument is its PackingCore, built once by packbench.env.factory.make_core.
+def _play(core, weights: list[float], reach: int, seq_json: dict, seed: int) -> float:
     from packbench.baselines.surface import SurfaceEval, SurfaceWeights
     from packbench.env.episode import run_episode
     from packbench.types import ItemSequence
 
     method = SurfaceEval(SurfaceWeights(tuple(weights), reach))
-    return run_episode(_STATE["core"], method, "surface", ItemSequence.from_json(seq_json), seed).utility
+    return run_episode(core, method, "surface", ItemSequence.from_json(seq_json), seed).utility
 
 
-def _features(seq_json: dict, seed: int, reach: int) -> list[list[float]]:
+def _features(core, seq_json: dict, seed: int, reach: int) -> list[list[float]]:
     """Surface features of every valid candidate HM sees on one sequence."""
     from packbench.baselines.heuristics import HeightmapMin
     from packbench.baselines.surface import surface_features
     from packbench.types import ItemSequence
 
-    core, hm = _STATE["core"], HeightmapMin(action_set="candidates")
+    hm = HeightmapMin(action_set="candidates")
     core.reset(ItemSequence.from_json(seq_json), seed=seed)
     rows: list[np.ndarray] = []
     while not core.state.done:
@@ -115,27 +104,21 @@ def smallest_footprint_cells(ds, dh: float) -> int:
 
 
 def _run(tasks: list, fn: str, cfg: TuneConfig, env: dict, retries: int = 2) -> dict:
-    """Results of ``tasks`` by key; a crashed or timed-out task is played again (``retries``)."""
+    """Results of ``tasks`` by key; a crashed or timed-out task is played again (``retries``).
+
+    Raises:
+        RuntimeError: some tasks still have no result, naming one and the count.
+    """
     from packbench._workers import TaskFailure, run_tasks
 
     out: dict = {}
     failed: dict = {}
 
     def on_result(key, result):
-        if isinstance(result, TaskFailure):
-            failed[key] = result
-        else:
-            failed.pop(key, None)
-            out[key] = result
+        (failed if isinstance(result, TaskFailure) else out)[key] = result
 
-    for _ in range(retries + 1):
-        todo = [t for t in tasks if t[0] not in out]
-        if not todo:
-            break
-        run_tasks(f"packbench.bench.tune:{fn}", todo, on_result, workers=cfg.workers,
-                  init_path="packbench.bench.tune:_init", init_args=(cfg.dataset, env))
-        if any(f.kind == "error" for f in failed.values()):
-            break  # an exception repeats itself: episodes are deterministic
+    run_tasks(f"packbench.bench.tune:{fn}", tasks, on_result, workers=cfg.workers, retries=retries,
+              init_path="packbench.env.factory:make_core", init_args=(cfg.dataset, env))
     if failed:
         key, f = next(iter(failed.items()))
         raise RuntimeError(f"{len(failed)} tuning episode(s) have no result, e.g. {key}: {f.kind}: {f.reason}")
@@ -164,7 +147,6 @@ def tune_surface(cfg: TuneConfig, out: str | Path | None = None, log: Callable[[
     from packbench.datasets.sequences import generate_sequences
     from packbench.datasets.store import load_dataset
     from packbench.env.factory import env_config_for, make_generator
-
     from packbench.paths import data_root
 
     log = log or (lambda m: print(m, file=sys.stderr))

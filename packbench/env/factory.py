@@ -1,12 +1,13 @@
-"""Build environment configs and sequence generators for a prepared dataset."""
+"""Build environment configs, packing cores and sequence generators for a prepared dataset."""
 
 from __future__ import annotations
 
 from packbench.config import EnvConfig, with_overrides
 from packbench.datasets.sequences import CategoryGenerator, SequenceGenerator, UniformGenerator
-from packbench.datasets.store import PreparedDataset
+from packbench.datasets.store import PreparedDataset, load_dataset
+from packbench.env.core import PackingCore
 
-__all__ = ["env_config_for", "make_generator"]
+__all__ = ["env_config_for", "make_core", "make_generator"]
 
 
 def env_config_for(dataset: PreparedDataset, overrides: dict | None = None) -> EnvConfig:
@@ -20,6 +21,20 @@ def env_config_for(dataset: PreparedDataset, overrides: dict | None = None) -> E
     """
     base = {"container": dataset.container.to_list(), **dataset.env_hints}
     return with_overrides(with_overrides(EnvConfig(), base), overrides or {})
+
+
+def make_core(dataset: str | PreparedDataset, env_overrides: dict | None = None) -> PackingCore:
+    """A :class:`~packbench.env.core.PackingCore` on ``dataset`` with :func:`env_config_for`'s config.
+
+    The one set-up of every process that plays episodes (benchmark and tuning workers, Ray
+    actors): they receive the dataset's name or folder and the overrides, not the objects.
+
+    Args:
+        dataset: a prepared dataset, or its name / folder (loaded and checked).
+        env_overrides: EnvConfig overrides (nested dict), as for :func:`env_config_for`.
+    """
+    ds = dataset if isinstance(dataset, PreparedDataset) else load_dataset(dataset)
+    return PackingCore(ds, env_config_for(ds, env_overrides))
 
 
 def make_generator(dataset: PreparedDataset, name: str | None = None, **kwargs) -> tuple[SequenceGenerator, str]:

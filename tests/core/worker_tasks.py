@@ -17,3 +17,20 @@ def misbehave(kind, x):
     if kind == "raise":
         raise ValueError(f"bad input {x}")
     return x
+
+
+def crash_once(marker, x):
+    """Crash the worker the first time (no marker file yet), return ``x`` after."""
+    if not os.path.exists(marker):
+        open(marker, "w").close()
+        os.kill(os.getpid(), signal.SIGSEGV)
+    return x
+
+
+def offset(base):
+    """An init function: its value becomes every task's first argument."""
+    return base
+
+
+def add(base, x):
+    return base + x
