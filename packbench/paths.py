@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["data_root", "datasets_root", "cache_root", "dataset_dir", "relative_to_data_root", "portable_path"]
+__all__ = ["data_root", "datasets_root", "cache_root", "dataset_dir", "relative_to_data_root", "portable_path",
+           "local_path"]
 
 
 def data_root() -> Path:
@@ -60,3 +61,15 @@ def dataset_dir(name: str, version: int | None = None) -> Path:
         if p.is_dir() and p.name.rsplit("-v", 1)[1].isdigit()
     )
     return found[-1][1] if found else root / f"{name}-v1"
+
+
+def local_path(recorded: str) -> Path:
+    """The inverse of :func:`portable_path` on this machine: ``<data root>/x`` is ``x`` under the
+    data root, ``packbench/x`` is ``x`` in the installed package; anything else (a bare file
+    name, a path recorded before records were portable) is returned as given."""
+    text = str(recorded)
+    if text.startswith("<data root>/"):
+        return data_root() / text[len("<data root>/"):]
+    if text.startswith("packbench/"):
+        return Path(__file__).resolve().parent.parent / text
+    return Path(text)

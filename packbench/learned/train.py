@@ -113,25 +113,34 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
 def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig:
     """The :class:`TrainConfig` of the run in ``run_dir``, set to resume (what ``--resume`` needs).
 
+    Recorded paths are turned back into paths on this machine (:func:`packbench.paths.local_path`).
+    A dataset outside the data root is recorded by its folder name only: give it again as
+    ``dataset=PATH`` (refused unless it is recorded the same way).
+
     Args:
         run_dir: a folder written by :func:`train`.
         overrides: new values of resumable keys only (budgets, workers, logging; see
-            ``RESUMABLE``), e.g. ``hours=4``.
+            ``RESUMABLE``), e.g. ``hours=4``, and ``dataset`` as above.
 
     Raises:
         ConfigError: no run there, or an override of a key a resume must keep.
     """
     import json
 
+    from packbench.learned.trainer import local_paths, recorded_config
+
     path = Path(run_dir).expanduser() / "config.json"
     if not path.exists():
         raise ConfigError(f"{path}: no training run to resume here")
-    bad = sorted(set(overrides) - set(RESUMABLE))
+    saved = json.loads(path.read_text())
+    bad = sorted(set(overrides) - set(RESUMABLE) - {"dataset"})
     if bad:
         raise ConfigError(f"{path}: a resumed run keeps its config; cannot change {', '.join(bad)} "
                           f"(changeable: {', '.join(RESUMABLE)})")
-    data = {**json.loads(path.read_text()), **overrides, "resume": True}
-    return TrainConfig.from_dict(data)
+    cfg = TrainConfig.from_dict({**local_paths(saved), **overrides, "resume": True})
+    if "dataset" in overrides and recorded_config(cfg)["dataset"] != saved["dataset"]:
+        raise ConfigError(f"{path}: the run was trained on dataset {saved['dataset']!r}, not {overrides['dataset']!r}")
+    return cfg
 
 
 def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = None,
@@ -143,15 +152,21 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
         checkpoint: which one, relative to the run's ``checkpoints/`` folder: ``"best"``,
             ``"last"`` or a kept evaluation such as ``"evals/u0008000"`` (chosen in a second,
             larger selection round). Default: the best by validation utility, else the last.
+
+    Raises:
+        FileNotFoundError: no such checkpoint in the run.
+        CheckpointError: the checkpoint records no dataset name.
     """
     import json
 
-    from packbench.learned.checkpoint import load_checkpoint, read_checkpoint_meta, save_checkpoint
+    from packbench.learned.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_meta, save_checkpoint
     from packbench.learned.networks import CandidateQNet, NetConfig
     from packbench.learned.policy import WEIGHTS_DIR
+    from packbench.learned.trainer import local_paths, recorded_config
+    from packbench.paths import portable_path
 
     run = Path(run_dir).expanduser().resolve()
-    cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+    recorded = json.loads((run / "config.json").read_text())
     if checkpoint is None:
         checkpoint = "best" if (run / "checkpoints" / "best.json").exists() else "last"
     stem = run / "checkpoints" / checkpoint
@@ -161,15 +176,10 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
     meta = read_checkpoint_meta(stem)
     net = CandidateQNet(NetConfig.from_dict(saved["net"]))
     net.load_state_dict(state["online"] if "online" in state else state)
-    from packbench.datasets.store import load_dataset
-
-    name = load_dataset(cfg.dataset).name
     extra = dict(meta.get("extra", {}))
-    from packbench.paths import portable_path
-
-    recorded = to_dict(cfg)
-    for key in ("dataset", "init_from"):  # no machine paths in shipped sidecars
-        if recorded.get(key) and (os.sep in str(recorded[key]) or Path(str(recorded[key])).exists()):
-            recorded[key] = portable_path(recorded[key])
+    if not extra.get("dataset"):
+        raise CheckpointError(f"{stem}.json: records no dataset name, so the export has no file name")
+    # a config.json written before runs recorded portable paths may still name machine folders
+    recorded = recorded_config(TrainConfig.from_dict(local_paths(recorded)))
     extra.update({"exported_from": portable_path(stem), "train_config": recorded})
-    return save_checkpoint(Path(dest or WEIGHTS_DIR) / name, net, saved, extra)
+    return save_checkpoint(Path(dest or WEIGHTS_DIR) / extra["dataset"], net, saved, extra)

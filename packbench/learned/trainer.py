@@ -20,7 +20,39 @@ from packbench.learned.demos import equivalent_rows, margin_loss
 from packbench.learned.experience import AsyncSource, MetricsLog, SyncSource, fmt
 from packbench.learned.config import RESUMABLE, TrainConfig
 
-__all__ = ["Trainer"]
+__all__ = ["Trainer", "recorded_config", "local_paths", "PATH_FIELDS"]
+
+#: TrainConfig fields that may hold a path (``dataset`` may also be a dataset name)
+PATH_FIELDS = ("dataset", "init_from")
+
+
+def _is_path(key: str, value: str) -> bool:
+    if key != "dataset":
+        return True
+    from packbench.datasets.store import resolve_dataset_path
+
+    return resolve_dataset_path(value) == Path(value).expanduser()  # not a name looked up under the root
+
+
+def recorded_config(cfg: TrainConfig) -> dict:
+    """``cfg`` as a run folder's ``config.json`` and an exported sidecar record it: its paths as
+    :func:`packbench.paths.portable_path` names them (``<data root>/...``, ``packbench/...``
+    or the bare file name), so no machine folder is written; a dataset name stays a name."""
+    from packbench.paths import portable_path
+
+    d = to_dict(cfg)
+    for key in PATH_FIELDS:
+        if d.get(key) is not None and _is_path(key, str(d[key])):
+            d[key] = portable_path(d[key])
+    return d
+
+
+def local_paths(recorded: dict) -> dict:
+    """A recorded config with its path fields as paths on this machine (:func:`~packbench.paths.local_path`)."""
+    from packbench.paths import local_path
+
+    return {k: str(local_path(v)) if k in PATH_FIELDS and v is not None else v for k, v in recorded.items()}
+
 
 # --------------------------------------------------------------------------- the trainer
 _COUNTERS = {"env_steps": 0, "episodes": 0, "next_index": 0, "next_stream": 0, "wall_s": 0.0,
@@ -67,16 +99,19 @@ class Trainer:
 
         self.out.mkdir(parents=True, exist_ok=True)
         path = self.out / "config.json"
+        record = recorded_config(self.cfg)  # portable paths: no machine folder in the run folder
         if path.exists():
             if not self.cfg.resume:
                 raise ConfigError(f"{self.out}: already holds a training run; resume it (--resume) or use another --out")
             saved = json.loads(path.read_text())
-            mine = {k: v for k, v in to_dict(self.cfg).items() if k not in RESUMABLE}
+            mine = {k: v for k, v in record.items() if k not in RESUMABLE}
             diffs = config_differences({k: v for k, v in saved.items() if k not in RESUMABLE}, mine)
+            given = to_dict(self.cfg)  # a folder written before records were portable holds paths as given
+            diffs = [(k, s, e) for k, s, e in diffs if s != given.get(k)]
             if diffs:
                 raise ConfigError(f"{path}: cannot resume with another config: "
                                   + "; ".join(f"{k}: run has {s!r}, asked {e!r}" for k, s, e in diffs))
-        atomic_write_json(path, to_dict(self.cfg))
+        atomic_write_json(path, record)
 
     def _build(self, net_dict: dict | None = None) -> None:
         from packbench.learned.actors import CloudProvider

@@ -161,6 +161,31 @@ def test_train__refuses_an_existing_run_and_a_changed_config_on_resume(boxes, tm
         load_run_config(tmp_path / "run", lr=1e-3)
 
 
+def test_train__config_json_records_portable_paths_and_resumes_from_them(tmp_path, _packbench_home):
+    from packbench.config import ConfigError
+
+    inside = make_box_dataset(_packbench_home / "datasets")  # a dataset folder inside the data root
+    first = _packbench_home / "runs" / "first"
+    train(quick(inside, steps=40, teacher=None, warmup_steps=20), first, log=lambda m: None)
+    cfg = quick(inside, steps=40, teacher=None, warmup_steps=20, init_from=str(first / "checkpoints" / "last"))
+    train(cfg, tmp_path / "run", log=lambda m: None)
+    text = (tmp_path / "run" / "config.json").read_text()
+    recorded = json.loads(text)
+    assert str(tmp_path) not in text  # the data root lies inside tmp_path: no machine folder at all
+    assert recorded["dataset"] == "<data root>/datasets/boxes"
+    assert recorded["init_from"] == "<data root>/runs/first/checkpoints/last"
+    back = load_run_config(tmp_path / "run", steps=60)
+    assert back.dataset == str(inside.root) and back.init_from == cfg.init_from
+    assert train(back, tmp_path / "run", log=lambda m: None)["env_steps"] >= 60  # the record resumes
+    # a dataset outside the data root is recorded by its folder name; a resume names it again
+    outside = make_box_dataset(tmp_path / "elsewhere")
+    train(quick(outside, steps=40, teacher=None, warmup_steps=20), tmp_path / "out", log=lambda m: None)
+    assert json.loads((tmp_path / "out" / "config.json").read_text())["dataset"] == "boxes"
+    assert load_run_config(tmp_path / "out", dataset=str(outside.root)).dataset == str(outside.root)
+    with pytest.raises(ConfigError, match="trained on dataset 'boxes', not"):
+        load_run_config(tmp_path / "out", dataset=str(tmp_path / "elsewhere" / "other"))
+
+
 def test_train__ray_backend_without_ray_says_what_to_install(boxes, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` fail, installed or not
     with pytest.raises(ImportError, match=r"pip install 'packbench\[ray\]'"):
