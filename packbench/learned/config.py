@@ -16,7 +16,7 @@ RESUMABLE = ("steps", "hours", "workers", "sync_envs", "env_kind", "backend", "r
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training run (defaults: what worked best on the 2-core machine, see module docstring).
+    """One training run (defaults: what worked best on a 2-core machine; benchmarks/results/training.md).
 
     Attributes:
         dataset: prepared dataset name or folder.

@@ -1,61 +1,33 @@
-"""``packbench train``: Rainbow training of the placement policy, asynchronous by default.
+"""``packbench train``: Rainbow training of the candidate-Q placement policy (docs/method/training.md).
 
-One call of :func:`train` runs the learner in this process and (``workers >= 1``) one actor
-process stepping ``workers`` environments with batched inference (:mod:`.actors`); ``workers=0``
-interleaves acting and learning in this process (deterministic; tests, debugging).
+:func:`train` runs one training run into a run folder; :func:`load_run_config` rebuilds the
+settings of a run to resume it; :func:`export_policy` copies a run's policy to the layout of the
+shipped weights (``<dataset name>.{pt,json}``). The loop itself is
+:class:`~packbench.learned.trainer.Trainer`.
 
-What makes learning efficient on a few CPU cores — measured on BlockOut on the shared 2-core dev
-machine (``benchmarks/train.py``; validation = 16 held-out sequences under full physics, where the
-teacher HM-on-candidates scores 0.515):
+Order of a run (units: environment steps, learner updates, wall-clock seconds):
 
-* **The learner is the bottleneck**, not the simulator: the actor makes ~117 env steps/s in
-  partial mode (4 in-process envs, one batched forward) but the learner does 4.2 updates/s at
-  batch 32 with 1024-point clouds. Clouds are therefore subsampled to ``learner_points`` = 256
-  inside the learner only (PointNet's max pool is invariant to the subset, and the per-axis
-  extreme points are kept so the AABB features stay exact): 7.5 updates/s.
-* **Partial simulation** while training: 117 env steps/s vs 16 with full physics, and the
-  utilities it teaches match the full test protocol (BLBF: 0.475 both), while kinematic mode
-  (221/s) scores physics-free placements ~7 points too high. Validation uses ``eval_sim_mode``
-  (full by default).
-* **Demonstrations** (DQfD, Hester et al. 2018): a heuristic teacher plays the first
-  ``demo_steps`` steps; ``pretrain_updates`` updates (TD + a large-margin loss) run on them
-  before the policy acts; the margin loss stays on over a permanent demonstration buffer. After
-  3000 teacher steps and 1500 updates (~8 min) the greedy policy scored 0.530 (teacher 0.515);
-  the same pretraining without the margin loss scored 0.452. The margin ignores rows that place
-  the object exactly like the teacher's row (θ vs θ + π of a symmetric piece): no Q can
-  separate identical placements. Longer pretraining overfits (4000 updates on 6000 steps: 0.494).
-* **RL after pretraining** dips for ~2500 updates (0.530 -> 0.497) and recovers past the
-  pretrained level (0.541 at 6000 updates, 39k env steps, 0.5 h). On 50 test sequences under
-  full physics that policy scores 0.522 — HM on candidates
-  0.524, HM 0.501, BLBF 0.485. Mixing 25 % teacher episodes into the RL phase
-  (``teacher_mix``) showed no measurable gain (0.537 validation after 1.5 h, 0.515 test).
-  Validation on 16 sequences is noisy (± 0.01 standard error), hence ``eval_episodes`` = 32.
-  Even 32 is too few to select on: on General a 0.75 h run's best-validation checkpoint scored
-  0.251 on validation (teacher 0.248) but 0.226 on 100 test sequences, below the policy it
-  started from (0.229). The maximum over ~7 evaluations with ± 0.006 standard error is biased
-  upward by about as much as the differences it selects on.
-* **The teacher should be the dataset's best candidate heuristic**: HM on candidates is best on
-  BlockOut (0.532 test) but the weakest candidate heuristic on General (0.218, where MTPE on
-  candidates scores 0.230 and BLBF on candidates 0.228). Pick it with ``packbench eval`` on a
-  few hundred sequences before training (``--set teacher=mtpe-candidates``).
-* **Footprint statistics** (``NetConfig.footprint_features``): six exact heightmap
-  numbers per candidate (mean height under its footprint, the gap to ``lz``, the four
-  neighbouring strips). Continuing the shipped BlockOut policy with them (zero-initialised
-  columns, so it starts as the old policy; 5000 teacher steps, 2000 pretraining updates, then
-  RL; 1.35 h, 170k env steps, 22.6k updates) lifted validation from 0.515 (old policy) to
-  0.53-0.535, above the teacher's 0.530; on General (teacher MTPE on candidates, 1.0 h, 74k
-  steps) from 0.224 to 0.235-0.237 (teacher 0.231). The old features only sampled one
-  stride-2 CNN cell at the footprint centre.
-* **Selecting a checkpoint in two rounds** (``keep_evals``): validation on 100 sequences in
-  partial physics every 1000 updates (~20 s each on BlockOut), keeping every evaluated
-  policy; then the top 3-4 on 150-200 *fresh* validation sequences (another seed) under full
-  physics, and :func:`export_policy` with ``checkpoint="evals/u..."``. The second round
-  removes the upward bias of picking the maximum of many noisy evaluations.
-* **Replay ratio** ``replay_ratio`` = sampled transitions per env step (4): the actor is
-  throttled to it, so CPU goes to learning. In-process envs beat one process per env on 2
-  cores (117 vs 64 steps/s); ``env_kind="process"`` is for larger machines.
-* Reward scale 10 (returns in [0, 10], the C51 support), n = 3, and a faster learning rate
-  (1e-4) and target copy (every 500 updates) than Atari Rainbow: runs here are 10^4-10^5 updates.
+1. the heuristic ``teacher`` plays the first ``demo_steps`` steps (whole episodes), stored in
+   the replay and in a permanent demonstration buffer (DQfD, Hester et al. 2018);
+2. ``pretrain_updates`` Rainbow updates on them run before the network acts;
+3. the network acts and learns: the actor is throttled to ``replay_ratio`` sampled
+   transitions per environment step, receives weights every ``publish_every`` updates, and a
+   share ``teacher_mix`` of the episodes is still the teacher's. Throughout (pretraining
+   included) every ``margin_every``-th update is followed by an Adam step on the large-margin
+   loss (``margin`` in return units, weight ``demo_weight``) over ``demo_batch`` demonstrations;
+4. every ``eval_every`` updates the greedy policy plays ``eval_episodes`` validation sequences
+   (``eval_sim_mode`` physics); the best is kept as ``checkpoints/best``, and with
+   ``keep_evals`` every one, for a second selection round on fresh sequences;
+5. ``checkpoints/last`` is written every ``checkpoint_every_s`` seconds and on interruption;
+   the ``steps`` / ``hours`` budgets are totals over resumes.
+
+With ``workers >= 1`` the learner runs in this process and one actor process steps ``workers``
+environments with batched inference (:mod:`.actors`); ``workers=0`` interleaves acting and
+learning in this process (deterministic; tests, debugging). Why this shape: on a few CPU cores
+the learner, not the simulator, is the bottleneck, so training acts on partial physics, gives
+the learner ``learner_points`` of each cloud, and spends the CPU the throttle frees on updates;
+demonstrations let a short run start from the teacher's level. The measurements behind these
+defaults are in ``benchmarks/results/training.md``.
 
 Run folder (``out_dir``)::
 
