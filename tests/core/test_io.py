@@ -36,3 +36,16 @@ def test_portable_path__names_no_machine_folder(tmp_path, monkeypatch):
     shipped = Path(packbench.__file__).parent / "learned" / "weights" / "blockout"
     assert portable_path(shipped) == "packbench/learned/weights/blockout"
     assert portable_path("/somewhere/else/file.pt") == "file.pt"
+
+
+def test_local_path__inverts_portable_path_on_this_machine(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    import packbench
+    from packbench.paths import local_path, portable_path
+
+    monkeypatch.setenv("PACKBENCH_HOME", str(tmp_path / "home"))
+    inside = (tmp_path / "home" / "runs" / "x" / "ckpt").resolve()
+    shipped = Path(packbench.__file__).resolve().parent / "learned" / "weights" / "blockout"
+    assert local_path(portable_path(inside)) == inside and local_path(portable_path(shipped)) == shipped
+    assert local_path("file.pt") == Path("file.pt")  # a bare name stays what it was
