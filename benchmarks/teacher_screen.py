@@ -46,12 +46,12 @@ class Hybrid(ScoredMethod):
     def score(self, obs, slot, cands):
         com = self._com(obs, slot, cands)
         if self.kind == "sum":
-            return com + self.lam * heightmap_increase(obs.heightmap, obs.info["maps"][slot], cands) / obs.heightmap.size
+            return com + self.lam * heightmap_increase(obs.heightmap, obs.items[slot].maps, cands) / obs.heightmap.size
         return np.floor((com + 1e-6) / self.band)
 
     def tie_keys(self, obs, slot, cands):
         if self.kind == "band-hm":
-            hm = heightmap_increase(obs.heightmap, obs.info["maps"][slot], cands)
+            hm = heightmap_increase(obs.heightmap, obs.items[slot].maps, cands)
             return [hm, self._com(obs, slot, cands), cands.rot_index, cands.cell[:, 0], cands.cell[:, 1]]
         if self.kind == "band-blbf":
             return BLBF.tie_keys(self, obs, slot, cands)
@@ -69,17 +69,20 @@ def make(name: str):
     raise SystemExit(f"unknown method {name!r}: use mtpe-c, band-hm[:BAND], band-blbf[:BAND] or sum:L")
 
 
-def _init(dataset: str, mode: str) -> None:
-    from packbench.bench.runner import _init_worker
+_CORE: list = []
 
-    _init_worker(dataset, {"sim": {"mode": mode}})  # the benchmark runner's worker set-up
+
+def _init(dataset: str, mode: str) -> None:
+    from packbench.env.factory import make_core
+
+    _CORE[:] = [make_core(dataset, {"sim": {"mode": mode}})]  # the benchmark runner's worker set-up
 
 
 def _episode(job: tuple[str, ItemSequence]) -> tuple[str, int, float]:
-    from packbench.bench.runner import _WORKER, episode_seed, run_episode
+    from packbench.bench.runner import episode_seed, run_episode
 
     name, seq = job
-    res = run_episode(_WORKER["core"], make(name), name, seq, episode_seed(0, seq.sequence_id))
+    res = run_episode(_CORE[0], make(name), name, seq, episode_seed(0, seq.sequence_id))
     return name, seq.sequence_id, res.utility
 
 
