@@ -10,12 +10,15 @@ set).
 Heuristics are small score functions over a candidate set (lower is better); masking,
 tie-breaking and the argmin are written once here, in :class:`ScoredMethod`.
 
-Observation ``info`` keys the environment provides per buffer slot ``k``:
+What the environment provides per buffer slot ``k`` besides the candidates
+(:class:`~packbench.types.ItemInfo`, ``observation.items[k]``):
 
-* ``maps[k]``: list of :class:`~packbench.env.heightmap.ObjectMaps`, indexed by rotation index;
-* ``com_z[k]``: the object's centre-of-mass height above its AABB bottom, metres;
-* ``volume[k]``: the object's volume, m^3;
-* ``container``: the :class:`~packbench.types.Container`; ``dh``: cell size, metres.
+* ``maps``: the object's :class:`~packbench.env.heightmap.ObjectMaps`, indexed by rotation index;
+* ``com_z``: the object's centre-of-mass height above its AABB bottom, metres;
+* ``volume``: the object's volume, m^3;
+
+and for the whole decision ``observation.container`` (the bin) and ``observation.dh`` (cell
+size, metres).
 """
 
 from __future__ import annotations
@@ -34,7 +37,14 @@ Action = tuple[int, int]
 
 @runtime_checkable
 class Method(Protocol):
-    """Anything that packs: ``reset`` once per episode, ``select`` once per decision."""
+    """Anything that packs: ``reset`` once per episode, ``select`` once per decision.
+
+    How the benchmark runner builds one (:func:`packbench.bench.runner.make_method`): through
+    the registry, with the dataset it is evaluated on (``for_dataset(dataset, **kwargs)`` when
+    the class has that constructor), and with the run settings its class names in an optional
+    ``run_settings`` tuple, passed by keyword: ``"order"`` (an :class:`OrderPolicy` or None),
+    ``"checkpoint"`` (a path or None), ``"env_config"`` (the :class:`~packbench.config.EnvConfig`).
+    """
 
     #: registry id, e.g. ``"blbf-v0"``
     name: str
@@ -88,6 +98,7 @@ class ScoredMethod(abc.ABC):
 
     name = "scored"
     action_set = "complete"
+    run_settings = ("order",)
 
     def __init__(self, action_set: str | None = None, order: OrderPolicy | None = None):
         if action_set is not None:

@@ -1,6 +1,7 @@
 """The tuned surface evaluation: features in closed form, HM as a special case, tuning."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -37,9 +38,9 @@ def _obs_after(core, items):
 
 def test_surface__hm_weights_choose_exactly_what_hm_chooses(core):
     obs = _obs_after(core, [("l4", 0), ("square", 0), ("t4", 0), ("z4", 1)])
-    c, maps = obs.candidates, obs.info["maps"][0]
-    f = surface_features(obs.heightmap, maps, c, obs.info["container"], obs.info["dh"], 5)
-    cell_vol = obs.info["dh"] ** 2 / obs.info["container"].volume
+    c, maps = obs.candidates, obs.items[0].maps
+    f = surface_features(obs.heightmap, maps, c, obs.container, obs.dh, 5)
+    cell_vol = obs.dh ** 2 / obs.container.volume
     assert np.allclose(f[c.mask, 0], heightmap_increase(obs.heightmap, maps, c)[c.mask] * cell_vol)
     assert np.isnan(f[~c.mask]).all()
     assert SurfaceEval(SurfaceWeights(HM_ONLY, 5)).select(obs) == HeightmapMin(action_set="candidates").select(obs)
@@ -48,7 +49,7 @@ def test_surface__hm_weights_choose_exactly_what_hm_chooses(core):
 def test_surface__contact_is_the_share_of_side_area_against_walls_or_columns(core):
     obs = _obs_after(core, [("monocube", 0)])
     c = obs.candidates
-    f = surface_features(obs.heightmap, obs.info["maps"][0], c, obs.info["container"], obs.info["dh"], 5)
+    f = surface_features(obs.heightmap, obs.items[0].maps, c, obs.container, obs.dh, 5)
     corner = c.mask & (c.cell[:, 0] == 0) & (c.cell[:, 1] == 0)
     assert corner.any() and np.allclose(f[corner, FEATURES.index("contact")], 0.5)  # two of four sides
     assert np.allclose(f[corner, FEATURES.index("landing")], 0.0)
@@ -83,7 +84,7 @@ def test_surface__a_dataset_without_tuned_weights_is_refused():
     from packbench.registry import methods
 
     with pytest.raises(ValueError, match="packbench tune --dataset nowhere"):
-        methods.make("surface-candidates", dataset="nowhere")
+        methods.make("surface-candidates", dataset=SimpleNamespace(name="nowhere"))
 
 
 def test_tune_surface__writes_weights_resumes_and_refuses_other_settings(blockout_dataset, tmp_path):
