@@ -115,8 +115,10 @@ def run_tasks(
         init_path: optional ``"module:function"`` run once in each worker (with ``init_args``)
             before its tasks; its return value is then passed to every task as its first
             argument (``fn(context, *args)``), e.g. the worker's simulation core.
+        init_args: picklable arguments of ``init_path``.
         retries: times a task whose worker crashed or timed out is played again.
-        failure_of / on_retry: see :func:`play_with_retries`.
+        failure_of: turns a result into a failure to retry (see :func:`play_with_retries`).
+        on_retry: called before each retry (see :func:`play_with_retries`).
     """
 
     def run_batch(batch: list, callback: Callable[[Any, Any], None]) -> None:

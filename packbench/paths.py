@@ -71,9 +71,12 @@ def dataset_dir(name: str, version: int | None = None) -> Path:
 
 
 def local_path(recorded: str) -> Path:
-    """The inverse of :func:`portable_path` on this machine: ``<data root>/x`` is ``x`` under the
-    data root, ``packbench/x`` is ``x`` in the installed package; anything else (a bare file
-    name, a path recorded before records were portable) is returned as given."""
+    """The inverse of :func:`portable_path` on this machine.
+
+    ``<data root>/x`` is ``x`` under the data root, ``packbench/x`` is ``x`` in the installed
+    package; anything else (a bare file name, a path recorded before records were portable) is
+    returned as given.
+    """
     text = str(recorded)
     if text.startswith("<data root>/"):
         return data_root() / text[len("<data root>/"):]

@@ -50,6 +50,7 @@ class Container:
 
     @property
     def size(self) -> tuple[float, float, float]:
+        """``(sx, sy, sz)``, metres."""
         return (self.sx, self.sy, self.sz)
 
     @property
@@ -62,10 +63,12 @@ class Container:
         return (int(round(self.sx / dh)), int(round(self.sy / dh)))
 
     def to_list(self) -> list[float]:
+        """``[sx, sy, sz]`` as JSON numbers, metres."""
         return [float(self.sx), float(self.sy), float(self.sz)]
 
     @classmethod
     def from_list(cls, values: Any) -> "Container":
+        """The container of three sizes ``[sx, sy, sz]``, metres."""
         sx, sy, sz = (float(v) for v in values)
         return cls(sx, sy, sz)
 
@@ -210,6 +213,7 @@ class ItemSequence:
         return len(self.items)
 
     def to_json(self) -> dict:
+        """One line of a sequences file: id, seed, dataset and ``[object, pose, yaw]`` items."""
         return {
             "sequence_id": self.sequence_id,
             "seed": self.seed,
@@ -219,6 +223,7 @@ class ItemSequence:
 
     @classmethod
     def from_json(cls, d: dict) -> "ItemSequence":
+        """The sequence of one sequences-file line (the inverse of :meth:`to_json`)."""
         items = tuple(Item(str(o), int(p), float(y)) for o, p, y in d["items"])
         return cls(items, int(d.get("seed", -1)), int(d.get("sequence_id", 0)), str(d.get("dataset", "")))
 

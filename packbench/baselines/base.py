@@ -56,9 +56,11 @@ class Method(Protocol):
         ...
 
     def select(self, observation: Observation) -> Action:
-        """The action for one decision: ``(slot, row)``, the buffer slot to pack and the row of that
-        slot's candidate set (``observation.candidates_per_item[slot]``) whose mask is True; row
-        -1 when no row is valid."""
+        """The action for one decision: ``(slot, row)``.
+
+        ``slot`` is the buffer slot to pack and ``row`` the row of that slot's candidate set
+        (``observation.candidates_per_item[slot]``) whose mask is True; row -1 when no row is valid.
+        """
         ...
 
 
@@ -117,6 +119,7 @@ class ScoredMethod(abc.ABC):
         """(N,) float scores for the rows of ``cands`` (lower is better; masked rows ignored)."""
 
     def tie_keys(self, obs: Observation, slot: int, cands: Candidates) -> list[np.ndarray]:
+        """Keys that break equal scores, most significant first: lz, rotation, x, y."""
         a = cands.actions
         return [a[:, 3], cands.rot_index, cands.cell[:, 0], cands.cell[:, 1]]
 

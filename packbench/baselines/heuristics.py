@@ -73,6 +73,7 @@ class FirstFit(ScoredMethod):
     name = "ff"
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        """The candidate's position in the first-fit scan order (see the class docstring)."""
         nx = obs.heightmap.shape[0] + 1
         ny = obs.heightmap.shape[1] + 1
         return (cands.rot_index.astype(np.float64) * nx + cands.cell[:, 0]) * ny + cands.cell[:, 1]
@@ -90,6 +91,7 @@ class MTPE(ScoredMethod):
     name = "mtpe"
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        """Centre-of-mass height after placement, ``lz + com_z``, metres."""
         return cands.actions[:, 3].astype(np.float64) + obs.items[slot].com_z
 
 
@@ -118,13 +120,16 @@ def heightmap_increase(H: np.ndarray, maps: Sequence, cands: Candidates) -> np.n
 
 
 class HeightmapMin(ScoredMethod):
-    """HM, heightmap minimisation: the placement that least increases Σ H (the volume seen
-    from the top), computed on the whole map after placement minus before (see
-    :func:`heightmap_increase`)."""
+    """HM, heightmap minimisation: the placement that least increases Σ H.
+
+    Σ H is the volume seen from the top, computed on the whole map after placement minus before
+    (see :func:`heightmap_increase`).
+    """
 
     name = "hm"
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        """Increase of Σ H for every row, m x cells."""
         return heightmap_increase(obs.heightmap, obs.items[slot].maps, cands)
 
 
@@ -144,11 +149,13 @@ class BLBF(ScoredMethod):
         self.height_tol = float(height_tol)
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        """The landing-height band of every row (``height_tol`` wide): bottom-most first."""
         # Slack of HEIGHT_TOL_M (1 µm): float32 lz of an exact multiple of the band width (0.06 m
         # -> 0.0599999987) must fall in its own band, not the one below.
         return np.floor((cands.actions[:, 3].astype(np.float64) + HEIGHT_TOL_M) / self.height_tol)
 
     def tie_keys(self, obs: Observation, slot: int, cands: Candidates) -> list[np.ndarray]:
+        """Within a band: left-most x, then back-most back face, then the exact lz."""
         maps = obs.items[slot].maps
         length = np.array([maps[int(r)].shape[1] if r >= 0 else 0 for r in range(len(maps))] + [0])
         back = cands.cell[:, 1].astype(np.int64) + length[cands.rot_index.astype(np.int64)]

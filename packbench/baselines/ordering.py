@@ -25,6 +25,7 @@ class LFSS(OrderPolicy):
     name = "lfss"
 
     def choose(self, obs: Observation) -> int | None:
+        """The buffered object with the largest volume that has a valid candidate."""
         live = _live(obs)
         if not live:
             return 0
@@ -48,17 +49,21 @@ class RandomOrder(OrderPolicy):
         self._rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)) if seed is not None else None)
 
     def choose(self, obs: Observation) -> int | None:
+        """A uniformly random buffered object among those with a valid candidate."""
         live = _live(obs)
         return live[int(self._rng.integers(len(live)))] if live else 0
 
 
 class JointOrder(OrderPolicy):
-    """No separate ordering: the placement method scores every buffered object jointly and the
-    best-scoring (slot, candidate) pair wins."""
+    """No separate ordering: the best (slot, candidate) pair over the whole buffer wins.
+
+    The placement method scores every buffered object jointly.
+    """
 
     name = "joint"
 
     def choose(self, obs: Observation) -> int | None:
+        """None: the placement method chooses the slot as well."""
         return None
 
 

@@ -71,6 +71,7 @@ class SurfaceWeights:
             raise ValueError(f"SurfaceWeights.reach: need >= 1 cell, got {self.reach!r}")
 
     def to_json(self) -> dict:
+        """The weights file's JSON object (format, feature names, weights, reach, provenance)."""
         return {"format": _FORMAT, "features": list(FEATURES), "weights": [float(w) for w in self.weights],
                 "reach": int(self.reach), "dataset": self.dataset, "meta": self.meta or {}}
 
@@ -104,9 +105,12 @@ def shipped_weights_dir() -> Path:
 
 
 def weights_path(dataset: str) -> Path:
-    """Where the weights for the dataset named ``dataset`` (its manifest name) are looked up: a
-    file tuned under the data root (``<data root>/tuned/surface-<dataset>.json``, written by
-    ``packbench tune``) if present, else the shipped ``packbench/baselines/weights/surface-<dataset>.json``."""
+    """Where the weights for the dataset named ``dataset`` (its manifest name) are looked up.
+
+    A file tuned under the data root (``<data root>/tuned/surface-<dataset>.json``, written by
+    ``packbench tune``) if present, else the shipped
+    ``packbench/baselines/weights/surface-<dataset>.json``.
+    """
     from packbench.paths import data_root
 
     own = data_root() / "tuned" / f"surface-{dataset}.json"
@@ -241,9 +245,10 @@ class SurfaceEval(ScoredMethod):
 
     @classmethod
     def for_dataset(cls, dataset, **kwargs) -> "SurfaceEval":
-        """The method with the tuned weights of ``dataset`` (a
-        :class:`~packbench.datasets.store.PreparedDataset`; by its manifest name, see
-        :func:`weights_path`).
+        """The method with the tuned weights of ``dataset``.
+
+        ``dataset`` is a :class:`~packbench.datasets.store.PreparedDataset`; the weights are found
+        by its manifest name (see :func:`weights_path`).
 
         Raises:
             ValueError: no weights were tuned for the dataset; the message says how to tune them.
@@ -256,9 +261,11 @@ class SurfaceEval(ScoredMethod):
         return cls(SurfaceWeights.read(path), **kwargs)
 
     def weights_identity(self) -> str:
+        """A short hash of the weights, recorded in run folders so different weights never mix."""
         return self.weights.identity()
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
+        """The weighted sum of the surface features of every row (lower is better)."""
         f = surface_features(obs.heightmap, obs.items[slot].maps, cands, obs.container, obs.dh, self.weights.reach)
         s = f @ self._w
         return np.where(np.isfinite(s), s, np.inf)

@@ -319,7 +319,8 @@ def _clean_episodes(path: Path, log) -> list[dict]:
             log(f"{path}: dropped {n_dup} duplicate episode record(s), written by two runs at once "
                 f"({n_diff} of them with another outcome; the first record of each episode is kept)")
         if n_fail:
-            log(f"{path}: {n_fail} failed episode(s) recorded by an older packbench are not results; running them again")
+            log(f"{path}: {n_fail} failed episode(s) recorded by an older packbench are not results; "
+                "running them again")
     return list(kept.values())
 
 

@@ -92,8 +92,10 @@ def _features(core, seq_json: dict, seed: int, reach: int) -> list[list[float]]:
 
 # --------------------------------------------------------------------------- driver
 def smallest_footprint_cells(ds, dh: float) -> int:
-    """The ``reach`` of a dataset: the smallest horizontal AABB side over all objects' poses,
-    in whole cells (at least 1): no object can fill a gap narrower than this."""
+    """The ``reach`` of a dataset: the smallest horizontal AABB side over all poses, in cells.
+
+    At least 1; no object can fill a gap narrower than this.
+    """
     best = math.inf
     for o in ds.objects:
         ext = np.asarray(o.extents, np.float64)

@@ -118,6 +118,7 @@ class PackingCore:
         return v, f, self.dataset.object(name).poses[pose].transform
 
     def object_points(self, name: str) -> np.ndarray:
+        """The object's surface sample (n, 3), metres in its mesh frame, loaded once."""
         if name not in self._points:
             self._points[name] = self.dataset.load_points(name).astype(np.float64)
         return self._points[name]
@@ -193,10 +194,12 @@ class PackingCore:
 
     @property
     def utility(self) -> float:
+        """Packed volume / bin volume of the episode so far."""
         return 0.0 if self.state is None else self.state.packed_volume / self.container.volume
 
     @property
     def product_utility(self) -> float:
+        """Packed AABB volume / bin volume (can exceed 1 for irregular objects)."""
         return 0.0 if self.state is None else self.state.packed_aabb_volume / self.container.volume
 
     def candidates_for(self, item: Item, action_set: str = "candidates") -> tuple[Candidates, list]:
@@ -221,7 +224,8 @@ class PackingCore:
         self.timings["candidates_s"] += time.perf_counter() - t0
         if not any(c.mask.any() for c in cands):  # the bin is full for every buffered object
             st.done, st.reason = True, "no_candidate"
-        clouds = tuple(self.canonical_cloud(it, self.cfg.n_points, self._rng) for it in st.buffer) if with_points else ()
+        clouds = (tuple(self.canonical_cloud(it, self.cfg.n_points, self._rng) for it in st.buffer)
+                  if with_points else ())
         items = tuple(ItemInfo(tuple(m), self.com_height(it), self.dataset.object(it.object).volume)
                       for it, m in zip(st.buffer, maps))
         return Observation(
@@ -278,8 +282,10 @@ class PackingCore:
         return StepOutcome(reward, st.done, st.reason, placement, dt, res.steps)
 
     def _discard(self, bodies: list[int]) -> float:
-        """``fallout="discard"``: remove ``bodies`` (out of the bin) from the world and from the
-        packed totals; returns the volume they had contributed, m^3."""
+        """``fallout="discard"``: remove ``bodies`` (out of the bin) from the world and the totals.
+
+        Returns the volume they had contributed, m^3.
+        """
         st, lost = self.state, 0.0
         for b in bodies:
             vol, _, placement = st.packed_bodies.pop(b)
@@ -316,6 +322,7 @@ class PackingCore:
         return StepOutcome(0.0, True, reason, placement, dt, steps)
 
     def close(self) -> None:
+        """Release the PyBullet world."""
         self.sim.close()
 
 

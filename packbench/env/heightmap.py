@@ -1,4 +1,6 @@
-"""Object top/bottom heightmaps per pose and in-plane rotation (docs/method/observation.md, candidates.md), and their cache.
+"""Object top/bottom heightmaps per pose and in-plane rotation, and their cache.
+
+See docs/method/observation.md and candidates.md.
 
 The container heightmap ``H`` is produced by :mod:`packbench.env.sim`; this module rasterises
 the *object* onto the same grid so that :mod:`packbench.env.candidates` can compute landing

@@ -48,8 +48,16 @@ from typing import Sequence
 import numpy as np
 
 from packbench.config import SimConfig
-from packbench.env._bullet import CollisionShape, Part, build_shape, colour, import_pybullet, mass_properties
-from packbench.env._bullet import matrix_from_quat, quat_from_matrix
+from packbench.env._bullet import (
+    CollisionShape,
+    Part,
+    build_shape,
+    colour,
+    import_pybullet,
+    mass_properties,
+    matrix_from_quat,
+    quat_from_matrix,
+)
 from packbench.types import Container
 
 __all__ = ["PackingSim", "SettleResult", "ObjectState", "import_pybullet", "mass_properties"]
@@ -86,8 +94,11 @@ class SettleResult:
 
 @dataclass(frozen=True, eq=False)
 class ObjectState:
-    """Where an object is: ``transform`` (4, 4) of its mesh frame in the world (metres);
-    ``position`` (3,) its centre of mass; ``quaternion`` (4,) ``(x, y, z, w)`` of that frame."""
+    """Where an object is.
+
+    ``transform`` (4, 4) of its mesh frame in the world (metres); ``position`` (3,) its centre of
+    mass; ``quaternion`` (4,) ``(x, y, z, w)`` of that frame.
+    """
 
     name: str
     body: int
@@ -161,8 +172,10 @@ class PackingSim:
             self.close()
 
     def reset(self) -> None:
-        """Remove every object (the container and the cached shapes stay); the empty bin's
-        all-zero map becomes the reference of :meth:`rescan`."""
+        """Remove every object; the container and the cached shapes stay.
+
+        The empty bin's all-zero map becomes the reference of :meth:`rescan`.
+        """
         for body in list(self._bodies):
             self.remove_object(body)
         self._scanned = {}
@@ -339,8 +352,10 @@ class PackingSim:
         return SettleResult(steps, steps * dt, at_rest, False, vmax, "", (calm_since if calm else steps) * dt)
 
     def _kinematics(self, bodies: Sequence[int], velocities: bool = True) -> tuple[np.ndarray, ...]:
-        """Body-frame poses and velocities in real units: pos (n,3) m, rot (n,3,3), lin (n,3)
-        m/s, ang (n,3) rad/s (zeros with ``velocities=False``)."""
+        """Body-frame poses and velocities in real units.
+
+        pos (n,3) m, rot (n,3,3), lin (n,3) m/s, ang (n,3) rad/s (zeros with ``velocities=False``).
+        """
         p, cid = self._p, self._cid
         pos, quat, lin, ang = [], [], [], []
         for b in bodies:
@@ -408,8 +423,10 @@ class PackingSim:
         return max([0.0] + [-c[8] / self._scale for c in contacts])
 
     def cell_rect(self, body: int, dh: float, pad_m: float = 1e-3) -> tuple[int, int, int, int]:
-        """Heightmap cells ``(i0, i1, j0, j1)`` (half-open, clipped to the bin) whose centres lie
-        under a body's AABB grown by ``pad_m`` metres: the only rays the body can intercept."""
+        """Heightmap cells ``(i0, i1, j0, j1)`` under a body's AABB grown by ``pad_m`` metres.
+
+        Half-open, clipped to the bin: the only cells whose rays the body can intercept.
+        """
         return self._rect(*self.aabb(body), dh, pad_m)
 
     def _rect(self, lo: np.ndarray, hi: np.ndarray, dh: float, pad_m: float = 1e-3) -> tuple[int, int, int, int]:
@@ -446,8 +463,9 @@ class PackingSim:
 
     def rescan(self, dh: float, base: np.ndarray, moved_tol_m: float = 0.0,
                full_fraction: float = 0.5) -> tuple[np.ndarray, int]:
-        """The heightmap after objects were added, removed or moved, re-casting only the cells
-        an object left or entered since the last scan.
+        """The heightmap after objects were added, removed or moved, re-casting only where needed.
+
+        Only the cells an object left or entered since the last scan are re-cast.
 
         The reference poses are those of the previous :meth:`rescan` or full :meth:`heightmap`
         of this world, and ``base`` must be the map it returned. An object counts as moved when

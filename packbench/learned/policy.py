@@ -186,9 +186,11 @@ class LearnedPolicy:
         return live[best // q.shape[1]], best % q.shape[1]
 
     def weights_identity(self) -> str:
-        """What this policy's decisions depend on besides its id: a short hash of the loaded
-        checkpoint's recorded SHA-256 (of the parameters for a wrapped in-memory network). Run
-        folders compare it so episodes of different weights are never mixed."""
+        """What this policy's decisions depend on besides its id.
+
+        A short hash of the loaded checkpoint's recorded SHA-256 (of the parameters for a wrapped
+        in-memory network). Run folders compare it so episodes of different weights never mix.
+        """
         import hashlib
 
         if self.source is not None:

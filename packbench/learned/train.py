@@ -45,7 +45,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
-from packbench.config import ConfigError, to_dict
+from packbench.config import ConfigError
 from packbench.learned.config import RESUMABLE, TrainConfig
 
 __all__ = ["TrainConfig", "train", "load_run_config", "export_policy", "default_run_dir"]
@@ -117,10 +117,11 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
 
 def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = None,
                   checkpoint: str | None = None) -> tuple[Path, Path]:
-    """Copy a run's policy to ``dest/<dataset>.{pt,json}`` (default: the shipped
-    ``packbench/learned/weights/``).
+    """Copy a run's policy to ``dest/<dataset>.{pt,json}``.
 
     Args:
+        run_dir: the training run folder.
+        dest: output folder (default: the shipped ``packbench/learned/weights/``).
         checkpoint: which one, relative to the run's ``checkpoints/`` folder: ``"best"``,
             ``"last"`` or a kept evaluation such as ``"evals/u0008000"`` (chosen in a second,
             larger selection round). Default: the best by validation utility, else the last.

@@ -16,9 +16,9 @@ from typing import Any, Callable
 import numpy as np
 
 from packbench.config import ConfigError, to_dict, with_overrides
+from packbench.learned.config import RESUMABLE, TrainConfig
 from packbench.learned.demos import equivalent_rows, margin_loss
 from packbench.learned.experience import AsyncSource, MetricsLog, SyncSource, fmt
-from packbench.learned.config import RESUMABLE, TrainConfig
 
 __all__ = ["Trainer", "recorded_config", "local_paths", "PATH_FIELDS"]
 
@@ -35,9 +35,12 @@ def _is_path(key: str, value: str) -> bool:
 
 
 def recorded_config(cfg: TrainConfig) -> dict:
-    """``cfg`` as a run folder's ``config.json`` and an exported sidecar record it: its paths as
-    :func:`packbench.paths.portable_path` names them (``<data root>/...``, ``packbench/...``
-    or the bare file name), so no machine folder is written; a dataset name stays a name."""
+    """``cfg`` as a run folder's ``config.json`` and an exported sidecar record it.
+
+    Paths are written as :func:`packbench.paths.portable_path` names them (``<data root>/...``,
+    ``packbench/...`` or the bare file name), so no machine folder is written; a dataset name
+    stays a name.
+    """
     from packbench.paths import portable_path
 
     d = to_dict(cfg)
@@ -102,7 +105,8 @@ class Trainer:
         record = recorded_config(self.cfg)  # portable paths: no machine folder in the run folder
         if path.exists():
             if not self.cfg.resume:
-                raise ConfigError(f"{self.out}: already holds a training run; resume it (--resume) or use another --out")
+                raise ConfigError(f"{self.out}: already holds a training run; resume it (--resume) "
+                                  "or use another --out")
             saved = json.loads(path.read_text())
             mine = {k: v for k, v in record.items() if k not in RESUMABLE}
             diffs = config_differences({k: v for k, v in saved.items() if k not in RESUMABLE}, mine)
@@ -337,9 +341,9 @@ class Trainer:
 
     def _evaluate(self, teacher: bool = False) -> float:
         """Mean utility on the held-out validation sequences (greedy policy, ``eval_sim_mode``)."""
-        from packbench.env.episode import episode_seed, run_episode
         from packbench.datasets.sequences import generate_sequences
         from packbench.env.core import PackingCore
+        from packbench.env.episode import episode_seed, run_episode
         from packbench.env.factory import env_config_for, make_generator
         from packbench.learned.policy import LearnedPolicy
         from packbench.registry import methods
@@ -411,7 +415,8 @@ class Trainer:
                 "margin_loss": self.last.get("margin_loss"),
                 "recent_utility": round(float(np.mean(self.recent)), 4) if self.recent else None,
                 "val_teacher": c["val_teacher"], "replay_size": len(self.replay),
-                "teacher_prob": 1.0 if self.cfg.teacher and c["env_steps"] < self.cfg.demo_steps else self.cfg.teacher_mix,
+                "teacher_prob": (1.0 if self.cfg.teacher and c["env_steps"] < self.cfg.demo_steps
+                                 else self.cfg.teacher_mix),
                 "suspended": self.last.get("suspended", 0), "killed": self.last.get("killed", 0)}
 
     def _log_progress(self, now: float) -> None:
@@ -421,7 +426,8 @@ class Trainer:
         ru = row["recent_utility"]
         self.log(f"[train] env steps {row['env_steps']} ({row['env_steps_per_s']:.1f}/s) | updates {row['updates']} "
                  f"({row['updates_per_s']:.2f}/s) | episode utility {fmt(ru)} | loss {fmt(row['loss'])} | "
-                 f"val {fmt(self.c['val_utility'])} (best {fmt(self.c['best_val'])}, teacher {fmt(self.c['val_teacher'])})")
+                 f"val {fmt(self.c['val_utility'])} (best {fmt(self.c['best_val'])}, "
+                 f"teacher {fmt(self.c['val_teacher'])})")
 
     def _summary(self, t0: float, start: tuple[int, int], interrupted: bool) -> dict:
         dt = max(time.monotonic() - t0, 1e-9)
@@ -435,6 +441,7 @@ class Trainer:
                 "interrupted": interrupted, "checkpoint": str(self.out / "checkpoints" / "last")}
 
     def close(self) -> None:
+        """Stop the actors and release their environments."""
         if self.source is not None:
             self.source.close()
             self.source = None

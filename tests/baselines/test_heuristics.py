@@ -159,7 +159,8 @@ def test_heightmap_increase__equals_brute_force_map_sum_difference(seed):
                 x, y = (int(v) for v in c.cell[row])
                 new = H.astype(np.float64)
                 w, l = m.shape
-                new[x:x + w, y:y + l] = np.maximum(new[x:x + w, y:y + l], float(c.actions[row, 3]) + m.top.astype(np.float64))
+                top = float(c.actions[row, 3]) + m.top.astype(np.float64)
+                new[x:x + w, y:y + l] = np.maximum(new[x:x + w, y:y + l], top)
                 assert inc[row] == pytest.approx(new.sum() - H.astype(np.float64).sum(), abs=1e-9)
                 assert inc[row] > 0
 

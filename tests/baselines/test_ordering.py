@@ -1,4 +1,7 @@
-"""Buffered ordering policies π_s (docs/method/policies.md, heuristics.md): LFSS, random order, joint scoring, composition."""
+"""Buffered ordering policies π_s: LFSS, random order, joint scoring, composition.
+
+See docs/method/policies.md and heuristics.md.
+"""
 
 import math
 from dataclasses import replace

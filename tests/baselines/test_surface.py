@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from packbench.baselines.heuristics import HeightmapMin, heightmap_increase
-from packbench.baselines.surface import (FEATURES, SurfaceEval, SurfaceWeights, _dead_space, _wells,
-                                         surface_features)
+from packbench.baselines.surface import FEATURES, SurfaceEval, SurfaceWeights, _dead_space, _wells, surface_features
 from packbench.types import Item, ItemSequence
 
 HM_ONLY = tuple(1.0 if f == "hm" else 0.0 for f in FEATURES)

@@ -27,8 +27,8 @@ def test_env_config_for__blockout_uses_quarter_turns(blockout_dataset):
 
 
 def test_env_config_for__applies_every_recipe_hint_then_overrides(blockout_dataset, monkeypatch):
-    from packbench.config import ConfigError
     from packbench.build.catalog import general_recipe
+    from packbench.config import ConfigError
 
     hints = general_recipe().env_hints
     assert hints == {"dtheta": pytest.approx(np.pi / 4), "dg": 1}

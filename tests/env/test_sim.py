@@ -236,8 +236,8 @@ def _speck_block(tmp_path, drop_detached: bool):
     plate 2 cm off its +x face (2% of the volume, so the watertight stage drops it as a speck)."""
     import trimesh
 
-    from packbench.config import PrepareConfig, with_overrides
     from packbench.build.prepare import prepare_dataset
+    from packbench.config import PrepareConfig, with_overrides
     from packbench.datasets.store import load_dataset
     from packbench.types import Shape
 

@@ -172,7 +172,8 @@ def test_learned_policy__buffered_takes_the_best_q_over_all_slots(boxes, tmp_pat
     slot, row = policy.select(obs)
     best = []
     for k, c in enumerate(obs.candidates_per_item):
-        args = [torch.from_numpy(np.asarray(a)[None]) for a in (obs.heightmap, obs.points_per_item[k], c.actions, c.mask)]
+        arrays = (obs.heightmap, obs.points_per_item[k], c.actions, c.mask)
+        args = [torch.from_numpy(np.asarray(a)[None]) for a in arrays]
         with torch.no_grad():
             best.append(float(policy.net(args[0].float(), args[1].float(), args[2].float(), args[3])[1].max()))
     assert slot == int(np.argmax(best)) and obs.candidates_per_item[slot].mask[row]

@@ -17,10 +17,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from packbench.learned.actors import Actor, ActorSpec, CloudProvider, _Slot  # noqa: E402
-from packbench.learned.envs import EnvReply, EpisodeStats  # noqa: E402
 from packbench.learned.demos import equivalent_rows, margin_loss  # noqa: E402
-from packbench.learned.train import (  # noqa: E402
-    TrainConfig, export_policy, load_run_config, train)
+from packbench.learned.envs import EnvReply, EpisodeStats  # noqa: E402
+from packbench.learned.train import TrainConfig, export_policy, load_run_config, train  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_policy import make_box_dataset  # noqa: E402
