@@ -20,6 +20,7 @@ Usage::
     python benchmarks/physics.py --dataset blockout --method hm -n 500 --workers 2
     python benchmarks/physics.py --dataset general --method ours -n 500 --workers 2
     python benchmarks/physics.py --dataset blockout -n 20 --set rescan_tol_m=1e-5   # any SimConfig field
+    python benchmarks/physics.py --dataset general -n 500 --records general-hm.jsonl  # resumable
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ def _play(task):
     for name, sim in (("legacy", {**current, **LEGACY}), ("current", current)):
         cfg = env_config_for(ds, {"sim": {**sim, "mode": "full"}})
         cores[name] = core = PackingCore(ds, cfg)
-        methods[name] = make_method(method_id, None, None, cfg, dataset)
+        methods[name] = make_method(method_id, ds, cfg)
         clocks[name] = _instrument(core.sim)
     out = []
     for i in ids:
@@ -104,25 +105,41 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a SimConfig field of the current physics (JSON value)")
-    ap.add_argument("--json", help="also write the records here")
+    ap.add_argument("--records", help="JSON-lines file of per-episode records: appended as sequences finish, "
+                    "and sequences already in it are not played again (resume)")
+    ap.add_argument("--chunk", type=int, default=10, help="sequences per task")
     args = ap.parse_args()
     current = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
-    chunks = [list(range(k, args.n, max(1, args.workers * 4))) for k in range(min(args.n, max(1, args.workers * 4)))]
-    tasks = [(args.dataset, args.method, c, args.seed, current) for c in chunks if c]
+    rows = []
+    if args.records and os.path.exists(args.records):
+        with open(args.records) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+    done = {r["sequence_id"] for r in rows if r["physics"] == "current"} & {r["sequence_id"] for r in rows
+                                                                             if r["physics"] == "legacy"}
+    rows = [r for r in rows if r["sequence_id"] in done]
+    todo = [i for i in range(args.n) if i not in done]
+    tasks = [(args.dataset, args.method, todo[k:k + args.chunk], args.seed, current)
+             for k in range(0, len(todo), args.chunk)]
     t0 = time.perf_counter()
+
+    def keep(part: list[dict]) -> None:
+        rows.extend(part)
+        if args.records:
+            with open(args.records, "a") as f:
+                f.writelines(json.dumps(r) + "\n" for r in part)
+
     if args.workers > 1:
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import ProcessPoolExecutor, as_completed
         from multiprocessing import get_context
 
         with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-            rows = [r for part in pool.map(_play, tasks) for r in part]
+            for fut in as_completed([pool.submit(_play, t) for t in tasks]):
+                keep(fut.result())
     else:
-        rows = [r for t in tasks for r in _play(t)]
-    wall = time.perf_counter() - t0
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f)
-    report(rows, args, wall, current)
+        for t in tasks:
+            keep(_play(t))
+    rows = [r for r in rows if r["sequence_id"] < args.n]
+    report(rows, args, time.perf_counter() - t0, current)
 
 
 def report(rows: list[dict], args, wall: float, current: dict) -> None:
@@ -130,8 +147,9 @@ def report(rows: list[dict], args, wall: float, current: dict) -> None:
     by = {name: sorted((r for r in rows if r["physics"] == name), key=lambda r: r["sequence_id"])
           for name in ("legacy", "current")}
     ms = lambda a, q: 1e3 * float(np.percentile(a, q)) if len(a) else math.nan  # noqa: E731
-    print(f"{args.dataset}, {args.method}, {args.n} test sequences (seed {args.seed}) per physics, "
-          f"{args.workers} worker(s), {wall:.0f} s wall; CPU time per process; current = SimConfig defaults"
+    n = len({r["sequence_id"] for r in rows})
+    print(f"{args.dataset}, {args.method}, {n} test sequences (seed {args.seed}) per physics, "
+          f"{args.workers} worker(s), {wall:.0f} s wall this run; CPU time per process; current = SimConfig defaults"
           + (f" with {current}" if current else ""))
     print(f"{'physics':8s} {'settle med ms':>13s} {'p90':>7s} {'steps med':>9s} {'ms/step':>7s} {'rescan med ms':>13s} "
           f"{'episode med s':>13s} {'p90':>6s} {'utility':>8s} {'#objects':>8s}")
