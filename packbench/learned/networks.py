@@ -50,9 +50,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from packbench.learned.encoders import HeightmapCNN, PointNet, conv_stack, map_features, mlp
 from packbench.types import Container
 
-__all__ = ["NetConfig", "NoisyLinear", "CandidateQNet", "init_parameters", "widen_state_dict"]
+__all__ = ["NetConfig", "NoisyLinear", "PointNet", "HeightmapCNN", "CandidateQNet", "init_parameters",
+           "widen_state_dict"]
 
 
 @dataclass(frozen=True)
@@ -207,13 +209,6 @@ def init_parameters(module: nn.Module, gen: torch.Generator) -> None:
                     m.bias.uniform_(-bound, bound, generator=gen)
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), nn.ReLU(inplace=True)]
-    return nn.Sequential(*layers)
-
-
 N_GEOM = 10  # per-candidate input features, see CandidateQNet._candidate_features
 N_FOOT = 6  # per-candidate footprint statistics, see CandidateQNet._footprint
 
@@ -235,18 +230,17 @@ class CandidateQNet(nn.Module):
         init_parameters(self, self.noise_gen)
 
     def _build(self, cfg: NetConfig) -> None:
-        c1, c2, c3 = cfg.cnn_channels
-        self.conv1 = nn.Conv2d(1, c1, 3, stride=1, padding=1)
-        self.conv2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
-        self.conv3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1)
+        _, c2, c3 = cfg.cnn_channels
+        # The encoder layers stay direct attributes (not a HeightmapCNN child): the shipped
+        # checkpoints name them conv1..conv3, map_fc.
+        self.conv1, self.conv2, self.conv3 = conv_stack(cfg.cnn_channels)
         self.map_fc = nn.Linear(c3 * cfg.pool * cfg.pool, cfg.state_dim)
-        p1, p2 = cfg.point_channels
-        self.pointnet = _mlp([3, p1, p2])
-        self.state_fc = _mlp([cfg.state_dim + p2, cfg.state_dim])
+        self.pointnet = PointNet(cfg.point_channels)
+        self.state_fc = mlp([cfg.state_dim + self.pointnet.out_dim, cfg.state_dim])
         extra = (c2 if cfg.local_features else 0) + (N_FOOT if cfg.footprint_features else 0)
         # Input order: geometry, local CNN features, footprint statistics (appended last so a
         # checkpoint without them can be widened with zero columns, see :func:`widen_state_dict`).
-        self.cand_mlp = _mlp([N_GEOM + extra, cfg.cand_dim, cfg.cand_dim])
+        self.cand_mlp = mlp([N_GEOM + extra, cfg.cand_dim, cfg.cand_dim])
         h, std = cfg.head_hidden, cfg.noisy_std
         self.value1 = NoisyLinear(cfg.state_dim, h, std)
         self.value2 = NoisyLinear(h, cfg.atoms, std)
@@ -266,18 +260,12 @@ class CandidateQNet(nn.Module):
     # ------------------------------------------------------------------ encoders
     def _encode_map(self, heightmap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, nx, ny) metres -> f_h (B, state_dim) and the stride-2 feature map."""
-        x = (heightmap / self.scale[2]).unsqueeze(1)
-        x = F.relu(self.conv1(x), inplace=True)
-        mid = F.relu(self.conv2(x), inplace=True)
-        x = F.relu(self.conv3(mid), inplace=True)
-        x = F.adaptive_avg_pool2d(x, self.cfg.pool).flatten(1)
-        return F.relu(self.map_fc(x), inplace=True), mid
+        return map_features(heightmap / self.scale[2], (self.conv1, self.conv2, self.conv3), self.map_fc,
+                             self.cfg.pool)
 
     def _encode_points(self, points: torch.Tensor) -> torch.Tensor:
         """(B, P, 3) metres -> f_p (B, p2): shared MLP then max pool (PointNet)."""
-        # max() (with indices) back-propagates as a scatter; amax() would build an equality
-        # mask over the whole (B, P, C) activation, several times slower on CPU.
-        return self.pointnet(points / self.scale).max(dim=1).values
+        return self.pointnet(points / self.scale)
 
     def _candidate_features(self, cand: torch.Tensor, extents: torch.Tensor) -> torch.Tensor:
         """(B, N, 4) rows + (B, 3) object extents -> (B, N, N_GEOM) normalised geometry."""
