@@ -63,6 +63,7 @@ def groups() -> dict[str, Group]:
     from packbench.bench.runner import EvalConfig
     from packbench.bench.tune import TuneConfig
     from packbench.learned.networks import NetConfig
+    from packbench.learned.ordering import OrderNetConfig
     from packbench.learned.rainbow import RainbowConfig
     from packbench.learned.train import TrainConfig
 
@@ -83,6 +84,9 @@ def groups() -> dict[str, Group]:
                               "workers": "--workers", "backend": "--backend", "sim_mode": "--sim-mode",
                               "resume": "--resume", "init_from": "--init-from", "seed": "--seed"}),
         "train.net": Group(NetConfig, "net.", "Set with `packbench train --set net.KEY=VALUE`."),
+        "train.order_net": Group(OrderNetConfig, "order_net.",
+                                 "Set with `packbench train --set order_net.KEY=VALUE` (a run with a buffer, "
+                                 "`env.buffer_size` > 1)."),
         "train.rainbow": Group(RainbowConfig, "rainbow.",
                                "Set with `packbench train --set rainbow.KEY=VALUE`; the four rows spelt without "
                                "`rainbow.` are TrainConfig fields, which `train` passes to the learner."),
@@ -169,6 +173,7 @@ UNITS: dict[str, str] = {
     "TrainConfig.sim_mode": "partial, kinematic, full",
     "TrainConfig.env": "mapping (EnvConfig keys)",
     "TrainConfig.net": "mapping (NetConfig keys)",
+    "TrainConfig.order_net": "mapping (OrderNetConfig keys)",
     "TrainConfig.rainbow": "mapping (RainbowConfig keys)",
     "TrainConfig.lr": "Adam step size",
     "TrainConfig.batch_size": "transitions",
@@ -206,6 +211,21 @@ UNITS: dict[str, str] = {
     "NetConfig.cand_dim": "features",
     "NetConfig.head_hidden": "features",
     "NetConfig.noisy_std": "factor",
+    "OrderNetConfig.dh": "m",
+    "OrderNetConfig.n_points": "points",
+    "OrderNetConfig.buffer_size": "objects",
+    "OrderNetConfig.atoms": "atoms",
+    "OrderNetConfig.v_min": "return units",
+    "OrderNetConfig.v_max": "return units",
+    "OrderNetConfig.cnn_channels": "channels",
+    "OrderNetConfig.pool": "cells",
+    "OrderNetConfig.map_dim": "features",
+    "OrderNetConfig.point_channels": "channels",
+    "OrderNetConfig.node_dim": "features",
+    "OrderNetConfig.heads": "heads",
+    "OrderNetConfig.gat_layers": "layers",
+    "OrderNetConfig.head_hidden": "features",
+    "OrderNetConfig.noisy_std": "factor",
     "RainbowConfig.gamma": "factor",
     "RainbowConfig.n_step": "steps",
     "RainbowConfig.batch_size": "transitions",
@@ -252,6 +272,7 @@ MEANINGS: dict[str, str] = {
                          "budget, training runs until interrupted).",
     "TrainConfig.env": "EnvConfig overrides, e.g. `--set env.dg=1`.",
     "TrainConfig.net": "NetConfig overrides, e.g. `--set net.footprint_features=false`.",
+    "TrainConfig.order_net": "OrderNetConfig overrides, e.g. `--set order_net.heads=2`; refused without a buffer.",
     "TrainConfig.rainbow": "RainbowConfig overrides, e.g. `--set rainbow.gamma=0.995`.",
     "TrainConfig.lr": "Adam learning rate of the learner.",
     "TrainConfig.batch_size": "Transitions per Rainbow update.",
@@ -292,6 +313,12 @@ NOTES: dict[str, str] = {
     "NetConfig.n_candidates": "Set from `env.n_candidates`.",
     "NetConfig.v_max": "Set from `env.reward_scale`.",
     "NetConfig.seed": "Set from the run's `seed`.",
+    "OrderNetConfig.container": "Set from the environment.",
+    "OrderNetConfig.dh": "Set from `env.dh`.",
+    "OrderNetConfig.n_points": "Set from `env.n_points`.",
+    "OrderNetConfig.buffer_size": "Set from `env.buffer_size`.",
+    "OrderNetConfig.v_max": "Set from `env.reward_scale`.",
+    "OrderNetConfig.seed": "Set from the run's `seed`.",
     "RainbowConfig.lr": "Set as `--set lr` (`--set rainbow.lr` is refused: one door). RainbowConfig's own "
                         "default, 6.25e-05, applies to a `Learner` built directly in Python.",
     "RainbowConfig.batch_size": "Set as `--set batch_size` (`--set rainbow.batch_size` is refused).",

@@ -11,7 +11,7 @@ generators.register("uniform-v0", "packbench.datasets.sequences:UniformGenerator
 generators.register("category-v0", "packbench.datasets.sequences:CategoryGenerator", "Kitchen category emitter")
 generators.register("from-file-v0", "packbench.datasets.sequences:FileGenerator", "replay a JSON-lines file")
 
-# Placement methods (docs/method/heuristics.md); the learned policy ``ours`` lives in packbench.learned.policy.
+# Placement methods (docs/method/heuristics.md); the learned methods live in packbench.learned.policy.
 from packbench.registry import methods  # noqa: E402
 
 _H = "packbench.baselines.heuristics"
@@ -30,4 +30,10 @@ for _name, _cls, _desc in (
                      action_set="candidates")
 methods.register("surface-candidates-v0", "packbench.baselines.surface:SurfaceEval",
                  "tuned surface evaluation, weights per dataset (on the candidates)", action_set="candidates")
-methods.register("ours-v0", "packbench.learned.policy:LearnedPolicy", "candidate-Q policy (docs/method/policies.md)")
+_L = "packbench.learned.policy"
+methods.register("ours-v0", f"{_L}:LearnedPolicy",
+                 "candidate-Q policy π; with a buffer, π_s picks the object")
+methods.register("lfss-ours-v0", f"{_L}:LearnedPolicy", "LFSS picks the buffered object, π places it",
+                 ordering="lfss", name="lfss-ours")
+methods.register("pis-blbf-v0", f"{_L}:LearnedOrderHeuristic", "π_s picks the buffered object, BLBF places it "
+                 "(resolution-complete set)", heuristic="blbf", name="pis-blbf")

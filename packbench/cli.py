@@ -191,9 +191,11 @@ def sequences(name_or_path, n, seed, split, generator, out):
 @main.command("eval")
 @click.option("--dataset", default="blockout", show_default=True, help="Prepared dataset name or folder.")
 @click.option("--method", "methods", multiple=True, required=True,
-              help="Method id (repeatable): random, random-candidate, ff, mtpe, hm, blbf, *-candidates, ours.")
+              help="Method id (repeatable): random, random-candidate, ff, mtpe, hm, blbf, *-candidates, ours, "
+                   "lfss-ours, pis-blbf.")
 @click.option("--order", type=click.Choice(["lfss", "random", "joint"]), default=None,
-              help="Buffer ordering for heuristics when --buffer > 1 (default: joint scoring).")
+              help="Buffer ordering for heuristics when --buffer > 1 (default: joint scoring); refused by methods "
+                   "that pick the object themselves (ours, lfss-ours, pis-blbf).")
 @click.option("--buffer", type=_POS_INT, default=None,
               help="Buffer size K (default 1 = strictly online); the same as --set env.buffer_size=K.")
 @click.option("-n", "n", type=_POS_INT, default=2000, show_default=True, help="Number of test sequences.")

@@ -120,19 +120,26 @@ def make_method(method_id: str, dataset, env_cfg, order: str | None = None, chec
         checkpoint: checkpoint path for a learned method (None = its shipped weights).
 
     The method receives the settings its class names in ``run_settings`` (any of
-    :data:`RUN_SETTINGS`), by keyword.
+    :data:`RUN_SETTINGS`), by keyword. An ``order`` given to a method that does not name it is
+    refused: such a method picks the buffered object itself (``ours``: π_s), and an ordering it
+    would not use must not be recorded as the run's.
 
     Raises:
-        ValueError: the class asks for a setting the runner does not have.
+        ValueError: the class asks for a setting the runner does not have, or ``order`` is
+            given to a method that does not take it.
     """
     from packbench.baselines.ordering import make_order
     from packbench.registry import methods
 
-    factory = methods.spec(method_id).load()
+    spec = methods.spec(method_id)
+    factory = spec.load()
     wanted = tuple(getattr(factory, "run_settings", ()))
     unknown = [k for k in wanted if k not in RUN_SETTINGS]
     if unknown:
         raise ValueError(f"method {method_id!r} asks for run settings {unknown}; the runner has {list(RUN_SETTINGS)}")
+    if order is not None and "order" not in wanted:
+        raise ValueError(f"method {spec.id!r} does not take --order {order}: it picks the buffered object itself "
+                         f"({spec.description}); --order is for the heuristics: evaluate {spec.name} without it")
     settings = {"order": make_order(order), "checkpoint": checkpoint, "env_config": env_cfg}
     return methods.make(method_id, dataset=dataset, **{k: settings[k] for k in wanted})
 

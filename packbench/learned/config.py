@@ -30,6 +30,8 @@ class TrainConfig:
         seed: master seed (network init, train sequences, replay sampling).
         sim_mode: training physics, ``partial`` / ``kinematic`` / ``full``.
         env / net / rainbow: overrides of EnvConfig / NetConfig / RainbowConfig (nested dicts).
+        order_net: overrides of OrderNetConfig, the ordering network π_s trained with a buffer
+            (``env.buffer_size`` > 1); refused without one.
         lr, batch_size, n_step, target_update: the Rainbow settings tuned here.
         learner_points: points per cloud inside the learner (the actor sees all n_points).
         replay_capacity: transitions in the replay (1e5 ~ 0.44 GB).
@@ -62,6 +64,7 @@ class TrainConfig:
     sim_mode: str = "partial"
     env: dict = field(default_factory=dict)
     net: dict = field(default_factory=dict)
+    order_net: dict = field(default_factory=dict)
     rainbow: dict = field(default_factory=dict)
     lr: float = 1e-4
     batch_size: int = 32
@@ -108,6 +111,9 @@ class TrainConfig:
         if isinstance(self.env.get("sim"), dict) and "mode" in self.env["sim"]:
             raise ConfigError("TrainConfig.env.sim.mode: the training physics is set by sim_mode (--sim-mode) and "
                               "the validation physics by eval_sim_mode; env.sim.mode is not a third door")
+        if self.order_net and self.env.get("buffer_size", 1) == 1:
+            raise ConfigError(f"TrainConfig.order_net: the ordering network is trained only with a buffer "
+                              f"(env.buffer_size > 1); got order_net {self.order_net!r} with buffer_size 1")
         if "buffer_size" in self.env and self.env["buffer_size"] != 1:
             raise ConfigError(f"TrainConfig.env.buffer_size: training supports buffer_size 1, got "
                               f"{self.env['buffer_size']!r}")

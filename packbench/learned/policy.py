@@ -1,21 +1,27 @@
-"""The learned placement policy ``ours`` (docs/method/policies.md): greedy candidate-Q over the candidate set.
+"""The learned methods (docs/method/policies.md): ``ours``, ``lfss-ours`` and ``pis-blbf``.
 
-Which weights: ``checkpoint=PATH`` (a ``.pt``/``.json`` pair written by
+``ours`` is π_s & π (with a buffer the ordering policy π_s picks the object, the placement
+policy π places it), ``lfss-ours`` LFSS & π, ``pis-blbf`` π_s & BLBF.
+
+The placement policy π is greedy candidate-Q over the candidate set. Which weights:
+``checkpoint=PATH`` (a ``.pt``/``.json`` pair written by
 :func:`~packbench.learned.checkpoint.save_checkpoint`: a policy, or a training checkpoint whose
 ``online`` network is used), else the shipped weights of the dataset the policy is evaluated
-on, ``packbench/learned/weights/<dataset name>.pt``. The registry and the runner build ``ours``
-through :meth:`LearnedPolicy.for_dataset`, which receives that dataset; a dataset without
-shipped weights is an error (train them, or pass a checkpoint).
+on, ``packbench/learned/weights/<dataset name>.pt``. The registry and the runner build these
+methods through their ``for_dataset`` constructors, which receive that dataset; a dataset
+without shipped weights is an error (train them, or pass a checkpoint).
+
+With a buffer (K > 1) the ordering policy π_s (:mod:`packbench.learned.ordering`) picks the
+object; its weights lie beside the placement weights, ``<stem>-order.{pt,json}`` (shipped:
+``weights/<dataset>-order``). ``ours`` and ``pis-blbf`` with K > 1 and no such pair are an
+error naming the file and the command that trains it; there is no fallback ordering.
 
 Every load runs :func:`~packbench.learned.checkpoint.load_checkpoint` with
 ``weights_only=True`` and refuses a checkpoint whose saved config (container, Δh, Δθ and the
-rotation set, N, points, dataset schema version) differs from the environment, naming each
-differing key. Inference is greedy (noisy layers off, ``eval()``), single-threaded
-(``torch.set_num_threads(1)``: evaluation runs one policy per worker process), deterministic.
-
-Buffered K > 1 (the learned ordering policy π_s is not implemented yet): every slot's candidates are scored
-in one batched forward and the best Q over all slots wins (ties: the earlier slot, then the
-earlier row) — the placement Q doubles as a greedy ordering score.
+rotation set, N, points, dataset schema version; for π_s also a trained K below the buffer's)
+differs from the environment, naming each differing key. Inference is greedy (noisy layers
+off, ``eval()``), single-threaded (``torch.set_num_threads(1)``: evaluation runs one policy per
+worker process), deterministic.
 """
 
 from __future__ import annotations
@@ -30,10 +36,17 @@ from packbench.config import EnvConfig, to_dict
 from packbench.datasets.store import PreparedDataset
 from packbench.types import Observation
 
-__all__ = ["LearnedPolicy", "policy_config", "shipped_weights", "WEIGHTS_DIR"]
+__all__ = ["LearnedPolicy", "LearnedOrderHeuristic", "policy_config", "shipped_weights", "learned_order_for",
+           "WEIGHTS_DIR", "ORDERINGS"]
 
-#: Shipped checkpoints: ``<dataset>.pt`` + ``<dataset>.json``.
+#: Shipped checkpoints: ``<dataset>.pt`` + ``<dataset>.json``, π_s beside as ``<dataset>-order.{pt,json}``.
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+#: how :class:`LearnedPolicy` picks the buffered object: the learned π_s, or largest volume first
+ORDERINGS = ("pi_s", "lfss")
+
+#: K the method trains π_s with (the buffer size suggested when ordering weights are missing)
+TRAIN_BUFFER = 10
 
 
 def policy_config(env_cfg: EnvConfig, net_cfg: Any = None) -> dict:
@@ -68,39 +81,98 @@ def policy_config(env_cfg: EnvConfig, net_cfg: Any = None) -> dict:
 
 
 def shipped_weights(weights_dir: Path | None = None) -> dict[str, Path]:
-    """``{dataset name: checkpoint stem}`` of the shipped checkpoints (both files present)."""
+    """``{dataset name: checkpoint stem}`` of the shipped placement checkpoints (both files present).
+
+    Ordering weights (``<dataset>-order``) are not listed: they belong to the placement weights
+    of their dataset.
+    """
+    from packbench.learned.ordering import ORDER_SUFFIX
+
     root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
-    return {p.stem: p.with_suffix("") for p in sorted(root.glob("*.json")) if p.with_suffix(".pt").exists()}
+    return {p.stem: p.with_suffix("") for p in sorted(root.glob("*.json"))
+            if p.with_suffix(".pt").exists() and not p.stem.endswith(ORDER_SUFFIX)}
+
+
+def learned_order_for(placement: str | Path, env_config: EnvConfig, method: str, dataset: str | None = None,
+                      device: str = "cpu"):
+    """π_s for a buffer of ``env_config.buffer_size`` objects, loaded from beside ``placement``.
+
+    Args:
+        placement: the placement checkpoint stem; π_s is read from ``<placement>-order``.
+        env_config: the environment (its container, Δh, Δθ, N, P and K are checked).
+        method: the method that needs π_s (named in the error).
+        dataset: the dataset's name (named in the training command of the error).
+        device: torch device.
+
+    Returns:
+        A :class:`~packbench.learned.ordering.LearnedOrder`.
+
+    Raises:
+        CheckpointError: no ordering weights there; the message names the file and how to train them.
+        CheckpointMismatchError: they do not fit the environment (each differing key named).
+    """
+    from packbench.learned.checkpoint import CheckpointError, checkpoint_paths
+    from packbench.learned.ordering import LearnedOrder, load_order_net, order_weights_path
+
+    stem = order_weights_path(placement)
+    pt, js = checkpoint_paths(stem)
+    k = int(env_config.buffer_size)
+    if not (pt.exists() and js.exists()):
+        where = f" --dataset {dataset}" if dataset else ""
+        raise CheckpointError(
+            f"{stem}.{{pt,json}}: no ordering weights (π_s), which {method!r} needs to pick from a buffer of K = {k}; "
+            f"train them with `packbench train{where} --set env.buffer_size={max(k, TRAIN_BUFFER)}` (π_s and π are "
+            "trained together) and pass its checkpoint (--checkpoint), or evaluate at --buffer 1")
+    net, meta = load_order_net(stem, policy_config(env_config), k, map_location=str(device))
+    return LearnedOrder(net, stem, meta["weights_sha256"])
 
 
 class LearnedPolicy:
-    """Registered method ``ours``.
+    """Registered methods ``ours`` (π_s picks, π places) and ``lfss-ours`` (LFSS picks, π places).
 
     Args:
-        checkpoint: checkpoint stem or file (``.pt`` or ``.json``).
-        env_config: the environment the policy acts in; the checkpoint must fit it.
+        checkpoint: placement checkpoint stem or file (``.pt`` or ``.json``); with
+            ``ordering="pi_s"`` and K > 1, π_s is read from ``<stem>-order``.
+        env_config: the environment the policy acts in; the checkpoints must fit it.
         device: torch device for inference.
         name: method name reported in results.
+        ordering: how the buffered object is picked when K > 1, one of :data:`ORDERINGS`
+            (``pi_s``: the learned ordering policy; ``lfss``: largest volume first). With K = 1
+            there is nothing to pick and no ordering weights are read.
+        dataset: the dataset's name, for the training command of a missing-weights error.
 
     Raises:
-        CheckpointMismatchError: the checkpoint does not fit the environment; the message names
+        CheckpointMismatchError: a checkpoint does not fit the environment; the message names
             each differing key with both values.
-        CheckpointError: no readable checkpoint at ``checkpoint``.
+        CheckpointError: no readable checkpoint at ``checkpoint`` (or, for π_s, at ``<stem>-order``).
+        ValueError: an unknown ``ordering``.
     """
 
     action_set = "candidates"
     needs_points = True
-    #: the run settings the benchmark runner passes to :meth:`for_dataset` (see ``Method``)
+    #: the run settings the benchmark runner passes to :meth:`for_dataset` (see ``Method``); not
+    #: ``order``: the ordering is part of the method, so ``--order`` is refused for it
     run_settings = ("checkpoint", "env_config")
 
-    def __init__(self, checkpoint: str | Path, env_config: EnvConfig, device: str = "cpu", name: str = "ours"):
+    def __init__(self, checkpoint: str | Path, env_config: EnvConfig, device: str = "cpu", name: str = "ours",
+                 ordering: str = "pi_s", dataset: str | None = None):
         import torch
 
+        if ordering not in ORDERINGS:
+            raise ValueError(f"LearnedPolicy: unknown ordering {ordering!r}; known: {', '.join(ORDERINGS)}")
         torch.set_num_threads(1)
         self.name, self.device = name, torch.device(device)
         self.env_config = env_config
         self.expected = policy_config(self.env_config)
         self._load(Path(checkpoint))
+        self.order = None
+        if env_config.buffer_size > 1:
+            if ordering == "lfss":
+                from packbench.baselines.ordering import LFSS
+
+                self.order = LFSS()
+            else:
+                self.order = learned_order_for(self.source, env_config, name, dataset, device)
 
     @classmethod
     def for_dataset(cls, dataset: PreparedDataset, checkpoint: str | Path | None = None,
@@ -110,12 +182,12 @@ class LearnedPolicy:
 
         Args:
             dataset: the prepared dataset the policy acts on; its manifest name selects the
-                shipped weights ``<weights_dir>/<name>.{pt,json}``.
+                shipped weights ``<weights_dir>/<name>.{pt,json}`` (and ``<name>-order`` for π_s).
             checkpoint: an explicit checkpoint (e.g. trained on another dataset with the same
                 container, Δh, Δθ, N and P); None = the shipped weights.
             env_config: the environment; None = the dataset's own (its container and recipe hints).
             weights_dir: where shipped weights live (default :data:`WEIGHTS_DIR`; tests point it elsewhere).
-            **kwargs: ``device``, ``name``.
+            **kwargs: ``device``, ``name``, ``ordering``.
 
         Raises:
             CheckpointError: no checkpoint was given and none is shipped for the dataset.
@@ -135,14 +207,29 @@ class LearnedPolicy:
                                       f"{', '.join(shipped) or 'none'}); train them with `packbench train "
                                       f"--dataset {dataset.name}` or pass a checkpoint")
             checkpoint = shipped[dataset.name]
-        return cls(checkpoint, env_config, **kwargs)
+        return cls(checkpoint, env_config, dataset=dataset.name, **kwargs)
 
     @classmethod
-    def from_network(cls, net, env_config: EnvConfig, name: str = "ours") -> "LearnedPolicy":
-        """Wrap an in-memory :class:`CandidateQNet` (used for evaluation during training)."""
+    def from_network(cls, net, env_config: EnvConfig, name: str = "ours", order=None) -> "LearnedPolicy":
+        """Wrap an in-memory :class:`CandidateQNet` (used for evaluation during training).
+
+        Args:
+            net: the placement network.
+            env_config: the environment it acts in.
+            name: method name.
+            order: the :class:`~packbench.baselines.base.OrderPolicy` that picks the object when
+                ``env_config.buffer_size > 1`` (e.g. a :class:`~packbench.learned.ordering.LearnedOrder`
+                around the ordering network being trained); required there.
+
+        Raises:
+            ValueError: K > 1 without ``order``.
+        """
+        if env_config.buffer_size > 1 and order is None:
+            raise ValueError(f"LearnedPolicy.from_network: a buffer of K = {env_config.buffer_size} needs an "
+                             "ordering policy (order=...)")
         self = cls.__new__(cls)
         self.name, self.device, self.env_config = name, next(net.parameters()).device, env_config
-        self.expected, self.net, self.source = policy_config(env_config), net, None
+        self.expected, self.net, self.source, self.order = policy_config(env_config), net, None, order
         return self
 
     def _load(self, path: Path) -> None:
@@ -159,50 +246,149 @@ class LearnedPolicy:
         self.meta = read_checkpoint_meta(path)
 
     def reset(self, seed: int | None = None) -> None:
-        """Nothing to reset: the greedy policy is deterministic."""
+        """Start an episode (the ordering rule's; the greedy policies are deterministic)."""
+        if self.order is not None:
+            self.order.reset(seed)
 
     def select(self, obs: Observation) -> tuple[int, int]:
-        """``(slot, row)`` of the highest Q over every slot's valid candidates; ``(0, -1)`` if none."""
+        """``(slot, row)``: the slot the ordering picks (0 when K = 1), then its highest-Q valid candidate.
+
+        Row -1 when the picked object has no valid candidate (the orderings pick one that has,
+        while any has).
+
+        Raises:
+            ValueError: more buffered objects than the policy was built for (no ordering).
+        """
         import torch
 
         sets = obs.candidates_per_item or (obs.candidates,)
         clouds = obs.points_per_item or (obs.points,)
-        live = [k for k, c in enumerate(sets) if c.mask.any()]
-        if not live:
-            return 0, -1
+        slot = 0
+        if len(sets) > 1:
+            if self.order is None:
+                raise ValueError(f"{self.name}: {len(sets)} buffered objects, but the policy was built for "
+                                 f"buffer_size {self.env_config.buffer_size}")
+            slot = int(self.order.choose(obs))
+        if not sets[slot].mask.any():
+            return slot, -1
         dev = self.device
-        hm = torch.from_numpy(np.repeat(obs.heightmap[None].astype(np.float32), len(live), axis=0)).to(dev)
-        pts = torch.from_numpy(np.stack([clouds[k] for k in live]).astype(np.float32)).to(dev)
-        cand = torch.from_numpy(np.stack([sets[k].actions for k in live]).astype(np.float32)).to(dev)
-        mask = torch.from_numpy(np.stack([sets[k].mask for k in live])).to(dev)
+        args = [torch.from_numpy(np.asarray(a)[None]).to(dev)
+                for a in (obs.heightmap.astype(np.float32), clouds[slot].astype(np.float32),
+                          sets[slot].actions.astype(np.float32), sets[slot].mask)]
         was_training = self.net.training
         self.net.eval()
         try:
             with torch.no_grad():
-                q = self.net(hm, pts, cand, mask)[1].cpu().numpy()
+                q = self.net(*args)[1][0].cpu().numpy()
         finally:
             self.net.train(was_training)
-        best = int(np.argmax(q.reshape(-1)))  # row-major: earlier slot, then earlier row wins ties
-        return live[best // q.shape[1]], best % q.shape[1]
+        return slot, int(np.argmax(q))  # the first maximum: the earlier row wins ties
 
     def weights_identity(self) -> str:
         """What this policy's decisions depend on besides its id.
 
         A short hash of the loaded checkpoint's recorded SHA-256 (of the parameters for a wrapped
-        in-memory network). Run folders compare it so episodes of different weights never mix.
+        in-memory network), and of π_s's when it picks the object. Run folders compare it so
+        episodes of different weights never mix.
         """
         import hashlib
 
-        if self.source is not None:
-            sha = self.meta["weights_sha256"]
-        else:
-            h = hashlib.sha256()
-            for t in self.net.state_dict().values():
-                h.update(t.detach().cpu().numpy().tobytes())
-            sha = h.hexdigest()
+        sha = self.meta["weights_sha256"] if self.source is not None else _parameters_sha(self.net)
+        sha += _order_sha(self.order)
         return hashlib.sha256(sha.encode()).hexdigest()[:16]
 
     def describe(self) -> dict:
         """Where the weights came from (for run records)."""
         return {"checkpoint": str(self.source) if self.source else None,
+                "order": getattr(self.order, "name", None),
+                "order_checkpoint": str(getattr(self.order, "source", None) or "") or None,
                 "meta_extra": json.loads(json.dumps(getattr(self, "meta", {}).get("extra", {})))}
+
+
+def _parameters_sha(net) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for t in net.state_dict().values():
+        h.update(t.detach().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _order_sha(order) -> str:
+    """The SHA-256 of a learned ordering's weights; "" for a rule (LFSS) or none (K = 1)."""
+    from packbench.learned.ordering import LearnedOrder
+
+    if not isinstance(order, LearnedOrder):
+        return ""
+    return order.weights_sha256 or _parameters_sha(order.net)
+
+
+class LearnedOrderHeuristic:
+    """Registered method ``pis-blbf``: π_s picks the buffered object, a heuristic places it.
+
+    Args:
+        placement: the placing heuristic (a :class:`~packbench.baselines.base.ScoredMethod` or
+            any method with an ``order`` attribute it consults when K > 1).
+        order: π_s (None when K = 1: nothing to pick).
+        name: method name reported in results.
+    """
+
+    #: π_s reads every buffered object's cloud
+    needs_points = True
+    run_settings = ("checkpoint", "env_config")
+
+    def __init__(self, placement, order, name: str = "pis-blbf"):
+        self.placement, self.order, self.name = placement, order, name
+        self.placement.order = order
+        self.action_set = placement.action_set
+
+    @classmethod
+    def for_dataset(cls, dataset: PreparedDataset, heuristic: str = "blbf", checkpoint: str | Path | None = None,
+                    env_config: EnvConfig | None = None, weights_dir: str | Path | None = None,
+                    device: str = "cpu", name: str = "pis-blbf") -> "LearnedOrderHeuristic":
+        """π_s of ``dataset`` (``<checkpoint>-order``, else the shipped ``<dataset>-order``) with ``heuristic``.
+
+        Args:
+            dataset: the prepared dataset it acts on.
+            heuristic: registry id of the placing heuristic (``blbf``: the resolution-complete set).
+            checkpoint: a placement checkpoint stem whose ``-order`` pair holds π_s; None = shipped.
+            env_config: the environment; None = the dataset's own.
+            weights_dir: where shipped weights live (default :data:`WEIGHTS_DIR`).
+            device: torch device of π_s.
+            name: method name.
+
+        Raises:
+            CheckpointError: K > 1 and no ordering weights (the message says how to train them).
+            CheckpointMismatchError: they do not fit the environment.
+        """
+        from packbench.registry import methods
+
+        if env_config is None:
+            from packbench.env.factory import env_config_for
+
+            env_config = env_config_for(dataset)
+        order = None
+        if env_config.buffer_size > 1:
+            root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
+            stem = Path(checkpoint) if checkpoint is not None else root / dataset.name
+            order = learned_order_for(stem, env_config, name, dataset.name, device)
+        return cls(methods.make(heuristic, dataset=dataset), order, name)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode (the heuristic's; π_s is deterministic)."""
+        self.placement.reset(seed)
+
+    def select(self, obs: Observation) -> tuple[int, int]:
+        """``(slot, row)``: π_s's slot (0 when K = 1) and the heuristic's row of it."""
+        return self.placement.select(obs)
+
+    def weights_identity(self) -> str:
+        """A short hash of π_s's weights ("" with K = 1, where the method is its heuristic)."""
+        import hashlib
+
+        sha = _order_sha(self.order)
+        return hashlib.sha256(sha.encode()).hexdigest()[:16] if sha else ""
+
+    def describe(self) -> dict:
+        """Where π_s's weights came from (for run records)."""
+        return {"order_checkpoint": str(self.order.source) if self.order is not None and self.order.source else None}

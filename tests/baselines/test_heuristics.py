@@ -275,7 +275,8 @@ _BLOCKOUT = SimpleNamespace(name="blockout")
 
 
 def _registered():
-    specs = [s for s in methods if s.name != "ours"]
+    # the learned methods (packbench.learned.policy) need weights; tests/learned covers them
+    specs = [s for s in methods if not str(s.entry_point).startswith("packbench.learned.")]
     assert _EXPECTED <= {s.name for s in specs}
     return specs
 

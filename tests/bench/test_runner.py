@@ -145,9 +145,27 @@ def test_make_method__passes_the_dataset_and_only_the_settings_a_method_names(bl
 
     env_cfg = env_config_for(blockout_dataset, {"buffer_size": 3})
     assert isinstance(make_method("hm", blockout_dataset, env_cfg, "lfss", "ignored.pt").order, LFSS)
-    ours = make_method("ours", blockout_dataset, env_cfg, "lfss")
+    online = env_config_for(blockout_dataset)
+    ours = make_method("ours", blockout_dataset, online)
     # the weights of the dataset it is evaluated on, checked against the run's environment
-    assert ours.source == WEIGHTS_DIR / "blockout" and ours.env_config is env_cfg
+    assert ours.source == WEIGHTS_DIR / "blockout" and ours.env_config is online
+
+
+@pytest.mark.parametrize("method_id", ["ours", "lfss-ours", "pis-blbf"])
+@pytest.mark.parametrize("order", ["lfss", "joint"])
+def test_make_method__order_is_refused_by_a_method_that_picks_the_object_itself(blockout_dataset, method_id, order):
+    from packbench.bench.runner import make_method
+    from packbench.env.factory import env_config_for
+
+    with pytest.raises(ValueError, match=rf"method '{method_id}-v0' does not take --order {order}: it picks the "
+                                         rf"buffered object itself .*evaluate {method_id} without it"):
+        make_method(method_id, blockout_dataset, env_config_for(blockout_dataset, {"buffer_size": 3}), order)
+
+
+def test_evaluate__ours_with_order_is_refused_before_any_work(ds_path, tmp_path):
+    with pytest.raises(ValueError, match="'ours-v0' does not take --order lfss"):
+        evaluate(_cfg(ds_path, methods=("blbf", "ours"), buffer=3, order="lfss", n=1), tmp_path / "r", progress=False)
+    assert not (tmp_path / "r").exists()
 
 
 def test_make_method__ours_on_a_dataset_without_weights_is_refused(blockout_dataset):

@@ -1,5 +1,5 @@
 """The learned method ``ours``: loading (explicit, or the shipped weights of the dataset it acts
-on), refusal of mismatched checkpoints, valid and deterministic actions, buffered slot choice."""
+on), refusal of mismatched checkpoints, valid and deterministic actions (buffered: test_ordering.py)."""
 
 from __future__ import annotations
 
@@ -162,19 +162,3 @@ def test_learned_policy__is_registered_as_ours(boxes, tmp_path):
     env_cfg = env_for(boxes)
     m = methods.make("ours", dataset=boxes, checkpoint=str(save_policy(tmp_path / "p", env_cfg)), env_config=env_cfg)
     assert isinstance(m, LearnedPolicy) and m.action_set == "candidates" and m.needs_points
-
-
-def test_learned_policy__buffered_takes_the_best_q_over_all_slots(boxes, tmp_path):
-    env_cfg = env_for(boxes, buffer_size=3)
-    policy = LearnedPolicy(checkpoint=save_policy(tmp_path / "p", env_cfg, seed=4), env_config=env_cfg)
-    core, _ = first_observation(boxes, env_cfg)
-    obs = core.observe("candidates")
-    slot, row = policy.select(obs)
-    best = []
-    for k, c in enumerate(obs.candidates_per_item):
-        arrays = (obs.heightmap, obs.points_per_item[k], c.actions, c.mask)
-        args = [torch.from_numpy(np.asarray(a)[None]) for a in arrays]
-        with torch.no_grad():
-            best.append(float(policy.net(args[0].float(), args[1].float(), args[2].float(), args[3])[1].max()))
-    assert slot == int(np.argmax(best)) and obs.candidates_per_item[slot].mask[row]
-    core.close()
