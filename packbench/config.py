@@ -32,6 +32,7 @@ __all__ = [
     "EnvConfig",
     "SIM_MODES",
     "FALLOUT_RULES",
+    "ENV_BEFORE_FIELD",
     "RangeChecked",
     "bounded",
     "to_dict",
@@ -405,6 +406,16 @@ class SimConfig(RangeChecked):
     max_sim_time_s: float = bounded(2.0, 0.0, lo_open=True)
     unstable_speed: float = bounded(5.0, 0.0, lo_open=True)
     unstable_energy_factor: float = bounded(3.0, 0.0, lo_open=True)
+
+
+#: Environment fields (dotted, below ``env``) added after the behaviour they set existed, with
+#: the value that reproduces what packbench did before: a run folder that never recorded the
+#: field ran with this, not with today's default. The run-folder setup guard compares with it.
+ENV_BEFORE_FIELD: dict[str, Any] = {
+    "sim.cone_friction": True,
+    "sim.merge_parts": False,
+    "sim.rescan_tol_m": 0.0,
+}
 
 
 @dataclass(frozen=True)

@@ -251,12 +251,13 @@ def check_setup(out: Path, setup: dict, identities: dict[str, str]) -> dict[str,
 def env_config_diffs(saved: dict, current: dict) -> list[str]:
     """How the environment of a run folder (``saved``, a plain EnvConfig dict) and this run's differ.
 
-    A field this packbench has but the folder never recorded (added in a later version) must be
-    at its default, which is what the folder's episodes ran with; a field the folder recorded
-    that no longer exists is a difference (its meaning moved: e.g. the bounds tolerance left
-    ``sim`` for the environment with another value).
+    A field this packbench has but the folder never recorded (added in a later version) must
+    have the value the folder's episodes ran with: its default, or for a field that put a name
+    and a new default on older behaviour, the old value (:data:`packbench.config.ENV_BEFORE_FIELD`).
+    A field the folder recorded that no longer exists is a difference (its meaning moved: e.g.
+    the bounds tolerance left ``sim`` for the environment with another value).
     """
-    from packbench.config import EnvConfig
+    from packbench.config import ENV_BEFORE_FIELD, EnvConfig
 
     def flat(d: dict, prefix: str = "") -> dict:
         out = {}
@@ -264,11 +265,11 @@ def env_config_diffs(saved: dict, current: dict) -> list[str]:
             out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
         return out
 
-    a, b, default = flat(saved), flat(current), flat(to_dict(EnvConfig()))
+    a, b, default = flat(saved), flat(current), {**flat(to_dict(EnvConfig())), **ENV_BEFORE_FIELD}
     diffs = [f"env.{k}: folder has {a[k]!r}, this run {b[k]!r}" for k in a if k in b and a[k] != b[k]]
     diffs += [f"env.{k}: the folder's episodes ran with it ({a[k]!r}); this packbench has no such setting"
               for k in a if k not in b]
-    diffs += [f"env.{k}: {b[k]!r}, but the folder's episodes ran before it existed (at its default "
+    diffs += [f"env.{k}: {b[k]!r}, but the folder's episodes ran before it existed (as with "
               f"{default.get(k)!r})" for k in b if k not in a and b[k] != default.get(k)]
     return diffs
 
