@@ -343,23 +343,48 @@ def report(run_dir):
     from packbench.bench.report import format_table, write_report
 
     path = run_dir / "episodes.csv"
-    if not path.exists():
+    partial = not path.exists() and (run_dir / "episodes.jsonl").exists()
+    if partial:  # a run still going or interrupted: the sequences every method has finished so far
+        path = run_dir / "episodes.jsonl"
+        df = _episodes_so_far(path)
+    elif not path.exists():
         fail(f"{path}: no episode table; run packbench eval first")
-    try:
-        df = pd.read_csv(path)
-    except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError) as exc:
-        fail(f"{path}: not an episode table ({type(exc).__name__}: {str(exc).splitlines()[0]})")
+    else:
+        try:
+            df = pd.read_csv(path)
+        except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError) as exc:
+            fail(f"{path}: not an episode table ({type(exc).__name__}: {str(exc).splitlines()[0]})")
     try:
         complete, missing = complete_sequences(df) if {"method", "sequence_id"} <= set(df.columns) else (df, {})
+        if partial:  # sequences not played yet are not failures
+            missing = {m: 0 for m in missing}
         summary, paths = write_report(complete, run_dir, failed=missing)
     except MetricsError as exc:
         fail(f"{path}: {exc}")
+    if partial:
+        click.echo(f"{run_dir}: no final table yet; this one covers the {complete['sequence_id'].nunique()} "
+                   f"sequence(s) every method has finished ({len(df)} episodes recorded)")
     click.echo(format_table(summary))
     if any(missing.values()):
         click.echo(f"{sum(missing.values())} episode(s) without a result are left out (the 'failed' column); "
                    f"see {run_dir / 'failures.jsonl'}")
     for p in paths.values():
         click.echo(f"wrote {p}")
+
+
+def _episodes_so_far(path: Path):
+    """The per-episode table of a run folder's episode records so far (failure records left out)."""
+    from packbench.bench.metrics import episodes_to_frame
+    from packbench.bench.runner import load_episode_records
+    from packbench.types import EpisodeResult
+
+    try:
+        results = [EpisodeResult.from_json(r) for r in load_episode_records(path) if "error" not in r]
+    except (ValueError, KeyError, TypeError) as exc:
+        fail(f"{path}: not an episode record ({type(exc).__name__}: {exc})")
+    if not results:
+        fail(f"{path}: no episode has finished yet")
+    return episodes_to_frame(results)
 
 
 @main.command()

@@ -68,6 +68,15 @@ def test_cli__sequences_and_eval_end_to_end(tmp_path, monkeypatch, _packbench_ho
     assert (run["dataset_path"], run["config"]["sequences"]) == ("datasets/blockout-v2", "test.jsonl")
     r = runner.invoke(main, ["report", str(out)])
     assert r.exit_code == 0 and (out / "utility_distribution.png").exists()
+    # A run still going (no final table yet): the table of the sequences every method finished.
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    blbf_first = [ln for ln in lines if '"blbf-v0"' in ln][:1]
+    (out / "episodes.csv").unlink()
+    (out / "episodes.jsonl").write_text("\n".join([*[ln for ln in lines if '"blbf-v0"' not in ln], *blbf_first])
+                                        + '\n{"method": "blbf-v0", "seq')  # and a torn last line
+    r = runner.invoke(main, ["report", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "no final table yet; this one covers the 1 sequence(s) every method has finished" in r.output
 
 
 def test_cli__checkpoint_takes_a_stem_and_names_a_missing_one(tmp_path, blockout_dataset):
