@@ -8,7 +8,7 @@ Prints three tables:
    the actor's process; ``process``: one process per environment).
 2. **Learner**: Rainbow updates/s at batch 32 and 16, with the full 1024-point clouds and with
    the learner-side subsample (``--learner-points``), on a replay filled by the actor (so the
-   candidate counts are real), plus the DQfD margin step.
+   candidate counts are real), without and with the DQfD margin term in the update.
 3. **Replay**: bytes of a 10^5-transition replay with the cloud provider (what training uses)
    and with float16 clouds stored.
 
@@ -53,45 +53,41 @@ def actor_rate(ds_root: str, mode: str, kind: str, envs: int, seconds: float) ->
 
 def fill_replay(ds, transitions: list, n_points: int):
     from packbench.learned.actors import CloudProvider
-    from packbench.learned.replay import ReplayBuffer
+    from packbench.learned.replay import Memory, ReplayBuffer
 
-    rb = ReplayBuffer(max(len(transitions), 64), (32, 32), 500, n_points,
-                      points_provider=CloudProvider(ds, n_points), seed=0)
+    memory = Memory(ReplayBuffer(max(len(transitions), 64), (32, 32), 500, n_points,
+                                 points_provider=CloudProvider(ds, n_points), seed=0))
     for t in transitions:
-        cand, mask = np.zeros((500, 4), np.float32), np.zeros(500, bool)
-        cand[:len(t.rows)], mask[:len(t.mask)] = t.rows, t.mask
-        rb.add(t.stream, t.heightmap, t.key, cand, mask, t.action, t.reward, t.done)
-    return rb
+        memory.add(t)
+    return memory.replay
 
 
 def learner_rate(ds, transitions: list, batch: int, points: int, seconds: float) -> tuple[float, float, float]:
-    """(updates/s, margin steps/s, mean valid candidates) on a replay of real transitions."""
-    import torch
-
-    from packbench.learned.demos import margin_loss
+    """(updates/s, updates/s with the margin term on 16 demonstrations, mean valid candidates)."""
+    from packbench.learned.demos import same_placement
     from packbench.learned.networks import NetConfig
-    from packbench.learned.rainbow import Learner, RainbowConfig
+    from packbench.learned.rainbow import PLACEMENT, DemoLoss, Learner, RainbowConfig
 
     rb = fill_replay(ds, transitions, points)
-    learner = Learner(NetConfig(), RainbowConfig(batch_size=batch))
-    learner.train_step(rb)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        learner.train_step(rb)
-        n += 1
-    ups = n / (time.perf_counter() - t0)
-    m, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds / 2:
-        b = rb.sample(16, 1.0)
-        q = learner.online(*(torch.from_numpy(np.asarray(x)) for x in (b.heightmap, b.points, b.candidates)),
-                           torch.from_numpy(b.mask))[1]
-        loss = margin_loss(q, torch.from_numpy(b.mask), torch.from_numpy(b.action), 0.2)
-        learner.optimizer.zero_grad()
-        loss.backward()
-        learner.optimizer.step()
-        m += 1
+    learner = Learner(NetConfig(), RainbowConfig(batch_size=batch), demo=DemoLoss(same=same_placement))
+
+    def step(with_margin: bool) -> None:
+        b = rb.sample(batch, learner.beta())
+        demos = {PLACEMENT: rb.sample(16, 1.0)} if with_margin else {}
+        result = learner.update({PLACEMENT: b}, demos)
+        rb.update_priorities(b.indices, result.priorities[PLACEMENT])
+        learner.sync_target()
+
+    rates = []
+    for with_margin, share in ((False, 1.0), (True, 0.5)):
+        step(with_margin)
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds * share:
+            step(with_margin)
+            n += 1
+        rates.append(n / (time.perf_counter() - t0))
     valid = float(np.mean([t.mask.sum() for t in transitions]))
-    return ups, m / (time.perf_counter() - t0), valid
+    return rates[0], rates[1], valid
 
 
 def replay_bytes() -> tuple[int, int]:
@@ -125,7 +121,7 @@ def main() -> None:
             rate, inf, trans = actor_rate(str(ds.root), mode, kind, args.envs, args.seconds)
             pool += trans
             print(f"{mode + ', ' + kind + f' x{args.envs}':<28}{rate:>12.1f}{inf:>15.2f}")
-    print(f"\n{'learner (batch, points)':<28}{'updates/s':>12}{'ms/update':>11}{'margin/s':>10}{'valid rows':>12}")
+    print(f"\n{'learner (batch, points)':<28}{'updates/s':>12}{'ms/update':>11}{'+margin/s':>10}{'valid rows':>12}")
     for batch in (32, 16):
         for points in sorted({1024, args.learner_points}, reverse=True):
             ups, mps, valid = learner_rate(ds, pool, batch, points, args.seconds)

@@ -5,7 +5,7 @@ the actor process.
 
 Topology (``packbench train --workers W``, W >= 1)::
 
-    learner process (packbench.learned.train)  <-- transitions (mp.Queue, compact) ---
+    learner process (packbench.learned.train)  <-- actor_message (mp.Queue, compact) ---
         owns Learner + replay, publishes weights --> SharedWeights (torch shared memory)
     actor process (actor_main): Actor over W EnvHandles, one batched forward per round
         EnvHandle = LocalEnv (in the actor process) | ProcessEnv (own process) | RayEnv (Ray actor)
@@ -37,9 +37,10 @@ from typing import Any
 
 import numpy as np
 
+from packbench.learned.config import PLACEMENT
 from packbench.learned.envs import KEY_SIZE, EnvReply, EpisodeStats, ProcessEnv, Transition, make_env
 
-__all__ = ["CloudProvider", "SharedWeights", "Actor", "ActorSpec", "ActorCounters", "actor_main"]
+__all__ = ["CloudProvider", "SharedWeights", "Actor", "ActorSpec", "ActorCounters", "actor_message", "actor_main"]
 
 
 # --------------------------------------------------------------------------- replay clouds
@@ -325,6 +326,24 @@ def _compact(stream: int, decision: tuple, reply: EnvReply) -> Transition:
                       float(reply.reward), bool(reply.done), bool(demo))
 
 
+# --------------------------------------------------------------------------- messages
+def actor_message(actor: Actor, transitions: list[Transition], episodes: list[EpisodeStats],
+                  weights_version: int = -1) -> dict:
+    """One actor round as the learner receives it (the same in both experience sources).
+
+    Returns:
+        ``{"rows": {network name: [transitions]}, "episodes", "next_index", "next_stream",
+        "weights_version", "counters"}``. ``rows`` holds each trained network's transitions
+        under its name (the learner stores them in that network's replay memory); this actor
+        sends the placement network's (``"place"``) only.
+    """
+    c = actor.counters
+    return {"rows": {PLACEMENT: transitions}, "episodes": episodes, "next_index": actor.next_index,
+            "next_stream": actor.next_stream, "weights_version": weights_version,
+            "counters": {"env_steps": c.env_steps, "suspended": c.suspended, "killed": c.killed,
+                         "inference_s": c.inference_s, "rounds": c.rounds}}
+
+
 # --------------------------------------------------------------------------- actor process
 def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teacher_prob) -> None:
     """Actor process: pull fresh weights, act while under the env-step ``budget``, send data.
@@ -332,8 +351,7 @@ def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teac
     Args:
         spec: actor settings.
         shared: the learner's published weights.
-        out_q: queue of messages ``{"transitions", "episodes", "next_index", "next_stream",
-            "counters", "weights_version"}`` to the learner.
+        out_q: queue of :func:`actor_message` s to the learner.
         stop: ``Event`` set by the learner to end the loop.
         budget: shared int, env steps this actor may have taken in total (the learner raises
             it as it trains, which caps the replay ratio from below).
@@ -352,11 +370,7 @@ def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teac
             transitions, episodes = actor.round()
             if not (transitions or episodes):
                 continue
-            c = actor.counters
-            msg = {"transitions": transitions, "episodes": episodes, "next_index": actor.next_index,
-                   "next_stream": actor.next_stream, "weights_version": seen,
-                   "counters": {"env_steps": c.env_steps, "suspended": c.suspended, "killed": c.killed,
-                                "inference_s": c.inference_s, "rounds": c.rounds}}
+            msg = actor_message(actor, transitions, episodes, seen)
             while not stop.is_set():
                 try:
                     out_q.put(msg, timeout=0.2)

@@ -1,12 +1,20 @@
-"""The training run's configuration (:class:`TrainConfig`): every setting of ``packbench train``."""
+"""The training run's configuration (:class:`TrainConfig`) and its running totals (:class:`TrainCounters`).
+
+:class:`TrainConfig` holds every setting of ``packbench train`` (recorded as the run folder's
+``config.json``); :class:`TrainCounters` is the state of the run's bookkeeping that a checkpoint
+saves and a resume restores.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 from packbench.config import ConfigError, from_dict
 
-__all__ = ["TrainConfig", "RESUMABLE"]
+__all__ = ["TrainConfig", "TrainCounters", "RESUMABLE", "PLACEMENT"]
+
+#: Name of the placement network π: its learner entry, its replay memory and its actor rows.
+PLACEMENT = "place"
 
 
 #: TrainConfig fields that may change when a run is resumed (budgets, parallelism, logging).
@@ -39,12 +47,14 @@ class TrainConfig:
         demo_steps: env steps the teacher plays at the start; pretrain_updates: updates on
             them before the policy acts; teacher_mix: later share of teacher episodes.
         demo_capacity / demo_batch / margin / demo_weight / margin_every: the permanent
-            demonstration buffer and its large-margin loss (margin in return units).
+            demonstration buffer and its large-margin loss (margin in return units), a term
+            of every ``margin_every``-th update's loss.
         publish_every: push weights to the actor every this many updates.
         eval_every / eval_episodes / eval_sim_mode: validation (held-out split) cadence in
             updates, size and physics. keep_evals: also keep every evaluated policy as
             ``checkpoints/evals/u<updates>`` (for a second, larger selection round afterwards).
-        checkpoint_every_s / log_every_s: seconds between checkpoints / progress lines.
+        checkpoint_every_s / log_every_s: seconds between checkpoints / progress lines (the
+            first line comes after at most 5 s, whatever the phase).
         save_replay: write the replay memories with each checkpoint.
         init_from: start from this checkpoint's weights (policy or training checkpoint).
         resume: continue the run in ``out_dir``.
@@ -118,3 +128,48 @@ class TrainConfig:
     def from_dict(cls, data: dict) -> "TrainConfig":
         """Build from a (possibly partial) dict, e.g. a run's ``config.json``; unknown keys are an error."""
         return from_dict(cls, data, "TrainConfig")
+
+
+@dataclass
+class TrainCounters:
+    """Running totals of one training run, saved with ``checkpoints/last`` and restored on resume.
+
+    The learner's update count is not repeated here: it lives in the learner's own state
+    (:attr:`packbench.learned.rainbow.Learner.updates`), saved in the same checkpoint.
+
+    Attributes:
+        env_steps: environment steps stored in the replay, over all resumes.
+        episodes: training episodes finished (teacher's included).
+        next_index: the next train-sequence index an actor starts (a resume continues there).
+        next_stream: the next environment stream id (n-step windows never cross streams).
+        wall_s: training wall-clock seconds, summed over the run and every run it resumed.
+        best_val: best validation utility so far (None before the first validation).
+        val_utility: the latest validation utility.
+        val_teacher: the teacher's validation utility (measured once per run).
+        margin_updates: updates whose loss included the demonstration (margin) term.
+        last_eval_updates: the update count of the latest validation (None before it).
+    """
+
+    env_steps: int = 0
+    episodes: int = 0
+    next_index: int = 0
+    next_stream: int = 0
+    wall_s: float = 0.0
+    best_val: float | None = None
+    val_utility: float | None = None
+    val_teacher: float | None = None
+    margin_updates: int = 0
+    last_eval_updates: int | None = None
+
+    def to_dict(self) -> dict:
+        """The counters as the checkpoint's ``extra.counters`` records them (plain JSON values)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TrainCounters":
+        """Counters from a checkpoint's ``extra.counters``; unknown keys are an error.
+
+        A checkpoint written before ``last_eval_updates`` was recorded lacks it; it then starts
+        as None (the next due validation runs).
+        """
+        return from_dict(cls, data, "checkpoint extra.counters")

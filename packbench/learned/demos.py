@@ -5,12 +5,15 @@ placement.
 
 A heuristic teacher (``TrainConfig.teacher``, an ``*-candidates`` method) plays the first
 ``demo_steps`` steps of a run; its choices fill a permanent demonstration buffer on which
-:func:`margin_loss` keeps the expert's Q ahead of every other valid candidate by a margin.
+:func:`margin_loss` keeps the expert's Q ahead of every other valid candidate by a margin. The
+term is part of the learner's one loss per update
+(:class:`~packbench.learned.rainbow.DemoLoss`, weight ``demo_weight``, every ``margin_every``-th
+update), as in DQfD's combined loss.
 """
 
 from __future__ import annotations
 
-__all__ = ["margin_loss", "equivalent_rows"]
+__all__ = ["margin_loss", "equivalent_rows", "same_placement"]
 
 
 def margin_loss(q, mask, expert, margin: float, same=None):
@@ -67,3 +70,19 @@ def equivalent_rows(candidates, mask, points, expert, tol: float = 1e-3):
     rows = torch.arange(candidates.shape[0], device=candidates.device)
     ref = key[rows, expert].unsqueeze(1)
     return mask & ((key - ref).abs() < tol).all(dim=-1)
+
+
+def same_placement(inputs, expert):
+    """:func:`equivalent_rows` on the placement network's inputs ``(heightmap, points, candidates, mask)``.
+
+    The ``same`` hook of the placement network's :class:`~packbench.learned.rainbow.DemoLoss`.
+
+    Args:
+        inputs: tensors heightmap (B, nx, ny), points (B, P, 3), candidates (B, N, 4), mask (B, N).
+        expert: (B,) int64 demonstrated rows.
+
+    Returns:
+        (B, N) bool, as :func:`equivalent_rows`.
+    """
+    _, points, candidates, mask = inputs
+    return equivalent_rows(candidates, mask, points, expert)

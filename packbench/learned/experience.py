@@ -1,65 +1,56 @@
-"""Where the trainer's experience and metrics go.
+"""Where the training loop's experience comes from: actors in this process or in an actor process.
 
-The synchronous and asynchronous experience sources (:class:`SyncSource` acts in the learner's
-process, :class:`AsyncSource` drives the actor process of :mod:`packbench.learned.actors`) and the
-run's ``metrics.csv`` / TensorBoard log.
+:class:`SyncSource` acts in the learner's process with the learner's own network (``workers=0``:
+deterministic; tests, debugging); :class:`AsyncSource` drives the actor process of
+:mod:`packbench.learned.actors` (``workers >= 1``). Both answer ``set`` (teacher probability and
+env-step throttle), ``poll`` (a list of :func:`~packbench.learned.actors.actor_message` s),
+``publish`` (new weights for the actors) and ``close``; :func:`start_source` picks one for a run.
 """
 
 from __future__ import annotations
 
-import csv
-import math
 import os
 import time
-from pathlib import Path
 
-__all__ = ["MetricsLog", "SyncSource", "AsyncSource", "fmt"]
-
-
-def fmt(v: float | None) -> str:
-    """A metric for the progress line: four decimals, ``-`` when not measured yet."""
-    return "-" if v is None else f"{v:.4f}"
+__all__ = ["SyncSource", "AsyncSource", "start_source"]
 
 
-class MetricsLog:
-    """metrics.csv (fixed columns, appended; resumed runs continue the file) + TensorBoard."""
+def start_source(cfg, dataset_root: str, env_overrides: dict, net: dict, learner, first_stream: int,
+                 first_index: int, env_steps: int):
+    """The experience source of a training run, its actors started.
 
-    COLUMNS = ("wall_s", "env_steps", "updates", "episodes", "env_steps_per_s", "updates_per_s", "loss",
-               "q_taken", "margin_loss", "recent_utility", "val_utility", "val_teacher", "replay_size",
-               "teacher_prob", "suspended", "killed")
+    Args:
+        cfg: the run's :class:`~packbench.learned.config.TrainConfig` (workers, sync_envs,
+            env_kind, backend, seed, teacher).
+        dataset_root: the prepared dataset's folder.
+        env_overrides: the training environment's EnvConfig overrides (``sim.mode`` included).
+        net: the placement network's NetConfig as a dict.
+        learner: the :class:`~packbench.learned.rainbow.Learner` (synchronous actors act with
+            its online network; asynchronous ones start from its weights).
+        first_stream: the first environment stream id (a resumed run continues after the ones used).
+        first_index: the first train-sequence index (likewise).
+        env_steps: env steps taken before this start (the asynchronous throttle counts from here).
 
-    def __init__(self, out: Path):
-        self.path = out / "metrics.csv"
-        self.tb = None
-        try:
-            from torch.utils.tensorboard import SummaryWriter
+    Raises:
+        ImportError: ``backend="ray"`` without Ray installed (with the install hint).
+    """
+    from packbench.learned.actors import ActorSpec
 
-            self.tb = SummaryWriter(str(out / "tensorboard"))
-        except Exception:  # TensorBoard is optional (ImportError, or a broken install)
-            self.tb = None
+    kind = cfg.env_kind
+    if cfg.backend == "ray" and cfg.workers:
+        from packbench._optional import import_ray
 
-    def write(self, row: dict) -> None:
-        """Append one row (missing columns empty, extra keys ignored) and fsync it.
-
-        Numeric values also go to TensorBoard, at step ``row["env_steps"]``.
-        """
-        new = not self.path.exists()
-        with open(self.path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.COLUMNS, extrasaction="ignore")
-            if new:
-                w.writeheader()
-            w.writerow({k: row.get(k, "") for k in self.COLUMNS})
-            f.flush()
-            os.fsync(f.fileno())
-        if self.tb is not None:
-            for k, v in row.items():
-                if isinstance(v, (int, float)) and math.isfinite(v) and k not in ("env_steps", "wall_s"):
-                    self.tb.add_scalar(k, v, int(row["env_steps"]))
-
-    def close(self) -> None:
-        """Flush and close the TensorBoard writer (the CSV is closed after every row)."""
-        if self.tb is not None:
-            self.tb.close()
+        import_ray()  # fail here, with the install hint, not inside the actor process
+        kind = "ray"
+    elif kind == "auto":
+        kind = "process" if (os.cpu_count() or 1) > 4 else "local"
+    spec = ActorSpec(dataset=dataset_root, env_overrides=env_overrides, net=net, seed=cfg.seed,
+                     n_envs=cfg.workers or cfg.sync_envs, env_kind=kind if cfg.workers else "local",
+                     teacher=cfg.teacher, first_stream=int(first_stream), first_index=int(first_index),
+                     torch_threads=1)
+    if cfg.workers == 0:
+        return SyncSource(spec, learner.online)
+    return AsyncSource(spec, learner, env_steps)
 
 
 # --------------------------------------------------------------------------- experience sources
@@ -80,11 +71,11 @@ class SyncSource:
         self.actor.teacher_prob = teacher_prob
 
     def poll(self, timeout: float) -> list[dict]:
-        """Run one actor round and return it as one message (the format of :meth:`AsyncSource.poll`)."""
-        a = self.actor
-        t, e = a.round()
-        return [{"transitions": t, "episodes": e, "next_index": a.next_index, "next_stream": a.next_stream,
-                 "counters": {"suspended": a.counters.suspended, "killed": a.counters.killed}}]
+        """Run one actor round and return it as one :func:`~packbench.learned.actors.actor_message`."""
+        from packbench.learned.actors import actor_message
+
+        transitions, episodes = self.actor.round()
+        return [actor_message(self.actor, transitions, episodes)]
 
     def publish(self, learner) -> None:
         """Nothing to do: the actor acts with the learner's online network itself."""
@@ -126,8 +117,8 @@ class AsyncSource:
     def poll(self, timeout: float) -> list[dict]:
         """Up to 64 actor messages, waiting up to ``timeout`` seconds for the first.
 
-        Each message is ``{"transitions", "episodes", "next_index", "next_stream", "counters",
-        "weights_version"}``. An empty list means nothing arrived in time.
+        Each message is an :func:`~packbench.learned.actors.actor_message`. An empty list means
+        nothing arrived in time.
 
         Raises:
             RuntimeError: the actor process has died.

@@ -1,5 +1,11 @@
 """Compact, prioritised, n-step replay memory for the candidate-Q learner (docs/method/training.md).
 
+:class:`NStepReplay` is the part every network's replay shares — the ring of slots, the per-stream
+n-step windows, the sum-tree of priorities, eviction and persistence; :class:`ReplayBuffer` adds
+the placement network's observations. :class:`Memory` pairs a network's replay with its
+permanent demonstration buffer, and :func:`placement_memory` builds the placement network's pair:
+the one place the training run's replays are made.
+
 Layout (why it is small): every environment step is stored **once**, in a ring of slots; the
 n-step transition of slot ``t`` points at slot ``t + n`` of the same worker as its next state,
 so no observation is duplicated. Per slot:
@@ -31,11 +37,16 @@ import tempfile
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-__all__ = ["SumTree", "ReplayBuffer", "TransitionBatch", "linear_beta"]
+if TYPE_CHECKING:  # annotations only: the replay does not depend on the training modules
+    from packbench.config import EnvConfig
+    from packbench.learned.config import TrainConfig
+    from packbench.learned.envs import Transition
+
+__all__ = ["SumTree", "NStepReplay", "ReplayBuffer", "TransitionBatch", "Memory", "placement_memory", "linear_beta"]
 
 PointsProvider = Callable[[np.ndarray], np.ndarray]
 
@@ -134,48 +145,52 @@ class TransitionBatch:
     weights: np.ndarray
     indices: np.ndarray
 
+    def inputs(self) -> tuple[np.ndarray, ...]:
+        """The placement network's inputs of the states: (heightmap, points, candidates, mask)."""
+        return self.heightmap, self.points, self.candidates, self.mask
 
-class ReplayBuffer:
-    """Prioritised n-step replay with per-worker streams (see the module docstring).
+    def next_inputs(self) -> tuple[np.ndarray, ...]:
+        """The placement network's inputs of the next states (mask all False where ``done``)."""
+        return self.next_heightmap, self.next_points, self.next_candidates, self.next_mask
+
+
+class NStepReplay:
+    """Prioritised n-step replay without observations: ring, streams, priorities, persistence.
+
+    A subclass stores one network's observation per slot and builds its batch; this class
+    keeps, per slot, the action, the step reward, the n-step return, γ^m, the done flag, the
+    next slot of the same stream and the priority. Its subclass protocol:
+
+    * ``add``: check the observation, call :meth:`_claim` for the slot (overwriting the oldest,
+      see :meth:`_release`), write the observation arrays, then :meth:`_commit`;
+    * ``_gather(slots, use)``: the observation arrays of ``slots`` (zeros where not ``use``),
+      and :meth:`_batch` to assemble a batch from the sampled and next slots;
+    * :meth:`_release` / :meth:`_rebuild`: hooks to drop a slot's extra storage and to rebuild
+      derived structures after :meth:`load_state_dict`.
+
+    Observation arrays must be ``numpy`` attributes of the instance: :meth:`state_dict` saves
+    every array attribute.
 
     Args:
         capacity: number of stored steps (slots).
-        map_shape: heightmap shape (nx, ny).
-        n_candidates: candidate rows N per observation.
-        n_points: cloud size P.
         n_step: return horizon n.
         gamma: discount γ.
         alpha: priority exponent α (0 = uniform).
         priority_eps: added to |priority| so no transition becomes unreachable.
-        rows_per_slot: mean candidate rows budgeted per slot in the row pool.
-        points_provider: ``keys (B, key_size) int64 -> (B, P, 3) float32``; when given,
-            :meth:`add` takes a key instead of a cloud.
-        key_size: length of a points key (object index, pose index, rotation index).
         seed: seed of the sampling generator.
     """
 
-    def __init__(self, capacity: int, map_shape: tuple[int, int], n_candidates: int = 500,
-                 n_points: int = 1024, *, n_step: int = 3, gamma: float = 0.99, alpha: float = 0.5,
-                 priority_eps: float = 1e-6, rows_per_slot: int = 256,
-                 points_provider: PointsProvider | None = None, key_size: int = 3, seed: int = 0):
+    #: scalar attributes saved by :meth:`state_dict`, in this order
+    _SCALARS: tuple[str, ...] = ("max_priority", "pos", "n_ready", "steps_added")
+
+    def __init__(self, capacity: int, *, n_step: int = 3, gamma: float = 0.99, alpha: float = 0.5,
+                 priority_eps: float = 1e-6, seed: int = 0):
         if capacity < 2 or n_step < 1:
-            raise ValueError(f"ReplayBuffer: need capacity >= 2 and n_step >= 1, got {capacity}, {n_step}")
-        self.capacity, self.n_candidates, self.n_points = int(capacity), int(n_candidates), int(n_points)
-        self.map_shape = tuple(int(s) for s in map_shape)
+            raise ValueError(f"{type(self).__name__}: need capacity >= 2 and n_step >= 1, got {capacity}, {n_step}")
+        self.capacity = cap = int(capacity)
         self.n_step, self.gamma = int(n_step), float(gamma)
         self.alpha, self.priority_eps = float(alpha), float(priority_eps)
-        self.points_provider, self.key_size = points_provider, int(key_size)
         self.rng = np.random.default_rng(seed)
-        cap, self.row_capacity = self.capacity, max(int(rows_per_slot) * self.capacity, self.n_candidates)
-        self.heightmap = np.zeros((cap, *self.map_shape), np.float16)
-        if points_provider is None:
-            self.points = np.zeros((cap, self.n_points, 3), np.float16)
-        else:
-            self.keys = np.zeros((cap, self.key_size), np.int32)
-        self.rows = np.zeros((self.row_capacity, 4), np.float16)
-        self.row_mask = np.zeros(self.row_capacity, bool)
-        self.row_start = np.zeros(cap, np.int64)
-        self.row_count = np.zeros(cap, np.int16)
         self.action = np.zeros(cap, np.int16)
         self.step_reward = np.zeros(cap, np.float32)
         self.ret = np.zeros(cap, np.float32)
@@ -188,11 +203,9 @@ class ReplayBuffer:
         self.tree = SumTree(cap)
         self.max_priority = 1.0
         self.pos = 0
-        self.row_head = 0
         self.n_ready = 0
         self.steps_added = 0
         self._pending: dict[int, deque] = {}
-        self._row_queue: deque = deque()  # (slot, start, end) of live slots, insertion order
 
     # ------------------------------------------------------------------ size
     def __len__(self) -> int:
@@ -205,52 +218,22 @@ class ReplayBuffer:
         return sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray)) + self.tree.tree.nbytes
 
     # ------------------------------------------------------------------ adding
-    def add(self, worker: int, heightmap: np.ndarray, points: np.ndarray, candidates: np.ndarray,
-            mask: np.ndarray, action: int, reward: float, done: bool) -> int:
-        """Store one environment step of ``worker``; returns its slot.
-
-        Args:
-            worker: id of the environment stream the step belongs to.
-            heightmap: (nx, ny) metres, the state *before* the action.
-            points: (P, 3) cloud, or a (key_size,) int key when a provider is configured.
-            candidates: (N, 4) rows.
-            mask: (N,) bool valid rows.
-            action: index of the chosen candidate (must be valid under ``mask``).
-            reward: reward of this step.
-            done: the episode ended with this step.
-        """
-        mask = np.asarray(mask, bool)
-        candidates = np.asarray(candidates)
-        self._check_step(heightmap, candidates, mask, action)
-        count = int(np.flatnonzero(mask)[-1]) + 1  # rows after the last valid one are padding
+    def _claim(self) -> int:
+        """The slot the next step goes to: the ring's oldest, evicted first if it is live."""
         slot = self.pos
-        self._evict_oldest_if(slot)
-        start = self._alloc_rows(count)
-        self.heightmap[slot] = heightmap
-        if self.points_provider is None:
-            self.points[slot] = np.asarray(points).reshape(self.n_points, 3)
-        else:
-            self.keys[slot] = np.asarray(points, dtype=np.int64).reshape(self.key_size)
-        self.rows[start:start + count] = candidates[:count]
-        self.row_mask[start:start + count] = mask[:count]
-        self.row_start[slot], self.row_count[slot] = start, count
-        self._row_queue.append((slot, start, start + count))
+        if self.live[slot]:
+            self._release(slot)
+            self._evict(slot)
+        return slot
+
+    def _commit(self, slot: int, worker: int, action: int, reward: float, done: bool) -> int:
+        """Record the step whose observation was just written to ``slot``; returns the slot."""
         self.action[slot], self.step_reward[slot] = int(action), float(reward)
         self.live[slot], self.ready[slot], self.next_slot[slot] = True, False, -1
         self.pos = (self.pos + 1) % self.capacity
         self.steps_added += 1
         self._advance_stream(int(worker), slot, bool(done))
         return slot
-
-    def _check_step(self, heightmap, candidates, mask, action) -> None:
-        n = self.n_candidates
-        if np.shape(heightmap) != self.map_shape:
-            raise ValueError(f"ReplayBuffer.add: heightmap shape {np.shape(heightmap)} != {self.map_shape}")
-        if candidates.shape != (n, 4) or mask.shape != (n,):
-            raise ValueError(f"ReplayBuffer.add: candidates {candidates.shape} / mask {mask.shape}, "
-                             f"expected ({n}, 4) / ({n},)")
-        if not (0 <= int(action) < n and mask[int(action)]):
-            raise ValueError(f"ReplayBuffer.add: action {action} is not a valid candidate")
 
     def _advance_stream(self, worker: int, slot: int, done: bool) -> None:
         """n-step bookkeeping of one worker's stream after ``slot`` was written."""
@@ -295,12 +278,206 @@ class ReplayBuffer:
             queue.popleft()
             self.pending_owner[slot] = -1
 
-    def _evict_oldest_if(self, slot: int) -> None:
-        if self.live[slot]:
-            # The ring overwrites the oldest slot, which heads the row queue.
-            assert self._row_queue[0][0] == slot, "replay invariant: ring and row pool out of order"
-            self._row_queue.popleft()
-            self._evict(slot)
+    def _release(self, slot: int) -> None:
+        """Hook: the ring is about to overwrite live ``slot`` (free the subclass's extra storage)."""
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, batch_size: int, beta: float):
+        """Draw ``batch_size`` transitions with probability ∝ p^α (stratified over the tree).
+
+        Args:
+            batch_size: B.
+            beta: importance-sampling exponent in [0, 1] (see :func:`linear_beta`).
+
+        Returns:
+            The subclass's batch (:meth:`_batch`).
+        """
+        if self.n_ready == 0:
+            raise ValueError(f"{type(self).__name__}.sample: no completed transition stored yet")
+        total = self.tree.total
+        mass = (np.arange(batch_size) + self.rng.random(batch_size)) * (total / batch_size)
+        idx = self.tree.find(np.minimum(mass, np.nextafter(total, 0)))
+        prob = self.tree.get(idx) / total
+        weights = (self.n_ready * prob) ** (-float(beta))
+        weights = (weights / weights.max()).astype(np.float32)
+        return self._batch(idx, np.where(self.done[idx], idx, self.next_slot[idx]), weights)
+
+    def _fields(self, idx: np.ndarray, weights: np.ndarray) -> dict[str, np.ndarray]:
+        """The batch fields every network shares: action, reward (n-step return), gamma_n, done, weights, indices."""
+        return {"action": self.action[idx].astype(np.int64), "reward": self.ret[idx].copy(),
+                "gamma_n": self.gamma_n[idx].copy(), "done": self.done[idx].copy(), "weights": weights,
+                "indices": idx.astype(np.int64)}
+
+    def _batch(self, idx: np.ndarray, next_slots: np.ndarray, weights: np.ndarray):
+        """Hook: the batch of sampled slots ``idx`` with next states at ``next_slots`` (unused where done)."""
+        raise NotImplementedError
+
+    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
+        """Set the priorities of sampled transitions to ``(|priority| + eps)^α``.
+
+        Transitions evicted since they were sampled (asynchronous training) are skipped.
+        """
+        indices = np.asarray(indices, dtype=np.int64)
+        raw = np.abs(np.asarray(priorities, dtype=np.float64)) + self.priority_eps
+        if raw.shape != indices.shape or not np.all(np.isfinite(raw)):
+            raise ValueError(f"{type(self).__name__}.update_priorities: need finite priorities, one per index")
+        keep = self.ready[indices]
+        self.tree.update(indices[keep], raw[keep] ** self.alpha)
+        if keep.any():
+            self.max_priority = max(self.max_priority, float(raw[keep].max()))
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """All storage as plain numpy arrays (no pickles), for :meth:`save` / resuming."""
+        state = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
+        state["tree"] = self.tree.tree
+        state["scalars"] = np.array([float(getattr(self, k)) for k in self._SCALARS])
+        state["rng_state"] = np.array(json.dumps(self.rng.bit_generator.state))
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`state_dict` output into a buffer built with the same arguments."""
+        name = type(self).__name__
+        for key, value in state.items():
+            if key in ("scalars", "rng_state"):
+                continue
+            target = self.tree.tree if key == "tree" else getattr(self, key, None)
+            if not isinstance(target, np.ndarray) or target.shape != value.shape:
+                got = None if target is None else getattr(target, "shape", None)
+                raise ValueError(f"{name}.load_state_dict: array {key!r} has shape {value.shape}, "
+                                 f"this buffer expects {got} (built with other arguments?)")
+            target[...] = value
+        for key, value in zip(self._SCALARS, state["scalars"]):
+            setattr(self, key, float(value) if key == "max_priority" else int(value))
+        self.rng.bit_generator.state = json.loads(str(state["rng_state"]))
+        # Streams are implied by the arrays: rebuild them in insertion order (the ring's oldest
+        # slot is ``pos``).
+        order = (self.pos + np.arange(self.capacity)) % self.capacity
+        self._pending = {}
+        for s in order[self.pending_owner[order] >= 0]:
+            self._pending.setdefault(int(self.pending_owner[s]), deque()).append(int(s))
+        self._rebuild(order)
+
+    def _rebuild(self, order: np.ndarray) -> None:
+        """Hook: rebuild derived structures after loading; ``order`` lists the slots oldest first."""
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the buffer atomically to an uncompressed ``.npz`` (fast for 100s of MB)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, **self.state_dict())
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @staticmethod
+    def saved_steps_added(path: str | os.PathLike, like: "NStepReplay") -> int:
+        """``steps_added`` of the buffer saved at ``path`` by a buffer of ``like``'s class (reads nothing else)."""
+        with np.load(path, allow_pickle=False) as data:
+            return int(data["scalars"][like._SCALARS.index("steps_added")])
+
+    def load(self, path: str | os.PathLike) -> None:
+        """Restore a buffer written by :meth:`save` (``allow_pickle=False``)."""
+        with np.load(path, allow_pickle=False) as data:
+            self.load_state_dict({k: data[k] for k in data.files})
+
+
+class ReplayBuffer(NStepReplay):
+    """The placement network's replay: heightmap, cloud key and candidate rows per step (module docstring).
+
+    Args:
+        capacity: number of stored steps (slots).
+        map_shape: heightmap shape (nx, ny).
+        n_candidates: candidate rows N per observation.
+        n_points: cloud size P.
+        n_step: return horizon n.
+        gamma: discount γ.
+        alpha: priority exponent α (0 = uniform).
+        priority_eps: added to |priority| so no transition becomes unreachable.
+        rows_per_slot: mean candidate rows budgeted per slot in the row pool.
+        points_provider: ``keys (B, key_size) int64 -> (B, P, 3) float32``; when given,
+            :meth:`add` takes a key instead of a cloud.
+        key_size: length of a points key (object index, pose index, rotation index).
+        seed: seed of the sampling generator.
+    """
+
+    _SCALARS = ("max_priority", "pos", "row_head", "n_ready", "steps_added")  # the order replay.npz files hold
+
+    def __init__(self, capacity: int, map_shape: tuple[int, int], n_candidates: int = 500,
+                 n_points: int = 1024, *, n_step: int = 3, gamma: float = 0.99, alpha: float = 0.5,
+                 priority_eps: float = 1e-6, rows_per_slot: int = 256,
+                 points_provider: PointsProvider | None = None, key_size: int = 3, seed: int = 0):
+        super().__init__(capacity, n_step=n_step, gamma=gamma, alpha=alpha, priority_eps=priority_eps, seed=seed)
+        self.n_candidates, self.n_points = int(n_candidates), int(n_points)
+        self.map_shape = tuple(int(s) for s in map_shape)
+        self.points_provider, self.key_size = points_provider, int(key_size)
+        cap, self.row_capacity = self.capacity, max(int(rows_per_slot) * self.capacity, self.n_candidates)
+        self.heightmap = np.zeros((cap, *self.map_shape), np.float16)
+        if points_provider is None:
+            self.points = np.zeros((cap, self.n_points, 3), np.float16)
+        else:
+            self.keys = np.zeros((cap, self.key_size), np.int32)
+        self.rows = np.zeros((self.row_capacity, 4), np.float16)
+        self.row_mask = np.zeros(self.row_capacity, bool)
+        self.row_start = np.zeros(cap, np.int64)
+        self.row_count = np.zeros(cap, np.int16)
+        self.row_head = 0
+        self._row_queue: deque = deque()  # (slot, start, end) of live slots, insertion order
+
+    # ------------------------------------------------------------------ adding
+    def add(self, worker: int, heightmap: np.ndarray, points: np.ndarray, candidates: np.ndarray,
+            mask: np.ndarray, action: int, reward: float, done: bool) -> int:
+        """Store one environment step of ``worker``; returns its slot.
+
+        Args:
+            worker: id of the environment stream the step belongs to.
+            heightmap: (nx, ny) metres, the state *before* the action.
+            points: (P, 3) cloud, or a (key_size,) int key when a provider is configured.
+            candidates: (N, 4) rows.
+            mask: (N,) bool valid rows.
+            action: index of the chosen candidate (must be valid under ``mask``).
+            reward: reward of this step.
+            done: the episode ended with this step.
+        """
+        mask = np.asarray(mask, bool)
+        candidates = np.asarray(candidates)
+        self._check_step(heightmap, candidates, mask, action)
+        count = int(np.flatnonzero(mask)[-1]) + 1  # rows after the last valid one are padding
+        slot = self._claim()
+        start = self._alloc_rows(count)
+        self.heightmap[slot] = heightmap
+        if self.points_provider is None:
+            self.points[slot] = np.asarray(points).reshape(self.n_points, 3)
+        else:
+            self.keys[slot] = np.asarray(points, dtype=np.int64).reshape(self.key_size)
+        self.rows[start:start + count] = candidates[:count]
+        self.row_mask[start:start + count] = mask[:count]
+        self.row_start[slot], self.row_count[slot] = start, count
+        self._row_queue.append((slot, start, start + count))
+        return self._commit(slot, worker, action, reward, done)
+
+    def _check_step(self, heightmap, candidates, mask, action) -> None:
+        n = self.n_candidates
+        if np.shape(heightmap) != self.map_shape:
+            raise ValueError(f"ReplayBuffer.add: heightmap shape {np.shape(heightmap)} != {self.map_shape}")
+        if candidates.shape != (n, 4) or mask.shape != (n,):
+            raise ValueError(f"ReplayBuffer.add: candidates {candidates.shape} / mask {mask.shape}, "
+                             f"expected ({n}, 4) / ({n},)")
+        if not (0 <= int(action) < n and mask[int(action)]):
+            raise ValueError(f"ReplayBuffer.add: action {action} is not a valid candidate")
+
+    # ------------------------------------------------------------------ the row pool
+    def _release(self, slot: int) -> None:
+        # The ring overwrites the oldest slot, which heads the row queue.
+        assert self._row_queue[0][0] == slot, "replay invariant: ring and row pool out of order"
+        self._row_queue.popleft()
 
     def _alloc_rows(self, count: int) -> int:
         """Contiguous rows for a new slot, evicting the oldest slots whose rows it reuses."""
@@ -315,6 +492,10 @@ class ReplayBuffer:
         self.row_head = head + count
         return head
 
+    def _rebuild(self, order: np.ndarray) -> None:
+        self._row_queue = deque((int(s), int(self.row_start[s]), int(self.row_start[s] + self.row_count[s]))
+                                for s in order if self.live[s])
+
     # ------------------------------------------------------------------ sampling
     def sample(self, batch_size: int, beta: float) -> TransitionBatch:
         """Draw ``batch_size`` transitions with probability ∝ p^α (stratified over the tree).
@@ -323,22 +504,13 @@ class ReplayBuffer:
             batch_size: B.
             beta: importance-sampling exponent in [0, 1] (see :func:`linear_beta`).
         """
-        if self.n_ready == 0:
-            raise ValueError("ReplayBuffer.sample: no completed transition stored yet")
-        total = self.tree.total
-        mass = (np.arange(batch_size) + self.rng.random(batch_size)) * (total / batch_size)
-        idx = self.tree.find(np.minimum(mass, np.nextafter(total, 0)))
-        prob = self.tree.get(idx) / total
-        weights = (self.n_ready * prob) ** (-float(beta))
-        weights = (weights / weights.max()).astype(np.float32)
-        cur = self._gather(idx, np.ones(batch_size, bool))
-        nxt_slots = np.where(self.done[idx], idx, self.next_slot[idx])
-        nxt = self._gather(nxt_slots, ~self.done[idx])
-        return TransitionBatch(
-            *cur, action=self.action[idx].astype(np.int64), reward=self.ret[idx].copy(),
-            gamma_n=self.gamma_n[idx].copy(), done=self.done[idx].copy(), next_heightmap=nxt[0],
-            next_points=nxt[1], next_candidates=nxt[2], next_mask=nxt[3], weights=weights,
-            indices=idx.astype(np.int64))
+        return super().sample(batch_size, beta)
+
+    def _batch(self, idx: np.ndarray, next_slots: np.ndarray, weights: np.ndarray) -> TransitionBatch:
+        cur = self._gather(idx, np.ones(len(idx), bool))
+        nxt = self._gather(next_slots, ~self.done[idx])
+        return TransitionBatch(*cur, next_heightmap=nxt[0], next_points=nxt[1], next_candidates=nxt[2],
+                               next_mask=nxt[3], **self._fields(idx, weights))
 
     def _gather(self, slots: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, ...]:
         """Decode slots into float32 (heightmap, points, candidates, mask).
@@ -361,71 +533,57 @@ class ReplayBuffer:
             pts[use] = self.points_provider(self.keys[slots[use]].astype(np.int64))
         return hmap, pts, cand, mask
 
-    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
-        """Set the priorities of sampled transitions to ``(|priority| + eps)^α``.
 
-        Transitions evicted since they were sampled (asynchronous training) are skipped.
-        """
-        indices = np.asarray(indices, dtype=np.int64)
-        raw = np.abs(np.asarray(priorities, dtype=np.float64)) + self.priority_eps
-        if raw.shape != indices.shape or not np.all(np.isfinite(raw)):
-            raise ValueError("ReplayBuffer.update_priorities: need finite priorities, one per index")
-        keep = self.ready[indices]
-        self.tree.update(indices[keep], raw[keep] ** self.alpha)
-        if keep.any():
-            self.max_priority = max(self.max_priority, float(raw[keep].max()))
+@dataclass
+class Memory:
+    """One network's replay and its permanent demonstration buffer (DQfD), as the training loop keeps them.
 
-    # ------------------------------------------------------------------ persistence
-    _SCALARS = ("max_priority", "pos", "row_head", "n_ready", "steps_added")
+    Attributes:
+        replay: every transition, prioritised.
+        demo: the teacher's transitions only, sampled uniformly for the margin loss; never
+            overwritten by the network's own experience (None: no teacher).
+    """
 
-    def state_dict(self) -> dict[str, np.ndarray]:
-        """All storage as plain numpy arrays (no pickles), for :meth:`save` / resuming."""
-        state = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
-        state["tree"] = self.tree.tree
-        state["scalars"] = np.array([float(getattr(self, k)) for k in self._SCALARS])
-        state["rng_state"] = np.array(json.dumps(self.rng.bit_generator.state))
-        return state
+    replay: ReplayBuffer
+    demo: ReplayBuffer | None = None
 
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        """Restore :meth:`state_dict` output into a buffer built with the same arguments."""
-        for key, value in state.items():
-            if key in ("scalars", "rng_state"):
-                continue
-            target = self.tree.tree if key == "tree" else getattr(self, key, None)
-            if not isinstance(target, np.ndarray) or target.shape != value.shape:
-                got = None if target is None else getattr(target, "shape", None)
-                raise ValueError(f"ReplayBuffer.load_state_dict: array {key!r} has shape {value.shape}, "
-                                 f"this buffer expects {got} (built with other arguments?)")
-            target[...] = value
-        for key, value in zip(self._SCALARS, state["scalars"]):
-            setattr(self, key, float(value) if key == "max_priority" else int(value))
-        self.rng.bit_generator.state = json.loads(str(state["rng_state"]))
-        # Streams and the row queue are implied by the arrays: rebuild them in insertion order
-        # (the ring's oldest slot is ``pos``).
-        order = (self.pos + np.arange(self.capacity)) % self.capacity
-        self._row_queue = deque((int(s), int(self.row_start[s]), int(self.row_start[s] + self.row_count[s]))
-                                for s in order if self.live[s])
-        self._pending = {}
-        for s in order[self.pending_owner[order] >= 0]:
-            self._pending.setdefault(int(self.pending_owner[s]), deque()).append(int(s))
+    def add(self, t: "Transition") -> None:
+        """Store one compact placement transition from an actor (rows padded back to N)."""
+        n = self.replay.n_candidates
+        cand = np.zeros((n, 4), np.float32)
+        mask = np.zeros(n, bool)
+        cand[:len(t.rows)], mask[:len(t.mask)] = t.rows, t.mask
+        self.replay.add(t.stream, t.heightmap, t.key, cand, mask, t.action, t.reward, t.done)
+        if t.demo and self.demo is not None:
+            self.demo.add(t.stream, t.heightmap, t.key, cand, mask, t.action, t.reward, t.done)
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the buffer atomically to an uncompressed ``.npz`` (fast for 100s of MB)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **self.state_dict())
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+    def buffers(self) -> dict[str, ReplayBuffer]:
+        """``{"replay": ..., "demo": ...}``, the buffers that exist (what a checkpoint saves)."""
+        return {k: b for k, b in (("replay", self.replay), ("demo", self.demo)) if b is not None}
 
-    def load(self, path: str | os.PathLike) -> None:
-        """Restore a buffer written by :meth:`save` (``allow_pickle=False``)."""
-        with np.load(path, allow_pickle=False) as data:
-            self.load_state_dict({k: data[k] for k in data.files})
+
+def placement_memory(cfg: "TrainConfig", rainbow, env: "EnvConfig",
+                     points_provider: PointsProvider) -> Memory:
+    """The placement network's replay and demonstration buffer for a training run.
+
+    Both share the learner's n-step horizon, γ and priority ε, the environment's heightmap
+    grid and N, and ``cfg.learner_points`` clouds from ``points_provider``; the replay uses
+    α = ``rainbow.alpha``, the demonstrations α = 0 (uniform). Seeds ``cfg.seed + 1`` and
+    ``+ 3``.
+
+    Args:
+        cfg: the run's settings (capacities, teacher, seed, learner points).
+        rainbow: the learner's :class:`~packbench.learned.rainbow.RainbowConfig` (``n_step``,
+            ``gamma``, ``alpha``, ``priority_eps``).
+        env: the training environment (container, Δh, N).
+        points_provider: clouds for the stored keys (:class:`~packbench.learned.actors.CloudProvider`).
+    """
+    grid = env.container.grid_shape(env.dh)
+
+    def buffer(capacity: int, alpha: float, seed: int) -> ReplayBuffer:
+        return ReplayBuffer(capacity, grid, env.n_candidates, cfg.learner_points, n_step=rainbow.n_step,
+                            gamma=rainbow.gamma, alpha=alpha, priority_eps=rainbow.priority_eps,
+                            points_provider=points_provider, seed=seed)
+
+    demo = buffer(cfg.demo_capacity, 0.0, cfg.seed + 3) if cfg.teacher else None
+    return Memory(buffer(cfg.replay_capacity, rainbow.alpha, cfg.seed + 1), demo)

@@ -1,20 +1,29 @@
 """``packbench train``: Rainbow training of the candidate-Q placement policy (docs/method/training.md).
 
-:func:`train` runs one training run into a run folder; :func:`load_run_config` rebuilds the
-settings of a run to resume it; :func:`export_policy` copies a run's policy to the layout of the
-shipped weights (``<dataset name>.{pt,json}``). The loop itself is
-:class:`~packbench.learned.trainer.Trainer`.
+:func:`train` is one training run, top to bottom in the order of the algorithm (CleanRL's shape):
+set up (dataset, run folder, networks, replay memories, resume), then loop — **collect** (actors
+step their environments), **store** (replay memories), **sample**, **update** (one
+:meth:`~packbench.learned.rainbow.Learner.update`: n-step distributional TD loss + the
+demonstration margin loss, one optimiser step, new priorities), **sync** (target network, weights
+to the actors), **evaluate** (validation), **checkpoint**, **log**. :func:`load_run_config`
+rebuilds the settings of a run to resume it; :func:`export_policy` copies a run's policy to the
+layout of the shipped weights (``<dataset name>.{pt,json}``).
+
+The helpers the loop calls are importable modules, each tested alone: the schedule
+(:mod:`.schedule`), actors and experience sources (:mod:`.actors`, :mod:`.experience`), replay
+memories (:mod:`.replay`), networks (:mod:`.networks`), learner (:mod:`.rainbow`), demonstrations
+(:mod:`.demos`), validation (:mod:`.validation`) and the run folder (:mod:`.run_folder`).
 
 Order of a run (units: environment steps, learner updates, wall-clock seconds):
 
 1. the heuristic ``teacher`` plays the first ``demo_steps`` steps (whole episodes), stored in
    the replay and in a permanent demonstration buffer (DQfD, Hester et al. 2018);
-2. ``pretrain_updates`` Rainbow updates on them run before the network acts;
-3. the network acts and learns: the actor is throttled to ``replay_ratio`` sampled
-   transitions per environment step, receives weights every ``publish_every`` updates, and a
+2. ``pretrain_updates`` updates on them run before the network acts;
+3. the network acts and learns: the actors are throttled to ``replay_ratio`` sampled
+   transitions per environment step, receive weights every ``publish_every`` updates, and a
    share ``teacher_mix`` of the episodes is still the teacher's. Throughout (pretraining
-   included) every ``margin_every``-th update is followed by an Adam step on the large-margin
-   loss (``margin`` in return units, weight ``demo_weight``) over ``demo_batch`` demonstrations;
+   included) every ``margin_every``-th update's loss adds ``demo_weight`` x the large-margin
+   loss (``margin`` in return units) over ``demo_batch`` demonstrations;
 4. every ``eval_every`` updates the greedy policy plays ``eval_episodes`` validation sequences
    (``eval_sim_mode`` physics); the best is kept as ``checkpoints/best``, and with
    ``keep_evals`` every one, for a second selection round on fresh sequences;
@@ -23,38 +32,45 @@ Order of a run (units: environment steps, learner updates, wall-clock seconds):
 
 With ``workers >= 1`` the learner runs in this process and one actor process steps ``workers``
 environments with batched inference (:mod:`.actors`); ``workers=0`` interleaves acting and
-learning in this process (deterministic; tests, debugging). Why this shape: on a few CPU cores
-the learner, not the simulator, is the bottleneck, so training acts on partial physics, gives
-the learner ``learner_points`` of each cloud, and spends the CPU the throttle frees on updates;
-demonstrations let a short run start from the teacher's level. The measurements behind these
-defaults are in ``benchmarks/results/training.md``.
+learning in this process (deterministic under a fixed seed; tests, debugging). Why this shape:
+on a few CPU cores the learner, not the simulator, is the bottleneck, so training acts on
+partial physics, gives the learner ``learner_points`` of each cloud, and spends the CPU the
+throttle frees on updates; demonstrations let a short run start from the teacher's level. The
+measurements behind these defaults are in ``benchmarks/results/training.md``. The run folder's
+layout is described in :mod:`.run_folder`.
 
-Run folder (``out_dir``)::
-
-    config.json            the TrainConfig (a resume must match it, budgets aside)
-    checkpoints/last.*     full learner state (nets, Adam, counters) + run counters, atomic
-    checkpoints/best.*     the policy with the best validation utility so far
-    replay.npz, demo.npz   replay memories (when ``save_replay``); else a resume refills them
-    metrics.csv            one row per log interval and per evaluation (TensorBoard if installed)
+A second trained network (the ordering policy π_s) joins this loop as a second entry of
+``memories`` and of the learner (:meth:`~packbench.learned.rainbow.Learner.add_network`; the
+contract is in :mod:`.rainbow`): the loop stores each network's actor rows in its own memory,
+samples a batch from each, and one update sums their losses.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any, Callable
 
 from packbench.config import ConfigError
-from packbench.learned.config import RESUMABLE, TrainConfig
+from packbench.learned.config import PLACEMENT, RESUMABLE, TrainConfig, TrainCounters
 
 __all__ = ["TrainConfig", "train", "load_run_config", "export_policy", "default_run_dir"]
+
+#: seconds until the first progress line (later ones come every ``log_every_s``)
+FIRST_LINE_S = 5.0
+
 
 def default_run_dir(dataset: str) -> Path:
     """``<data root>/runs/<dataset>``: where ``packbench train`` writes without ``--out``."""
     from packbench.paths import data_root
 
     return data_root() / "runs" / Path(str(dataset)).name
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
 
 
 def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
@@ -68,18 +84,217 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
         log: receives progress lines (default: stderr).
 
     Raises:
-        ConfigError: resuming with a config that differs in a non-budget key, or a folder that
-            already holds a run without ``resume``.
+        ConfigError: resuming with a config that differs in a non-budget key, a folder that
+            already holds a run without ``resume``, or an environment training cannot use.
     """
-    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    out = Path(out_dir) if out_dir is not None else default_run_dir(cfg.dataset)
-    from packbench.learned.trainer import Trainer
+    import torch
 
-    trainer = Trainer(cfg, out.expanduser().resolve(), log)
+    from packbench.config import to_dict, with_overrides
+    from packbench.datasets.store import load_dataset
+    from packbench.env.factory import env_config_for
+    from packbench.learned.actors import CloudProvider
+    from packbench.learned.checkpoint import load_checkpoint
+    from packbench.learned.demos import same_placement
+    from packbench.learned.experience import start_source
+    from packbench.learned.networks import widen_state_dict
+    from packbench.learned.policy import policy_config
+    from packbench.learned.rainbow import DemoLoss, Learner, RainbowConfig
+    from packbench.learned.replay import placement_memory
+    from packbench.learned.run_folder import MetricsLog, Progress, RunFolder, fmt
+    from packbench.learned.schedule import Schedule
+    from packbench.learned.validation import Validator
+
+    log = log or _stderr
+    torch.set_num_threads(max(1, cfg.torch_threads))
+
+    # ================================================================ set up
+    # Dataset and training environment (the training physics is cfg.sim_mode).
+    ds = load_dataset(cfg.dataset)
+    env_overrides = {**cfg.env, "sim": {**cfg.env.get("sim", {}), "mode": cfg.sim_mode}}
+    env_cfg = env_config_for(ds, env_overrides)
+    if env_cfg.buffer_size != 1:
+        raise ConfigError(f"TrainConfig.env: training supports buffer_size 1, got {env_cfg.buffer_size}")
+    expected = policy_config(env_cfg)  # what every checkpoint this run reads must match
+    run = RunFolder(Path(out_dir if out_dir is not None else default_run_dir(cfg.dataset)).expanduser().resolve(),
+                    cfg, ds)
+    schedule = Schedule(cfg)
+
+    # Networks: fresh, as the resumed run saved them, or from --init-from (widened if older).
+    resumed = run.load_last(expected) if cfg.resume and run.has_last() else None  # (state, config, extra)
+    init = load_checkpoint(cfg.init_from, expected_config=expected) if cfg.init_from and resumed is None else None
+    net_cfg = _network_config(cfg, env_cfg, resumed=None if resumed is None else resumed[1],
+                              init=None if init is None else init[1])
+    rainbow = with_overrides(RainbowConfig(lr=cfg.lr, batch_size=cfg.batch_size, n_step=cfg.n_step,
+                                           target_update=cfg.target_update), cfg.rainbow)
+    demo_loss = DemoLoss(cfg.demo_weight, cfg.margin, same_placement) if cfg.teacher else None
+    learner = Learner(net_cfg, rainbow, demo=demo_loss)
+    config = {**policy_config(env_cfg, net_cfg), "rainbow": to_dict(rainbow)}  # saved with every checkpoint
+
+    # Replay memories, one per trained network: the placement network's replay + demonstrations.
+    provider = CloudProvider(ds, cfg.learner_points, seed=cfg.seed + 2)
+    memories = {PLACEMENT: placement_memory(cfg, rainbow, env_cfg, provider)}
+    place = memories[PLACEMENT]
+
+    # Resume: learner state, counters and replay files; or start from --init-from's weights.
+    counters = TrainCounters()
+    if resumed is not None:
+        state, _, extra = resumed
+        learner.load_state_dict(state)
+        counters = TrainCounters.from_dict(extra["counters"])
+        run.load_memories(memories, extra, log)
+        log(f"[train] resumed {run.path} at env step {counters.env_steps}, update {learner.updates}, "
+            f"replay {len(place.replay)}")
+    elif init is not None:
+        weights = widen_state_dict(init[0]["online"] if "online" in init[0] else init[0], learner.online)
+        learner.online.load_state_dict(weights)
+        learner.target.load_state_dict(weights)
+        log(f"[train] initialised from {cfg.init_from}")
+
+    log(f"[train] {ds.name} ({len(ds.objects)} objects) -> {run.path}: {schedule.describe()}")
+    validator = Validator(ds, env_overrides, cfg)
+    metrics = MetricsLog(run.path, log)
+    progress = Progress(counters, learner.updates, schedule)  # this session's clock and throughput marks
+    source = None
     try:
-        return trainer.run()
+        source = start_source(cfg, str(ds.root), env_overrides, to_dict(net_cfg), learner,
+                              counters.next_stream, counters.next_index, counters.env_steps)
+        if cfg.teacher and counters.val_teacher is None and cfg.eval_episodes > 0:
+            log(f"[train] validating the teacher {cfg.teacher} on {cfg.eval_episodes} sequences "
+                f"({cfg.eval_sim_mode} physics) ...")
+            counters.val_teacher = validator.teacher()
+            log(f"[train] teacher {cfg.teacher} validation utility {counters.val_teacher:.4f}")
+            progress.reset_mark(counters, learner.updates)  # the first line's rates: the loop's, not this
+        next_log, last_checkpoint = time.monotonic() + min(cfg.log_every_s, FIRST_LINE_S), time.monotonic()
+        interrupted = False
+
+        # ============================================================ the loop
+        try:
+            while schedule.budget_left(counters.env_steps, progress.tick(counters)):
+                # ---- collect: actors step their environments, throttled to the replay ratio
+                source.set(schedule.teacher_prob(counters.env_steps), schedule.steps_allowed(learner.updates))
+                learn = schedule.update_due(counters.env_steps, learner.updates, len(place.replay))
+                if cfg.workers:  # the actor process runs on; wait for it only when there is nothing to learn
+                    messages = source.poll(0.0 if learn else 0.05)
+                else:  # in this process: act or learn, never both in one iteration
+                    messages = [] if learn else source.poll(0.0)
+
+                # ---- store: each network's rows in its own replay memory
+                for msg in messages:
+                    for network, rows in msg["rows"].items():
+                        for transition in rows:
+                            memories[network].add(transition)
+                    counters.env_steps += len(msg["rows"][PLACEMENT])
+                    counters.episodes += len(msg["episodes"])
+                    counters.next_index = max(counters.next_index, int(msg["next_index"]))
+                    counters.next_stream = max(counters.next_stream, int(msg["next_stream"]))
+                    progress.note_message(msg)
+
+                if learn:
+                    # ---- sample: a prioritised batch per network, demonstrations when the margin is due
+                    batches = {name: m.replay.sample(cfg.batch_size, learner.beta()) for name, m in memories.items()}
+                    demos = {name: m.demo.sample(cfg.demo_batch, beta=1.0) for name, m in memories.items()
+                             if m.demo is not None and len(m.demo) >= cfg.demo_batch
+                             and schedule.margin_due(learner.updates)}
+
+                    # ---- update: the whole loss (TD + margin), one optimiser step, new priorities
+                    result = learner.update(batches, demos)
+                    for name, batch in batches.items():
+                        memories[name].replay.update_priorities(batch.indices, result.priorities[name])
+                    counters.margin_updates += int(bool(demos))
+                    progress.note_update(result.metrics[PLACEMENT])
+
+                    # ---- sync: target network, and fresh weights for the actors
+                    learner.sync_target()
+                    if learner.updates % max(1, cfg.publish_every) == 0:
+                        source.publish(learner)
+
+                # ---- evaluate: the greedy policy on the validation sequences; the best is kept
+                if schedule.eval_due(learner.updates, counters.last_eval_updates):
+                    _validate(validator, learner, counters, run, config, log)
+                    metrics.write({**progress.row(counters, learner.updates, len(place.replay)),
+                                   "val_utility": counters.val_utility})
+
+                # ---- checkpoint: the full state, atomically, every checkpoint_every_s
+                if time.monotonic() >= last_checkpoint + cfg.checkpoint_every_s:
+                    run.save_last(learner, memories, counters, config)
+                    last_checkpoint = time.monotonic()
+
+                # ---- log: metrics.csv row and progress line
+                if time.monotonic() >= next_log:
+                    row = progress.row(counters, learner.updates, len(place.replay))
+                    metrics.write(row)
+                    log(progress.line(row, schedule.phase(counters.env_steps, learner.updates), counters))
+                    progress.reset_mark(counters, learner.updates)
+                    next_log = time.monotonic() + cfg.log_every_s
+        except KeyboardInterrupt:
+            interrupted = True
+            log("[train] interrupted: writing a checkpoint")
+
+        # ============================================================ finish
+        if (not interrupted and cfg.eval_episodes > 0 and learner.updates > 0
+                and counters.last_eval_updates != learner.updates):
+            _validate(validator, learner, counters, run, config, log)
+            metrics.write({**progress.row(counters, learner.updates, len(place.replay)),
+                           "val_utility": counters.val_utility})
+        progress.tick(counters)
+        run.save_last(learner, memories, counters, config)
+        metrics.write(progress.row(counters, learner.updates, len(place.replay)))
+        steps_s, updates_s = progress.session_rates(counters, learner.updates)
+        log(f"[train] {'stopped' if interrupted else 'done'}: {counters.env_steps} env steps, "
+            f"{learner.updates} updates, {counters.episodes} episodes, {counters.wall_s:.0f} s "
+            f"(this session {steps_s:.1f} env steps/s, {updates_s:.2f} updates/s); best validation "
+            f"{fmt(counters.best_val)}, teacher {fmt(counters.val_teacher)}{schedule.no_update_note(learner.updates)}")
+        return {"out_dir": str(run.path), "dataset": ds.name, "env_steps": counters.env_steps,
+                "updates": learner.updates, "episodes": counters.episodes, "wall_s": round(counters.wall_s, 1),
+                "env_steps_per_s": steps_s, "updates_per_s": updates_s,
+                "recent_utility": progress.recent_utility(), "val_utility": counters.val_utility,
+                "best_val": counters.best_val, "val_teacher": counters.val_teacher, "interrupted": interrupted,
+                "checkpoint": str(run.last)}
     finally:
-        trainer.close()
+        if source is not None:
+            source.close()
+        validator.close()
+        metrics.close()
+
+
+def _network_config(cfg: TrainConfig, env_cfg, resumed: dict | None, init: dict | None):
+    """The placement network's NetConfig, from the saved config of a resumed run or ``init_from``, or fresh.
+
+    Fresh: sized for the environment (container, Δh, points, N, support up to the reward
+    scale), seeded by ``cfg.seed``, with ``cfg.net`` on top. A resumed run's is used as saved.
+    An ``init_from`` checkpoint's keeps its widths but takes this run's footprint switch and
+    seed (:func:`~packbench.learned.networks.widen_state_dict` then fits its weights).
+    """
+    from packbench.config import to_dict
+    from packbench.learned.networks import NetConfig
+
+    if resumed is not None:
+        return NetConfig.from_dict(resumed["net"])
+    fresh = NetConfig.from_dict({**to_dict(NetConfig(container=env_cfg.container, dh=env_cfg.dh,
+                                                     n_points=env_cfg.n_points, n_candidates=env_cfg.n_candidates,
+                                                     v_max=float(env_cfg.reward_scale), seed=cfg.seed)), **cfg.net})
+    if init is None:
+        return fresh
+    return NetConfig.from_dict({**init["net"], "footprint_features": fresh.footprint_features, "seed": cfg.seed})
+
+
+def _validate(validator, learner, counters: TrainCounters, run, config: dict, log: Callable[[str], None]) -> None:
+    """Validate the greedy policy; keep it as ``best`` (and as ``evals/u<updates>`` with ``keep_evals``)."""
+    from packbench.learned.run_folder import fmt
+
+    t = time.monotonic()
+    val = validator.network(learner.online)
+    counters.val_utility, counters.last_eval_updates = val, learner.updates
+    best = counters.best_val is None or val > counters.best_val
+    facts = run.facts(counters, learner.updates, val)
+    if best:
+        counters.best_val = val
+        run.save_policy("best", learner.online, config, facts)
+    if run.cfg.keep_evals:
+        run.save_policy(f"evals/u{learner.updates:07d}", learner.online, config, facts)
+    log(f"[train] validation utility {val:.4f} at update {learner.updates} "
+        f"({'new best' if best else 'best ' + fmt(counters.best_val)}; teacher {fmt(counters.val_teacher)}) "
+        f"[{time.monotonic() - t:.1f} s]")
 
 
 def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig:
@@ -99,7 +314,7 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
     """
     import json
 
-    from packbench.learned.trainer import local_paths, recorded_config
+    from packbench.learned.run_folder import local_paths, recorded_config
 
     path = Path(run_dir).expanduser() / "config.json"
     if not path.exists():
@@ -135,7 +350,7 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
     from packbench.learned.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_meta, save_checkpoint
     from packbench.learned.networks import CandidateQNet, NetConfig
     from packbench.learned.policy import WEIGHTS_DIR
-    from packbench.learned.trainer import local_paths, recorded_config
+    from packbench.learned.run_folder import local_paths, recorded_config
     from packbench.paths import portable_path
 
     run = Path(run_dir).expanduser().resolve()

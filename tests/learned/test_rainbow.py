@@ -1,4 +1,4 @@
-"""C51 projection, masked double-Q targets, learning on a fixed batch, state round trip."""
+"""C51 projection, masked double-Q targets, the whole loss in one step, a second network, state round trip."""
 
 import dataclasses
 
@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from packbench.learned.networks import NetConfig
-from packbench.learned.rainbow import Learner, RainbowConfig, project_distribution
+from packbench.learned.demos import margin_loss, same_placement
+from packbench.learned.networks import CandidateQNet, NetConfig
+from packbench.learned.rainbow import PLACEMENT, DemoLoss, Learner, RainbowConfig, project_distribution
 from packbench.learned.replay import TransitionBatch
 
 NET = NetConfig(cnn_channels=(8, 8, 8), point_channels=(16, 32), state_dim=32, cand_dim=16,
@@ -95,8 +96,8 @@ def test_learner__double_q_target_with_terminal_and_empty_next_states():
     done = np.array([False, True, False, False, True, False])
     batch = _batch(1, done=done, next_valid=np.array([True, True, False, True, True, True]))
     expected = _expected_priorities(learner, batch)
-    metrics = learner.update(batch)
-    np.testing.assert_allclose(metrics["priorities"], expected, rtol=1e-5)
+    result = learner.update({PLACEMENT: batch})
+    np.testing.assert_allclose(result.priorities[PLACEMENT], expected, rtol=1e-5)
 
 
 def test_learner__never_bootstraps_from_padding():
@@ -104,8 +105,8 @@ def test_learner__never_bootstraps_from_padding():
     batch = _batch(2)
     garbage = dataclasses.replace(batch, next_candidates=batch.next_candidates.copy())
     garbage.next_candidates[~batch.next_mask] = 1e4  # padded next rows with huge features
-    ma, mb = a.update(batch), b.update(garbage)
-    np.testing.assert_allclose(ma["priorities"], mb["priorities"], rtol=1e-6)
+    ma, mb = a.update({PLACEMENT: batch}), b.update({PLACEMENT: garbage})
+    np.testing.assert_allclose(ma.priorities[PLACEMENT], mb.priorities[PLACEMENT], rtol=1e-6)
 
 
 def test_learner__loss_decreases_on_a_fixed_batch():
@@ -114,7 +115,7 @@ def test_learner__loss_decreases_on_a_fixed_batch():
     # cross-entropy can fall far below its initial value (~log 11) — a near-uniform bootstrap
     # target would bound it by its own entropy instead.
     batch = _batch(3, done=np.ones(B, bool))
-    losses = [learner.update(batch)["loss"] for _ in range(100)]
+    losses = [learner.update({PLACEMENT: batch}).loss for _ in range(100)]
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses[::10]
     assert learner.updates == 100
 
@@ -123,14 +124,21 @@ def test_learner__target_network_hard_and_soft_updates():
     hard = Learner(NET, RainbowConfig(lr=1e-3, target_update=3))
     batch = _batch(4)
     same = lambda l: all(torch.equal(x, y) for x, y in zip(l.online.parameters(), l.target.parameters()))
-    hard.update(batch)
+
+    def step(learner):
+        learner.update({PLACEMENT: batch})
+        learner.sync_target()
+
+    step(hard)
     assert not same(hard)
-    hard.update(batch)
-    hard.update(batch)
+    step(hard)
+    step(hard)
     assert same(hard)
+    hard.update({PLACEMENT: batch})
+    assert not same(hard)  # the update itself never touches the target: the loop syncs it
     soft = Learner(NET, RainbowConfig(lr=1e-3, tau=0.25))
     before = [p.clone() for p in soft.target.parameters()]
-    soft.update(batch)
+    step(soft)
     for p_t, p0, p in zip(soft.target.parameters(), before, soft.online.parameters()):
         torch.testing.assert_close(p_t, 0.75 * p0 + 0.25 * p)
 
@@ -152,28 +160,95 @@ def test_learner__act_picks_valid_candidates_and_minus_one_when_none():
 def test_learner__state_dict_round_trip_resumes_identically():
     a = Learner(NET, RainbowConfig(lr=1e-3))
     for s in range(3):
-        a.update(_batch(s))
+        a.update({PLACEMENT: _batch(s)})
     b = Learner(dataclasses.replace(NET, seed=123), RainbowConfig(lr=1e-3))
     b.load_state_dict(a.state_dict())
     assert b.updates == 3
-    ma, mb = a.update(_batch(9)), b.update(_batch(9))
-    assert ma["loss"] == pytest.approx(mb["loss"], rel=1e-6)
-    np.testing.assert_allclose(ma["priorities"], mb["priorities"], rtol=1e-6)
+    ma, mb = a.update({PLACEMENT: _batch(9)}), b.update({PLACEMENT: _batch(9)})
+    assert ma.loss == pytest.approx(mb.loss, rel=1e-6)
+    np.testing.assert_allclose(ma.priorities[PLACEMENT], mb.priorities[PLACEMENT], rtol=1e-6)
     with pytest.raises(KeyError, match="optimizer"):
         b.load_state_dict({"online": {}, "target": {}, "counters": {}})
 
 
-def test_learner__train_step_samples_updates_and_writes_priorities():
-    cfg = RainbowConfig(batch_size=4, n_step=2, alpha=1.0)
-    replay = cfg.make_replay(32, dataclasses.replace(NET, n_candidates=N, n_points=P), MAP)
-    assert (replay.n_step, replay.gamma, replay.alpha, replay.n_candidates) == (2, cfg.gamma, 1.0, N)
-    batch = _batch(6)
-    for t in range(10):
-        k = t % B
-        replay.add(0, batch.heightmap[k], batch.points[k], batch.candidates[k], batch.mask[k], 0,
-                   1.0, t == 9)
-    learner = Learner(NET, cfg)
-    metrics = learner.train_step(replay)
-    assert np.isfinite(metrics["loss"]) and metrics["updates"] == 1
-    leaves = replay.tree.get(np.arange(10))
-    assert np.any(leaves != 1.0)  # the sampled transitions got their losses as priorities
+def _demo_learner(weight=1.0, margin=0.5):
+    return Learner(dataclasses.replace(NET, noisy_std=0.0), RainbowConfig(lr=1e-3),
+                   demo=DemoLoss(weight, margin, same_placement))
+
+
+def test_learner__update_takes_one_step_on_td_plus_margin_loss():
+    """The demonstration loss is part of the update's loss: one Adam step on the sum, whose
+    margin term is λ x the margin loss computed by hand on the demonstration batch."""
+    batch, demo = _batch(10), _batch(11)
+    a, b = _demo_learner(weight=0.7), _demo_learner(weight=0.7)  # b: the same weights, untouched
+    result = a.update({PLACEMENT: batch}, {PLACEMENT: demo})
+    m = result.metrics[PLACEMENT]
+    assert result.loss == pytest.approx(m["loss"] + m["margin_loss"], rel=1e-6) and m["margin_loss"] > 0
+    assert {s["step"].item() for s in a.optimizer.state.values()} == {1.0}  # one optimiser step
+    assert m["loss"] == pytest.approx(result.priorities[PLACEMENT].mean(), rel=1e-5)  # IS weights are 1 here
+    hm, pts, cand, mask = (torch.as_tensor(x) for x in demo.inputs())
+    with torch.no_grad():
+        _, q = b.online.train()(hm, pts, cand, mask)
+    expert = torch.as_tensor(demo.action)
+    margin = 0.7 * margin_loss(q, mask, expert, 0.5, same_placement((hm, pts, cand, mask), expert))
+    assert m["margin_loss"] == pytest.approx(float(margin), rel=1e-5)
+    plain = Learner(dataclasses.replace(NET, noisy_std=0.0), RainbowConfig(lr=1e-3))
+    assert "margin_loss" not in plain.update({PLACEMENT: batch}).metrics[PLACEMENT]
+
+
+def test_learner__margin_term_pulls_the_expert_ahead():
+    learner = Learner(dataclasses.replace(NET, noisy_std=0.0), RainbowConfig(lr=1e-2),
+                      demo=DemoLoss(1.0, 0.5, same_placement))
+    batch, demo = _batch(12, done=np.ones(B, bool)), _batch(13)
+    losses = [learner.update({PLACEMENT: batch}, {PLACEMENT: demo}).metrics[PLACEMENT]["margin_loss"]
+              for _ in range(40)]
+    assert losses[0] > 0.4 and losses[-1] < 0.1 * losses[0], losses[::5]  # the expert leads by the margin
+
+
+def test_learner__refuses_batches_it_cannot_use():
+    plain = Learner(NET)
+    with pytest.raises(KeyError, match="no network named order"):
+        plain.update({"order": _batch(0)})
+    with pytest.raises(KeyError, match="demonstration batch for place"):
+        plain.update({PLACEMENT: _batch(0)}, {PLACEMENT: _batch(1)})  # no DemoLoss registered
+    with pytest.raises(KeyError, match="demonstration batch for order"):
+        _demo_learner().update({PLACEMENT: _batch(0)}, {"order": _batch(1)})  # a margin term without its TD batch
+    with pytest.raises(ValueError, match="no replay batch"):
+        plain.update({})
+
+
+def test_learner__a_second_network_trains_in_the_same_step_and_round_trips():
+    """The extension point for π_s: a second (network, batch, loss) in the same update, with
+    parameters shared with the placement network optimised once."""
+    def with_second(seed):
+        learner = Learner(dataclasses.replace(NET, seed=seed), RainbowConfig(lr=1e-3))
+        online, target = CandidateQNet(dataclasses.replace(NET, seed=seed + 5)), CandidateQNet(NET)
+        online.pointnet = learner.online.pointnet  # a shared encoder, as π_s shares π's PointNet
+        target.load_state_dict(online.state_dict())
+        learner.add_network("order", online, target)
+        return learner
+
+    a = with_second(0)
+    shared = {id(p) for p in a.online.pointnet.parameters()}
+    params = [p for g in a.optimizer.param_groups for p in g["params"]]
+    assert len(params) == len({id(p) for p in params})  # the shared PointNet is optimised once
+    assert shared <= {id(p) for p in params}
+    order = a.nets["order"].online
+    before = {k: v.clone() for k, v in order.state_dict().items()}
+    result = a.update({PLACEMENT: _batch(20), "order": _batch(21)})
+    assert set(result.priorities) == {PLACEMENT, "order"} and result.priorities["order"].shape == (B,)
+    assert result.loss == pytest.approx(result.metrics[PLACEMENT]["loss"] + result.metrics["order"]["loss"], rel=1e-6)
+    assert not torch.equal(order.state_dict()["adv2.weight_mu"], before["adv2.weight_mu"])
+    with pytest.raises(ValueError, match="before the first update"):
+        a.add_network("late", CandidateQNet(NET), CandidateQNet(NET))
+
+    b = with_second(1)
+    b.load_state_dict(a.state_dict())
+    ra, rb = (x.update({PLACEMENT: _batch(22), "order": _batch(23)}) for x in (a, b))
+    np.testing.assert_allclose(ra.priorities["order"], rb.priorities["order"], rtol=1e-6)
+    with pytest.raises(KeyError, match="networks.order"):
+        b.load_state_dict(Learner(NET).state_dict())
+
+
+def test_learner__one_network_checkpoint_layout_is_unchanged():
+    assert set(Learner(NET).state_dict()) == {"online", "target", "optimizer", "counters", "noise"}

@@ -1,10 +1,13 @@
-"""Sum-tree, prioritised sampling, IS weights, n-step returns, streams and compact storage."""
+"""Sum-tree, prioritised sampling, IS weights, n-step returns, streams, compact storage, the
+observation-free core another network's replay reuses, and the training run's memories."""
+
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 from scipy import stats
 
-from packbench.learned.replay import ReplayBuffer, SumTree, linear_beta
+from packbench.learned.replay import Memory, NStepReplay, ReplayBuffer, SumTree, linear_beta, placement_memory
 
 N, MAP = 8, (4, 4)
 
@@ -231,3 +234,116 @@ def test_linear_beta__anneals_to_one():
     assert linear_beta(0, 0.4, 100) == pytest.approx(0.4)
     assert linear_beta(50, 0.4, 100) == pytest.approx(0.7)
     assert linear_beta(10**6, 0.4, 100) == 1.0
+
+
+def test_replay_buffer__file_format_is_unchanged(tmp_path):
+    """replay.npz of earlier runs must keep loading: same arrays, same scalar order."""
+    rb = ReplayBuffer(8, MAP, N, 5, n_step=2, points_provider=lambda k: np.zeros((len(k), 5, 3), np.float32))
+    for t in range(5):
+        hmap, _, cand, mask = _step(t)
+        rb.add(0, hmap, np.array([1, 0, 0]), cand, mask, 0, 1.0, t == 4)
+    with np.load(rb.save(tmp_path / "replay.npz")) as data:
+        assert set(data.files) == {
+            "heightmap", "keys", "rows", "row_mask", "row_start", "row_count", "action", "step_reward", "ret",
+            "gamma_n", "done", "next_slot", "live", "ready", "pending_owner", "tree", "scalars", "rng_state"}
+        assert data["scalars"].tolist() == [rb.max_priority, rb.pos, rb.row_head, rb.n_ready, rb.steps_added]
+    assert NStepReplay.saved_steps_added(tmp_path / "replay.npz", rb) == 5
+
+
+@dataclass
+class _ScalarBatch:
+    obs: np.ndarray
+    next_obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    gamma_n: np.ndarray
+    done: np.ndarray
+    weights: np.ndarray
+    indices: np.ndarray
+
+
+class _ScalarReplay(NStepReplay):
+    """Another network's replay in a few lines: one float observation per step."""
+
+    def __init__(self, capacity, **kw):
+        super().__init__(capacity, **kw)
+        self.obs = np.zeros(capacity, np.float32)
+
+    def add(self, worker, obs, action, reward, done):
+        slot = self._claim()
+        self.obs[slot] = obs
+        return self._commit(slot, worker, action, reward, done)
+
+    def _batch(self, idx, next_slots, weights):
+        nxt = np.where(self.done[idx], 0.0, self.obs[next_slots])
+        return _ScalarBatch(self.obs[idx].copy(), nxt, **self._fields(idx, weights))
+
+
+def test_n_step_replay__a_subclass_gets_windows_priorities_and_persistence(tmp_path):
+    rb = _ScalarReplay(6, n_step=2, gamma=0.5, alpha=1.0)
+    for t, (w, r, done) in enumerate([(0, 1.0, False), (1, 10.0, False), (0, 2.0, False), (1, 20.0, True),
+                                      (0, 4.0, True)]):
+        rb.add(w, float(t), t % 3, r, done)
+    seen = {}
+    for _ in range(100):
+        b = rb.sample(4, 0.5)
+        for k, s in enumerate(b.indices):
+            seen[float(b.obs[k])] = (float(b.reward[k]), float(b.gamma_n[k]), bool(b.done[k]), float(b.next_obs[k]))
+    # stream 0: steps 0, 2, 4 (rewards 1, 2, 4); stream 1: steps 1, 3 (10, 20, done)
+    assert seen == {0.0: (1 + 0.5 * 2, 0.25, False, 4.0), 2.0: (2 + 0.5 * 4, 0.25, True, 0.0),
+                    4.0: (4.0, 0.5, True, 0.0), 1.0: (10 + 0.5 * 20, 0.25, True, 0.0), 3.0: (20.0, 0.5, True, 0.0)}
+    b = rb.sample(4, 0.5)
+    rb.update_priorities(b.indices, np.arange(4) + 1.0)
+    rb.save(tmp_path / "order.npz")
+    back = _ScalarReplay(6, n_step=2, gamma=0.5, alpha=1.0, seed=7)
+    back.load(tmp_path / "order.npz")
+    for buf in (rb, back):
+        for t in range(5, 9):  # the ring wraps: the oldest slots are overwritten in order
+            buf.add(t % 2, float(t), 0, 1.0, t == 8)
+    x, y = rb.sample(4, 0.5), back.sample(4, 0.5)
+    np.testing.assert_array_equal(x.indices, y.indices)
+    np.testing.assert_array_equal(x.obs, y.obs)
+
+
+def _cfg(**over):
+    from packbench.learned.config import TrainConfig
+
+    return TrainConfig(**{"replay_capacity": 40, "demo_capacity": 20, "learner_points": 5, "seed": 3, **over})
+
+
+def _env():
+    from packbench.config import EnvConfig
+
+    return EnvConfig(dh=0.1, n_candidates=N)
+
+
+def test_placement_memory__builds_replay_and_demonstrations_in_one_place():
+    from packbench.learned.rainbow import RainbowConfig
+
+    rainbow = RainbowConfig(n_step=2, gamma=0.9, alpha=0.6, priority_eps=1e-3)
+    env = _env()
+    mem = placement_memory(_cfg(), rainbow, env, points_provider=lambda k: np.zeros((len(k), 5, 3), np.float32))
+    grid = env.container.grid_shape(env.dh)
+    for buf, capacity, alpha in ((mem.replay, 40, 0.6), (mem.demo, 20, 0.0)):  # demonstrations: uniform
+        assert (buf.capacity, buf.n_step, buf.gamma, buf.alpha, buf.priority_eps) == (capacity, 2, 0.9, alpha, 1e-3)
+        assert (buf.map_shape, buf.n_candidates, buf.n_points) == (grid, N, 5) and buf.points_provider is not None
+    assert placement_memory(_cfg(teacher=None), rainbow, env, lambda k: None).demo is None
+
+
+def test_memory__add_pads_compact_rows_and_keeps_demonstrations_apart():
+    from packbench.learned.envs import Transition
+    from packbench.learned.rainbow import RainbowConfig
+
+    provider = lambda k: np.zeros((len(k), 5, 3), np.float32)  # noqa: E731
+    mem = placement_memory(_cfg(), RainbowConfig(n_step=1), _env(), provider)
+    grid = mem.replay.map_shape
+    rows = np.arange(12, dtype=np.float16).reshape(3, 4)
+    for t, demo in enumerate((True, False, True)):
+        mem.add(Transition(0, np.full(grid, t, np.float16), np.array([0, 0, 0], np.int32), rows,
+                           np.array([True, False, True]), 2, 1.0, t == 2, demo))
+    assert mem.replay.steps_added == 3 and mem.demo.steps_added == 2 and set(mem.buffers()) == {"replay", "demo"}
+    b = mem.replay.sample(3, 1.0)
+    np.testing.assert_array_equal(b.candidates[0, :3], rows)
+    assert b.mask[0].tolist() == [True, False, True] + [False] * (N - 3)
+    assert set(mem.demo.sample(8, 1.0).heightmap[:, 0, 0].tolist()) <= {0.0, 2.0}
+    assert Memory(mem.replay).buffers() == {"replay": mem.replay}

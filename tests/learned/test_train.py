@@ -1,5 +1,6 @@
-"""Training: the margin loss, the cloud provider, the actor and its watchdog, checkpoints and
-resume after a kill, export, and a short real training run that must beat random-candidate."""
+"""Training: the margin loss, the cloud provider, the actor and its watchdog, the loop's results
+against the loop it replaced, progress lines, checkpoints and resume (after a kill, with the
+counters exact), export, and a short real training run that must beat random-candidate."""
 
 from __future__ import annotations
 
@@ -301,24 +302,24 @@ def test_train__init_from_an_older_narrower_checkpoint_widens_it_and_keeps_every
     narrow.load_state_dict(state["online"])
     save_checkpoint(tmp_path / "narrow", narrow, saved)
 
-    from packbench.learned.trainer import Trainer
+    # Started from the narrow policy, before any update the run's network acts exactly like it.
+    untrained = train(quick(boxes, steps=10, demo_steps=100, init_from=str(tmp_path / "narrow")), tmp_path / "same",
+                      log=lambda m: None)
+    assert untrained["updates"] == 0
+    state, saved = load_checkpoint(tmp_path / "same" / "checkpoints" / "last")
+    wide = CandidateQNet(NetConfig.from_dict(saved["net"])).eval()
+    wide.load_state_dict(state["online"])
+    assert wide.cfg.footprint_features and wide.cand_mlp[0].in_features == narrow.cand_mlp[0].in_features + 6
+    g = torch.Generator().manual_seed(1)
+    hm, pts = torch.rand(1, 10, 10, generator=g) * 0.1, torch.rand(1, 50, 3, generator=g) * 0.03
+    cand = torch.rand(1, 7, 4, generator=g) * torch.tensor([3.0, 0.07, 0.07, 0.05])
+    mask = torch.ones(1, 7, dtype=torch.bool)
+    with torch.no_grad():
+        torch.testing.assert_close(wide(hm, pts, cand, mask)[1], narrow(hm, pts, cand, mask)[1])
 
     cfg = quick(boxes, steps=200, demo_steps=100, init_from=str(tmp_path / "narrow"), eval_episodes=2, eval_every=20,
                 eval_sim_mode="kinematic", keep_evals=True, pretrain_updates=10)
-    trainer = Trainer(cfg, (tmp_path / "new").resolve(), lambda m: None)
-    try:
-        wide = trainer.learner.online.eval()
-        assert wide.cfg.footprint_features and wide.cand_mlp[0].in_features == narrow.cand_mlp[0].in_features + 6
-        g = torch.Generator().manual_seed(1)
-        hm, pts = torch.rand(1, 10, 10, generator=g) * 0.1, torch.rand(1, 50, 3, generator=g) * 0.03
-        cand = torch.rand(1, 7, 4, generator=g) * torch.tensor([3.0, 0.07, 0.07, 0.05])
-        mask = torch.ones(1, 7, dtype=torch.bool)
-        with torch.no_grad():
-            torch.testing.assert_close(wide(hm, pts, cand, mask)[1], narrow(hm, pts, cand, mask)[1])
-        trainer.learner.online.train()
-        trainer.run()
-    finally:
-        trainer.close()
+    train(cfg, tmp_path / "new", log=lambda m: None)
     evals = sorted((tmp_path / "new" / "checkpoints" / "evals").glob("u*.pt"))
     assert len(evals) >= 2
     load_checkpoint(evals[-1].with_suffix(""))
@@ -326,3 +327,68 @@ def test_train__init_from_an_older_narrower_checkpoint_widens_it_and_keeps_every
     assert pt.name == "boxes.pt" and json.loads(meta.read_text())["extra"]["exported_from"].endswith(evals[0].stem)
     with pytest.raises(FileNotFoundError, match="u9999999"):
         export_policy(tmp_path / "new", tmp_path / "w", checkpoint="evals/u9999999")
+
+
+# --------------------------------------------------------------------------- the loop itself
+#: What the training loop before its rewrite (one ``Trainer`` class) produced on this run, with
+#: torch 2.13.0 on x86-64 in ``workers=0`` mode, which is deterministic: counts, the summed
+#: weights and squared weights of the final online network, and (env steps, updates, loss,
+#: Q taken, validation utility) of each validation row of metrics.csv. Without a teacher the
+#: algorithm is unchanged, so the new loop must reproduce it; with a teacher it differs on
+#: purpose (the margin loss now shares the TD loss's optimiser step).
+_BEFORE = {"env_steps": 200, "updates": 34, "episodes": 4, "weights": [3500.735647584, 3390.761223135],
+           "evals": [[102, 10, 3.9283697605133057, 5.035147666931152, 0.41328124999999993],
+                     [141, 20, 3.04371976852417, 5.035998344421387, 0.41328124999999993],
+                     [182, 30, 3.9309589862823486, 4.9841132164001465, 0.42734374999999997],
+                     [200, 34, 3.1098477840423584, 5.009986400604248, 0.45182291666666663]]}
+
+
+def test_train__reproduces_the_previous_loop_under_a_fixed_seed(boxes, tmp_path):
+    import csv
+
+    from packbench.learned.checkpoint import load_checkpoint
+
+    if torch.__version__.split("+")[0] != "2.13.0":
+        pytest.skip("the reference numbers were recorded with torch 2.13.0")
+    cfg = quick(boxes, steps=200, teacher=None, warmup_steps=64, eval_episodes=1, eval_every=10,
+                eval_sim_mode="kinematic")
+    summary = train(cfg, tmp_path / "run", log=lambda m: None)
+    assert {k: summary[k] for k in ("env_steps", "updates", "episodes")} == {
+        k: _BEFORE[k] for k in ("env_steps", "updates", "episodes")}
+    w = load_checkpoint(tmp_path / "run" / "checkpoints" / "last")[0]["online"]
+    stats = [float(sum(v.double().sum() for v in w.values())), float(sum((v.double() ** 2).sum() for v in w.values()))]
+    assert stats == pytest.approx(_BEFORE["weights"], rel=1e-9)
+    with open(tmp_path / "run" / "metrics.csv") as f:
+        evals = [[int(r["env_steps"]), int(r["updates"]), float(r["loss"]), float(r["q_taken"]),
+                  float(r["val_utility"])] for r in csv.DictReader(f) if r["val_utility"]]
+    assert evals == [pytest.approx(e, rel=1e-9) for e in _BEFORE["evals"]]
+
+
+def test_train__says_what_it_does_from_the_start_and_counts_updates(boxes, tmp_path):
+    """A budget spent inside the demonstrations: the plan says so at once, progress lines name
+    the phase while the teacher plays, and the last line counts the updates and says why 0."""
+    lines = []
+    summary = train(quick(boxes, steps=120, demo_steps=300, log_every_s=0.01), tmp_path / "run", log=lines.append)
+    assert summary["updates"] == 0
+    assert any("ends before the first update" in m for m in lines[:3])  # the plan, before any step
+    assert any(m.startswith("[train] demonstrations ") and "/300 env steps" in m for m in lines)
+    assert "0 updates" in lines[-1] and "no update ran" in lines[-1]
+    lines.clear()
+    done = train(quick(boxes, steps=100, teacher=None, warmup_steps=64), tmp_path / "learned", log=lines.append)
+    assert f"{done['updates']} updates" in lines[-1] and done["updates"] > 0 and "no update ran" not in lines[-1]
+
+
+def test_train__margin_loss_is_in_every_update_and_resume_restores_the_counters_exactly(boxes, tmp_path):
+    from packbench.learned.checkpoint import read_checkpoint_meta
+
+    cfg = quick(boxes, steps=120, demo_steps=64, eval_episodes=1, eval_every=10, eval_sim_mode="kinematic")
+    first = train(cfg, tmp_path / "run", log=lambda m: None)
+    before = read_checkpoint_meta(tmp_path / "run" / "checkpoints" / "last")["extra"]["counters"]
+    assert first["updates"] > 0 and before["margin_updates"] == first["updates"]  # margin_every 1
+    assert before["last_eval_updates"] == first["updates"]
+    lines = []  # resumed with the budget spent: nothing to do, nothing validated twice
+    again = train(load_run_config(tmp_path / "run", dataset=str(boxes.root)), tmp_path / "run", log=lines.append)
+    after = read_checkpoint_meta(tmp_path / "run" / "checkpoints" / "last")["extra"]["counters"]
+    assert {k: v for k, v in after.items() if k != "wall_s"} == {k: v for k, v in before.items() if k != "wall_s"}
+    assert after["wall_s"] >= before["wall_s"] and again["updates"] == first["updates"]
+    assert not any("validation utility" in m for m in lines)

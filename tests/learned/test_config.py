@@ -1,0 +1,23 @@
+"""TrainCounters: the typed run counters a checkpoint saves and a resume restores."""
+
+import json
+
+import pytest
+
+from packbench.config import ConfigError
+from packbench.learned.config import TrainCounters
+
+
+def test_train_counters__json_round_trip_is_exact():
+    c = TrainCounters(env_steps=12, episodes=3, next_index=5, next_stream=4, wall_s=1.25, best_val=0.7,
+                      val_utility=0.6, val_teacher=0.65, margin_updates=9, last_eval_updates=40)
+    assert TrainCounters.from_dict(json.loads(json.dumps(c.to_dict()))) == c
+
+
+def test_train_counters__reads_older_checkpoints_and_refuses_unknown_keys():
+    older = {"env_steps": 3004, "episodes": 94, "next_index": 96, "next_stream": 2, "wall_s": 211.2,
+             "best_val": 0.63, "val_utility": 0.63, "val_teacher": 0.66, "margin_updates": 307}
+    c = TrainCounters.from_dict(older)
+    assert c.env_steps == 3004 and c.last_eval_updates is None
+    with pytest.raises(ConfigError, match="unknown key"):
+        TrainCounters.from_dict({**older, "_last_eval_updates": 3})

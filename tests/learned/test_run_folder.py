@@ -1,0 +1,78 @@
+"""The run folder: metrics.csv and the TensorBoard note, progress rows, replay files on resume."""
+
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from packbench.learned.config import TrainConfig, TrainCounters
+from packbench.learned.run_folder import MetricsLog, Progress, RunFolder
+from packbench.learned.schedule import Schedule
+
+
+def test_metrics_log__says_once_when_tensorboard_is_missing(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # makes the import fail
+    lines = []
+    log = MetricsLog(tmp_path, lines.append)
+    log.write({"wall_s": 1.0, "env_steps": 3, "loss": 0.5, "not_a_column": 1})
+    log.write({"wall_s": 2.0, "env_steps": 4})
+    log.close()
+    assert len(lines) == 1 and "TensorBoard is not installed" in lines[0] and "packbench[learned]" in lines[0]
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert rows[0] == ",".join(MetricsLog.COLUMNS) and len(rows) == 3 and rows[1].startswith("1.0,3,,")
+
+
+def test_progress__rows_have_the_metrics_columns_and_wall_time_adds_up_over_sessions():
+    counters = TrainCounters(env_steps=10, wall_s=100.0)
+    progress = Progress(counters, 5, Schedule(TrainConfig(teacher=None)))
+    time.sleep(0.05)
+    counters.env_steps = 30
+    progress.note_update({"loss": 1.5, "q_taken": 2.0, "loss_unweighted": 9.0})
+    row = progress.row(counters, 7, replay_size=25)
+    assert set(row) | {"val_utility"} == set(MetricsLog.COLUMNS)
+    assert 100.05 <= counters.wall_s < 101.0 and row["wall_s"] == round(counters.wall_s, 1)
+    assert 0 < row["env_steps_per_s"] <= 20 / 0.05 and row["loss"] == 1.5 and row["margin_loss"] is None
+    assert row["teacher_prob"] == 0.0 and row["replay_size"] == 25
+
+
+def _memory(seed=0):
+    from packbench.config import EnvConfig
+    from packbench.learned.rainbow import RainbowConfig
+    from packbench.learned.replay import placement_memory
+
+    cfg = TrainConfig(replay_capacity=20, demo_capacity=10, learner_points=4, seed=seed)
+    return placement_memory(cfg, RainbowConfig(n_step=1), EnvConfig(dh=0.1, n_candidates=6),
+                            lambda k: np.zeros((len(k), 4, 3), np.float32))
+
+
+def _fill(memory, steps):
+    grid = memory.replay.map_shape
+    for t in range(steps):
+        mask = np.array([True, True, False, False, False, False])
+        cand = np.zeros((6, 4), np.float32)
+        for buf in memory.buffers().values():
+            buf.add(0, np.zeros(grid), np.array([0, 0, 0]), cand, mask, 1, 1.0, t % 3 == 2)
+
+
+@pytest.mark.parametrize("stale", [False, True])
+def test_run_folder__loads_replay_files_only_when_all_match_the_checkpoint(tmp_path, stale):
+    from packbench.learned.config import PLACEMENT
+
+    cfg = TrainConfig(dataset="boxes")
+    run = RunFolder(tmp_path / "run", cfg, dataset=None)
+    saved = _memory()
+    _fill(saved, 5)
+    extra = {}
+    for kind, buf in saved.buffers().items():
+        buf.save(run.path / f"{kind}.npz")
+        extra[kind] = {"saved": True, "steps_added": buf.steps_added}
+    if stale:  # demo.npz written, the checkpoint from an earlier moment
+        extra["demo"]["steps_added"] = 4
+    fresh, lines = {PLACEMENT: _memory()}, []
+    run.load_memories(fresh, extra, lines.append)
+    loaded = fresh[PLACEMENT]
+    if stale:
+        assert len(loaded.replay) == 0 and len(loaded.demo) == 0 and "demo.npz is from another moment" in lines[0]
+    else:
+        assert loaded.replay.steps_added == 5 and loaded.demo.steps_added == 5 and not lines
