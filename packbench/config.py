@@ -366,11 +366,16 @@ class SimConfig(RangeChecked):
         cone_friction: Bullet's implicit friction cone (exact Coulomb limit) instead of its two
             clamped friction directions (a pyramid); the cone costs about 30% more per step.
         merge_parts: fuse an object's convex parts whose union is convex before building its
-            collision shape (the same solid with fewer hulls and contact points).
+            collision shape: the same solid with fewer hulls, contact points and internal edges
+            (BlockOut's unit cubes: about half the cost per step). Off by default because it
+            changes outcomes: objects slide over a fused face without catching on the seams
+            between cubes, which raised HM by about 0.6 points on BlockOut.
         release_clearance_m: gap between the object's bottom and the landing height at release.
         rescan_tol_m: after a placement the heightmap is re-cast only under objects that moved
             more than this (metres of hull-vertex displacement since their last scan) or
-            arrived or left; 0 re-casts under any change (equal to a full rescan).
+            arrived or left; 0 (the default) re-casts under any change, which equals a full
+            rescan. A tolerance saves rays, but an edge that moved less than it can sit on the
+            wrong side of a cell centre; 0.1 mm cost HM about 0.5 points on BlockOut.
         rescan_full_fraction: re-cast the whole map when more than this fraction of it is due.
         linear_speed_tol: an object is at rest below this speed (m/s) ...
         angular_speed_tol: ... and below this angular speed (rad/s).
@@ -394,9 +399,9 @@ class SimConfig(RangeChecked):
     contact_erp: float = bounded(0.2, 0.0, 1.0, lo_open=True)
     friction_anchor: bool = True
     cone_friction: bool = False
-    merge_parts: bool = True
+    merge_parts: bool = False
     release_clearance_m: float = bounded(0.002, 0.0)
-    rescan_tol_m: float = bounded(1e-4, 0.0)
+    rescan_tol_m: float = bounded(0.0, 0.0)
     rescan_full_fraction: float = bounded(0.5, 0.0, 1.0)
     linear_speed_tol: float = bounded(0.01, 0.0, lo_open=True)
     angular_speed_tol: float = bounded(0.2, 0.0, lo_open=True)

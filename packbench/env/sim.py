@@ -18,7 +18,7 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
   frame at the centre of mass (exact uniform-density inertia). The collision shape is the
   compound of the object's convex parts, written as one OBJ with an ``o`` group per hull
   (PyBullet takes no in-memory vertex lists for a compound) and cached per object name; parts
-  whose union is convex are fused first (``merge_parts``): the same solid, fewer contacts.
+  whose union is convex can be fused first (``merge_parts``): the same solid, fewer contacts.
 * **Settle rule** (:meth:`PackingSim.settle`): step ``check_every`` steps at a time; the scene
   is at rest once every checked body is below ``linear_speed_tol`` and ``angular_speed_tol`` on
   ``rest_checks`` consecutive checks, after at least ``min_sim_time_s``; ``max_sim_time_s`` caps
