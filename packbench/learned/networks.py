@@ -54,7 +54,35 @@ from packbench.learned.encoders import HeightmapCNN, PointNet, conv_stack, map_f
 from packbench.types import Container
 
 __all__ = ["NetConfig", "NoisyLinear", "PointNet", "HeightmapCNN", "CandidateQNet", "init_parameters",
-           "widen_state_dict"]
+           "normalise_net_config", "widen_state_dict"]
+
+
+def normalise_net_config(cfg, point_layers: tuple[int, int]) -> None:
+    """Normalise and check the fields a network config shares (a frozen dataclass, in place).
+
+    JSON / YAML round trips give lists and dicts: the container becomes a :class:`Container`
+    and the channel widths tuples, so equal configs compare equal. ``point_layers`` bounds the
+    number of PointNet widths (min, max).
+
+    Raises:
+        ValueError: naming the config class, for 3 CNN widths missing, a PointNet width count
+            outside ``point_layers``, ``v_max <= v_min`` or fewer than 2 atoms.
+    """
+    name = type(cfg).__name__
+    if isinstance(cfg.container, dict):
+        object.__setattr__(cfg, "container", Container(**cfg.container))
+    elif not isinstance(cfg.container, Container):
+        object.__setattr__(cfg, "container", Container.from_list(cfg.container))
+    object.__setattr__(cfg, "cnn_channels", tuple(int(c) for c in cfg.cnn_channels))
+    object.__setattr__(cfg, "point_channels", tuple(int(c) for c in cfg.point_channels))
+    lo, hi = point_layers
+    if len(cfg.cnn_channels) != 3 or not lo <= len(cfg.point_channels) <= hi:
+        want = f"{lo}" if lo == hi else f"at least {lo}"
+        raise ValueError(f"{name}: cnn_channels needs 3 widths and point_channels {want}, got "
+                         f"{cfg.cnn_channels} and {cfg.point_channels}")
+    if not cfg.v_max > cfg.v_min or cfg.atoms < 2:
+        raise ValueError(f"{name}: need v_max > v_min and atoms >= 2, got "
+                         f"[{cfg.v_min}, {cfg.v_max}] with {cfg.atoms} atoms")
 
 
 @dataclass(frozen=True)
@@ -105,20 +133,8 @@ class NetConfig:
     seed: int = 0
 
     def __post_init__(self):
-        # JSON / YAML round trips give lists and lists of floats; normalise so that equal
-        # configs compare equal and the container is a Container.
-        if isinstance(self.container, dict):
-            object.__setattr__(self, "container", Container(**self.container))
-        elif not isinstance(self.container, Container):
-            object.__setattr__(self, "container", Container.from_list(self.container))
-        object.__setattr__(self, "cnn_channels", tuple(int(c) for c in self.cnn_channels))
-        object.__setattr__(self, "point_channels", tuple(int(c) for c in self.point_channels))
-        if len(self.cnn_channels) != 3 or len(self.point_channels) != 2:
-            raise ValueError(f"NetConfig: cnn_channels needs 3 widths and point_channels 2, got "
-                             f"{self.cnn_channels} and {self.point_channels}")
-        if not self.v_max > self.v_min or self.atoms < 2:
-            raise ValueError(f"NetConfig: need v_max > v_min and atoms >= 2, got "
-                             f"[{self.v_min}, {self.v_max}] with {self.atoms} atoms")
+        normalise_net_config(self, point_layers=(2, 2))
+
 
     @classmethod
     def from_dict(cls, data: dict) -> "NetConfig":

@@ -44,7 +44,7 @@ from torch.nn import functional as F
 
 from packbench.baselines.base import OrderPolicy
 from packbench.learned.encoders import HeightmapCNN, PointNet, mlp
-from packbench.learned.networks import NoisyLinear, init_parameters
+from packbench.learned.networks import NoisyLinear, init_parameters, normalise_net_config
 from packbench.types import Container, Observation
 
 __all__ = ["OrderNetConfig", "GraphAttention", "OrderQNet", "LearnedOrder", "order_inputs", "order_weights_path",
@@ -97,19 +97,7 @@ class OrderNetConfig:
     seed: int = 0
 
     def __post_init__(self):
-        # JSON round trips give lists and dicts; normalise so equal configs compare equal.
-        if isinstance(self.container, dict):
-            object.__setattr__(self, "container", Container(**self.container))
-        elif not isinstance(self.container, Container):
-            object.__setattr__(self, "container", Container.from_list(self.container))
-        object.__setattr__(self, "cnn_channels", tuple(int(c) for c in self.cnn_channels))
-        object.__setattr__(self, "point_channels", tuple(int(c) for c in self.point_channels))
-        if len(self.cnn_channels) != 3 or len(self.point_channels) < 1:
-            raise ValueError(f"OrderNetConfig: cnn_channels needs 3 widths and point_channels at least 1, got "
-                             f"{self.cnn_channels} and {self.point_channels}")
-        if not self.v_max > self.v_min or self.atoms < 2:
-            raise ValueError(f"OrderNetConfig: need v_max > v_min and atoms >= 2, got "
-                             f"[{self.v_min}, {self.v_max}] with {self.atoms} atoms")
+        normalise_net_config(self, point_layers=(1, 1 << 30))
         if self.heads < 1 or self.node_dim % self.heads or self.gat_layers < 1 or self.buffer_size < 1:
             raise ValueError(f"OrderNetConfig: need heads dividing node_dim, gat_layers >= 1 and buffer_size >= 1, "
                              f"got heads {self.heads}, node_dim {self.node_dim}, gat_layers {self.gat_layers}, "
