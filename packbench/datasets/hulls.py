@@ -76,6 +76,49 @@ def cap_vertices(points: np.ndarray, k: int) -> np.ndarray:
     return centre + (sub - centre) * (hull.volume / convex_hull_of(sub).volume) ** (1.0 / 3.0)
 
 
+def merge_convex_parts(parts: list[Part], rtol: float = 1e-9) -> list[Part]:
+    """Fuse convex parts whose union is itself convex, leaving the solid unchanged.
+
+    Two parts are fused when a face plane of one has every vertex of the other on its outer
+    side (their interiors are disjoint) and the convex hull of both has the volume of the two
+    together (relative error ``rtol``): the hull then *is* their union. Repeated until no pair
+    fuses. BlockOut's polycubes are unions of unit cubes: an I3 becomes one box, an L4 two.
+    Unlike :func:`merge_to_cap`, nothing is added to the solid.
+
+    Args:
+        parts: ``[(vertices (n, 3) metres, faces (m, 3)), ...]``.
+        rtol: relative volume tolerance of the convexity test.
+
+    Returns:
+        Parts in the same frame: the fused ones as outward-oriented hull meshes, the others as
+        given (in their original order, fused ones last).
+    """
+    items = [(np.asarray(v, dtype=np.float64), np.asarray(f), None) for v, f in parts]
+    items = [(v, f, convex_hull_of(v)) for v, f, _ in items]
+
+    def separated(a, b, eps: float) -> bool:  # some face plane of a has all of b outside
+        return bool(np.any(np.all(a.equations[:, :3] @ b.points.T + a.equations[:, 3:] >= -eps, axis=1)))
+
+    def fusable(i: int, j: int) -> bool:
+        (vi, _, hi), (vj, _, hj) = items[i], items[j]
+        if hi is None or hj is None:
+            return False
+        eps = 1e-9 * float(np.ptp(np.vstack([vi, vj]), axis=0).max())
+        lo, up = np.maximum(vi.min(0), vj.min(0)), np.minimum(vi.max(0), vj.max(0))
+        if np.any(lo > up + eps) or not (separated(hi, hj, eps) or separated(hj, hi, eps)):
+            return False
+        both = convex_hull_of(np.vstack([vi, vj]))
+        return both is not None and abs(both.volume - hi.volume - hj.volume) <= rtol * both.volume
+
+    pair = next(((i, j) for i in range(len(items)) for j in range(i + 1, len(items)) if fusable(i, j)), None)
+    while pair is not None:
+        i, j = pair
+        v, f = hull_mesh(np.vstack([items[i][0], items[j][0]]))
+        items = [it for k, it in enumerate(items) if k not in (i, j)] + [(v, f, convex_hull_of(v))]
+        pair = next(((i, j) for i in range(len(items)) for j in range(i + 1, len(items)) if fusable(i, j)), None)
+    return [(v, f) for v, f, _ in items]
+
+
 def merge_to_cap(clouds: list[np.ndarray], max_hulls: int) -> list[np.ndarray]:
     """Greedily merge hulls (vertex clouds, metres) until at most ``max_hulls`` remain.
 

@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["import_pybullet", "quiet_fds", "mass_properties", "merge_convex_parts", "CollisionShape", "build_shape",
+__all__ = ["import_pybullet", "quiet_fds", "mass_properties", "CollisionShape", "build_shape",
            "matrix_from_quat", "quat_from_matrix", "colour"]
 
 Part = tuple[np.ndarray, np.ndarray]
@@ -97,67 +97,6 @@ def mass_properties(parts: Sequence[Part]) -> tuple[float, np.ndarray, np.ndarra
     return volume, first / volume if volume > 0 else first, inertia
 
 
-def merge_convex_parts(parts: Sequence[Part], rtol: float = 1e-9) -> list[Part]:
-    """Fuse convex parts whose union is itself convex, leaving the solid unchanged.
-
-    Two parts are fused when a face plane of one has every vertex of the other on its outer
-    side (their interiors are disjoint) and the convex hull of both has the volume of the two
-    together (relative error ``rtol``): the hull then *is* their union. Repeated until no pair
-    fuses. BlockOut's polycubes are unions of unit cubes: an I3 becomes one box, an L4 two,
-    which halves the contact points Bullet solves per step in a packed bin.
-
-    Args:
-        parts: ``[(vertices (n, 3) metres, faces (m, 3)), ...]``.
-        rtol: relative volume tolerance of the convexity test.
-
-    Returns:
-        Parts in the same frame: the fused ones as hull vertices and triangles, the others as
-        given (in their original order, fused ones last).
-    """
-    from scipy.spatial import ConvexHull, QhullError
-
-    def hull(v):
-        try:
-            return ConvexHull(v)
-        except (QhullError, ValueError):
-            return None
-
-    items = []  # (vertices, faces, hull or None)
-    for v, f in parts:
-        v = np.asarray(v, dtype=np.float64)
-        items.append((v, np.asarray(f), hull(v)))
-
-    def separated(a, b, eps) -> bool:  # some face plane of a has all of b outside
-        return bool(np.any(np.all(a.equations[:, :3] @ b.points.T + a.equations[:, 3:] >= -eps, axis=1)))
-
-    merged = True
-    while merged and len(items) > 1:
-        merged = False
-        for i in range(len(items)):
-            vi, _, hi = items[i]
-            if hi is None:
-                continue
-            for j in range(i + 1, len(items)):
-                vj, _, hj = items[j]
-                if hj is None:
-                    continue
-                eps = 1e-9 * float(np.ptp(np.vstack([vi, vj]), axis=0).max())
-                lo, up = np.maximum(vi.min(0), vj.min(0)), np.minimum(vi.max(0), vj.max(0))
-                if np.any(lo > up + eps) or not (separated(hi, hj, eps) or separated(hj, hi, eps)):
-                    continue
-                both = hull(np.vstack([vi, vj]))
-                if both is None or abs(both.volume - hi.volume - hj.volume) > rtol * both.volume:
-                    continue
-                pts = both.points[both.vertices]
-                fused = hull(pts)
-                items = [it for k, it in enumerate(items) if k not in (i, j)] + [(pts, fused.simplices, fused)]
-                merged = True
-                break
-            if merged:
-                break
-    return [(v, f) for v, f, _ in items]
-
-
 @dataclass(frozen=True, eq=False)
 class CollisionShape:
     """A Bullet collision shape and the mass properties of its body frame (see :func:`build_shape`).
@@ -197,8 +136,10 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
         path: where to write the rotated parts; must be unique per shape, as PyBullet caches
             meshes by file name.
         name: object id, for error messages.
-        merge_parts: fuse parts whose union is convex first (:func:`merge_convex_parts`).
+        merge_parts: fuse parts whose union is convex first
+            (:func:`packbench.datasets.hulls.merge_convex_parts`).
     """
+    from packbench.datasets.hulls import merge_convex_parts
     from packbench.datasets.meshio import read_parts_obj, write_parts_obj
 
     where = f"PackingSim.add_object({name!r})"

@@ -273,7 +273,7 @@ def test_sim__prepared_object_flush_against_a_wall_explodes_only_with_its_detach
 
 
 def test_merge_convex_parts__polycubes_fuse_to_their_boxes():
-    from packbench.env._bullet import merge_convex_parts
+    from packbench.datasets.hulls import merge_convex_parts
 
     def cubes(cells):
         return [box((CUBE,) * 3, (CUBE * i, CUBE * j, 0.0)) for i, j in cells]
@@ -290,7 +290,7 @@ def test_merge_convex_parts__polycubes_fuse_to_their_boxes():
 
 
 def test_merge_convex_parts__keeps_non_convex_overlapping_and_edge_touching_parts_apart():
-    from packbench.env._bullet import merge_convex_parts
+    from packbench.datasets.hulls import merge_convex_parts
 
     ell = [box((0.12, 0.06, 0.06), (0.06, 0.03, 0.03)), box((0.06, 0.06, 0.06), (0.03, 0.09, 0.03))]
     overlapping = [box((0.06,) * 3), box((0.06,) * 3, (0.03, 0.0, 0.0))]  # hull 0.09 wide < 2 cubes
