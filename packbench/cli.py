@@ -63,7 +63,8 @@ def prepare(name, sources, out, workers, limit, strict, sets, timeout, no_cache,
     try:
         report = prepare_dataset(
             shapes, out, cfg, name=recipe.name, sources=source_desc, env_hints=recipe.env_hints,
-            workers=workers, timeout_s=timeout, strict=strict, progress=not no_progress and not as_json,
+            sequence_generator=recipe.sequence_generator, workers=workers, timeout_s=timeout, strict=strict,
+            progress=not no_progress and not as_json,
             use_cache=not no_cache,
         )
     except PrepareError as exc:
@@ -111,8 +112,8 @@ def datasets_info(name_or_path, as_json):
         click.echo(json.dumps(s))
         return
     for key in ("name", "path", "schema_version", "packbench_version", "created", "container_m", "config_hash",
-                "content_hash", "env_hints", "software", "n_shapes", "n_raw_poses", "n_verified_poses", "n_poses",
-                "n_rejected", "categories"):
+                "content_hash", "env_hints", "sequence_generator", "software", "n_shapes", "n_raw_poses",
+                "n_verified_poses", "n_poses", "n_rejected", "categories"):
         click.echo(f"{key:18s} {s[key]}")
     click.echo(f"{'sources':18s} " + "; ".join(json.dumps(x) for x in s["sources"]))
     click.echo("")
@@ -168,7 +169,8 @@ def datasets_list():
               help="Number of sequences (-n as in eval).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Master seed.")
 @click.option("--split", type=click.Choice(["test", "train", "validation"]), default="test", show_default=True)
-@click.option("--generator", default=None, help="uniform or category (default: category for datasets with categories).")
+@click.option("--generator", default=None,
+              help="uniform or category (default: the dataset's, recorded by its recipe: category for Kitchen).")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="JSON-lines file.")
 def sequences(name_or_path, n, seed, split, generator, out):
     """Generate N online sequences of a prepared dataset and write them with their SHA-256."""

@@ -48,6 +48,9 @@ class Recipe:
             warnings (default: stderr).
         overrides: prepare-config deviations (from ``recipes/<name>.yaml``).
         env_hints: environment hints stored in the manifest (``dtheta`` in radians).
+        sequence_generator: the default sequence generator of the built dataset (``uniform`` or
+            ``category``; the YAML's ``sequences.generator``), recorded in the manifest's
+            ``sequences`` section and read by :func:`packbench.env.factory.make_generator`.
     """
 
     name: str
@@ -56,6 +59,7 @@ class Recipe:
     shapes: Callable[..., tuple[Iterable[Any], list[dict]]]
     overrides: dict = field(default_factory=dict)
     env_hints: dict = field(default_factory=dict)
+    sequence_generator: str = "uniform"
 
     @property
     def id(self) -> str:
@@ -96,6 +100,23 @@ def _hints(data: dict, default: dict, name: str) -> dict:
         except ValueError as exc:
             raise ValueError(f"{recipes_dir() / f'{name}.yaml'}: env.dtheta: {exc}") from None
     return hints
+
+
+#: sequence generators a recipe may name (docs/method/protocol.md)
+SEQUENCE_GENERATORS = ("uniform", "category")
+
+
+def _sequence_generator(data: dict, name: str) -> str:
+    """The recipe's ``sequences.generator`` (default ``uniform``).
+
+    Raises:
+        ValueError: naming ``recipes/<name>.yaml``, for a generator other than :data:`SEQUENCE_GENERATORS`.
+    """
+    gen = (data.get("sequences") or {}).get("generator", "uniform")
+    if gen not in SEQUENCE_GENERATORS:
+        raise ValueError(f"{recipes_dir() / f'{name}.yaml'}: sequences.generator: {gen!r} is not one of "
+                         f"{', '.join(SEQUENCE_GENERATORS)}")
+    return gen
 
 
 def parse_angle(value: Any) -> float:
@@ -161,7 +182,8 @@ def blockout_recipe() -> Recipe:
     """
     data = _yaml("blockout")
     return Recipe("blockout", 2, "8 BlockOut polycubes, 0.059 m cells, 23 axis-aligned poses (docs/method/datasets.md)",
-                  _blockout_shapes, data, _hints(data, {"dtheta": math.pi / 2}, "blockout"))
+                  _blockout_shapes, data, _hints(data, {"dtheta": math.pi / 2}, "blockout"),
+                  _sequence_generator(data, "blockout"))
 
 
 # --------------------------------------------------------------------------- general
@@ -336,7 +358,8 @@ def general_recipe() -> Recipe:
     """General: the user's real scans (``--source``), else pybullet_data's random_urdfs."""
     data = _yaml("general")
     return Recipe("general", 1, "daily-life objects: --source folders, default pybullet_data random_urdfs",
-                  _general_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "general"))
+                  _general_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "general"),
+                  _sequence_generator(data, "general"))
 
 
 # --------------------------------------------------------------------------- kitchen
@@ -380,7 +403,8 @@ def kitchen_recipe() -> Recipe:
     """Kitchen: bowls, boards and fruit, categorised for the category emitter."""
     data = _yaml("kitchen")
     return Recipe("kitchen", 1, "bowls, flat boards and small fruit-like objects (3 categories)",
-                  _kitchen_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "kitchen"))
+                  _kitchen_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "kitchen"),
+                  _sequence_generator(data, "kitchen"))
 
 
 # --------------------------------------------------------------------------- abc
@@ -399,7 +423,8 @@ def abc_recipe() -> Recipe:
     """ABC: the user's CAD parts (``--source``), else procedural mechanical parts."""
     data = _yaml("abc")
     return Recipe("abc", 1, "mechanical CAD parts: --source folders, default procedural CSG parts",
-                  _abc_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "abc"))
+                  _abc_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "abc"),
+                  _sequence_generator(data, "abc"))
 
 
 def get_recipe(name: str) -> Recipe:

@@ -275,6 +275,7 @@ def prepare_dataset(
     name: str = "",
     sources: list[dict] | None = None,
     env_hints: dict | None = None,
+    sequence_generator: str = "uniform",
     workers: int = 1,
     timeout_s: float = 600.0,
     strict: bool = False,
@@ -292,6 +293,8 @@ def prepare_dataset(
         name: dataset name recorded in the manifest.
         sources: descriptions of the sources the shapes came from.
         env_hints: recipe hints for the environment (e.g. ``{"dtheta": 1.5708}``).
+        sequence_generator: the recipe's default sequence generator (``uniform`` or ``category``),
+            recorded as ``manifest["sequences"]["generator"]``.
         workers: supervised worker processes (0 = in this process, no isolation).
         timeout_s: per-object time limit, seconds (needs ``workers >= 1``).
         strict: raise :class:`PrepareError` if any input was rejected.
@@ -308,8 +311,9 @@ def prepare_dataset(
     """
     out = Path(out_dir).expanduser().resolve()
     with _folder_lock(out):
-        return _prepare_locked(shapes, out, cfg, name=name, sources=sources, env_hints=env_hints, workers=workers,
-                               timeout_s=timeout_s, strict=strict, progress=progress, use_cache=use_cache, log=log)
+        return _prepare_locked(shapes, out, cfg, name=name, sources=sources, env_hints=env_hints,
+                               sequence_generator=sequence_generator, workers=workers, timeout_s=timeout_s,
+                               strict=strict, progress=progress, use_cache=use_cache, log=log)
 
 
 @contextmanager
@@ -355,8 +359,8 @@ def _read_json(path: Path) -> dict | None:
 
 
 def _prepare_locked(shapes: Iterable[Any], out: Path, cfg: PrepareConfig, *, name: str, sources: list[dict] | None,
-                    env_hints: dict | None, workers: int, timeout_s: float, strict: bool, progress: bool,
-                    use_cache: bool, log: Callable[[str], None] | None) -> PrepareReport:
+                    env_hints: dict | None, sequence_generator: str, workers: int, timeout_s: float, strict: bool,
+                    progress: bool, use_cache: bool, log: Callable[[str], None] | None) -> PrepareReport:
     from packbench._workers import TaskFailure, run_tasks
     from packbench.paths import cache_root
 
@@ -438,7 +442,8 @@ def _prepare_locked(shapes: Iterable[Any], out: Path, cfg: PrepareConfig, *, nam
     report.n_verified_poses = sum(e["n_verified_poses"] for e in entries)
     report.n_poses = sum(len(e["poses"]) for e in entries)
     report.rejected = rej
-    _write_manifest(out, name, cfg_d, chash, sources or [], env_hints or {}, entries, rej, report)
+    _write_manifest(out, name, cfg_d, chash, sources or [], env_hints or {}, sequence_generator, entries, rej,
+                    report)
     atomic_write_json(out / "timings.json", {n: records[n].get("times", {}) for n in order if n in records})
     report.seconds = time.perf_counter() - t0
     if not entries:
@@ -509,7 +514,7 @@ def _software_versions() -> dict:
 
 
 def _write_manifest(out: Path, name: str, cfg_d: dict, chash: str, sources: list, env_hints: dict,
-                    entries: list, rejected: list, report: PrepareReport) -> None:
+                    sequence_generator: str, entries: list, rejected: list, report: PrepareReport) -> None:
     """Write ``manifest.json`` with its ``content_hash`` (entries must carry ``files_sha256``)."""
     from packbench.datasets.store import SCHEMA_VERSION, manifest_content_hash
 
@@ -526,6 +531,7 @@ def _write_manifest(out: Path, name: str, cfg_d: dict, chash: str, sources: list
         "content_hash": "",  # set below, from the rest
         "sources": sources,
         "env_hints": env_hints,
+        "sequences": {"generator": sequence_generator},
         "software": _software_versions(),
         "stats": {"n_shapes": report.n_shapes, "n_raw_poses": report.n_raw_poses,
                   "n_verified_poses": report.n_verified_poses, "n_poses": report.n_poses,

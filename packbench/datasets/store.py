@@ -20,7 +20,8 @@ Per-object entry (``manifest["objects"][k]``)::
              settle_time_s, stable}}]
 
 Integrity: ``manifest["content_hash"]`` (see :func:`manifest_content_hash`) covers everything
-episodes depend on: the container, the environment hints and every object's name, category,
+episodes depend on: the container, the environment hints, a non-uniform default sequence
+generator and every object's name, category,
 volume, kept poses and file paths with their digests. :func:`load_dataset` recomputes it and
 every file digest, and refuses a dataset whose manifest entries or files changed after
 ``packbench prepare`` (an accidental edit, a truncated copy), naming the file. This guards
@@ -101,7 +102,8 @@ def file_digests(root: Path, entry: dict) -> dict[str, str]:
 def manifest_content_hash(manifest: dict) -> str:
     """SHA-256 (16 hex) of what sequences and episodes depend on.
 
-    Covers the container, the environment hints, and per object (in manifest order) its name,
+    Covers the container, the environment hints, the ``sequences`` section when its generator is
+    not ``uniform`` (Kitchen's ``category``), and per object (in manifest order) its name,
     category, ``volume_m3``, kept poses (transform, probability) and its files' relative paths
     with their digests (``files_sha256``). Values are hashed exactly as stored in the JSON
     manifest, so the hash recomputed at load equals the one written at prepare time unless an
@@ -117,6 +119,12 @@ def manifest_content_hash(manifest: dict) -> str:
              [[p["transform"], p["probability"]] for p in o["poses"]],
              [[o[r], o["files_sha256"][r]] for r in FILE_ROLES]] for o in manifest["objects"]]
     body = {"container_m": manifest["container_m"], "env_hints": manifest.get("env_hints") or {}, "objects": rows}
+    # The default sequence generator decides which sequences a build yields, so it is hashed, but
+    # only when it is not the uniform default: builds whose recipe keeps uniform hash as they did
+    # before manifests recorded a generator.
+    seq = manifest.get("sequences") or {}
+    if seq.get("generator", "uniform") != "uniform":
+        body["sequences"] = seq
     return hashlib.sha256(canonical_json(body).encode()).hexdigest()[:16]
 
 
@@ -253,6 +261,23 @@ class PreparedDataset:
         """Recipe hints for the environment (e.g. ``{"dtheta": pi/2}`` for BlockOut)."""
         return dict(self.manifest.get("env_hints") or {})
 
+    @property
+    def sequence_generator(self) -> str:
+        """The default sequence generator, ``uniform`` or ``category`` (docs/method/protocol.md).
+
+        Recorded by the recipe in ``manifest["sequences"]["generator"]``. Manifests written
+        before that field existed keep the rule they were built under: ``category`` when every
+        object has a category (their Kitchen builds), ``uniform`` otherwise.
+        """
+        seq = self.manifest.get("sequences")
+        if seq is None:  # legacy manifest (no "sequences" section): the old rule
+            return "category" if self.objects and all(o.category for o in self.objects) else "uniform"
+        gen = seq.get("generator", "uniform")
+        if gen not in ("uniform", "category"):
+            raise DatasetError(f"{self.root / 'manifest.json'}: sequences.generator: {gen!r} is not uniform or "
+                               f"category")
+        return gen
+
     @cached_property
     def _index(self) -> dict[str, int]:
         return {o.name: i for i, o in enumerate(self.objects)}
@@ -308,6 +333,7 @@ class PreparedDataset:
             "config_hash": self.config_hash,
             "content_hash": self.content_hash,
             "env_hints": self.env_hints,
+            "sequence_generator": self.sequence_generator,
             "software": self.software,
             "sources": self.manifest.get("sources", []),
             "n_shapes": len(self.objects),

@@ -40,11 +40,18 @@ def make_core(dataset: str | PreparedDataset, env_overrides: dict | None = None)
 def make_generator(dataset: PreparedDataset, name: str | None = None, **kwargs) -> tuple[SequenceGenerator, str]:
     """The dataset's sequence generator and its id, ``(generator, id)``.
 
-    ``uniform`` or ``category`` (default: category when every object has a category, as Kitchen
-    does; uniform otherwise).
+    Args:
+        dataset: the prepared dataset.
+        name: ``uniform`` or ``category`` (optionally ``-v0``); None: the dataset's own,
+            :attr:`~packbench.datasets.store.PreparedDataset.sequence_generator` (its recipe's
+            ``sequences.generator``: category for Kitchen, uniform for the others).
+        **kwargs: passed to the generator (e.g. ``margin``).
+
+    Raises:
+        ValueError: an unknown generator name.
     """
     if name is None:
-        name = "category" if dataset.objects and all(o.category for o in dataset.objects) else "uniform"
+        name = dataset.sequence_generator
     common = dict(container=dataset.container, dataset=dataset.name, **kwargs)
     if name in ("uniform", "uniform-v0"):
         return UniformGenerator(dataset.objects, **common), "uniform-v0"
