@@ -240,6 +240,8 @@ class Candidates:
         rot_index: (N,) int16 index into the rotation grid (-1 for padding).
         cell: (N, 2) int16 heightmap cell of the FLB corner (-1 for padding).
         n_valid: number of real rows (they come first, sorted by ``lz``).
+        n_generated: number of valid candidates before truncation to ``n_candidates``
+            (``>= n_valid``; -1 where unknown).
     """
 
     actions: np.ndarray
@@ -247,6 +249,7 @@ class Candidates:
     rot_index: np.ndarray
     cell: np.ndarray
     n_valid: int
+    n_generated: int = -1
 
 
 @dataclass(frozen=True, eq=False)
@@ -341,6 +344,9 @@ class EpisodeResult:
         fallout: the environment's rule for an object that leaves the bin (``"end"`` or
             ``"discard"``).
         n_discarded: objects removed from the bin under ``fallout="discard"`` (not counted).
+        candidate_counts: per decision the method made, ``(kept, generated)``: valid candidates
+            offered after truncation to ``n_candidates`` and before it, summed over the buffered
+            objects (empty in records written before counts were kept).
     """
 
     method: str
@@ -355,6 +361,7 @@ class EpisodeResult:
     seed: int = -1
     fallout: str = "end"
     n_discarded: int = 0
+    candidate_counts: tuple[tuple[int, int], ...] = ()
 
     def to_json(self) -> dict:
         """The episode-file record (plain JSON data; placements as ``[object, pose, θ, x, y, z]``)."""
@@ -364,6 +371,7 @@ class EpisodeResult:
             "decision_times": [float(t) for t in self.decision_times], "termination": self.termination,
             "sim_mode": self.sim_mode, "seed": int(self.seed), "fallout": self.fallout,
             "n_discarded": int(self.n_discarded),
+            "candidate_counts": [[int(k), int(g)] for k, g in self.candidate_counts],
             "placements": [[p.object, p.pose, p.theta, p.x, p.y, p.z] for p in self.placements],
         }
 
@@ -373,4 +381,5 @@ class EpisodeResult:
         return cls(str(d["method"]), int(d["sequence_id"]), float(d["utility"]), int(d["n_packed"]),
                    float(d["product_utility"]), tuple(float(t) for t in d["decision_times"]), str(d["termination"]),
                    tuple(Placement(*p) for p in d.get("placements", [])), str(d.get("sim_mode", "full")),
-                   int(d.get("seed", -1)), str(d.get("fallout", "end")), int(d.get("n_discarded", 0)))
+                   int(d.get("seed", -1)), str(d.get("fallout", "end")), int(d.get("n_discarded", 0)),
+                   tuple((int(k), int(g)) for k, g in d.get("candidate_counts", [])))

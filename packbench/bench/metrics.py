@@ -45,7 +45,16 @@ EPISODE_COLUMNS: dict[str, str] = {
     "sim_mode": "object",
     "fallout": "object",
     "n_discarded": "int64",
+    "n_counted": "int64",
+    "candidates_mean": "float64",
+    "candidates_max": "int64",
+    "candidates_generated_mean": "float64",
+    "candidates_generated_max": "int64",
 }
+
+#: Episode columns that tables written before they existed lack (:func:`summarize` does without).
+_OPTIONAL = ("seed", "sim_mode", "fallout", "n_discarded", "n_counted", "candidates_mean", "candidates_max",
+             "candidates_generated_mean", "candidates_generated_max")
 
 #: Columns of the table returned by :func:`summarize`, in order.
 SUMMARY_COLUMNS: tuple[str, ...] = (
@@ -55,6 +64,10 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "utility_var_1e3",
     "n_packed_mean",
     "decision_time_s",
+    "candidates_mean",
+    "candidates_max",
+    "candidates_generated_mean",
+    "candidates_generated_max",
     "product_utility_mean",
     "utility_std",
     "utility_ci95",
@@ -90,10 +103,15 @@ def episodes_to_frame(results: Iterable[EpisodeResult]) -> pd.DataFrame:
         order. ``decision_time_mean_s`` is the mean of ``decision_times`` in seconds (NaN for
         an episode without decisions) and ``n_decisions`` their count, so that
         ``decision_time_mean_s * n_decisions`` recovers the episode's total decision seconds.
+        ``n_counted`` is the number of decisions with candidate counts, ``candidates_mean`` /
+        ``_max`` the valid candidates offered per decision after truncation and
+        ``candidates_generated_mean`` / ``_max`` before it (NaN / -1 without counts).
     """
     rows = []
     for r in results:
         times = np.asarray(r.decision_times, dtype=np.float64)
+        counts = np.asarray(r.candidate_counts, dtype=np.int64).reshape(-1, 2)
+        has = bool(len(counts))
         rows.append(
             {
                 "method": str(r.method),
@@ -108,6 +126,11 @@ def episodes_to_frame(results: Iterable[EpisodeResult]) -> pd.DataFrame:
                 "sim_mode": str(r.sim_mode),
                 "fallout": str(r.fallout),
                 "n_discarded": int(r.n_discarded),
+                "n_counted": len(counts),
+                "candidates_mean": float(counts[:, 0].mean()) if has else float("nan"),
+                "candidates_max": int(counts[:, 0].max()) if has else -1,
+                "candidates_generated_mean": float(counts[:, 1].mean()) if has else float("nan"),
+                "candidates_generated_max": int(counts[:, 1].max()) if has else -1,
             }
         )
     frame = pd.DataFrame(rows, columns=list(EPISODE_COLUMNS))
@@ -118,7 +141,7 @@ def _validate(df: pd.DataFrame) -> None:
     """Raise :class:`MetricsError` unless ``df`` is a non-empty, well-formed episode table."""
     if not isinstance(df, pd.DataFrame):
         raise MetricsError(f"episode table: expected a pandas DataFrame, got {type(df).__name__}")
-    needed = [c for c in EPISODE_COLUMNS if c not in ("seed", "sim_mode", "fallout", "n_discarded")]
+    needed = [c for c in EPISODE_COLUMNS if c not in _OPTIONAL]
     missing = [c for c in needed if c not in df.columns]
     if missing:
         raise MetricsError(
@@ -215,6 +238,7 @@ def _method_row(method: str, g: pd.DataFrame) -> dict:
     total_s = float(np.where(n_dec > 0, t_mean * n_dec, 0.0).sum())
     total_n = int(n_dec.sum())
     modes = sorted(set(g["sim_mode"].astype(str))) if "sim_mode" in g else []
+    cand = _candidate_stats(g)
     return {
         "method": method,
         "utility_mean": mean,
@@ -222,6 +246,7 @@ def _method_row(method: str, g: pd.DataFrame) -> dict:
         "utility_var_1e3": float(np.mean((u - mean) ** 2)) * 1e3,
         "n_packed_mean": float(g["n_packed"].to_numpy(dtype=np.float64).mean()),
         "decision_time_s": total_s / total_n if total_n else float("nan"),
+        **cand,
         "product_utility_mean": float(g["product_utility"].to_numpy(dtype=np.float64).mean()),
         "utility_std": std,
         "utility_ci95": ci,
@@ -233,6 +258,23 @@ def _method_row(method: str, g: pd.DataFrame) -> dict:
         "terminations": _terminations(g["termination"]),
         "sim_mode": "+".join(modes),
     }
+
+
+def _candidate_stats(g: pd.DataFrame) -> dict:
+    """Candidates per decision pooled over one method's episodes (NaN where none were counted)."""
+    keys = ("candidates_mean", "candidates_max", "candidates_generated_mean", "candidates_generated_max")
+    out = dict.fromkeys(keys, float("nan"))
+    if "n_counted" not in g or not all(k in g for k in keys):
+        return out  # an episode table written before counts were kept
+    n = g["n_counted"].to_numpy(dtype=np.int64)
+    if n.sum() == 0:
+        return out
+    on = n > 0
+    for kind in ("candidates", "candidates_generated"):
+        # Per-decision mean: episodes weigh by their decision count, as for the decision time.
+        out[f"{kind}_mean"] = float((g[f"{kind}_mean"].to_numpy(dtype=np.float64)[on] * n[on]).sum() / n.sum())
+        out[f"{kind}_max"] = float(g[f"{kind}_max"].to_numpy(dtype=np.float64)[on].max())
+    return out
 
 
 def summarize(df: pd.DataFrame, *, same_sequences: bool = True, failed: dict[str, int] | None = None) -> pd.DataFrame:
@@ -257,6 +299,10 @@ def summarize(df: pd.DataFrame, *, same_sequences: bool = True, failed: dict[str
         * ``n_packed_mean``: mean number of packed objects per episode;
         * ``decision_time_s``: seconds per decision = total decision seconds / total decisions
           over the method's episodes (one decision per object offered), NaN without decisions;
+        * ``candidates_mean`` / ``candidates_max``: valid candidates offered per decision after
+          truncation to ``n_candidates`` (mean over all decisions, max), and
+          ``candidates_generated_mean`` / ``_max`` the same before truncation, summed over the
+          buffered objects; NaN for episode tables without counts;
         * ``product_utility_mean``: mean product utility (fraction);
         * ``utility_std``: sample standard deviation (n − 1) of the utility;
         * ``utility_ci95``: half-width 1.96·s/√n of the normal-approximation 95% confidence

@@ -67,6 +67,8 @@ _COLUMNS: tuple[_Col, ...] = (
     _Col("utility_var_1e3", "var(1e-3)", "Var (×10⁻³)", r"Var.\ ($\times 10^{-3}$)", _var),
     _Col("n_packed_mean", "num", "Num", "Num.", _num),
     _Col("decision_time_s", "time/obj(s)", "Time/object (s)", r"Time (s)", _sig3),
+    _Col("candidates_mean", "cand", "Candidates (mean)", None, _num),
+    _Col("candidates_generated_max", "cand-max", "Candidates before truncation (max)", None, _int),
     _Col("product_utility_mean", "prod%", "Product utility (%)", r"Prod.\ uti.\ (\%)", _pct),
     _Col("n_episodes", "n", "n", r"$n$", _int),
     _Col("n_failed", "failed", "Failed", None, _int),
@@ -231,6 +233,9 @@ def read_summary(path: str | Path) -> pd.DataFrame:
         raise MetricsError(f"{path}: cannot read summary table: {exc}") from exc
     if "n_failed" not in df.columns:  # tables written before failures were counted had none
         df.insert(list(SUMMARY_COLUMNS).index("n_failed"), "n_failed", 0)
+    for c in ("candidates_mean", "candidates_max", "candidates_generated_mean", "candidates_generated_max"):
+        if c not in df.columns:  # tables written before candidate counts were kept: unknown
+            df.insert(list(SUMMARY_COLUMNS).index(c), c, float("nan"))
     return df
 
 

@@ -274,7 +274,8 @@ def _pack(rows: np.ndarray, rot: np.ndarray, cell: np.ndarray, n_rows: int | Non
     rot_index[:k] = rot[:k]
     cells = np.full((n, 2), -1, dtype=np.int16)
     cells[:k] = cell[:k]
-    return Candidates(actions=actions, mask=mask, rot_index=rot_index, cell=cells, n_valid=int(k))
+    return Candidates(actions=actions, mask=mask, rot_index=rot_index, cell=cells, n_valid=int(k),
+                      n_generated=len(rows))
 
 
 def _rows(keys: np.ndarray, L: np.ndarray, XS: np.ndarray, YS: np.ndarray, thetas: np.ndarray, dh: float):

@@ -328,7 +328,7 @@ class PackingCore:
 
 def _empty_candidates(n: int) -> Candidates:
     return Candidates(np.zeros((n, 4), np.float32), np.zeros(n, bool), np.full(n, -1, np.int16),
-                      np.full((n, 2), -1, np.int16), 0)
+                      np.full((n, 2), -1, np.int16), 0, 0)
 
 
 def _save_maps(path, maps: list) -> None:

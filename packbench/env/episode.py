@@ -26,6 +26,7 @@ def run_episode(core, method, method_id: str, sequence: ItemSequence, seed: int,
     core.reset(sequence, seed=seed)
     method.reset(seed)
     times: list[float] = []
+    counts: list[tuple[int, int]] = []
     t_start = time.perf_counter()
     reason = core.state.reason
     while not core.state.done:
@@ -39,6 +40,7 @@ def run_episode(core, method, method_id: str, sequence: ItemSequence, seed: int,
             break
         slot, row = method.select(obs)
         times.append(time.perf_counter() - t0)
+        counts.append(_candidate_count(obs))
         core.commit(int(slot), int(row), obs)
     reason = core.state.reason or reason
     return EpisodeResult(
@@ -46,4 +48,13 @@ def run_episode(core, method, method_id: str, sequence: ItemSequence, seed: int,
         n_packed=len(core.state.placements), product_utility=core.product_utility,
         decision_times=tuple(times), termination=reason, placements=tuple(core.state.placements),
         sim_mode=core.cfg.sim.mode, seed=seed, fallout=core.cfg.fallout, n_discarded=core.state.n_discarded,
+        candidate_counts=tuple(counts),
     )
+
+
+def _candidate_count(obs) -> tuple[int, int]:
+    """``(kept, generated)`` valid candidates of one decision, summed over the buffered objects."""
+    sets = obs.candidates_per_item or (obs.candidates,)
+    kept = sum(int(c.n_valid) for c in sets)
+    # A set without a recorded pre-truncation count was not truncated.
+    return kept, sum(int(c.n_generated) if c.n_generated >= 0 else int(c.n_valid) for c in sets)

@@ -151,3 +151,15 @@ def test_summarize__missing_column_and_bad_values_are_named():
 def test_method_order__matches_summary_order():
     df = episodes_to_frame(_episodes())
     assert method_order(df) == summarize(df).method.tolist()
+
+
+def test_summarize__candidate_counts_pool_over_decisions_and_old_tables_give_nan():
+    rs = [EpisodeResult("a", 0, 0.5, 1, 0.5, (0.1,), "sequence_end", candidate_counts=((10, 40),)),
+          EpisodeResult("a", 1, 0.5, 3, 0.5, (0.1,) * 3, "sequence_end",
+                        candidate_counts=((2, 2), (4, 4), (6, 100)))]
+    s = summarize(episodes_to_frame(rs)).iloc[0]
+    assert s["candidates_mean"] == pytest.approx(22 / 4) and s["candidates_max"] == 10
+    assert s["candidates_generated_mean"] == pytest.approx(146 / 4) and s["candidates_generated_max"] == 100
+    old = episodes_to_frame(rs).drop(columns=["n_counted", "candidates_mean", "candidates_max",
+                                              "candidates_generated_mean", "candidates_generated_max"])
+    assert math.isnan(summarize(old).iloc[0]["candidates_mean"])

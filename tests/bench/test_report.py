@@ -156,3 +156,10 @@ def test_report__import_does_not_load_matplotlib():
     code = "import sys, packbench.bench.report; print('matplotlib' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_format_table__shows_mean_and_max_candidate_counts():
+    rs = [EpisodeResult("a", 0, 0.5, 2, 0.5, (0.1, 0.1), "sequence_end", candidate_counts=((10, 40), (20, 321)))]
+    text = format_table(summarize(episodes_to_frame(rs)))
+    head, _, row = text.splitlines()[:3]
+    assert "cand" in head and "cand-max" in head and "15.00" in row and "321" in row

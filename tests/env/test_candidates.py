@@ -297,3 +297,13 @@ def test_generate_candidates__mosaic_tracing_equals_per_region_reference():
         c = generate_candidates(H, maps, thetas, cfg)
         got = {(int(r), x, y) for r, (x, y) in zip(c.rot_index[: c.n_valid], c.cell[: c.n_valid].tolist())}
         assert len(expect) > 20 and got == expect
+
+
+def test_generate_candidates__counts_the_rows_before_truncation():
+    rng = np.random.default_rng(1)
+    thetas = rotation_grid(math.pi / 4)
+    H, maps = _scene(rng), _mesh_maps(rng, thetas)
+    full = generate_candidates(H, maps, thetas, EnvConfig(n_candidates=10_000))
+    few = generate_candidates(H, maps, thetas, EnvConfig(n_candidates=7))
+    assert full.n_generated == full.n_valid > 7
+    assert few.n_valid == 7 and few.n_generated == full.n_valid

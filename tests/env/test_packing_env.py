@@ -241,3 +241,17 @@ def test_core_observe__gives_one_typed_item_info_per_buffer_slot(blockout_datase
         assert obs.container == cfg.container and obs.dh == cfg.dh and obs.candidate_seconds > 0
     finally:
         core.close()
+
+
+def test_run_episode__records_candidate_counts_per_decision(blockout_dataset):
+    from packbench.baselines.heuristics import BLBF
+    from packbench.bench.runner import run_episode
+
+    core = PackingCore(blockout_dataset, env_config_for(blockout_dataset, {"n_candidates": 3}))
+    try:
+        r = run_episode(core, BLBF(action_set="candidates"), "blbf", _seq(blockout_dataset, 1)[0], seed=3)
+    finally:
+        core.close()
+    assert len(r.candidate_counts) >= r.n_packed > 0
+    assert all(0 < k <= 3 and k <= g for k, g in r.candidate_counts)
+    assert any(k < g for k, g in r.candidate_counts)  # some decision had more than n_candidates
