@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from packbench.cli_util import SafeGroup, env_sets, fail, merge_flags, one_door, parse_sets, parse_size
+from packbench.cli_util import SafeGroup, env_sets, explicit, fail, merge_flags, one_door, parse_sets, parse_size
 from packbench.cli_util import checkpoint_arg as _checkpoint_arg
 
 _POS_INT = click.IntRange(min=1)
@@ -42,7 +42,8 @@ def main() -> None:
 @click.option("--no-cache", is_flag=True, help="Recompute every stage.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
-def prepare(name, sources, out, workers, limit, strict, sets, timeout, no_cache, no_progress, as_json):
+@click.pass_context
+def prepare(ctx, name, sources, out, workers, limit, strict, sets, timeout, no_cache, no_progress, as_json):
     """Build the dataset NAME (blockout, general, kitchen, abc) through the full pipeline.
 
     watertight -> stable poses -> convex parts -> simulator check -> dedup -> points.
@@ -53,6 +54,8 @@ def prepare(name, sources, out, workers, limit, strict, sets, timeout, no_cache,
     from packbench.paths import datasets_root
     from packbench.registry import RegistryError
 
+    if workers == 0 and explicit(ctx, "timeout"):
+        fail(f"--timeout {timeout:g}: needs --workers >= 1 (an in-process object cannot be stopped)")
     try:
         recipe = get_recipe(name)
         cfg = recipe.prepare_config(parse_sets(sets))
@@ -219,8 +222,9 @@ def sequences(name_or_path, n, seed, split, generator, out):
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Run folder (default: <data root>/runs/<dataset>-<hash>). Re-running into it resumes.")
 @click.option("--no-progress", is_flag=True)
-def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backend, ray_address, checkpoint, sim_mode,
-             episode_timeout, retries, sets, out, no_progress):
+@click.pass_context
+def eval_cmd(ctx, dataset, methods, order, buffer, n, sequences, seed, workers, backend, ray_address, checkpoint,
+             sim_mode, episode_timeout, retries, sets, out, no_progress):
     """Benchmark methods on the same test sequences and write the paper's tables.
 
     Exit status: 0 when every episode has a result; 2 for bad input; 3 when some episodes
@@ -238,6 +242,7 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
     env = env_sets(sets)
     one_door(env, "sim.mode", sim_mode, "--sim-mode", prefix="env.")
     buffer = one_door(env, "buffer_size", buffer, "--buffer", pop=True, prefix="env.") or 1
+    _refuse_unused_eval_options(ctx, buffer)
     try:
         cfg = EvalConfig(dataset=dataset, methods=tuple(methods), order=order, buffer=buffer, n=n, seed=seed,
                          sequences=sequences, workers=workers, backend=backend, ray_address=ray_address,
@@ -255,6 +260,21 @@ def eval_cmd(dataset, methods, order, buffer, n, sequences, seed, workers, backe
         fail(str(exc))
     click.echo(format_table(summary))
     click.echo(f"results in {out}")
+
+
+def _refuse_unused_eval_options(ctx, buffer: int) -> None:
+    """Refuse eval options that the other options leave without effect (none is ignored silently)."""
+    p = ctx.params
+    if p["ray_address"] is not None and p["backend"] != "ray":
+        fail(f"--ray-address {p['ray_address']}: only used with --backend ray (the local backend starts its "
+             f"own worker processes)")
+    if p["backend"] == "ray" and explicit(ctx, "workers"):
+        fail("--workers: not used with --backend ray (Ray schedules the episodes on its cluster's CPUs)")
+    if p["sequences"] is not None and explicit(ctx, "n"):
+        fail(f"-n {p['n']}: not used with --sequences (the file sets the test set and its size); give one")
+    if p["order"] is not None and buffer == 1:
+        fail(f"--order {p['order']}: a buffer ordering needs --buffer K > 1 (with one object there is "
+             f"nothing to order)")
 
 
 # --------------------------------------------------------------------------- train
@@ -313,7 +333,8 @@ def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, i
               help="Override an environment setting, e.g. --set env.dg=1 (repeatable).")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Weights file (default: <data root>/tuned/surface-<dataset>.json, which eval then uses).")
-def tune(dataset, population, iterations, episodes, sim_mode, workers, seed, sets, out):
+@click.pass_context
+def tune(ctx, dataset, population, iterations, episodes, sim_mode, workers, seed, sets, out):
     """Tune the surface evaluation (`surface-candidates`) for a dataset by the cross-entropy method.
 
     Uses the dataset's training sequences only. Resumes an interrupted run.
@@ -322,9 +343,16 @@ def tune(dataset, population, iterations, episodes, sim_mode, workers, seed, set
     from packbench.config import ConfigError
     from packbench.datasets.store import DatasetError
 
+    env = env_sets(sets)
+    # --sim-mode and --set env.sim.mode are one parameter: TuneConfig.sim_mode overrides env.sim.mode,
+    # so a --set value is passed on as sim_mode instead of being overridden by the flag's default.
+    sim_mode = one_door(env, "sim.mode", sim_mode if explicit(ctx, "sim_mode") else None, "--sim-mode", pop=True,
+                        prefix="env.") or sim_mode
+    if env.get("sim") == {}:  # only the mode was set there: leave no empty group behind
+        env.pop("sim")
     try:
         cfg = TuneConfig(dataset=dataset, population=population, iterations=iterations, episodes=episodes,
-                         sim_mode=sim_mode, workers=workers, seed=seed, env=env_sets(sets))
+                         sim_mode=sim_mode, workers=workers, seed=seed, env=env)
         result = tune_surface(cfg, out)
     except (ConfigError, DatasetError, ValueError) as exc:
         fail(str(exc))

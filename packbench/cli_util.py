@@ -99,6 +99,13 @@ def env_sets(sets: tuple[str, ...] | list[str]) -> dict:
     return env
 
 
+def explicit(ctx, name: str) -> bool:
+    """Whether the option ``name`` was given (command line or environment), not left at its default."""
+    from click.core import ParameterSource
+
+    return ctx.get_parameter_source(name) in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)
+
+
 def merge_flags(ctx, overrides: dict, flags: dict[str, str]) -> dict:
     """Flags that are fields of the command's config, merged into its ``--set`` overrides.
 

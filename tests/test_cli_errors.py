@@ -111,3 +111,40 @@ def test_cli_report__empty_or_duplicated_episode_tables_are_one_line(blockout_da
 def test_cli_render__a_bad_size_is_one_line(tmp_path):
     _one_error(_run(["render", str(tmp_path), "--size", "10by10"]), "WIDTHxHEIGHT")
     _one_error(_run(["render", str(tmp_path), "--size", "0x10"]), "16..8192")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--ray-address", "auto"], "--ray-address auto: only used with --backend ray"),
+    (["--backend", "ray", "--workers", "4"], "--workers: not used with --backend ray"),
+    (["--order", "lfss"], "--order lfss: a buffer ordering needs --buffer K > 1"),
+    (["--sequences", "SEQ", "-n", "5"], "-n 5: not used with --sequences"),
+])
+def test_cli_eval__options_other_options_leave_unused_are_refused(blockout_dataset, tmp_path, args, needle):
+    seq = tmp_path / "seq.jsonl"
+    seq.write_text("")
+    out = tmp_path / "run"
+    r = _run(["eval", "--dataset", str(blockout_dataset.root), "--method", "blbf-candidates", "--out", str(out),
+              *[str(seq) if a == "SEQ" else a for a in args]])
+    _one_error(r, needle)
+    assert len(r.output.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_cli_tune__set_env_sim_mode_is_honoured_not_overridden_by_the_flag_default(monkeypatch, tmp_path):
+    import packbench.bench.tune as tune
+
+    seen = {}
+
+    def fake(cfg, out):
+        seen["cfg"] = cfg
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(tune, "tune_surface", fake)
+    _one_error(_run(["tune", "--set", "env.sim.mode=full"]), "stop here")
+    assert seen["cfg"].sim_mode == "full" and not (seen["cfg"].env or {}).get("sim")
+    _one_error(_run(["tune", "--sim-mode", "partial", "--set", "env.sim.mode=full"]), "contradicts --set env.sim.mode")
+
+
+def test_cli_prepare__timeout_without_workers_is_refused(tmp_path):
+    r = _run(["prepare", "blockout", "--workers", "0", "--timeout", "5", "--out", str(tmp_path / "d")])
+    _one_error(r, "--timeout 5: needs --workers >= 1")
+    assert not (tmp_path / "d").exists()
