@@ -270,7 +270,7 @@ MEANINGS: dict[str, str] = {
     "TrainConfig.steps": "Budget in environment steps, total over all resumes (none: no step limit).",
     "TrainConfig.hours": "Budget in wall-clock hours, total over all resumes (none: no time limit; with neither "
                          "budget, training runs until interrupted).",
-    "TrainConfig.env": "EnvConfig overrides, e.g. `--set env.dg=1`.",
+    "TrainConfig.env": "EnvConfig overrides, e.g. `--set env.dg=1`; `env.buffer_size=K` > 1 trains π_s jointly with π.",
     "TrainConfig.net": "NetConfig overrides, e.g. `--set net.footprint_features=false`.",
     "TrainConfig.order_net": "OrderNetConfig overrides, e.g. `--set order_net.heads=2`; refused without a buffer.",
     "TrainConfig.rainbow": "RainbowConfig overrides, e.g. `--set rainbow.gamma=0.995`.",

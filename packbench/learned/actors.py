@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from packbench.learned.config import PLACEMENT
-from packbench.learned.envs import KEY_SIZE, EnvReply, EpisodeStats, ProcessEnv, Transition, make_env
+from packbench.learned.config import ORDER, PLACEMENT
+from packbench.learned.envs import KEY_SIZE, EnvReply, EpisodeStats, OrderTransition, ProcessEnv, Transition, make_env
 
 __all__ = ["CloudProvider", "SharedWeights", "Actor", "ActorSpec", "ActorCounters", "actor_message", "actor_main"]
 
@@ -132,6 +132,8 @@ class ActorSpec:
     Attributes:
         dataset / env_overrides / seed / teacher: as for :class:`EnvWorker`.
         net: the :class:`~packbench.learned.networks.NetConfig` as a dict.
+        order_net: the ordering network's :class:`~packbench.learned.ordering.OrderNetConfig`
+            as a dict when π_s is trained (buffer K > 1), else None.
         n_envs: environment workers stepped per round (one batched forward for all).
         env_kind: ``local`` (in the actor's process), ``process`` or ``ray``.
         first_stream / first_index: first stream id and train-sequence index to use
@@ -145,6 +147,7 @@ class ActorSpec:
     dataset: str
     env_overrides: dict
     net: dict
+    order_net: dict | None = None
     seed: int = 0
     n_envs: int = 4
     env_kind: str = "local"
@@ -160,7 +163,7 @@ class ActorSpec:
 @dataclass
 class _Slot:
     handle: Any
-    decision: tuple | None = None  # (obs, row, demo) awaiting the step reply
+    decision: tuple | None = None  # (obs, slot, row, demo) awaiting the step reply
     suspended: bool = False
 
 
@@ -185,9 +188,12 @@ class Actor:
         net: an existing :class:`CandidateQNet` to act with (synchronous mode shares the
             learner's online network); None builds one from ``spec.net`` (weights then come
             from :class:`SharedWeights`).
+        order_net: likewise the :class:`~packbench.learned.ordering.OrderQNet` when
+            ``spec.order_net`` is set (buffered training): π_s picks the slot with its noisy
+            argmax, π places that slot's object, and each step yields a π row and a π_s row.
     """
 
-    def __init__(self, spec: ActorSpec, net=None):
+    def __init__(self, spec: ActorSpec, net=None, order_net=None):
         import torch
 
         from packbench.learned.networks import CandidateQNet, NetConfig
@@ -195,6 +201,12 @@ class Actor:
         torch.set_num_threads(max(1, spec.torch_threads))
         self.spec = spec
         self.net = net if net is not None else CandidateQNet(NetConfig.from_dict(spec.net))
+        self.order_net = order_net
+        if spec.order_net is not None and order_net is None:
+            from packbench.learned.ordering import OrderNetConfig, OrderQNet
+
+            self.order_net = OrderQNet(OrderNetConfig.from_dict(spec.order_net))
+        self.order_rows: list[OrderTransition] = []  # π_s rows of the rounds since the last message
         self.rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(8, spec.first_index)))
         self.teacher_prob = 0.0
         self.next_index, self.next_stream = int(spec.first_index), int(spec.first_stream)
@@ -274,6 +286,8 @@ class Actor:
             slot.suspended = False
             if slot.decision is not None and reply.reward is not None:
                 transitions.append(_compact(reply.stream, slot.decision, reply))
+                if self.order_net is not None:
+                    self.order_rows.append(_compact_order(reply.stream, slot.decision, reply))
                 self.counters.env_steps += 1
             if reply.episode is not None:
                 episodes.append(reply.episode)
@@ -282,10 +296,16 @@ class Actor:
             else:
                 batch.append((i, reply.obs))
         if batch:
-            rows = self._act([obs for _, obs in batch])
-            for (i, obs), row in zip(batch, rows):
-                self.slots[i].decision = (obs, int(row), obs["teacher_row"] >= 0)
-                self.slots[i].handle.submit(("step", int(row)))
+            if self.order_net is None:
+                rows = self._act([obs for _, obs in batch])
+                for (i, obs), row in zip(batch, rows):
+                    self.slots[i].decision = (obs, 0, int(row), obs["teacher_row"] >= 0)
+                    self.slots[i].handle.submit(("step", int(row)))
+            else:
+                picks, rows = self._act_buffered([obs for _, obs in batch])
+                for (i, obs), pick, row in zip(batch, picks, rows):
+                    self.slots[i].decision = (obs, int(pick), int(row), obs["teacher_row"] >= 0)
+                    self.slots[i].handle.submit(("step", int(row), int(pick)))
             self.counters.batch_sizes.append(len(batch))
         self.counters.rounds += 1
         return transitions, episodes
@@ -308,6 +328,42 @@ class Actor:
             self.counters.inference_s += time.perf_counter() - t0
         return rows
 
+    def _act_buffered(self, batch: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+        """(slots, rows): the teacher's where it drives, else π_s's noisy argmax slot and π's row for it."""
+        import torch
+
+        picks = np.array([obs["teacher_slot"] for obs in batch], np.int64)
+        rows = np.array([obs["teacher_row"] for obs in batch], np.int64)
+        learn = np.flatnonzero(rows < 0)
+        if len(learn):
+            t0 = time.perf_counter()
+            stack = [torch.from_numpy(np.stack([batch[k][name] for k in learn]))
+                     for name in ("heightmap", "slot_points", "slot_mask")]
+            self.order_net.train()  # noisy layers on: π_s explores as π does
+            self.order_net.reset_noise()
+            with torch.no_grad():
+                q = self.order_net(stack[0].float(), stack[1].float(), stack[2].bool())[1]
+            chosen = q.argmax(dim=1).numpy()
+            picks[learn] = chosen
+
+            def slot_stack(name: str) -> torch.Tensor:  # the chosen slot's array of each observation
+                return torch.from_numpy(np.stack([batch[k][name][s] for k, s in zip(learn, chosen)]))
+
+            place = [stack[0].float(), slot_stack("slot_points").float(), slot_stack("slot_candidates").float(),
+                     slot_stack("slot_rows_mask")]
+            self.net.train()
+            self.net.reset_noise()
+            with torch.no_grad():
+                qp = self.net(*place)[1]
+            rows[learn] = qp.argmax(dim=1).numpy()
+            self.counters.inference_s += time.perf_counter() - t0
+        return picks, rows
+
+    def take_order_rows(self) -> list[OrderTransition]:
+        """The π_s rows collected since the last call (empty without an ordering network)."""
+        rows, self.order_rows = self.order_rows, []
+        return rows
+
     def close(self) -> None:
         """Close every environment handle, best effort (a dead worker has nothing to release)."""
         for slot in self.slots:
@@ -318,12 +374,23 @@ class Actor:
 
 
 def _compact(stream: int, decision: tuple, reply: EnvReply) -> Transition:
-    obs, row, demo = decision
-    mask = obs["mask"]
+    """π's row of a step: the chosen slot's key and candidate rows."""
+    obs, slot, row, demo = decision
+    if "slot_keys" in obs:
+        key, cand, mask = obs["slot_keys"][slot], obs["slot_candidates"][slot], obs["slot_rows_mask"][slot]
+    else:
+        key, cand, mask = obs["key"], obs["candidates"], obs["mask"]
     count = int(np.flatnonzero(mask)[-1]) + 1
-    return Transition(stream, obs["heightmap"].astype(np.float16), obs["key"],
-                      obs["candidates"][:count].astype(np.float16), mask[:count].copy(), row,
+    return Transition(stream, obs["heightmap"].astype(np.float16), key,
+                      cand[:count].astype(np.float16), mask[:count].copy(), row,
                       float(reply.reward), bool(reply.done), bool(demo))
+
+
+def _compact_order(stream: int, decision: tuple, reply: EnvReply) -> OrderTransition:
+    """π_s's row of the same step: the buffer's keys and slot mask, the chosen slot, the shared reward."""
+    obs, slot, _, demo = decision
+    return OrderTransition(stream, obs["heightmap"].astype(np.float16), obs["slot_keys"].copy(),
+                           obs["slot_mask"].copy(), slot, float(reply.reward), bool(reply.done), bool(demo))
 
 
 # --------------------------------------------------------------------------- messages
@@ -334,18 +401,22 @@ def actor_message(actor: Actor, transitions: list[Transition], episodes: list[Ep
     Returns:
         ``{"rows": {network name: [transitions]}, "episodes", "next_index", "next_stream",
         "weights_version", "counters"}``. ``rows`` holds each trained network's transitions
-        under its name (the learner stores them in that network's replay memory); this actor
-        sends the placement network's (``"place"``) only.
+        under its name (the learner stores them in that network's replay memory): the
+        placement network's (``"place"``) and, with an ordering network, π_s's (``"order"``).
     """
     c = actor.counters
-    return {"rows": {PLACEMENT: transitions}, "episodes": episodes, "next_index": actor.next_index,
+    rows = {PLACEMENT: transitions}
+    if actor.order_net is not None:
+        rows[ORDER] = actor.take_order_rows()
+    return {"rows": rows, "episodes": episodes, "next_index": actor.next_index,
             "next_stream": actor.next_stream, "weights_version": weights_version,
             "counters": {"env_steps": c.env_steps, "suspended": c.suspended, "killed": c.killed,
                          "inference_s": c.inference_s, "rounds": c.rounds}}
 
 
 # --------------------------------------------------------------------------- actor process
-def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teacher_prob) -> None:
+def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teacher_prob,
+               shared_order: SharedWeights | None = None) -> None:
     """Actor process: pull fresh weights, act while under the env-step ``budget``, send data.
 
     Args:
@@ -356,13 +427,16 @@ def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teac
         budget: shared int, env steps this actor may have taken in total (the learner raises
             it as it trains, which caps the replay ratio from below).
         teacher_prob: shared float, probability that a new episode is played by the teacher.
+        shared_order: the ordering network's published weights (buffered training), else None.
     """
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     actor = Actor(spec)
-    seen = -1
+    seen = seen_order = -1
     try:
         while not stop.is_set():
             seen = shared.pull(actor.net, seen)
+            if shared_order is not None:
+                seen_order = shared_order.pull(actor.order_net, seen_order)
             actor.teacher_prob = float(teacher_prob.value)
             if actor.counters.env_steps >= budget.value:
                 time.sleep(0.02)

@@ -11,10 +11,12 @@ from dataclasses import asdict, dataclass, field
 
 from packbench.config import ConfigError, from_dict
 
-__all__ = ["TrainConfig", "TrainCounters", "RESUMABLE", "PLACEMENT"]
+__all__ = ["TrainConfig", "TrainCounters", "RESUMABLE", "PLACEMENT", "ORDER"]
 
 #: Name of the placement network π: its learner entry, its replay memory and its actor rows.
 PLACEMENT = "place"
+#: Name of the ordering network π_s (trained with ``env.buffer_size`` > 1): likewise.
+ORDER = "order"
 
 
 #: TrainConfig fields that may change when a run is resumed (budgets, parallelism, logging).
@@ -38,6 +40,8 @@ class TrainConfig:
         seed: master seed (network init, train sequences, replay sampling).
         sim_mode: training physics, ``partial`` / ``kinematic`` / ``full``.
         env / net / rainbow: overrides of EnvConfig / NetConfig / RainbowConfig (nested dicts).
+            ``env.buffer_size`` K > 1 trains the ordering network π_s jointly with π (its own
+            replay, the same updates; its weights are saved beside π's as ``<stem>-order``).
         order_net: overrides of OrderNetConfig, the ordering network π_s trained with a buffer
             (``env.buffer_size`` > 1); refused without one.
         lr, batch_size, n_step, target_update: the Rainbow settings tuned here.
@@ -124,9 +128,9 @@ class TrainConfig:
         if self.order_net and self.env.get("buffer_size", 1) == 1:
             raise ConfigError(f"TrainConfig.order_net: the ordering network is trained only with a buffer "
                               f"(env.buffer_size > 1); got order_net {self.order_net!r} with buffer_size 1")
-        if "buffer_size" in self.env and self.env["buffer_size"] != 1:
-            raise ConfigError(f"TrainConfig.env.buffer_size: training supports buffer_size 1, got "
-                              f"{self.env['buffer_size']!r}")
+        k = self.env.get("buffer_size", 1)
+        if not isinstance(k, int) or isinstance(k, bool) or k < 1:
+            raise ConfigError(f"TrainConfig.env.buffer_size: need an integer >= 1, got {k!r}")
         if self.env_kind not in ("auto", "local", "process") or self.backend not in ("local", "ray"):
             raise ConfigError(f"TrainConfig: env_kind {self.env_kind!r} / backend {self.backend!r} unknown")
 

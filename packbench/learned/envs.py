@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["KEY_SIZE", "Transition", "EpisodeStats", "EnvReply", "EnvWorker", "LocalEnv", "ProcessEnv",
+__all__ = ["KEY_SIZE", "Transition", "OrderTransition",
+           "EpisodeStats", "EnvReply", "EnvWorker", "LocalEnv", "ProcessEnv",
            "RayEnv", "make_env", "episode_rng_seed"]
 
 KEY_SIZE = 3  # replay key (object index, pose index, 0): the cloud is canonical, θ is per row
@@ -48,6 +49,29 @@ class Transition:
     heightmap: np.ndarray
     key: np.ndarray
     rows: np.ndarray
+    mask: np.ndarray
+    action: int
+    reward: float
+    done: bool
+    demo: bool
+
+
+@dataclass
+class OrderTransition:
+    """One compact decision of the ordering network π_s (buffer K > 1), as sent actor -> learner.
+
+    Attributes:
+        stream: id of the environment stream (the placement row of the same step shares it).
+        heightmap: (nx, ny) float16, metres, the state before the action.
+        keys: (K, 3) int32 cloud keys of the buffer slots (zeros for an empty slot).
+        mask: (K,) bool, the slot's object has a valid candidate.
+        action: the chosen slot; reward / done: the step's, shared with the placement row.
+        demo: the teacher chose the slot.
+    """
+
+    stream: int
+    heightmap: np.ndarray
+    keys: np.ndarray
     mask: np.ndarray
     action: int
     reward: float
@@ -93,7 +117,8 @@ class EnvWorker:
     Args:
         dataset: prepared dataset name or folder.
         env_overrides: EnvConfig overrides (nested dict; ``sim.mode`` selects partial /
-            kinematic / full simulation). Training supports K = 1 only.
+            kinematic / full simulation). With ``buffer_size`` K > 1 every observation also
+            carries each slot's arrays, padded to K (see :meth:`_pack`), and ``step`` names the slot.
         seed: master seed; sequence ``i`` is ``sequence_rng(seed, i, "train")``.
         stream: stream id reported with every reply.
         teacher: registered method id of the demonstrating heuristic (action_set
@@ -107,8 +132,6 @@ class EnvWorker:
 
         self.ds = load_dataset(dataset)
         self.cfg = env_config_for(self.ds, env_overrides)
-        if self.cfg.buffer_size != 1:
-            raise ValueError(f"EnvWorker: training supports buffer_size 1, got {self.cfg.buffer_size}")
         self.core = PackingCore(self.ds, self.cfg)
         self.gen, _ = make_generator(self.ds)
         self.seed, self.stream = int(seed), int(stream)
@@ -134,11 +157,11 @@ class EnvWorker:
             self.teacher.reset(episode_rng_seed(self.seed, index))
         return self._reply(None, 0.0)
 
-    def step(self, row: int) -> EnvReply:
-        """Commit candidate ``row`` of the last observation and observe the next decision."""
+    def step(self, row: int, slot: int = 0) -> EnvReply:
+        """Commit candidate ``row`` of buffer slot ``slot`` of the last observation; observe the next decision."""
         if self._obs is None:
             raise RuntimeError("EnvWorker.step: no open decision; call reset")
-        out = self.core.commit(0, int(row), self._obs)
+        out = self.core.commit(int(slot), int(row), self._obs)
         return self._reply(float(out.reward), out.sim_seconds)
 
     def _reply(self, reward: float | None, sim_s: float) -> EnvReply:
@@ -155,14 +178,35 @@ class EnvWorker:
         return EnvReply(self.stream, obs, reward, st.done, episode, sim_s)
 
     def _pack(self, o) -> dict:
+        """The decision's arrays for the actor.
+
+        Always slot 0's ``heightmap``, ``points`` (P, 3), ``candidates`` (N, 4), ``mask`` (N,),
+        ``key`` (3,) and the teacher's ``teacher_row`` (-1 without the teacher). With K > 1
+        also, padded to K slots (an empty slot: zeros, masked): ``slot_points`` (K, P, 3),
+        ``slot_candidates`` (K, N, 4), ``slot_rows_mask`` (K, N), ``slot_keys`` (K, 3),
+        ``slot_mask`` (K,) (the slot's object has a valid candidate) and ``teacher_slot``.
+        """
         self._obs = o
-        item = o.buffer[0]
-        teacher_row = -1
+        keys = np.array([[self.ds.index_of(it.object), it.pose, 0] for it in o.buffer], np.int32)
+        teacher_slot, teacher_row = -1, -1
         if self._use_teacher:
-            teacher_row = int(self.teacher.select(o)[1])
-        return {"heightmap": o.heightmap, "points": o.points, "candidates": o.candidates.actions,
-                "mask": o.candidates.mask, "teacher_row": teacher_row,
-                "key": np.array([self.ds.index_of(item.object), item.pose, 0], np.int32)}
+            teacher_slot, teacher_row = (int(v) for v in self.teacher.select(o))
+        out = {"heightmap": o.heightmap, "points": o.points, "candidates": o.candidates.actions,
+               "mask": o.candidates.mask, "teacher_row": teacher_row, "key": keys[0]}
+        k = self.cfg.buffer_size
+        if k > 1:
+            n, live = self.cfg.n_candidates, len(o.buffer)
+            pts = np.zeros((k, *np.shape(o.points_per_item[0])), np.float32)
+            cand, rows_mask = np.zeros((k, n, 4), np.float32), np.zeros((k, n), bool)
+            pts[:live] = np.stack(o.points_per_item)
+            cand[:live] = np.stack([c.actions for c in o.candidates_per_item])
+            rows_mask[:live] = np.stack([c.mask for c in o.candidates_per_item])
+            slot_keys = np.zeros((k, KEY_SIZE), np.int32)
+            slot_keys[:live] = keys
+            out.update({"slot_points": pts, "slot_candidates": cand, "slot_rows_mask": rows_mask,
+                        "slot_keys": slot_keys, "slot_mask": rows_mask.any(axis=1),
+                        "teacher_slot": teacher_slot})
+        return out
 
     def close(self) -> None:
         """Disconnect the simulator."""
@@ -171,7 +215,7 @@ class EnvWorker:
 
 # --------------------------------------------------------------------------- env handles
 def _env_server(conn, args: tuple) -> None:
-    """Process-worker main loop: ("reset", index, teacher) / ("step", row) / None to stop."""
+    """Process-worker main loop: ("reset", index, teacher) / ("step", row[, slot]) / None to stop."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     env = EnvWorker(*args)
     try:
@@ -180,7 +224,7 @@ def _env_server(conn, args: tuple) -> None:
             if msg is None:
                 return
             try:
-                reply = env.reset(msg[1], msg[2]) if msg[0] == "reset" else env.step(msg[1])
+                reply = env.reset(msg[1], msg[2]) if msg[0] == "reset" else env.step(*msg[1:])
             except Exception as exc:  # the worker survives; the episode is reported failed
                 reply = EnvReply(env.stream, None, 0.0, True, EpisodeStats(0.0, 0, f"error: {exc}"[:200], False))
             conn.send(reply)
@@ -199,14 +243,14 @@ class LocalEnv:
         self.sent = 0.0
 
     def submit(self, msg: tuple) -> None:
-        """Send one request: ``("reset", index, use_teacher)`` or ``("step", row)``.
+        """Send one request: ``("reset", index, use_teacher)`` or ``("step", row[, slot])``.
 
         Every handle answers one request at a time: submit, wait for :meth:`ready`, then
         :meth:`take` the :class:`EnvReply`. ``sent`` records the monotonic time of the request
         (the actor's watchdog measures slow workers by it). Here the request runs at once.
         """
         self.sent = time.monotonic()
-        self._reply = self.env.reset(msg[1], msg[2]) if msg[0] == "reset" else self.env.step(msg[1])
+        self._reply = self.env.reset(msg[1], msg[2]) if msg[0] == "reset" else self.env.step(*msg[1:])
 
     def ready(self) -> bool:
         """Whether the reply to the last request can be taken without waiting."""
@@ -275,7 +319,7 @@ class RayEnv:
     def submit(self, msg: tuple) -> None:
         """Send a request to the Ray actor (protocol as :meth:`LocalEnv.submit`)."""
         self.sent = time.monotonic()
-        self.ref = self.actor.reset.remote(msg[1], msg[2]) if msg[0] == "reset" else self.actor.step.remote(msg[1])
+        self.ref = self.actor.reset.remote(msg[1], msg[2]) if msg[0] == "reset" else self.actor.step.remote(*msg[1:])
 
     def ready(self) -> bool:
         """Whether the actor's reply is ready."""

@@ -16,7 +16,7 @@ __all__ = ["SyncSource", "AsyncSource", "start_source"]
 
 
 def start_source(cfg, dataset_root: str, env_overrides: dict, net: dict, learner, first_stream: int,
-                 first_index: int, env_steps: int):
+                 first_index: int, env_steps: int, order_net: dict | None = None):
     """The experience source of a training run, its actors started.
 
     Args:
@@ -30,6 +30,8 @@ def start_source(cfg, dataset_root: str, env_overrides: dict, net: dict, learner
         first_stream: the first environment stream id (a resumed run continues after the ones used).
         first_index: the first train-sequence index (likewise).
         env_steps: env steps taken before this start (the asynchronous throttle counts from here).
+        order_net: the ordering network's OrderNetConfig as a dict when π_s is trained (the
+            learner then holds it as :data:`~packbench.learned.config.ORDER`), else None.
 
     Raises:
         ImportError: ``backend="ray"`` without Ray installed (with the install hint).
@@ -44,12 +46,14 @@ def start_source(cfg, dataset_root: str, env_overrides: dict, net: dict, learner
         kind = "ray"
     elif kind == "auto":
         kind = "process" if (os.cpu_count() or 1) > 4 else "local"
-    spec = ActorSpec(dataset=dataset_root, env_overrides=env_overrides, net=net, seed=cfg.seed,
+    spec = ActorSpec(dataset=dataset_root, env_overrides=env_overrides, net=net, order_net=order_net, seed=cfg.seed,
                      n_envs=cfg.workers or cfg.sync_envs, env_kind=kind if cfg.workers else "local",
                      teacher=cfg.teacher, first_stream=int(first_stream), first_index=int(first_index),
                      torch_threads=1)
     if cfg.workers == 0:
-        return SyncSource(spec, learner.online)
+        from packbench.learned.config import ORDER
+
+        return SyncSource(spec, learner.online, learner.nets[ORDER].online if order_net is not None else None)
     return AsyncSource(spec, learner, env_steps)
 
 
@@ -57,10 +61,10 @@ def start_source(cfg, dataset_root: str, env_overrides: dict, net: dict, learner
 class SyncSource:
     """Acting in the learner's process: one actor round per poll, the learner's own network."""
 
-    def __init__(self, spec, net):
+    def __init__(self, spec, net, order_net=None):
         from packbench.learned.actors import Actor
 
-        self.actor = Actor(spec, net=net)
+        self.actor = Actor(spec, net=net, order_net=order_net)
 
     def set(self, teacher_prob: float, allowed_steps: int) -> None:
         """Set the probability that a new episode is the teacher's.
@@ -78,7 +82,7 @@ class SyncSource:
         return [actor_message(self.actor, transitions, episodes)]
 
     def publish(self, learner) -> None:
-        """Nothing to do: the actor acts with the learner's online network itself."""
+        """Nothing to do: the actor acts with the learner's online networks themselves."""
 
     def close(self) -> None:
         """Close the actor's environments."""
@@ -92,15 +96,19 @@ class AsyncSource:
         import multiprocessing as mp
 
         from packbench.learned.actors import SharedWeights, actor_main
+        from packbench.learned.config import ORDER
 
         ctx = mp.get_context("spawn")
         self.shared = SharedWeights(learner.policy_state_dict(), ctx)
+        self.shared_order = (SharedWeights(learner.policy_state_dict(ORDER), ctx)
+                             if spec.order_net is not None else None)
         self.queue, self.stop = ctx.Queue(maxsize=16), ctx.Event()
         self.budget, self.teacher_prob = ctx.Value("q", 0), ctx.Value("d", 0.0)
         self.base = int(base_steps)
         # Not a daemon: the actor may start env-worker processes of its own.
         self.proc = ctx.Process(target=actor_main, name="packbench-actor",
-                                args=(spec, self.shared, self.queue, self.stop, self.budget, self.teacher_prob))
+                                args=(spec, self.shared, self.queue, self.stop, self.budget, self.teacher_prob,
+                                      self.shared_order))
         self.proc.start()
 
     def set(self, teacher_prob: float, allowed_steps: int) -> None:
@@ -137,8 +145,12 @@ class AsyncSource:
         return out
 
     def publish(self, learner) -> None:
-        """Publish the learner's online network to the actor (it pulls at its next round)."""
+        """Publish the learner's online networks to the actor (it pulls at its next round)."""
+        from packbench.learned.config import ORDER
+
         self.shared.publish(learner.online.state_dict())
+        if self.shared_order is not None:
+            self.shared_order.publish(learner.nets[ORDER].online.state_dict())
 
     def close(self) -> None:
         """Stop the actor process: signal, drain the queue up to 15 s, then kill."""

@@ -44,9 +44,10 @@ import numpy as np
 if TYPE_CHECKING:  # annotations only: the replay does not depend on the training modules
     from packbench.config import EnvConfig
     from packbench.learned.config import TrainConfig
-    from packbench.learned.envs import Transition
+    from packbench.learned.envs import OrderTransition, Transition
 
-__all__ = ["SumTree", "NStepReplay", "ReplayBuffer", "TransitionBatch", "Memory", "placement_memory", "linear_beta"]
+__all__ = ["SumTree", "NStepReplay", "ReplayBuffer", "TransitionBatch", "Memory", "placement_memory", "linear_beta",
+           "OrderReplay", "OrderBatch", "OrderMemory", "order_memory"]
 
 PointsProvider = Callable[[np.ndarray], np.ndarray]
 
@@ -587,3 +588,147 @@ def placement_memory(cfg: "TrainConfig", rainbow, env: "EnvConfig",
 
     demo = buffer(cfg.demo_capacity, 0.0, cfg.seed + 3) if cfg.teacher else None
     return Memory(buffer(cfg.replay_capacity, rainbow.alpha, cfg.seed + 1), demo)
+
+
+# --------------------------------------------------------------------------- the ordering network's replay
+@dataclass
+class OrderBatch:
+    """A sampled batch of π_s's n-step transitions (numpy, float32 unless noted).
+
+    Attributes:
+        heightmap / next_heightmap: (B, nx, ny) metres.
+        points / next_points: (B, K, P, 3) metres, each buffered object's canonical cloud.
+        mask / next_mask: (B, K) bool placeable slots; ``next_mask`` is all False where ``done``.
+        action: (B,) int64 chosen slot; reward / gamma_n / done / weights / indices: as in
+            :class:`TransitionBatch` (the n-step return over the joint decisions).
+    """
+
+    heightmap: np.ndarray
+    points: np.ndarray
+    mask: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    gamma_n: np.ndarray
+    done: np.ndarray
+    next_heightmap: np.ndarray
+    next_points: np.ndarray
+    next_mask: np.ndarray
+    weights: np.ndarray
+    indices: np.ndarray
+
+    def inputs(self) -> tuple[np.ndarray, ...]:
+        """π_s's inputs of the states: (heightmap, points, mask)."""
+        return self.heightmap, self.points, self.mask
+
+    def next_inputs(self) -> tuple[np.ndarray, ...]:
+        """π_s's inputs of the next states (mask all False where ``done``)."""
+        return self.next_heightmap, self.next_points, self.next_mask
+
+
+class OrderReplay(NStepReplay):
+    """π_s's replay: per decision the heightmap, the K buffered objects' cloud keys and the slot mask.
+
+    One row per joint decision (π_s picks a slot, π places it; the step's reward is shared),
+    on the same streams as the placement replay, so the n-step return runs over the joint
+    decisions. Clouds are resampled from the keys by ``points_provider`` (as the placement
+    replay does); a padding slot (the buffer holds fewer than K objects near a sequence's
+    end) is masked and its key is zeros.
+
+    Args:
+        capacity: number of stored decisions (slots).
+        map_shape: heightmap shape (nx, ny).
+        buffer_size: K, slots per decision.
+        points_provider: ``keys (B, key_size) int64 -> (B, P, 3) float32``.
+        n_step / gamma / alpha / priority_eps / seed: as for :class:`NStepReplay`.
+        key_size: length of a points key.
+    """
+
+    def __init__(self, capacity: int, map_shape: tuple[int, int], buffer_size: int,
+                 points_provider: PointsProvider, *, n_step: int = 3, gamma: float = 0.99, alpha: float = 0.5,
+                 priority_eps: float = 1e-6, key_size: int = 3, seed: int = 0):
+        super().__init__(capacity, n_step=n_step, gamma=gamma, alpha=alpha, priority_eps=priority_eps, seed=seed)
+        self.map_shape, self.buffer_size = tuple(int(s) for s in map_shape), int(buffer_size)
+        self.points_provider, self.key_size = points_provider, int(key_size)
+        cap = self.capacity
+        self.heightmap = np.zeros((cap, *self.map_shape), np.float16)
+        self.keys = np.zeros((cap, self.buffer_size, self.key_size), np.int32)
+        self.slot_mask = np.zeros((cap, self.buffer_size), bool)
+
+    def add(self, worker: int, heightmap: np.ndarray, keys: np.ndarray, mask: np.ndarray, action: int,
+            reward: float, done: bool) -> int:
+        """Store one joint decision of stream ``worker``; returns its slot.
+
+        Args:
+            worker: id of the environment stream.
+            heightmap: (nx, ny) metres, the state before the action.
+            keys: (K, key_size) int cloud keys of the buffer slots (zeros for padding).
+            mask: (K,) bool placeable slots.
+            action: the chosen slot (must be placeable).
+            reward: the step's reward (shared with π's row of the same step).
+            done: the episode ended with this step.
+
+        Raises:
+            ValueError: shapes that do not fit the buffer, or an action on a masked slot.
+        """
+        mask = np.asarray(mask, bool)
+        keys = np.asarray(keys)
+        k = self.buffer_size
+        if np.shape(heightmap) != self.map_shape or keys.shape != (k, self.key_size) or mask.shape != (k,):
+            raise ValueError(f"OrderReplay.add: heightmap {np.shape(heightmap)} / keys {keys.shape} / mask "
+                             f"{mask.shape}, expected {self.map_shape} / ({k}, {self.key_size}) / ({k},)")
+        if not (0 <= int(action) < k and mask[int(action)]):
+            raise ValueError(f"OrderReplay.add: action {action} is not a placeable slot")
+        slot = self._claim()
+        self.heightmap[slot], self.keys[slot], self.slot_mask[slot] = heightmap, keys, mask
+        return self._commit(slot, worker, action, reward, done)
+
+    def _batch(self, idx: np.ndarray, next_slots: np.ndarray, weights: np.ndarray) -> OrderBatch:
+        cur = self._gather(idx, np.ones(len(idx), bool))
+        nxt = self._gather(next_slots, ~self.done[idx])
+        return OrderBatch(*cur, next_heightmap=nxt[0], next_points=nxt[1], next_mask=nxt[2],
+                          **self._fields(idx, weights))
+
+    def _gather(self, slots: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(heightmap, points (B, K, P, 3), mask) of ``slots``; zeros and an all-False mask where not ``use``."""
+        b, k = len(slots), self.buffer_size
+        hmap = self.heightmap[slots].astype(np.float32)
+        hmap[~use] = 0.0
+        mask = self.slot_mask[slots].copy()
+        mask[~use] = False
+        pts = None
+        if use.any():
+            got = self.points_provider(self.keys[slots[use]].reshape(-1, self.key_size).astype(np.int64))
+            pts = np.zeros((b, k, got.shape[1], 3), np.float32)
+            pts[use] = got.reshape(int(use.sum()), k, got.shape[1], 3)
+        else:
+            pts = np.zeros((b, k, 1, 3), np.float32)
+        return hmap, pts, mask
+
+
+@dataclass
+class OrderMemory:
+    """π_s's replay memory for the training loop (no demonstrations: the margin loss is π's).
+
+    Attributes:
+        replay: every joint decision, prioritised.
+        demo: always None.
+    """
+
+    replay: OrderReplay
+    demo: None = None
+
+    def add(self, t: "OrderTransition") -> None:
+        """Store one compact π_s row from an actor."""
+        self.replay.add(t.stream, t.heightmap, t.keys, t.mask, t.action, t.reward, t.done)
+
+    def buffers(self) -> dict[str, OrderReplay]:
+        """``{"replay": ...}`` (what a checkpoint saves)."""
+        return {"replay": self.replay}
+
+
+def order_memory(cfg: "TrainConfig", rainbow, env: "EnvConfig", points_provider: PointsProvider) -> OrderMemory:
+    """π_s's replay for a training run: the placement replay's capacity, n, γ, α and clouds; seed ``cfg.seed + 5``."""
+    replay = OrderReplay(cfg.replay_capacity, env.container.grid_shape(env.dh), env.buffer_size, points_provider,
+                         n_step=rainbow.n_step, gamma=rainbow.gamma, alpha=rainbow.alpha,
+                         priority_eps=rainbow.priority_eps, seed=cfg.seed + 5)
+    return OrderMemory(replay)

@@ -39,10 +39,13 @@ throttle frees on updates; demonstrations let a short run start from the teacher
 measurements behind these defaults are in ``benchmarks/results/training.md``. The run folder's
 layout is described in :mod:`.run_folder`.
 
-A second trained network (the ordering policy π_s) joins this loop as a second entry of
-``memories`` and of the learner (:meth:`~packbench.learned.rainbow.Learner.add_network`; the
-contract is in :mod:`.rainbow`): the loop stores each network's actor rows in its own memory,
-samples a batch from each, and one update sums their losses.
+With a buffer (``env.buffer_size`` K > 1) the ordering policy π_s is trained jointly with π: it
+is a second entry of ``memories`` and of the learner (:meth:`~packbench.learned.rainbow.Learner.add_network`,
+name ``"order"``; the contract is in :mod:`.rainbow`). The actors let π_s pick the slot (noisy
+exploration, like π) and π place it; each step yields a π row and a π_s row sharing the reward,
+the loop stores each in its own memory, samples a batch from each, and one update sums their
+losses. Every policy checkpoint (``best``, ``evals/...``) then has π_s beside it as
+``<stem>-order.{pt,json}``, as does ``last`` (whose full state holds both networks).
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from packbench.config import ConfigError
-from packbench.learned.config import PLACEMENT, RESUMABLE, TrainConfig, TrainCounters
+from packbench.learned.config import ORDER, PLACEMENT, RESUMABLE, TrainConfig, TrainCounters
 
 __all__ = ["TrainConfig", "train", "load_run_config", "export_policy", "default_run_dir"]
 
@@ -99,7 +102,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     from packbench.learned.networks import widen_state_dict
     from packbench.learned.policy import policy_config
     from packbench.learned.rainbow import DemoLoss, Learner, RainbowConfig
-    from packbench.learned.replay import placement_memory
+    from packbench.learned.replay import order_memory, placement_memory
     from packbench.learned.run_folder import MetricsLog, Progress, RunFolder, fmt
     from packbench.learned.schedule import Schedule
     from packbench.learned.validation import Validator
@@ -112,8 +115,6 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     ds = load_dataset(cfg.dataset)
     env_overrides = {**cfg.env, "sim": {**cfg.env.get("sim", {}), "mode": cfg.sim_mode}}
     env_cfg = env_config_for(ds, env_overrides)
-    if env_cfg.buffer_size != 1:
-        raise ConfigError(f"TrainConfig.env: training supports buffer_size 1, got {env_cfg.buffer_size}")
     expected = policy_config(env_cfg)  # what every checkpoint this run reads must match
     run = RunFolder(Path(out_dir if out_dir is not None else default_run_dir(cfg.dataset)).expanduser().resolve(),
                     cfg, ds)
@@ -129,10 +130,17 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     demo_loss = DemoLoss(cfg.demo_weight, cfg.margin, same_placement) if cfg.teacher else None
     learner = Learner(net_cfg, rainbow, demo=demo_loss)
     config = {**policy_config(env_cfg, net_cfg), "rainbow": to_dict(rainbow)}  # saved with every checkpoint
+    order_cfg = None
+    if env_cfg.buffer_size > 1:  # π_s, trained jointly with π in the same updates
+        order_cfg = _order_network_config(cfg, env_cfg, net_cfg, resumed=None if resumed is None else resumed[1])
+        learner.add_network(ORDER, *_order_networks(order_cfg))
+        config["order_net"] = to_dict(order_cfg)
 
     # Replay memories, one per trained network: the placement network's replay + demonstrations.
     provider = CloudProvider(ds, cfg.learner_points, seed=cfg.seed + 2)
     memories = {PLACEMENT: placement_memory(cfg, rainbow, env_cfg, provider)}
+    if order_cfg is not None:
+        memories[ORDER] = order_memory(cfg, rainbow, env_cfg, provider)
     place = memories[PLACEMENT]
 
     # Resume: learner state, counters and replay files; or start from --init-from's weights.
@@ -157,7 +165,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     source = None
     try:
         source = start_source(cfg, str(ds.root), env_overrides, to_dict(net_cfg), learner,
-                              counters.next_stream, counters.next_index, counters.env_steps)
+                              counters.next_stream, counters.next_index, counters.env_steps,
+                              None if order_cfg is None else to_dict(order_cfg))
         if cfg.teacher and counters.val_teacher is None and cfg.eval_episodes > 0:
             log(f"[train] validating the teacher {cfg.teacher} on {cfg.eval_episodes} sequences "
                 f"({cfg.eval_sim_mode} physics) ...")
@@ -191,7 +200,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
 
                 if learn:
                     # ---- sample: a prioritised batch per network, demonstrations when the margin is due
-                    batches = {name: m.replay.sample(cfg.batch_size, learner.beta()) for name, m in memories.items()}
+                    batches = {name: m.replay.sample(cfg.batch_size, learner.beta()) for name, m in memories.items()
+                               if len(m.replay)}
                     demos = {name: m.demo.sample(cfg.demo_batch, beta=1.0) for name, m in memories.items()
                              if m.demo is not None and len(m.demo) >= cfg.demo_batch
                              and schedule.margin_due(learner.updates)}
@@ -216,7 +226,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
 
                 # ---- checkpoint: the full state, atomically, every checkpoint_every_s
                 if time.monotonic() >= last_checkpoint + cfg.checkpoint_every_s:
-                    run.save_last(learner, memories, counters, config)
+                    _save_last(run, learner, memories, counters, config)
                     last_checkpoint = time.monotonic()
 
                 # ---- log: metrics.csv row and progress line
@@ -237,7 +247,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
             metrics.write({**progress.row(counters, learner.updates, len(place.replay)),
                            "val_utility": counters.val_utility})
         progress.tick(counters)
-        run.save_last(learner, memories, counters, config)
+        _save_last(run, learner, memories, counters, config)
         metrics.write(progress.row(counters, learner.updates, len(place.replay)))
         steps_s, updates_s = progress.session_rates(counters, learner.updates)
         log(f"[train] {'stopped' if interrupted else 'done'}: {counters.env_steps} env steps, "
@@ -278,20 +288,75 @@ def _network_config(cfg: TrainConfig, env_cfg, resumed: dict | None, init: dict 
     return NetConfig.from_dict({**init["net"], "footprint_features": fresh.footprint_features, "seed": cfg.seed})
 
 
+def _order_network_config(cfg: TrainConfig, env_cfg, net_cfg, resumed: dict | None):
+    """π_s's OrderNetConfig: as a resumed run saved it, or sized for the environment and π's support.
+
+    Fresh: the environment's container, Δh, points and K; the placement network's atoms and
+    support bounds (one Rainbow update serves both); seed ``cfg.seed + 7``; ``cfg.order_net`` on top.
+    """
+    from packbench.config import to_dict
+    from packbench.learned.ordering import OrderNetConfig
+
+    if resumed is not None:
+        if "order_net" not in resumed:
+            raise ConfigError("checkpoints/last: a buffered run's checkpoint lacks the ordering network 'order_net'")
+        return OrderNetConfig.from_dict(resumed["order_net"])
+    base = OrderNetConfig(container=env_cfg.container, dh=env_cfg.dh, n_points=env_cfg.n_points,
+                          buffer_size=env_cfg.buffer_size, atoms=net_cfg.atoms, v_min=net_cfg.v_min,
+                          v_max=net_cfg.v_max, seed=cfg.seed + 7)
+    return OrderNetConfig.from_dict({**to_dict(base), **cfg.order_net})
+
+
+def _order_networks(order_cfg):
+    """(online, target) copies of π_s, equal weights; the target's noise seeded one higher."""
+    import dataclasses
+
+    from packbench.learned.ordering import OrderQNet
+
+    online = OrderQNet(order_cfg)
+    target = OrderQNet(dataclasses.replace(order_cfg, seed=order_cfg.seed + 1))
+    target.load_state_dict(online.state_dict())
+    return online, target
+
+
+def _save_policy(run, name: str, learner, config: dict, facts: dict) -> None:
+    """Policy checkpoint ``checkpoints/<name>`` of π and, when trained, π_s beside it as ``<name>-order``."""
+    from packbench.learned.ordering import OrderNetConfig, order_config, order_weights_path
+
+    run.save_policy(name, learner.online, config, facts)
+    if ORDER in learner.nets:
+        order_cfg = OrderNetConfig.from_dict(config["order_net"])
+        run.save_policy(order_weights_path(name).as_posix(), learner.nets[ORDER].online,
+                        order_config({k: v for k, v in config.items() if k != "order_net"}, order_cfg), facts)
+
+
+def _save_last(run, learner, memories: dict, counters: TrainCounters, config: dict) -> None:
+    """``checkpoints/last`` (full state) and, when π_s is trained, its weights as ``last-order``."""
+    run.save_last(learner, memories, counters, config)
+    if ORDER in learner.nets:
+        from packbench.learned.checkpoint import save_checkpoint
+        from packbench.learned.ordering import OrderNetConfig, order_config, order_weights_path
+
+        order_cfg = OrderNetConfig.from_dict(config["order_net"])
+        save_checkpoint(order_weights_path(run.last), learner.nets[ORDER].online,
+                        order_config({k: v for k, v in config.items() if k != "order_net"}, order_cfg),
+                        run.facts(counters, learner.updates))
+
+
 def _validate(validator, learner, counters: TrainCounters, run, config: dict, log: Callable[[str], None]) -> None:
-    """Validate the greedy policy; keep it as ``best`` (and as ``evals/u<updates>`` with ``keep_evals``)."""
+    """Validate the greedy policy (π_s & π with a buffer); keep it as ``best`` (and ``evals/u<updates>``)."""
     from packbench.learned.run_folder import fmt
 
     t = time.monotonic()
-    val = validator.network(learner.online)
+    val = validator.network(learner.online, learner.nets[ORDER].online if ORDER in learner.nets else None)
     counters.val_utility, counters.last_eval_updates = val, learner.updates
     best = counters.best_val is None or val > counters.best_val
     facts = run.facts(counters, learner.updates, val)
     if best:
         counters.best_val = val
-        run.save_policy("best", learner.online, config, facts)
+        _save_policy(run, "best", learner, config, facts)
     if run.cfg.keep_evals:
-        run.save_policy(f"evals/u{learner.updates:07d}", learner.online, config, facts)
+        _save_policy(run, f"evals/u{learner.updates:07d}", learner, config, facts)
     log(f"[train] validation utility {val:.4f} at update {learner.updates} "
         f"({'new best' if best else 'best ' + fmt(counters.best_val)}; teacher {fmt(counters.val_teacher)}) "
         f"[{time.monotonic() - t:.1f} s]")
@@ -332,7 +397,7 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
 
 def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = None,
                   checkpoint: str | None = None) -> tuple[Path, Path]:
-    """Copy a run's policy to ``dest/<dataset>.{pt,json}``.
+    """Copy a run's policy to ``dest/<dataset>.{pt,json}`` (and a buffered run's π_s to ``dest/<dataset>-order``).
 
     Args:
         run_dir: the training run folder.
@@ -370,4 +435,17 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
     # a config.json written before runs recorded portable paths may still name machine folders
     recorded = recorded_config(TrainConfig.from_dict(local_paths(recorded)))
     extra.update({"exported_from": portable_path(stem), "train_config": recorded})
-    return save_checkpoint(Path(dest or WEIGHTS_DIR) / extra["dataset"], net, saved, extra)
+    out = Path(dest or WEIGHTS_DIR) / extra["dataset"]
+    if recorded.get("env", {}).get("buffer_size", 1) > 1:  # π_s ships beside π
+        from packbench.learned.ordering import OrderNetConfig, OrderQNet, order_weights_path
+
+        order_stem = order_weights_path(stem)
+        if not order_stem.with_suffix(".json").exists():
+            raise FileNotFoundError(f"{order_stem}.json: the buffered run's ordering weights are missing")
+        order_state, order_saved = load_checkpoint(order_stem)
+        order_net = OrderQNet(OrderNetConfig.from_dict(order_saved["net"]))
+        order_net.load_state_dict(order_state["online"] if "online" in order_state else order_state)
+        order_extra = {**dict(read_checkpoint_meta(order_stem).get("extra", {})),
+                       "exported_from": portable_path(order_stem), "train_config": recorded}
+        save_checkpoint(order_weights_path(out), order_net, order_saved, order_extra)
+    return save_checkpoint(out, net, saved, extra)

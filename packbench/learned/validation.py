@@ -56,16 +56,26 @@ class Validator:
             self._setup()
         return self.utility(methods.make(self.cfg.teacher, dataset=self._core.dataset))
 
-    def network(self, net) -> float:
-        """Mean utility of the greedy policy of a placement network; ``net`` is left in training mode."""
+    def network(self, net, order_net=None) -> float:
+        """Mean utility of the greedy policy of a placement network; ``net`` is left in training mode.
+
+        Args:
+            net: the placement network π.
+            order_net: the ordering network π_s that picks the object with a buffer (K > 1;
+                required there), or None.
+        """
+        from packbench.learned.ordering import LearnedOrder
         from packbench.learned.policy import LearnedPolicy
 
         if self._core is None:
             self._setup()
+        order = None if order_net is None else LearnedOrder(order_net)
         try:
-            return self.utility(LearnedPolicy.from_network(net, self._core.cfg))
+            return self.utility(LearnedPolicy.from_network(net, self._core.cfg, order=order))
         finally:
             net.train()
+            if order_net is not None:
+                order_net.train()
 
     def close(self) -> None:
         """Release the validation environment."""
