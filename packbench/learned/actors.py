@@ -395,14 +395,16 @@ def _compact_order(stream: int, decision: tuple, reply: EnvReply) -> OrderTransi
 
 # --------------------------------------------------------------------------- messages
 def actor_message(actor: Actor, transitions: list[Transition], episodes: list[EpisodeStats],
-                  weights_version: int = -1) -> dict:
+                  weights_version: int = -1, order_weights_version: int = -1) -> dict:
     """One actor round as the learner receives it (the same in both experience sources).
 
     Returns:
         ``{"rows": {network name: [transitions]}, "episodes", "next_index", "next_stream",
-        "weights_version", "counters"}``. ``rows`` holds each trained network's transitions
-        under its name (the learner stores them in that network's replay memory): the
-        placement network's (``"place"``) and, with an ordering network, π_s's (``"order"``).
+        "weights_version", "order_weights_version", "counters"}`` (the versions of the published
+        weights the actor acted with; -1: its initial ones, or no ordering network). ``rows``
+        holds each trained network's transitions under its name (the learner stores them in
+        that network's replay memory): the placement network's (``"place"``) and, with an
+        ordering network, π_s's (``"order"``).
     """
     c = actor.counters
     rows = {PLACEMENT: transitions}
@@ -410,6 +412,7 @@ def actor_message(actor: Actor, transitions: list[Transition], episodes: list[Ep
         rows[ORDER] = actor.take_order_rows()
     return {"rows": rows, "episodes": episodes, "next_index": actor.next_index,
             "next_stream": actor.next_stream, "weights_version": weights_version,
+            "order_weights_version": order_weights_version,
             "counters": {"env_steps": c.env_steps, "suspended": c.suspended, "killed": c.killed,
                          "inference_s": c.inference_s, "rounds": c.rounds}}
 
@@ -444,7 +447,7 @@ def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teac
             transitions, episodes = actor.round()
             if not (transitions or episodes):
                 continue
-            msg = actor_message(actor, transitions, episodes, seen)
+            msg = actor_message(actor, transitions, episodes, seen, seen_order)
             while not stop.is_set():
                 try:
                     out_q.put(msg, timeout=0.2)

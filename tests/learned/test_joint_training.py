@@ -166,7 +166,7 @@ def test_eval__ours_with_a_buffer_runs_on_a_joint_run_checkpoint(joint_run, tmp_
 
 
 @pytest.mark.slow
-def test_train__joint_run_with_an_actor_process_sends_pi_s_rows_and_receives_its_weights(boxes, tmp_path):
+def test_train__joint_run_with_an_actor_process_stores_pi_s_rows_and_saves_pi_s(boxes, tmp_path):
     from packbench.learned.checkpoint import load_checkpoint
 
     cfg = TrainConfig(dataset=str(boxes.root), steps=80, **{**JOINT, "workers": 1, "env_kind": "local",
@@ -175,3 +175,41 @@ def test_train__joint_run_with_an_actor_process_sends_pi_s_rows_and_receives_its
     assert summary["env_steps"] >= 80 and summary["updates"] > 5
     state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last")[0]
     assert "order" in state["networks"] and (tmp_path / "run" / "order_replay.npz").exists()
+
+
+@pytest.mark.slow
+def test_async_source__actor_process_acts_with_the_published_pi_s_weights(boxes):
+    import time
+
+    from packbench.config import to_dict
+    from packbench.env.factory import env_config_for
+    from packbench.learned.actors import ActorSpec
+    from packbench.learned.experience import AsyncSource
+    from packbench.learned.networks import NetConfig
+    from packbench.learned.ordering import OrderNetConfig, OrderQNet
+    from packbench.learned.rainbow import Learner
+
+    env = {"sim": {"mode": "kinematic"}, "buffer_size": K}
+    env_cfg = env_config_for(boxes, env)
+    order_cfg = OrderNetConfig(container=env_cfg.container, buffer_size=K, **TINY_ORDER)
+    net_cfg = NetConfig(dh=0.01, cnn_channels=(4, 4, 4), point_channels=(8, 8), state_dim=16, cand_dim=8,
+                        head_hidden=16)
+    learner = Learner(net_cfg)
+    learner.add_network("order", OrderQNet(order_cfg), OrderQNet(order_cfg))
+    spec = ActorSpec(dataset=str(boxes.root), env_overrides=env, net=to_dict(net_cfg), order_net=to_dict(order_cfg),
+                     n_envs=1, env_kind="local")
+    source = AsyncSource(spec, learner, 0)
+    try:
+        with torch.no_grad():
+            for p in learner.nets["order"].online.parameters():
+                p.add_(0.01)
+        source.publish(learner)
+        assert all(torch.equal(source.shared_order.tensors[k], v)
+                   for k, v in learner.nets["order"].online.state_dict().items())
+        source.set(0.0, 10_000)
+        seen, deadline = [], time.monotonic() + 60
+        while time.monotonic() < deadline and not any(m["order_weights_version"] >= 1 for m in seen):
+            seen += source.poll(0.5)
+        assert any(m["order_weights_version"] >= 1 and m["rows"]["order"] for m in seen)
+    finally:
+        source.close()
