@@ -78,7 +78,7 @@ def _stderr(message: str) -> None:
 
 def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
           log: Callable[[str], None] | None = None) -> dict:
-    """Train the placement policy; returns a summary dict (counters, throughput, best validation).
+    """Train the placement policy (with a buffer, π_s jointly); returns a summary (counters, rates, best validation).
 
     Args:
         cfg: the run's settings.
@@ -156,7 +156,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
         weights = widen_state_dict(init[0]["online"] if "online" in init[0] else init[0], learner.online)
         learner.online.load_state_dict(weights)
         learner.target.load_state_dict(weights)
-        log(f"[train] initialised from {cfg.init_from}")
+        log(f"[train] initialised from {cfg.init_from}" + ("" if order_cfg is None else " (π only; π_s starts fresh)"))
 
     log(f"[train] {ds.name} ({len(ds.objects)} objects) -> {run.path}: {schedule.describe()}")
     validator = Validator(ds, env_overrides, cfg)

@@ -21,3 +21,12 @@ def test_train_counters__reads_older_checkpoints_and_refuses_unknown_keys():
     assert c.env_steps == 3004 and c.last_eval_updates is None
     with pytest.raises(ConfigError, match="unknown key"):
         TrainCounters.from_dict({**older, "_last_eval_updates": 3})
+
+
+def test_train_config__takes_a_buffer_for_joint_training_and_refuses_a_bad_size():
+    from packbench.learned.config import TrainConfig
+
+    assert TrainConfig(env={"buffer_size": 3}, order_net={"heads": 2}).env["buffer_size"] == 3
+    for bad in (0, 2.5, True):
+        with pytest.raises(ConfigError, match="env.buffer_size: need an integer >= 1"):
+            TrainConfig(env={"buffer_size": bad})
