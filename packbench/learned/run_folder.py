@@ -114,6 +114,11 @@ class RunFolder:
             diffs = config_differences({k: v for k, v in saved.items() if k not in RESUMABLE}, mine)
             given = to_dict(self.cfg)  # a folder written before records were portable holds paths as given
             diffs = [(k, s, e) for k, s, e in diffs if s != given.get(k)]
+            # a nested key only in the saved record is not compared above; a dropped buffer size
+            # would silently train without π_s, so K is compared whichever side gives it
+            k_saved, k_mine = saved.get("env", {}).get("buffer_size", 1), record.get("env", {}).get("buffer_size", 1)
+            if k_saved != k_mine:
+                diffs.append(("env.buffer_size", k_saved, k_mine))
             if diffs:
                 raise ConfigError(f"{path}: cannot resume with another config: "
                                   + "; ".join(f"{k}: run has {s!r}, asked {e!r}" for k, s, e in diffs))

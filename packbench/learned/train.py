@@ -122,6 +122,10 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
 
     # Networks: fresh, as the resumed run saved them, or from --init-from (widened if older).
     resumed = run.load_last(expected) if cfg.resume and run.has_last() else None  # (state, config, extra)
+    if resumed is not None and ("order_net" in resumed[1]) != (env_cfg.buffer_size > 1):
+        trained = "with π_s (env.buffer_size > 1)" if "order_net" in resumed[1] else "without π_s (env.buffer_size 1)"
+        raise ConfigError(f"{run.last}.json: the run was trained {trained}; resume it with the same "
+                          f"env.buffer_size, not {env_cfg.buffer_size}")
     init = load_checkpoint(cfg.init_from, expected_config=expected) if cfg.init_from and resumed is None else None
     net_cfg = _network_config(cfg, env_cfg, resumed=None if resumed is None else resumed[1],
                               init=None if init is None else init[1])

@@ -144,6 +144,13 @@ def test_train__joint_run_resumes_with_pi_s_restored_and_exports_it(joint_run, t
     for part in ("online", "target"):
         w0, w1 = before["networks"]["order"][part], after["networks"]["order"][part]
         assert all(torch.equal(w0[k], w1[k]) for k in w0)
+    # a resume that leaves the buffer out would drop π_s: refused
+    from packbench.config import ConfigError
+
+    no_buffer = {**JOINT, "env": {}, "order_net": {}}
+    with pytest.raises(ConfigError, match="env.buffer_size: run has 3, asked 1"):
+        train(TrainConfig(dataset=dataset, steps=summary["env_steps"] + 40, resume=True, **no_buffer), out,
+              log=lambda m: None)
     more = train(load_run_config(out, steps=summary["env_steps"] + 40, dataset=dataset), out, log=lambda m: None)
     assert more["env_steps"] >= summary["env_steps"] + 40 and more["updates"] > summary["updates"]
     pt, _ = export_policy(out, tmp_path / "weights")
