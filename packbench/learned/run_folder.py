@@ -254,13 +254,13 @@ class MetricsLog:
 
 
 class Progress:
-    """This session's clock and what the progress line and metrics.csv show that no checkpoint keeps.
+    """This start's clock (a run's first start or a resume) and what the progress shows.
 
-    The utilities of the last 50 non-teacher episodes, the latest losses, the actors' watchdog
+    What the progress line and metrics.csv show that no checkpoint keeps: the utilities of the last 50 non-teacher episodes, the latest losses, the actors' watchdog
     counts, and the marks (time, env steps, updates) that throughput is measured from.
 
     Args:
-        counters: the run's counters at the start of this session (``wall_s`` carries on from
+        counters: the run's counters when this process started or resumed it (``wall_s`` carries on from
             there).
         updates: the learner's update count then.
         schedule: the run's :class:`~packbench.learned.schedule.Schedule` (teacher share).
@@ -274,7 +274,7 @@ class Progress:
         self.start = self.mark = (time.monotonic(), counters.env_steps, int(updates))
 
     def tick(self, counters: TrainCounters) -> float:
-        """Set ``counters.wall_s`` to the training seconds over all sessions up to now; returns it."""
+        """Set ``counters.wall_s`` to the training seconds over every start and resume up to now; returns it."""
         counters.wall_s = self.wall0 + time.monotonic() - self.start[0]
         return counters.wall_s
 
@@ -300,7 +300,7 @@ class Progress:
         return round((env_steps - steps) / dt, 2), round((updates - ups) / dt, 3)
 
     def session_rates(self, counters: TrainCounters, updates: int) -> tuple[float, float]:
-        """(env steps/s, updates/s) over this session (validations and checkpoints included)."""
+        """(env steps/s, updates/s) since this start or resume (validations and checkpoints included)."""
         return self._rates(self.start, counters.env_steps, updates)
 
     def row(self, counters: TrainCounters, updates: int, replay_size: int) -> dict:

@@ -165,7 +165,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     log(f"[train] {ds.name} ({len(ds.objects)} objects) -> {run.path}: {schedule.describe()}")
     validator = Validator(ds, env_overrides, cfg)
     metrics = MetricsLog(run.path, log)
-    progress = Progress(counters, learner.updates, schedule)  # this session's clock and throughput marks
+    progress = Progress(counters, learner.updates, schedule)  # this start's clock and throughput marks
     source = None
     try:
         source = start_source(cfg, str(ds.root), env_overrides, to_dict(net_cfg), learner,
@@ -256,7 +256,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
         steps_s, updates_s = progress.session_rates(counters, learner.updates)
         log(f"[train] {'stopped' if interrupted else 'done'}: {counters.env_steps} env steps, "
             f"{learner.updates} updates, {counters.episodes} episodes, {counters.wall_s:.0f} s "
-            f"(this session {steps_s:.1f} env steps/s, {updates_s:.2f} updates/s); best validation "
+            f"(since this start {steps_s:.1f} env steps/s, {updates_s:.2f} updates/s); best validation "
             f"{fmt(counters.best_val)}, teacher {fmt(counters.val_teacher)}{schedule.no_update_note(learner.updates)}")
         return {"out_dir": str(run.path), "dataset": ds.name, "env_steps": counters.env_steps,
                 "updates": learner.updates, "episodes": counters.episodes, "wall_s": round(counters.wall_s, 1),

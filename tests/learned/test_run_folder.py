@@ -23,7 +23,7 @@ def test_metrics_log__says_once_when_tensorboard_is_missing(tmp_path, monkeypatc
     assert rows[0] == ",".join(MetricsLog.COLUMNS) and len(rows) == 3 and rows[1].startswith("1.0,3,,")
 
 
-def test_progress__rows_have_the_metrics_columns_and_wall_time_adds_up_over_sessions():
+def test_progress__rows_have_the_metrics_columns_and_wall_time_adds_up_over_resumes():
     counters = TrainCounters(env_steps=10, wall_s=100.0)
     progress = Progress(counters, 5, Schedule(TrainConfig(teacher=None)))
     time.sleep(0.05)
