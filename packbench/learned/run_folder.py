@@ -256,8 +256,9 @@ class MetricsLog:
 class Progress:
     """This start's clock (a run's first start or a resume) and what the progress shows.
 
-    What the progress line and metrics.csv show that no checkpoint keeps: the utilities of the last 50 non-teacher episodes, the latest losses, the actors' watchdog
-    counts, and the marks (time, env steps, updates) that throughput is measured from.
+    What the progress line and metrics.csv show that no checkpoint keeps: the utilities of the
+    last 50 non-teacher episodes, the latest losses, the actors' watchdog counts, and the marks
+    (time, env steps, updates) that throughput is measured from.
 
     Args:
         counters: the run's counters when this process started or resumed it (``wall_s`` carries on from
