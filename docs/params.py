@@ -184,6 +184,7 @@ UNITS: dict[str, str] = {
     "TrainConfig.replay_ratio": "transitions per env step",
     "TrainConfig.warmup_steps": "env steps",
     "TrainConfig.teacher": "method id",
+    "TrainConfig.teacher_order": "order id",
     "TrainConfig.demo_steps": "env steps",
     "TrainConfig.pretrain_updates": "updates",
     "TrainConfig.teacher_mix": "fraction of episodes",
@@ -291,6 +292,8 @@ MEANINGS: dict[str, str] = {
                                 "after at most 5 s, demonstrations included."),
     "TrainConfig.teacher": "Demonstrating heuristic (a `*-candidates` method id), or none (`--set teacher=null`: "
                            "no demonstrations, learning starts after `warmup_steps`).",
+    "TrainConfig.teacher_order": ("With a buffer: how the teacher picks the object it places (`joint`, `lfss`, "
+                                  "`random`; none = joint); its picks are π_s's demonstrations."),
     "TrainConfig.pretrain_updates": "Updates on the demonstrations before the network acts.",
     "TrainConfig.teacher_mix": "Share of the episodes after the demonstrations that the teacher still plays.",
     "TrainConfig.warmup_steps": "Environment steps before learning starts when there is no teacher (with a teacher, "

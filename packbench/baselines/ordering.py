@@ -7,7 +7,7 @@ import numpy as np
 from packbench.baselines.base import OrderPolicy
 from packbench.types import Observation
 
-__all__ = ["LFSS", "RandomOrder", "JointOrder", "make_order"]
+__all__ = ["LFSS", "RandomOrder", "JointOrder", "make_order", "ORDER_NAMES"]
 
 
 def _live(obs: Observation) -> list[int]:
@@ -68,6 +68,8 @@ class JointOrder(OrderPolicy):
 
 
 _ORDERS = {"lfss": LFSS, "random": RandomOrder, "joint": JointOrder}
+#: the buffer orderings a heuristic can be given (``--order``, ``TrainConfig.teacher_order``)
+ORDER_NAMES = tuple(sorted(_ORDERS))
 
 
 def make_order(name: str | None) -> OrderPolicy | None:

@@ -130,7 +130,7 @@ class ActorSpec:
     """Everything an actor (in this process or a child) needs; plain data, picklable.
 
     Attributes:
-        dataset / env_overrides / seed / teacher: as for :class:`EnvWorker`.
+        dataset / env_overrides / seed / teacher / teacher_order: as for :class:`EnvWorker`.
         net: the :class:`~packbench.learned.networks.NetConfig` as a dict.
         order_net: the ordering network's :class:`~packbench.learned.ordering.OrderNetConfig`
             as a dict when π_s is trained (buffer K > 1), else None.
@@ -152,6 +152,7 @@ class ActorSpec:
     n_envs: int = 4
     env_kind: str = "local"
     teacher: str | None = None
+    teacher_order: str | None = None
     first_stream: int = 0
     first_index: int = 0
     watchdog_min_s: float = 2.0
@@ -217,7 +218,7 @@ class Actor:
 
     def _new_handle(self):
         s = self.spec
-        args = (s.dataset, s.env_overrides, s.seed, self.next_stream, s.teacher)
+        args = (s.dataset, s.env_overrides, s.seed, self.next_stream, s.teacher, s.teacher_order)
         self.next_stream += 1
         return make_env(s.env_kind, args)
 

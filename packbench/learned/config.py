@@ -50,6 +50,10 @@ class TrainConfig:
         replay_ratio: sampled transitions per env step that the actor is throttled to.
         warmup_steps: env steps before learning starts (after the demonstrations).
         teacher: demonstrating heuristic (a ``*-candidates`` method id), or None.
+        teacher_order: with a buffer (K > 1), how the teacher picks the object it places:
+            ``joint`` (its own score over every slot's candidates), ``lfss`` (largest volume
+            first) or ``random``; None = joint. Its picks are π_s's demonstrations. Refused
+            without a teacher or without a buffer.
         demo_steps: env steps the teacher plays at the start; pretrain_updates: updates on
             them before the policy acts; teacher_mix: later share of teacher episodes.
         demo_capacity / demo_batch / margin / demo_weight / margin_every: the permanent
@@ -89,6 +93,7 @@ class TrainConfig:
     replay_ratio: float = 4.0
     warmup_steps: int = 500
     teacher: str | None = "hm-candidates"
+    teacher_order: str | None = None
     demo_steps: int = 3000
     pretrain_updates: int = 1500
     teacher_mix: float = 0.0
@@ -131,6 +136,15 @@ class TrainConfig:
         k = self.env.get("buffer_size", 1)
         if not isinstance(k, int) or isinstance(k, bool) or k < 1:
             raise ConfigError(f"TrainConfig.env.buffer_size: need an integer >= 1, got {k!r}")
+        if self.teacher_order is not None:
+            from packbench.baselines.ordering import ORDER_NAMES
+
+            if self.teacher_order not in ORDER_NAMES:
+                raise ConfigError(f"TrainConfig.teacher_order: unknown order {self.teacher_order!r}; "
+                                  f"known: {', '.join(ORDER_NAMES)}")
+            if not self.teacher or k == 1:
+                raise ConfigError(f"TrainConfig.teacher_order: {self.teacher_order!r} orders a teacher's buffer; "
+                                  f"this run has {'no teacher' if not self.teacher else 'no buffer (env.buffer_size 1)'}")
         if self.env_kind not in ("auto", "local", "process") or self.backend not in ("local", "ray"):
             raise ConfigError(f"TrainConfig: env_kind {self.env_kind!r} / backend {self.backend!r} unknown")
 

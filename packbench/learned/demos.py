@@ -13,7 +13,7 @@ update), as in DQfD's combined loss.
 
 from __future__ import annotations
 
-__all__ = ["margin_loss", "equivalent_rows", "same_placement"]
+__all__ = ["margin_loss", "equivalent_rows", "same_placement", "make_teacher"]
 
 
 def margin_loss(q, mask, expert, margin: float, same=None):
@@ -86,3 +86,31 @@ def same_placement(inputs, expert):
     """
     _, points, candidates, mask = inputs
     return equivalent_rows(candidates, mask, points, expert)
+
+
+def make_teacher(name: str, dataset, order: str | None = None):
+    """The demonstrating heuristic ``name`` on ``dataset``, with buffer ordering ``order``.
+
+    The one place a run's teacher is built (the actors' environments and the validation of the
+    teacher use it), so the teacher that is validated is the one that demonstrates.
+
+    Args:
+        name: a registered method id scoring the candidates (``*-candidates``).
+        dataset: the :class:`~packbench.datasets.store.PreparedDataset`.
+        order: ``lfss`` / ``random`` / ``joint`` (None = the method's joint scoring).
+
+    Raises:
+        ValueError: the method does not score the candidates, or takes no buffer ordering.
+    """
+    from packbench.baselines.ordering import make_order
+    from packbench.registry import methods
+
+    kwargs = {}
+    if order is not None:
+        if "order" not in getattr(methods.spec(name).load(), "run_settings", ()):
+            raise ValueError(f"teacher {name!r} takes no buffer ordering (teacher_order {order!r})")
+        kwargs["order"] = make_order(order)
+    teacher = methods.make(name, dataset=dataset, **kwargs)
+    if getattr(teacher, "action_set", None) != "candidates":
+        raise ValueError(f"teacher {name!r} must score the candidates (action_set 'candidates'), e.g. 'hm-candidates'")
+    return teacher

@@ -123,9 +123,11 @@ class EnvWorker:
         stream: stream id reported with every reply.
         teacher: registered method id of the demonstrating heuristic (action_set
             ``candidates``), or None.
+        teacher_order: the teacher's buffer ordering (``TrainConfig.teacher_order``).
     """
 
-    def __init__(self, dataset: str, env_overrides: dict, seed: int, stream: int, teacher: str | None = None):
+    def __init__(self, dataset: str, env_overrides: dict, seed: int, stream: int, teacher: str | None = None,
+                 teacher_order: str | None = None):
         from packbench.datasets.store import load_dataset
         from packbench.env.core import PackingCore
         from packbench.env.factory import env_config_for, make_generator
@@ -137,12 +139,9 @@ class EnvWorker:
         self.seed, self.stream = int(seed), int(stream)
         self.teacher = None
         if teacher:
-            from packbench.registry import methods
+            from packbench.learned.demos import make_teacher
 
-            self.teacher = methods.make(teacher, dataset=self.core.dataset)
-            if getattr(self.teacher, "action_set", None) != "candidates":
-                raise ValueError(f"EnvWorker: teacher {teacher!r} must score the candidates "
-                                 f"(action_set 'candidates'), e.g. 'hm-candidates'")
+            self.teacher = make_teacher(teacher, self.core.dataset, teacher_order)
         self._obs = None
         self._use_teacher = False
 

@@ -212,11 +212,12 @@ class MetricsLog:
     """
 
     COLUMNS = ("wall_s", "env_steps", "updates", "episodes", "env_steps_per_s", "updates_per_s", "loss",
-               "q_taken", "margin_loss", "recent_utility", "val_utility", "val_teacher", "replay_size",
+               "q_taken", "margin_loss", "order_loss", "order_q_taken", "order_margin_loss", "recent_utility", "val_utility", "val_teacher", "replay_size",
                "teacher_prob", "suspended", "killed")
 
     def __init__(self, out: Path, log: Callable[[str], None]):
         self.path = out / "metrics.csv"
+        self.columns: tuple[str, ...] | None = None  # the file's header, read at the first write
         self.tb = None
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -235,11 +236,15 @@ class MetricsLog:
         Numeric values also go to TensorBoard, at step ``row["env_steps"]``.
         """
         new = not self.path.exists()
+        if self.columns is None:
+            # A resumed run keeps the header its file was started with (a file from before a
+            # column existed stays rectangular; the new column is then not written to it).
+            self.columns = self.COLUMNS if new else tuple(self.path.open().readline().strip().split(","))
         with open(self.path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.COLUMNS, extrasaction="ignore")
+            w = csv.DictWriter(f, fieldnames=self.columns, extrasaction="ignore")
             if new:
                 w.writeheader()
-            w.writerow({k: row.get(k, "") for k in self.COLUMNS})
+            w.writerow({k: row.get(k, "") for k in self.columns})
             f.flush()
             os.fsync(f.fileno())
         if self.tb is not None:
@@ -286,9 +291,18 @@ class Progress:
                 self.recent.append(e.utility)
         self.last.update({k: msg["counters"][k] for k in ("suspended", "killed")})
 
-    def note_update(self, metrics: dict[str, float]) -> None:
-        """Take the placement network's metrics of one update (``margin_loss`` when it had the term)."""
+    def note_update(self, metrics: dict[str, float], order: dict[str, float] | None = None) -> None:
+        """Take the metrics of one update: π's, and π_s's when the update trained it.
+
+        Args:
+            metrics: the placement network's ``loss``, ``q_taken`` (and ``margin_loss`` when the
+                update had the term).
+            order: the ordering network's metrics of the same update (buffered runs), written as
+                ``order_loss``, ``order_q_taken``, ``order_margin_loss``; None leaves them unchanged.
+        """
         self.last.update({k: metrics[k] for k in ("loss", "q_taken", "margin_loss") if k in metrics})
+        if order is not None:
+            self.last.update({f"order_{k}": order[k] for k in ("loss", "q_taken", "margin_loss") if k in order})
 
     def recent_utility(self) -> float | None:
         """Mean utility of the last 50 episodes the network played (None before the first)."""
@@ -313,6 +327,7 @@ class Progress:
                 "episodes": counters.episodes, "env_steps_per_s": steps_s, "updates_per_s": updates_s,
                 "loss": self.last.get("loss"), "q_taken": self.last.get("q_taken"),
                 "margin_loss": self.last.get("margin_loss"),
+                **{k: self.last.get(k) for k in ("order_loss", "order_q_taken", "order_margin_loss")},
                 "recent_utility": None if ru is None else round(ru, 4), "val_teacher": counters.val_teacher,
                 "replay_size": int(replay_size), "teacher_prob": self.schedule.teacher_prob(counters.env_steps),
                 "suspended": self.last.get("suspended", 0), "killed": self.last.get("killed", 0)}

@@ -215,7 +215,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
                     for name, batch in batches.items():
                         memories[name].replay.update_priorities(batch.indices, result.priorities[name])
                     counters.margin_updates += int(bool(demos))
-                    progress.note_update(result.metrics[PLACEMENT])
+                    progress.note_update(result.metrics[PLACEMENT], result.metrics.get(ORDER))
 
                     # ---- sync: target network, and fresh weights for the actors
                     learner.sync_target()

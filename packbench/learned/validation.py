@@ -50,11 +50,11 @@ class Validator:
 
     def teacher(self) -> float:
         """Mean utility of the run's teacher heuristic."""
-        from packbench.registry import methods
+        from packbench.learned.demos import make_teacher
 
         if self._core is None:
             self._setup()
-        return self.utility(methods.make(self.cfg.teacher, dataset=self._core.dataset))
+        return self.utility(make_teacher(self.cfg.teacher, self._core.dataset, self.cfg.teacher_order))
 
     def network(self, net, order_net=None) -> float:
         """Mean utility of the greedy policy of a placement network; ``net`` is left in training mode.

@@ -129,6 +129,11 @@ def test_train__joint_run_updates_both_networks_and_writes_order_checkpoints(joi
         assert meta["config"]["buffer_size"] == K and net.cfg == order_cfg
     last_order = load_checkpoint(out / "checkpoints" / "last-order")[0]
     assert all(torch.equal(last_order[k], trained[k]) for k in trained)
+    import csv
+
+    with open(out / "metrics.csv") as f:  # π_s's loss is logged beside π's
+        final = list(csv.DictReader(f))[-1]
+    assert float(final["order_loss"]) > 0 and float(final["loss"]) > 0 and final["order_q_taken"] != ""
 
 
 @pytest.mark.slow  # the shared joint run: ~10-30 s on a busy 2-core machine
@@ -220,3 +225,43 @@ def test_async_source__actor_process_acts_with_the_published_pi_s_weights(boxes)
         assert any(m["order_weights_version"] >= 1 and m["rows"]["order"] for m in seen)
     finally:
         source.close()
+
+
+# --------------------------------------------------------------------------- π_s learns
+#: Big and small cubes: the big ones tile the bin in two layers when they go first, and every
+#: small cube placed before them costs a big one its place. With K = 5, BLBF scores 81% with
+#: largest-first ordering and 74% with random ordering (kinematic, 20 sequences).
+ORDER_MATTERS = ((0.15, 0.15, 0.15), (0.05, 0.05, 0.05))
+#: the stated margin: π_s must beat random ordering by this many utility points (of ~7.5 available;
+#: the untrained π_s scores 4.6 points below random ordering, after 450 steps of this run 7.5 above)
+LEARNED_MARGIN = 5.0
+
+
+@pytest.mark.slow  # ~30-60 s: a joint run of 450 steps and 2 x 20 kinematic episodes
+def test_train__joint_run_learns_an_ordering_that_beats_random_ordering(tmp_path):
+    from click.testing import CliRunner
+
+    from packbench.cli import main
+
+    ds = make_box_dataset(tmp_path / "ds", name="cubes", extents=ORDER_MATTERS)
+    k = 5
+    # π_s learns from the teacher's picks (largest first) and its own rewards; π alongside
+    cfg = TrainConfig(dataset=str(ds.root), steps=450, **{
+        **JOINT, "env": {"buffer_size": k}, "teacher": "blbf-candidates", "teacher_order": "lfss",
+        "demo_steps": 300, "pretrain_updates": 200, "eval_episodes": 0, "save_replay": False})
+    train(cfg, tmp_path / "run", log=lambda m: None)
+
+    def utility(method: str, *extra: str) -> np.ndarray:
+        out = tmp_path / f"eval-{method}"
+        r = CliRunner().invoke(main, ["eval", "--dataset", str(ds.root), "--method", method, "--buffer", str(k),
+                                      "-n", "20", "--workers", "0", "--sim-mode", "kinematic", "--out", str(out),
+                                      "--no-progress", *extra])
+        assert r.exit_code == 0, r.output
+        import pandas as pd
+
+        return pd.read_json(out / "episodes.jsonl", lines=True).sort_values("sequence_id")["utility"].to_numpy()
+
+    learned = utility("pis-blbf", "--checkpoint", str(tmp_path / "run" / "checkpoints" / "last"))
+    random_order = utility("blbf", "--order", "random")
+    gain = 100 * (learned.mean() - random_order.mean())
+    assert gain >= LEARNED_MARGIN, f"π_s + BLBF beat random ordering + BLBF by only {gain:.2f} points"

@@ -36,6 +36,23 @@ def test_progress__rows_have_the_metrics_columns_and_wall_time_adds_up_over_resu
     assert row["teacher_prob"] == 0.0 and row["replay_size"] == 25
 
 
+def test_progress__order_metrics_fill_their_own_columns():
+    progress = Progress(TrainCounters(), 0, Schedule(TrainConfig(teacher=None)))
+    progress.note_update({"loss": 1.5, "q_taken": 2.0}, {"loss": 0.25, "q_taken": 0.5, "margin_loss": 0.125})
+    row = progress.row(TrainCounters(), 1, replay_size=0)
+    assert (row["loss"], row["order_loss"], row["order_q_taken"], row["order_margin_loss"]) == (1.5, 0.25, 0.5, 0.125)
+    progress.note_update({"loss": 1.0, "q_taken": 2.0})  # an update without π_s keeps its last figures
+    assert progress.row(TrainCounters(), 2, replay_size=0)["order_loss"] == 0.25
+
+
+def test_metrics_log__a_resumed_file_keeps_its_own_header(tmp_path):
+    (tmp_path / "metrics.csv").write_text("wall_s,env_steps,loss\n1.0,3,0.5\n")
+    log = MetricsLog(tmp_path, lambda line: None)
+    log.write({"wall_s": 2.0, "env_steps": 4, "loss": 0.25, "order_loss": 9.0})
+    log.close()
+    assert (tmp_path / "metrics.csv").read_text().splitlines() == ["wall_s,env_steps,loss", "1.0,3,0.5", "2.0,4,0.25"]
+
+
 def _memory(seed=0):
     from packbench.config import EnvConfig
     from packbench.learned.rainbow import RainbowConfig

@@ -30,3 +30,28 @@ def test_train_config__takes_a_buffer_for_joint_training_and_refuses_a_bad_size(
     for bad in (0, 2.5, True):
         with pytest.raises(ConfigError, match="env.buffer_size: need an integer >= 1"):
             TrainConfig(env={"buffer_size": bad})
+
+
+def test_train_config__teacher_order_needs_a_teacher_a_buffer_and_a_known_order():
+    from packbench.learned.config import TrainConfig
+
+    assert TrainConfig(env={"buffer_size": 3}, teacher_order="lfss").teacher_order == "lfss"
+    with pytest.raises(ConfigError, match="teacher_order: 'lfss' orders a teacher's buffer; this run has no buffer"):
+        TrainConfig(teacher_order="lfss")
+    with pytest.raises(ConfigError, match="this run has no teacher"):
+        TrainConfig(env={"buffer_size": 3}, teacher=None, teacher_order="lfss")
+    with pytest.raises(ConfigError, match="unknown order 'biggest'; known: joint, lfss, random"):
+        TrainConfig(env={"buffer_size": 3}, teacher_order="biggest")
+
+
+def test_make_teacher__gives_the_heuristic_its_ordering_and_refuses_what_it_cannot_take(blockout_dataset):
+    from packbench.baselines.ordering import LFSS
+    from packbench.learned.demos import make_teacher
+
+    ds = blockout_dataset
+    assert isinstance(make_teacher("blbf-candidates", ds, "lfss").order, LFSS)
+    assert make_teacher("blbf-candidates", ds).order is None
+    with pytest.raises(ValueError, match="must score the candidates"):
+        make_teacher("blbf", ds)
+    with pytest.raises(ValueError, match="teacher 'ours' takes no buffer ordering"):
+        make_teacher("ours", ds, "lfss")
