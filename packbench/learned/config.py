@@ -143,8 +143,9 @@ class TrainConfig:
                 raise ConfigError(f"TrainConfig.teacher_order: unknown order {self.teacher_order!r}; "
                                   f"known: {', '.join(ORDER_NAMES)}")
             if not self.teacher or k == 1:
+                lacks = "no teacher" if not self.teacher else "no buffer (env.buffer_size 1)"
                 raise ConfigError(f"TrainConfig.teacher_order: {self.teacher_order!r} orders a teacher's buffer; "
-                                  f"this run has {'no teacher' if not self.teacher else 'no buffer (env.buffer_size 1)'}")
+                                  f"this run has {lacks}")
         if self.env_kind not in ("auto", "local", "process") or self.backend not in ("local", "ray"):
             raise ConfigError(f"TrainConfig: env_kind {self.env_kind!r} / backend {self.backend!r} unknown")
 

@@ -48,7 +48,8 @@ def start_source(cfg, dataset_root: str, env_overrides: dict, net: dict, learner
         kind = "process" if (os.cpu_count() or 1) > 4 else "local"
     spec = ActorSpec(dataset=dataset_root, env_overrides=env_overrides, net=net, order_net=order_net, seed=cfg.seed,
                      n_envs=cfg.workers or cfg.sync_envs, env_kind=kind if cfg.workers else "local",
-                     teacher=cfg.teacher, teacher_order=cfg.teacher_order, first_stream=int(first_stream), first_index=int(first_index),
+                     teacher=cfg.teacher, teacher_order=cfg.teacher_order, first_stream=int(first_stream),
+                     first_index=int(first_index),
                      torch_threads=1)
     if cfg.workers == 0:
         from packbench.learned.config import ORDER

@@ -212,7 +212,8 @@ class MetricsLog:
     """
 
     COLUMNS = ("wall_s", "env_steps", "updates", "episodes", "env_steps_per_s", "updates_per_s", "loss",
-               "q_taken", "margin_loss", "order_loss", "order_q_taken", "order_margin_loss", "recent_utility", "val_utility", "val_teacher", "replay_size",
+               "q_taken", "margin_loss", "order_loss", "order_q_taken", "order_margin_loss",
+               "recent_utility", "val_utility", "val_teacher", "replay_size",
                "teacher_prob", "suspended", "killed")
 
     def __init__(self, out: Path, log: Callable[[str], None]):
