@@ -75,17 +75,20 @@ class CloudProvider:
         """(B, n, 3) float32 clouds for (B, 3) int keys ``(object index, pose index, 0)``.
 
         The first min(6, n) points of each cloud are the per-axis extremes; the rest are drawn
-        from the other stored points with this provider's generator.
+        from the other stored points with this provider's generator, once per distinct key of
+        the call: rows with the same key get the same cloud, so the PointNet encodes it once
+        (:class:`~packbench.learned.encoders.PointNet`).
         """
         keys = np.asarray(keys, np.int64).reshape(-1, KEY_SIZE)
-        out = np.empty((len(keys), self.n, 3), np.float32)
-        for b, (obj, pose, _) in enumerate(keys):
+        distinct, inverse = np.unique(keys, axis=0, return_inverse=True)
+        clouds = np.empty((len(distinct), self.n, 3), np.float32)
+        for b, (obj, pose, _) in enumerate(distinct):
             pts = self.cloud(obj, pose)
             k = min(6, self.n)
             idx = self.rng.choice(len(pts) - 6, size=self.n - k, replace=len(pts) - 6 < self.n - k) + 6
-            out[b, :k] = pts[:k]
-            out[b, k:] = pts[idx]
-        return out
+            clouds[b, :k] = pts[:k]
+            clouds[b, k:] = pts[idx]
+        return clouds[inverse.reshape(-1)]
 
 
 # --------------------------------------------------------------------------- weights

@@ -39,7 +39,23 @@ class PointNet(nn.Sequential):
         self.out_dim = sizes[-1]
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        """(..., P, 3) normalised points -> (..., channels[-1]) features (max over the P points)."""
+        """(..., P, 3) normalised points -> (..., channels[-1]) features (max over the P points).
+
+        Identical clouds in one call are encoded once: a learner batch holds the same (object,
+        pose) in many rows and buffer slots (BlockOut has 23 poses), and the replay's cloud
+        provider gives each key one subsample per batch, so this is where most of the
+        ordering network's update time goes otherwise.
+        """
+        lead, n_points = points.shape[:-2], points.shape[-2]
+        flat = points.reshape(-1, n_points, points.shape[-1])
+        if flat.shape[0] > 1:
+            unique, inverse = torch.unique(flat.reshape(flat.shape[0], -1), dim=0, return_inverse=True)
+            if unique.shape[0] < flat.shape[0]:
+                feats = self._encode(unique.reshape(-1, n_points, flat.shape[-1]))
+                return feats[inverse].reshape(*lead, self.out_dim)
+        return self._encode(flat).reshape(*lead, self.out_dim)
+
+    def _encode(self, points: torch.Tensor) -> torch.Tensor:
         # max() (with indices) back-propagates as a scatter; amax() would build an equality
         # mask over the whole (..., P, C) activation, several times slower on CPU.
         return super().forward(points).max(dim=-2).values

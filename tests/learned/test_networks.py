@@ -201,3 +201,18 @@ def test_widen_state_dict__a_network_without_footprint_features_keeps_its_q_valu
     torch.testing.assert_close(q_new[obs[3]], q_old[obs[3]])
     with pytest.raises(RuntimeError):  # an incompatible network is still refused by load_state_dict
         _net(cand_dim=8).load_state_dict(widen_state_dict(old.state_dict(), _net(cand_dim=8)))
+
+
+def test_pointnet__encodes_repeated_clouds_once_with_the_same_features():
+    from packbench.learned.encoders import PointNet
+
+    torch.manual_seed(0)
+    net = PointNet((16, 32))
+    clouds = torch.rand(3, 20, 3)
+    batch = clouds[torch.tensor([[0, 1, 0, 2], [2, 2, 1, 0]])]  # (2, 4, 20, 3), repeats
+    calls = []
+    net._encode = lambda pts, f=net._encode: calls.append(len(pts)) or f(pts)
+    feats = net(batch)
+    assert feats.shape == (2, 4, 32) and calls == [3]
+    each = torch.stack([net._encode(c[None])[0] for c in batch.reshape(-1, 20, 3)]).reshape(2, 4, 32)
+    torch.testing.assert_close(feats, each)

@@ -64,7 +64,7 @@ def test_equivalent_rows__match_position_and_rotated_footprint():
     assert same.tolist() == [[True, True, False, False, False, False]]
 
 
-def test_cloud_provider__resamples_keeping_the_exact_extents(boxes):
+def test_cloud_provider__resamples_per_call_keeping_the_exact_extents(boxes):
     prov = CloudProvider(boxes, 32, seed=0)
     keys = np.array([[1, 0, 0], [1, 0, 0], [2, 1, 0]])
     clouds = prov(keys)
@@ -73,7 +73,8 @@ def test_cloud_provider__resamples_keeping_the_exact_extents(boxes):
         full = prov.cloud(obj, pose)
         np.testing.assert_allclose(np.ptp(clouds[b], axis=0), np.ptp(full, axis=0), atol=1e-7)
         np.testing.assert_allclose(clouds[b].min(axis=0), 0.0, atol=1e-6)  # canonical: FLB at 0
-    assert not np.array_equal(clouds[0], clouds[1])  # resampled per lookup
+    assert np.array_equal(clouds[0], clouds[1])  # one subsample per key and call: encoded once
+    assert not np.array_equal(prov(keys[:1])[0], clouds[0])  # resampled per call
 
 
 def _spec(ds, **over) -> ActorSpec:
