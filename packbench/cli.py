@@ -304,11 +304,24 @@ def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, i
     from packbench.learned.train import TrainConfig, export_policy
     from packbench.learned.train import train as run_training
 
+    flags = {"dataset": "dataset", "hours": "hours", "steps": "steps", "workers": "workers", "backend": "backend",
+             "sim_mode": "sim_mode", "resume": "resume", "init_from": "init_from", "seed": "seed"}
     try:
-        overrides = merge_flags(ctx, parse_sets(sets), {
-            "dataset": "dataset", "hours": "hours", "steps": "steps", "workers": "workers", "backend": "backend",
-            "sim_mode": "sim_mode", "resume": "resume", "init_from": "init_from", "seed": "seed"})
-        cfg = TrainConfig.from_dict(overrides)
+        if resume:
+            # the run's own config, with what this command line gives (changes of a key a resume
+            # must keep are refused); defaults of the flags do not stand in for the recorded values
+            from click.core import ParameterSource
+
+            from packbench.learned.train import default_run_dir, load_run_config
+
+            given = {k: v for k, v in parse_sets(sets).items()}
+            for name, key in flags.items():
+                if ctx.get_parameter_source(name) == ParameterSource.COMMANDLINE and name != "resume":
+                    given = merge_flags(ctx, given, {name: key})
+            out = out if out is not None else default_run_dir(given.get("dataset", dataset))
+            cfg = load_run_config(out, **given)
+        else:
+            cfg = TrainConfig.from_dict(merge_flags(ctx, parse_sets(sets), flags))
         summary = run_training(cfg, out)
     except (ConfigError, ValueError, ImportError, FileNotFoundError) as exc:
         fail(str(exc))

@@ -109,7 +109,8 @@ class RunFolder:
             if not self.cfg.resume:
                 raise ConfigError(f"{self.path}: already holds a training run; resume it (--resume) "
                                   "or use another --out")
-            saved = json.loads(path.read_text())
+            # a key the run's record lacks (added to TrainConfig later) ran at its default
+            saved = {**recorded_config(type(self.cfg)()), **json.loads(path.read_text())}
             mine = {k: v for k, v in record.items() if k not in RESUMABLE}
             diffs = config_differences({k: v for k, v in saved.items() if k not in RESUMABLE}, mine)
             given = to_dict(self.cfg)  # a folder written before records were portable holds paths as given

@@ -375,11 +375,12 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
 
     Args:
         run_dir: a folder written by :func:`train`.
-        overrides: new values of resumable keys only (budgets, workers, logging; see
-            ``RESUMABLE``), e.g. ``hours=4``, and ``dataset`` as above.
+        overrides: new values of resumable keys (budgets, workers, logging; see
+            ``RESUMABLE``), e.g. ``hours=4``, and ``dataset`` as above; any other key only with
+            the value the run has (a repeated command line).
 
     Raises:
-        ConfigError: no run there, or an override of a key a resume must keep.
+        ConfigError: no run there, or an override that changes a key a resume must keep.
     """
     import json
 
@@ -389,11 +390,17 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
     if not path.exists():
         raise ConfigError(f"{path}: no training run to resume here")
     saved = json.loads(path.read_text())
-    bad = sorted(set(overrides) - set(RESUMABLE) - {"dataset"})
+    here = local_paths(saved)
+    defaults = TrainConfig().__dict__
+    bad = sorted(k for k in set(overrides) - (set(RESUMABLE) - {"init_from"}) - {"dataset"}
+                 if overrides[k] != here.get(k, defaults.get(k)))
     if bad:
-        raise ConfigError(f"{path}: a resumed run keeps its config; cannot change {', '.join(bad)} "
-                          f"(changeable: {', '.join(RESUMABLE)})")
-    cfg = TrainConfig.from_dict({**local_paths(saved), **overrides, "resume": True})
+        hint = (" (a resumed run continues from its checkpoints/last; --init-from starts a new run)"
+                if "init_from" in bad else "")
+        changeable = ", ".join(k for k in RESUMABLE if k not in ("init_from", "resume"))
+        raise ConfigError(f"{path}: a resumed run keeps its config; cannot change {', '.join(bad)}{hint} "
+                          f"(changeable: {changeable})")
+    cfg = TrainConfig.from_dict({**here, **overrides, "resume": True})
     if "dataset" in overrides and recorded_config(cfg)["dataset"] != saved["dataset"]:
         raise ConfigError(f"{path}: the run was trained on dataset {saved['dataset']!r}, not {overrides['dataset']!r}")
     return cfg

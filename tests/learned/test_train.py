@@ -160,6 +160,31 @@ def test_train__refuses_an_existing_run_and_a_changed_config_on_resume(boxes, tm
     assert cfg.resume and cfg.steps == 80 and cfg.teacher is None and cfg.sync_envs == 2
     with pytest.raises(ConfigError, match="cannot change lr"):
         load_run_config(tmp_path / "run", lr=1e-3)
+    assert load_run_config(tmp_path / "run", lr=1e-4, teacher=None).lr == 1e-4  # a repeated command line
+    with pytest.raises(ConfigError, match="cannot change init_from .a resumed run continues from its checkpoints/last"):
+        load_run_config(tmp_path / "run", init_from=str(tmp_path / "other"))
+
+
+def test_cli_train__resume_takes_the_runs_config_and_what_the_command_line_changes(boxes, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from packbench.cli import main
+
+    run = tmp_path / "run"
+    train(quick(boxes, steps=40, teacher=None, warmup_steps=20), run, log=lambda m: None)
+    record = json.loads((run / "config.json").read_text())
+    del record["teacher_order"]  # a run recorded before the field existed ran at its default
+    (run / "config.json").write_text(json.dumps(record))
+    # (a dataset outside the data root is recorded by its name only, so it is given again)
+    r = CliRunner().invoke(main, ["train", "--resume", "--out", str(run), "--dataset", str(boxes.root),
+                                  "--steps", "60", "--workers", "0"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output[r.output.index("{"):])["env_steps"] >= 60  # the run's own settings: no teacher
+    r = CliRunner().invoke(main, ["train", "--resume", "--out", str(run), "--dataset", str(boxes.root),
+                                  "--steps", "80", "--set", "lr=0.001"])
+    assert r.exit_code == 2 and "cannot change lr" in r.output
 
 
 def test_train__config_json_records_portable_paths_and_resumes_from_them(tmp_path, _packbench_home):
