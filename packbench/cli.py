@@ -404,6 +404,7 @@ def report(run_dir):
         summary, paths = write_report(complete, run_dir, failed=missing)
     except MetricsError as exc:
         fail(f"{path}: {exc}")
+    paths.update(_pick_report(run_dir, set(complete["method"].astype(str)), set(complete["sequence_id"])))
     if partial:
         click.echo(f"{run_dir}: no final table yet; this one covers the {complete['sequence_id'].nunique()} "
                    f"sequence(s) every method has finished ({len(df)} episodes recorded)")
@@ -413,6 +414,27 @@ def report(run_dir):
                    f"see {run_dir / 'failures.jsonl'}")
     for p in paths.values():
         click.echo(f"wrote {p}")
+
+
+def _pick_report(run_dir: Path, methods: set[str], sequences: set) -> dict:
+    """With a buffer: which object each method packs (packbench.bench.picks), on the tabled episodes."""
+    import json
+
+    from packbench.bench.picks import write_pick_report
+    from packbench.bench.runner import load_episode_records
+    from packbench.types import EpisodeResult
+
+    path = run_dir / "episodes.jsonl"
+    if not path.exists():
+        return {}
+    results = [EpisodeResult.from_json(r) for r in load_episode_records(path) if "error" not in r]
+    results = [r for r in results if r.method in methods and r.sequence_id in sequences]
+    k = None
+    try:
+        k = json.loads((run_dir / "setup.json").read_text())["setup"]["env_config"]["buffer_size"]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return write_pick_report(results, run_dir, f" (buffer K = {k})" if k else "")
 
 
 def _episodes_so_far(path: Path):

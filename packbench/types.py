@@ -347,6 +347,10 @@ class EpisodeResult:
         candidate_counts: per decision the method made, ``(kept, generated)``: valid candidates
             offered after truncation to ``n_candidates`` and before it, summed over the buffered
             objects (empty in records written before counts were kept).
+        picks: per decision, ``(larger, equal, buffered)``: of the ``buffered`` objects the
+            method could pack (a valid candidate each), how many were larger than the one it
+            packed and how many (itself included) had its volume; for the analysis of buffer
+            orderings (:mod:`packbench.bench.picks`; empty in records written before picks were kept).
     """
 
     method: str
@@ -362,6 +366,7 @@ class EpisodeResult:
     fallout: str = "end"
     n_discarded: int = 0
     candidate_counts: tuple[tuple[int, int], ...] = ()
+    picks: tuple[tuple[int, int, int], ...] = ()
 
     def to_json(self) -> dict:
         """The episode-file record (plain JSON data; placements as ``[object, pose, θ, x, y, z]``)."""
@@ -372,6 +377,7 @@ class EpisodeResult:
             "sim_mode": self.sim_mode, "seed": int(self.seed), "fallout": self.fallout,
             "n_discarded": int(self.n_discarded),
             "candidate_counts": [[int(k), int(g)] for k, g in self.candidate_counts],
+            "picks": [[int(a), int(e), int(n)] for a, e, n in self.picks],
             "placements": [[p.object, p.pose, p.theta, p.x, p.y, p.z] for p in self.placements],
         }
 
@@ -382,4 +388,5 @@ class EpisodeResult:
                    float(d["product_utility"]), tuple(float(t) for t in d["decision_times"]), str(d["termination"]),
                    tuple(Placement(*p) for p in d.get("placements", [])), str(d.get("sim_mode", "full")),
                    int(d.get("seed", -1)), str(d.get("fallout", "end")), int(d.get("n_discarded", 0)),
-                   tuple((int(k), int(g)) for k, g in d.get("candidate_counts", [])))
+                   tuple((int(k), int(g)) for k, g in d.get("candidate_counts", [])),
+                   tuple((int(a), int(e), int(n)) for a, e, n in d.get("picks", [])))

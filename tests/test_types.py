@@ -24,10 +24,12 @@ def test_observation__refuses_item_infos_not_aligned_with_the_candidate_sets():
         info.com_z = 0.0
 
 
-def test_episode_result__candidate_counts_round_trip_and_old_records_load():
+def test_episode_result__candidate_counts_and_picks_round_trip_and_old_records_load():
     from packbench.types import EpisodeResult
 
-    r = EpisodeResult("blbf", 0, 0.5, 2, 0.6, (0.1, 0.2), "sequence_end", candidate_counts=((30, 95), (12, 12)))
-    assert EpisodeResult.from_json(r.to_json()).candidate_counts == ((30, 95), (12, 12))
-    old = {k: v for k, v in r.to_json().items() if k != "candidate_counts"}
-    assert EpisodeResult.from_json(old).candidate_counts == ()
+    r = EpisodeResult("blbf", 0, 0.5, 2, 0.6, (0.1, 0.2), "sequence_end", candidate_counts=((30, 95), (12, 12)),
+                      picks=((0, 1, 3), (1, 2, 3)))
+    back = EpisodeResult.from_json(r.to_json())
+    assert back.candidate_counts == ((30, 95), (12, 12)) and back.picks == ((0, 1, 3), (1, 2, 3))
+    old = {k: v for k, v in r.to_json().items() if k not in ("candidate_counts", "picks")}
+    assert EpisodeResult.from_json(old).candidate_counts == () and EpisodeResult.from_json(old).picks == ()

@@ -27,6 +27,7 @@ def run_episode(core, method, method_id: str, sequence: ItemSequence, seed: int,
     method.reset(seed)
     times: list[float] = []
     counts: list[tuple[int, int]] = []
+    picks: list[tuple[int, int, int]] = []
     t_start = time.perf_counter()
     reason = core.state.reason
     while not core.state.done:
@@ -41,6 +42,7 @@ def run_episode(core, method, method_id: str, sequence: ItemSequence, seed: int,
         slot, row = method.select(obs)
         times.append(time.perf_counter() - t0)
         counts.append(_candidate_count(obs))
+        picks.append(volume_rank(obs, int(slot)))
         core.commit(int(slot), int(row), obs)
     reason = core.state.reason or reason
     return EpisodeResult(
@@ -48,8 +50,24 @@ def run_episode(core, method, method_id: str, sequence: ItemSequence, seed: int,
         n_packed=len(core.state.placements), product_utility=core.product_utility,
         decision_times=tuple(times), termination=reason, placements=tuple(core.state.placements),
         sim_mode=core.cfg.sim.mode, seed=seed, fallout=core.cfg.fallout, n_discarded=core.state.n_discarded,
-        candidate_counts=tuple(counts),
+        candidate_counts=tuple(counts), picks=tuple(picks),
     )
+
+
+def volume_rank(obs, slot: int) -> tuple[int, int, int]:
+    """``(larger, equal, buffered)``: where the object in ``slot`` stands by volume among the buffered objects.
+
+    Of the ``buffered`` objects a method could pack (those with a valid candidate), ``larger``
+    have more volume than the one in ``slot`` and ``equal`` (itself included) as much, within
+    1e-12 m^3.
+    """
+    sets = obs.candidates_per_item or (obs.candidates,)
+    live = [k for k, c in enumerate(sets) if c.n_valid > 0] or [slot]
+    volumes = np.array([obs.items[k].volume for k in live], np.float64)
+    mine = float(obs.items[slot].volume)
+    larger = int((volumes > mine + 1e-12).sum())
+    equal = int((np.abs(volumes - mine) <= 1e-12).sum())
+    return larger, equal, len(live)
 
 
 def _candidate_count(obs) -> tuple[int, int]:
