@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/buffered.py [--dataset blockout] [--buffers 3,5,10] [-n 3] [--repeats 200]
+    python benchmarks/buffered.py [--dataset blockout] [--buffers 3,5,10] [-n 3] [--repeats 200] [--learner]
 
 Two tables, both with the default network sizes (randomly initialised: time does not depend on
 the weights), ``torch.set_num_threads(1)``, on the CPU:
@@ -11,7 +11,12 @@ the weights), ``torch.set_num_threads(1)``, on the CPU:
   picked object's N = 500 candidate rows of which 150 are valid (batch 1, inference mode);
 * **episodes**: ``ours`` playing ``-n`` test sequences of the dataset (kinematic physics) with
   K = 1, 3, 5, 10: the time of ``select`` (π_s + π on the real observations) and of the whole
-  decision (candidates and clouds of every buffered object, then ``select``), per object.
+  decision (candidates and clouds of every buffered object, then ``select``), per object;
+* **learner** (``--learner``): π_s's share of a joint training update — forward and backward
+  of the ordering network at batch 32 over K clouds of ``learner_points`` (256) points each,
+  whose keys are drawn from the dataset's (object, pose) keys — with a fresh subsample per
+  row and slot (how the replay drew clouds before) and with one subsample per distinct key
+  (the current replay, whose PointNet then encodes each distinct cloud once), side by side.
 """
 
 from __future__ import annotations
@@ -106,12 +111,48 @@ def _episode_times(dataset: str, buffers: list[int], n: int) -> None:
               f"{1e3 * np.median(decisions):19.2f} {1e3 * np.mean(decisions):17.2f}")
 
 
+def _learner_times(dataset: str, buffers: list[int], repeats: int, points: int = 256, batch: int = 32) -> None:
+    import torch
+
+    from packbench.datasets.store import load_dataset
+    from packbench.learned.actors import CloudProvider
+    from packbench.learned.ordering import OrderNetConfig, OrderQNet
+
+    ds = load_dataset(dataset)
+    keys = np.array([(i, p, 0) for i, o in enumerate(ds.objects) for p in range(len(o.poses))], np.int64)
+    provider = CloudProvider(ds, points, seed=0)
+    rng = np.random.default_rng(0)
+    print(f"\nlearner: π_s forward + backward, batch {batch}, {points} points per cloud, keys drawn from "
+          f"{len(keys)} {ds.name} (object, pose) keys, 1 thread, {repeats} repeats")
+    print(f"{'K':>3s} {'distinct keys':>13s} {'per row ms':>11s} {'per key ms':>11s} {'speed-up':>9s}")
+    for k in buffers:
+        net = OrderQNet(OrderNetConfig(buffer_size=k))
+        hmap = torch.rand((batch, 32, 32)) * 0.3
+        live = torch.ones((batch, k), dtype=torch.bool)
+        rows = keys[rng.integers(0, len(keys), batch * k)]
+        per_row = torch.from_numpy(np.concatenate([provider(r[None]) for r in rows]).reshape(batch, k, points, 3))
+        per_key = torch.from_numpy(provider(rows).reshape(batch, k, points, 3))
+        times = {}
+        for name, pts in (("row", per_row), ("key", per_key)):
+            out = []
+            for r in range(repeats + 2):
+                t0 = time.perf_counter()
+                net(hmap, pts, live)[1].sum().backward()
+                if r >= 2:
+                    out.append(time.perf_counter() - t0)
+            times[name] = float(np.median(out))
+        n_keys = len(np.unique(rows, axis=0))
+        print(f"{k:3d} {n_keys:13d} {1e3 * times['row']:11.1f} {1e3 * times['key']:11.1f} "
+              f"{times['row'] / times['key']:8.2f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", default="blockout")
     ap.add_argument("--buffers", default="3,5,10")
     ap.add_argument("-n", type=int, default=3, help="test sequences per K in the episode table (0: skip it)")
     ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--learner", action="store_true", help="also the learner table (--dataset's keys)")
     args = ap.parse_args()
     import torch
 
@@ -120,6 +161,8 @@ def main() -> None:
     _network_times(buffers, args.repeats)
     if args.n > 0:
         _episode_times(args.dataset, buffers, args.n)
+    if args.learner:
+        _learner_times(args.dataset, buffers, max(3, args.repeats // 20))
 
 
 if __name__ == "__main__":
