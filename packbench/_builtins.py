@@ -33,6 +33,11 @@ methods.register("surface-candidates-v0", "packbench.baselines.surface:SurfaceEv
 _L = "packbench.learned.policy"
 methods.register("ours-v0", f"{_L}:LearnedPolicy",
                  "candidate-Q policy π; with a buffer, π_s picks the object")
+for _space, _what in (("complete", "every feasible θ x grid position (sorted by lz, first N)"),
+                      ("inline", "θ and lx; ly at the lowest lz"), ("orientation", "θ; position at the lowest lz"),
+                      ("heuristics", "which of FF / MTPE / HM / BLBF places the object")):
+    methods.register(f"ours-{_space}-v0", f"{_L}:LearnedPolicy", f"π in action space {_space}: {_what} "
+                     f"(needs --set env.action_space={_space})", action_space=_space, name=f"ours-{_space}")
 methods.register("lfss-ours-v0", f"{_L}:LearnedPolicy", "LFSS picks the buffered object, π places it",
                  ordering="lfss", name="lfss-ours")
 methods.register("pis-blbf-v0", f"{_L}:LearnedOrderHeuristic", "π_s picks the buffered object, BLBF places it "

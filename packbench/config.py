@@ -32,6 +32,8 @@ __all__ = [
     "EnvConfig",
     "SIM_MODES",
     "FALLOUT_RULES",
+    "ACTION_SPACES",
+    "ActionSpace",
     "ENV_BEFORE_FIELD",
     "RangeChecked",
     "bounded",
@@ -343,6 +345,9 @@ class PrepareConfig(RangeChecked):
 SIM_MODES = ("full", "partial", "kinematic")
 #: what an object that leaves the bin does (EnvConfig.fallout)
 FALLOUT_RULES = ("end", "discard")
+#: which action rows the environment offers (EnvConfig.action_space; packbench.env.action_spaces)
+ActionSpace = Literal["candidates", "complete", "inline", "orientation", "heuristics"]
+ACTION_SPACES: tuple[str, ...] = typing.get_args(ActionSpace)
 
 @dataclass(frozen=True)
 class SimConfig(RangeChecked):
@@ -420,6 +425,7 @@ ENV_BEFORE_FIELD: dict[str, Any] = {
     "sim.cone_friction": True,
     "sim.merge_parts": False,
     "sim.rescan_tol_m": 0.0,
+    "action_space": "candidates",
 }
 
 
@@ -446,6 +452,14 @@ class EnvConfig(RangeChecked):
         fallout: what an object that ends outside the bin does: ``end`` the episode (the
             method's text) or ``discard`` it (the reference code: removed, not counted, the
             episode goes on).
+        action_space: the action rows offered to the methods that act on the environment's
+            rows (the learned policy, the ``*-candidates`` heuristics; SPEC's action-space
+            ablations, :mod:`packbench.env.action_spaces`): ``candidates`` (the convex-vertex
+            candidates), ``complete`` (every feasible θ x Δg-grid position, sorted by lz and
+            truncated to ``n_candidates``), ``inline`` (per θ and grid lx, the ly of lowest
+            lz), ``orientation`` (per θ, the grid position of lowest lz) or ``heuristics`` (one
+            row per heuristic's choice on the candidates). Methods that scan the
+            resolution-complete set themselves (``hm``, ``blbf``, ...) refuse any but ``candidates``.
         sim: physics settings.
     """
 
@@ -461,6 +475,7 @@ class EnvConfig(RangeChecked):
     reward_scale: float = bounded(10.0, 0.0, lo_open=True)
     bounds_tol_m: float = bounded(0.005, 0.0)
     fallout: str = bounded("end", choices=FALLOUT_RULES)
+    action_space: ActionSpace = bounded("candidates", choices=ACTION_SPACES)
     sim: SimConfig = field(default_factory=SimConfig)
 
 

@@ -242,6 +242,9 @@ class Candidates:
         n_valid: number of real rows (they come first, sorted by ``lz``).
         n_generated: number of valid candidates before truncation to ``n_candidates``
             (``>= n_valid``; -1 where unknown).
+        labels: what each real row stands for where the action space names its rows (the
+            ``heuristics`` space: the rule that chose it, ``"ff"``, ``"mtpe"``, ...); empty
+            otherwise. ``labels[k]`` belongs to row ``k``.
     """
 
     actions: np.ndarray
@@ -250,6 +253,7 @@ class Candidates:
     cell: np.ndarray
     n_valid: int
     n_generated: int = -1
+    labels: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,6 +28,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from packbench.env.placement_rules import lexsort_argmin, tie_keys as _default_tie_keys
 from packbench.types import Candidates, Observation
 
 __all__ = ["Action", "Method", "ScoredMethod", "OrderPolicy", "lexsort_argmin"]
@@ -77,18 +78,6 @@ class OrderPolicy(abc.ABC):
         """A slot index, or None to let the placement method score all slots jointly."""
 
 
-def lexsort_argmin(keys: list[np.ndarray], valid: np.ndarray) -> int:
-    """Index of the lexicographically smallest valid row; ``keys[0]`` is the primary key.
-
-    Returns -1 when no row is valid.
-    """
-    idx = np.flatnonzero(valid)
-    if len(idx) == 0:
-        return -1
-    order = np.lexsort([np.asarray(k)[idx] for k in reversed(keys)])
-    return int(idx[order[0]])
-
-
 class ScoredMethod(abc.ABC):
     """A heuristic = a score per candidate (lower is better) + a deterministic tie-break.
 
@@ -120,8 +109,7 @@ class ScoredMethod(abc.ABC):
 
     def tie_keys(self, obs: Observation, slot: int, cands: Candidates) -> list[np.ndarray]:
         """Keys that break equal scores, most significant first: lz, rotation, x, y."""
-        a = cands.actions
-        return [a[:, 3], cands.rot_index, cands.cell[:, 0], cands.cell[:, 1]]
+        return _default_tie_keys(cands)
 
     def _best(self, obs: Observation, slot: int) -> tuple[tuple[float, ...], int]:
         """The best row of one slot and its full key tuple (score, *tie keys)."""

@@ -9,16 +9,18 @@ Which set they score (``action_set``): the ``*-v0`` ids score the resolution-com
 feasible (θ, x, y) at grid stride 1, as the classic heuristics search all positions — and the
 ``*-candidates-v0`` ids score docs/method/candidates.md's convex-vertex candidates, which is the comparison
 "same candidates" in the paper's action-space study needs.
+
+The rules themselves (scores and tie keys) live in :mod:`packbench.env.placement_rules`, where
+the ``heuristics`` action space uses them too; the classes here add masking, buffers and ordering.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 
 from packbench.baselines.base import Action, ScoredMethod
-from packbench.env.candidates import HEIGHT_TOL_M
+from packbench.env import placement_rules as rules
+from packbench.env.placement_rules import heightmap_increase
 from packbench.types import Candidates, Observation
 
 __all__ = ["RandomMethod", "FirstFit", "MTPE", "HeightmapMin", "BLBF", "heightmap_increase"]
@@ -74,9 +76,7 @@ class FirstFit(ScoredMethod):
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
         """The candidate's position in the first-fit scan order (see the class docstring)."""
-        nx = obs.heightmap.shape[0] + 1
-        ny = obs.heightmap.shape[1] + 1
-        return (cands.rot_index.astype(np.float64) * nx + cands.cell[:, 0]) * ny + cands.cell[:, 1]
+        return rules.first_fit_score(obs.heightmap.shape, cands)
 
 
 class MTPE(ScoredMethod):
@@ -92,31 +92,7 @@ class MTPE(ScoredMethod):
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
         """Centre-of-mass height after placement, ``lz + com_z``, metres."""
-        return cands.actions[:, 3].astype(np.float64) + obs.items[slot].com_z
-
-
-def heightmap_increase(H: np.ndarray, maps: Sequence, cands: Candidates) -> np.ndarray:
-    """Increase of the summed container heightmap (m x cells) for every candidate row.
-
-    ``maps`` are the slot's :class:`~packbench.env.heightmap.ObjectMaps` by rotation index
-    (``observation.items[slot].maps``).
-
-    The map after placement is ``max(H, lz + top)`` over the footprint and H elsewhere; the
-    increase of the whole map's sum is therefore the footprint sum of ``max(0, lz + top - H)``.
-    Vectorised per rotation with a loop over footprint cells only.
-    """
-    out = np.full(len(cands.mask), np.inf)
-    H = H.astype(np.float64)
-    for r in np.unique(cands.rot_index[cands.mask]):
-        rows = np.flatnonzero(cands.mask & (cands.rot_index == r))
-        top = maps[int(r)].top
-        x, y = cands.cell[rows, 0].astype(np.int64), cands.cell[rows, 1].astype(np.int64)
-        lz = cands.actions[rows, 3].astype(np.float64)
-        acc = np.zeros(len(rows))
-        for i, j in zip(*np.nonzero(np.isfinite(top))):
-            acc += np.maximum(0.0, lz + float(top[i, j]) - H[x + i, y + j])
-        out[rows] = acc
-    return out
+        return rules.mtpe_score(obs.items[slot].com_z, cands)
 
 
 class HeightmapMin(ScoredMethod):
@@ -150,13 +126,8 @@ class BLBF(ScoredMethod):
 
     def score(self, obs: Observation, slot: int, cands: Candidates) -> np.ndarray:
         """The landing-height band of every row (``height_tol`` wide): bottom-most first."""
-        # Slack of HEIGHT_TOL_M (1 µm): float32 lz of an exact multiple of the band width (0.06 m
-        # -> 0.0599999987) must fall in its own band, not the one below.
-        return np.floor((cands.actions[:, 3].astype(np.float64) + HEIGHT_TOL_M) / self.height_tol)
+        return rules.blbf_score(cands, self.height_tol)
 
     def tie_keys(self, obs: Observation, slot: int, cands: Candidates) -> list[np.ndarray]:
         """Within a band: left-most x, then back-most back face, then the exact lz."""
-        maps = obs.items[slot].maps
-        length = np.array([maps[int(r)].shape[1] if r >= 0 else 0 for r in range(len(maps))] + [0])
-        back = cands.cell[:, 1].astype(np.int64) + length[cands.rot_index.astype(np.int64)]
-        return [cands.cell[:, 0], -back, cands.actions[:, 3], cands.rot_index]
+        return rules.blbf_tie_keys(obs.items[slot].maps, cands)

@@ -125,10 +125,12 @@ def make_method(method_id: str, dataset, env_cfg, order: str | None = None, chec
     would not use must not be recorded as the run's.
 
     Raises:
-        ValueError: the class asks for a setting the runner does not have, or ``order`` is
-            given to a method that does not take it.
+        ValueError: the class asks for a setting the runner does not have, ``order`` is
+            given to a method that does not take it, or the method cannot act in
+            ``env_cfg.action_space`` (:func:`~packbench.env.action_spaces.check_action_set`).
     """
     from packbench.baselines.ordering import make_order
+    from packbench.env.action_spaces import check_action_set
     from packbench.registry import methods
 
     spec = methods.spec(method_id)
@@ -141,7 +143,9 @@ def make_method(method_id: str, dataset, env_cfg, order: str | None = None, chec
         raise ValueError(f"method {spec.id!r} does not take --order {order}: it picks the buffered object itself "
                          f"({spec.description}); --order is for the heuristics: evaluate {spec.name} without it")
     settings = {"order": make_order(order), "checkpoint": checkpoint, "env_config": env_cfg}
-    return methods.make(method_id, dataset=dataset, **{k: settings[k] for k in wanted})
+    method = methods.make(method_id, dataset=dataset, **{k: settings[k] for k in wanted})
+    check_action_set(spec.id, getattr(method, "action_set", None), env_cfg)
+    return method
 
 
 def _episode_task(core, method_id: str, order: str | None, checkpoint: str | None, seq_json: dict, seed: int,

@@ -3,7 +3,7 @@
 :class:`PackingCore` owns one PyBullet world (:class:`~packbench.env.sim.PackingSim`), the
 container heightmap, the object-map cache and the buffer. A decision is::
 
-    obs = core.observe(action_set)        # heightmap, canonical clouds, candidates per slot
+    obs = core.observe(action_set)        # heightmap, canonical clouds, action rows per slot
     outcome = core.commit(slot, row)      # place, simulate to rest, test bounds, rescan
 
 The gymnasium wrapper (:mod:`packbench.env.packing_env`), the benchmark runner and the training
@@ -203,12 +203,22 @@ class PackingCore:
         return 0.0 if self.state is None else self.state.packed_aabb_volume / self.container.volume
 
     def candidates_for(self, item: Item, action_set: str = "candidates") -> tuple[Candidates, list]:
-        """The candidate set of one item on the current heightmap, and its object maps."""
-        from packbench.env.candidates import generate_candidates, resolution_complete
+        """The action rows of one item on the current heightmap, and its object maps.
 
+        ``action_set="candidates"``: the rows of ``cfg.action_space``
+        (:func:`~packbench.env.action_spaces.action_rows`; by default the candidate set);
+        ``"complete"``: the resolution-complete set, refused under any other space
+        (:func:`~packbench.env.action_spaces.check_action_set`).
+        """
+        from packbench.env.action_spaces import action_rows, check_action_set
+        from packbench.env.candidates import resolution_complete
+
+        check_action_set("this method", action_set, self.cfg)
         maps = self.object_maps(item)
-        fn = generate_candidates if action_set == "candidates" else resolution_complete
-        return fn(self.heightmap, maps, self.thetas, self.cfg), maps
+        if action_set == "complete":
+            return resolution_complete(self.heightmap, maps, self.thetas, self.cfg), maps
+        return action_rows(self.cfg.action_space, self.heightmap, maps, self.thetas, self.cfg,
+                           com_z=self.com_height(item)), maps
 
     def observe(self, action_set: str = "candidates", with_points: bool = True) -> Observation:
         """Observation of the current decision (docs/method/observation.md), one candidate set per buffer slot."""

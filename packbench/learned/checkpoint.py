@@ -37,6 +37,10 @@ __all__ = [
 
 FORMAT = "packbench-checkpoint"
 FORMAT_VERSION = 1
+#: environment keys (``config["env"]``) recorded only from some version on, with the value every
+#: checkpoint saved before then was trained with: it acted on the candidates, the one action space
+#: that existed. Filled in on reading, so an old checkpoint is compared by what it was trained in.
+ENV_BEFORE_KEY = {"action_space": "candidates"}
 
 
 class CheckpointError(ValueError):
@@ -123,7 +127,10 @@ def save_checkpoint(path: str | os.PathLike, obj: Any, config: dict, extra: dict
 
 
 def read_checkpoint_meta(path: str | os.PathLike) -> dict:
-    """The JSON side of a checkpoint (config, counters, extra, versions)."""
+    """The JSON side of a checkpoint (config, counters, extra, versions).
+
+    Environment keys a checkpoint predates are filled in from :data:`ENV_BEFORE_KEY`.
+    """
     _, json_path = checkpoint_paths(path)
     try:
         meta = json.loads(json_path.read_text())
@@ -136,6 +143,10 @@ def read_checkpoint_meta(path: str | os.PathLike) -> dict:
     if int(meta.get("format_version", -1)) > FORMAT_VERSION:
         raise CheckpointError(f"{json_path}: format version {meta['format_version']} is newer than "
                               f"this packbench reads ({FORMAT_VERSION}); upgrade packbench")
+    env = meta.get("config", {}).get("env") if isinstance(meta.get("config"), dict) else None
+    if isinstance(env, dict):
+        for key, value in ENV_BEFORE_KEY.items():
+            env.setdefault(key, value)
     return meta
 
 

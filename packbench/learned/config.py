@@ -49,7 +49,10 @@ class TrainConfig:
         replay_capacity: transitions in the replay (1e5 ~ 0.44 GB).
         replay_ratio: sampled transitions per env step that the actor is throttled to.
         warmup_steps: env steps before learning starts (after the demonstrations).
-        teacher: demonstrating heuristic (a ``*-candidates`` method id), or None.
+        teacher: demonstrating heuristic (a ``*-candidates`` method id), or None. It scores
+            the rows of ``env.action_space`` like the policy, so its demonstrations are rows of
+            the space trained in (under ``inline``, HM's best in-line row); a heuristic that
+            scans the resolution-complete set itself is refused.
         demo_steps: env steps the teacher plays at the start; pretrain_updates: updates on
             them before the policy acts; teacher_mix: later share of teacher episodes.
         demo_capacity / demo_batch / margin / demo_weight / margin_every: the permanent

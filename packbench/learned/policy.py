@@ -7,7 +7,10 @@ The placement policy π is greedy candidate-Q over the candidate set. Which weig
 ``checkpoint=PATH`` (a ``.pt``/``.json`` pair written by
 :func:`~packbench.learned.checkpoint.save_checkpoint`: a policy, or a training checkpoint whose
 ``online`` network is used), else the shipped weights of the dataset the policy is evaluated
-on, ``packbench/learned/weights/<dataset name>.pt``. The registry and the runner build these
+on, ``packbench/learned/weights/<dataset name>.pt`` — in another action space than the
+candidates (``EnvConfig.action_space``, the ablations ``ours-complete``, ``ours-inline``,
+``ours-orientation``, ``ours-heuristics``) ``<dataset name>-<action space>.pt``
+(:func:`weights_name`); there is no fallback to the candidates' weights. The registry and the runner build these
 methods through their ``for_dataset`` constructors, which receive that dataset; a dataset
 without shipped weights is an error (train them, or pass a checkpoint).
 
@@ -19,7 +22,8 @@ error naming the file and the command that trains it; there is no fallback order
 Every load runs :func:`~packbench.learned.checkpoint.load_checkpoint` with
 ``weights_only=True`` and refuses a checkpoint whose saved config (container, Δh, Δθ and the
 rotation set, N, points, dataset schema version; for π_s also a trained K below the buffer's)
-differs from the environment, naming each differing key. Inference is greedy (noisy layers
+differs from the environment, naming each differing key; the action space is one of those keys,
+so weights trained in one space are refused in another. Inference is greedy (noisy layers
 off, ``eval()``), single-threaded (``torch.set_num_threads(1)``: evaluation runs one policy per
 worker process), deterministic.
 """
@@ -37,7 +41,7 @@ from packbench.datasets.store import PreparedDataset
 from packbench.types import Observation
 
 __all__ = ["LearnedPolicy", "LearnedOrderHeuristic", "policy_config", "shipped_weights", "learned_order_for",
-           "WEIGHTS_DIR", "ORDERINGS"]
+           "weights_name", "WEIGHTS_DIR", "ORDERINGS"]
 
 #: Shipped checkpoints: ``<dataset>.pt`` + ``<dataset>.json``, π_s beside as ``<dataset>-order.{pt,json}``.
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -58,8 +62,10 @@ def policy_config(env_cfg: EnvConfig, net_cfg: Any = None) -> dict:
             the architecture is read back from the checkpoint).
 
     Returns:
-        ``{"env": {container [m], dh [m], dtheta [rad], rotations [rad], n_candidates, n_points},
-        "dataset_schema_version": int[, "net": {...}]}``.
+        ``{"env": {container [m], dh [m], dtheta [rad], rotations [rad], n_candidates, n_points,
+        action_space}, "dataset_schema_version": int[, "net": {...}]}``. (A checkpoint saved
+        before ``action_space`` was recorded reads back as ``"candidates"``,
+        :func:`~packbench.learned.checkpoint.read_checkpoint_meta`.)
     """
     from packbench.datasets.store import SCHEMA_VERSION
     from packbench.env.heightmap import rotation_grid
@@ -72,6 +78,7 @@ def policy_config(env_cfg: EnvConfig, net_cfg: Any = None) -> dict:
             "rotations": [float(t) for t in rotation_grid(env_cfg.dtheta)],
             "n_candidates": int(env_cfg.n_candidates),
             "n_points": int(env_cfg.n_points),
+            "action_space": str(env_cfg.action_space),
         },
         "dataset_schema_version": int(SCHEMA_VERSION),
     }
@@ -80,11 +87,17 @@ def policy_config(env_cfg: EnvConfig, net_cfg: Any = None) -> dict:
     return cfg
 
 
-def shipped_weights(weights_dir: Path | None = None) -> dict[str, Path]:
-    """``{dataset name: checkpoint stem}`` of the shipped placement checkpoints (both files present).
+def weights_name(dataset: str, action_space: str = "candidates") -> str:
+    """The shipped weights' name of a dataset's policy: ``<dataset>``, or ``<dataset>-<space>``
+    for a policy trained in another action space than the candidates (``blockout-inline``)."""
+    return dataset if action_space == "candidates" else f"{dataset}-{action_space}"
 
-    Ordering weights (``<dataset>-order``) are not listed: they belong to the placement weights
-    of their dataset.
+
+def shipped_weights(weights_dir: Path | None = None) -> dict[str, Path]:
+    """``{weights name: checkpoint stem}`` of the shipped placement checkpoints (both files present).
+
+    A name is :func:`weights_name`'s (``blockout``, ``blockout-inline``). Ordering weights
+    (``<name>-order``) are not listed: they belong to the placement weights of their name.
     """
     from packbench.learned.ordering import ORDER_SUFFIX
 
@@ -140,12 +153,15 @@ class LearnedPolicy:
             (``pi_s``: the learned ordering policy; ``lfss``: largest volume first). With K = 1
             there is nothing to pick and no ordering weights are read.
         dataset: the dataset's name, for the training command of a missing-weights error.
+        action_space: the action space this method acts in (``ours-inline``: ``"inline"``);
+            None = whatever ``env_config.action_space`` is (``ours``). Given, it must equal
+            ``env_config.action_space``: the method does not change the run's environment.
 
     Raises:
         CheckpointMismatchError: a checkpoint does not fit the environment; the message names
             each differing key with both values.
         CheckpointError: no readable checkpoint at ``checkpoint`` (or, for π_s, at ``<stem>-order``).
-        ValueError: an unknown ``ordering``.
+        ValueError: an unknown ``ordering``, or ``action_space`` differs from the environment's.
     """
 
     action_set = "candidates"
@@ -155,11 +171,12 @@ class LearnedPolicy:
     run_settings = ("checkpoint", "env_config")
 
     def __init__(self, checkpoint: str | Path, env_config: EnvConfig, device: str = "cpu", name: str = "ours",
-                 ordering: str = "pi_s", dataset: str | None = None):
+                 ordering: str = "pi_s", dataset: str | None = None, action_space: str | None = None):
         import torch
 
         if ordering not in ORDERINGS:
             raise ValueError(f"LearnedPolicy: unknown ordering {ordering!r}; known: {', '.join(ORDERINGS)}")
+        _check_space(name, action_space, env_config)
         torch.set_num_threads(1)
         self.name, self.device = name, torch.device(device)
         self.env_config = env_config
@@ -187,26 +204,33 @@ class LearnedPolicy:
                 container, Δh, Δθ, N and P); None = the shipped weights.
             env_config: the environment; None = the dataset's own (its container and recipe hints).
             weights_dir: where shipped weights live (default :data:`WEIGHTS_DIR`; tests point it elsewhere).
-            **kwargs: ``device``, ``name``, ``ordering``.
+            **kwargs: ``device``, ``name``, ``ordering``, ``action_space``.
 
         Raises:
-            CheckpointError: no checkpoint was given and none is shipped for the dataset.
+            CheckpointError: no checkpoint was given and none is shipped for the dataset in
+                the environment's action space (the message names the weights that exist).
             CheckpointMismatchError: the checkpoint does not fit the environment.
+            ValueError: the method's ``action_space`` is not the environment's.
         """
         if env_config is None:
             from packbench.env.factory import env_config_for
 
             env_config = env_config_for(dataset)
+        _check_space(kwargs.get("name", "ours"), kwargs.get("action_space"), env_config)
         if checkpoint is None:
             from packbench.learned.checkpoint import CheckpointError
 
             root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
             shipped = shipped_weights(root)
-            if dataset.name not in shipped:
-                raise CheckpointError(f"{root}: no shipped weights for dataset {dataset.name!r} (have: "
-                                      f"{', '.join(shipped) or 'none'}); train them with `packbench train "
-                                      f"--dataset {dataset.name}` or pass a checkpoint")
-            checkpoint = shipped[dataset.name]
+            space = env_config.action_space
+            want = weights_name(dataset.name, space)
+            if want not in shipped:
+                where = "" if space == "candidates" else f" in action space {space!r}"
+                how = "" if space == "candidates" else f" --set env.action_space={space}"
+                raise CheckpointError(f"{root}: no shipped weights {want!r} for dataset {dataset.name!r}{where} "
+                                      f"(have: {', '.join(shipped) or 'none'}); train them with `packbench train "
+                                      f"--dataset {dataset.name}{how} --export DIR` or pass a checkpoint")
+            checkpoint = shipped[want]
         return cls(checkpoint, env_config, dataset=dataset.name, **kwargs)
 
     @classmethod
@@ -303,6 +327,13 @@ class LearnedPolicy:
                 "order": getattr(self.order, "name", None),
                 "order_checkpoint": str(getattr(self.order, "source", None) or "") or None,
                 "meta_extra": json.loads(json.dumps(getattr(self, "meta", {}).get("extra", {})))}
+
+
+def _check_space(name: str, action_space: str | None, env_config: EnvConfig) -> None:
+    """Refuse a method bound to one action space in an environment of another (no silent switch)."""
+    if action_space is not None and action_space != env_config.action_space:
+        raise ValueError(f"{name} acts in action space {action_space!r}, but the environment's is "
+                         f"{env_config.action_space!r}: add --set env.action_space={action_space}")
 
 
 def _parameters_sha(net) -> str:

@@ -401,7 +401,10 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
 
 def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = None,
                   checkpoint: str | None = None) -> tuple[Path, Path]:
-    """Copy a run's policy to ``dest/<dataset>.{pt,json}`` (and a buffered run's π_s to ``dest/<dataset>-order``).
+    """Copy a run's policy to ``dest/<name>.{pt,json}`` (and a buffered run's π_s to ``dest/<name>-order``).
+
+    ``<name>`` is :func:`~packbench.learned.policy.weights_name`: the dataset's name, or
+    ``<dataset>-<action space>`` for a run trained in another action space than the candidates.
 
     Args:
         run_dir: the training run folder.
@@ -418,7 +421,7 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
 
     from packbench.learned.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_meta, save_checkpoint
     from packbench.learned.networks import CandidateQNet, NetConfig
-    from packbench.learned.policy import WEIGHTS_DIR
+    from packbench.learned.policy import WEIGHTS_DIR, weights_name
     from packbench.learned.run_folder import local_paths, recorded_config
     from packbench.paths import portable_path
 
@@ -439,7 +442,9 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
     # a config.json written before runs recorded portable paths may still name machine folders
     recorded = recorded_config(TrainConfig.from_dict(local_paths(recorded)))
     extra.update({"exported_from": portable_path(stem), "train_config": recorded})
-    out = Path(dest or WEIGHTS_DIR) / extra["dataset"]
+    # a policy of another action space ships under its own name (<dataset>-inline), never the main one
+    out = Path(dest or WEIGHTS_DIR) / weights_name(extra["dataset"], saved.get("env", {}).get("action_space",
+                                                                                            "candidates"))
     if recorded.get("env", {}).get("buffer_size", 1) > 1:  # π_s ships beside π
         from packbench.learned.ordering import OrderNetConfig, OrderQNet, order_weights_path
 
