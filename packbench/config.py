@@ -453,7 +453,7 @@ class EnvConfig(RangeChecked):
             method's text) or ``discard`` it (the reference code: removed, not counted, the
             episode goes on).
         action_space: the action rows offered to the methods that act on the environment's
-            rows (the learned policy, the ``*-candidates`` heuristics; SPEC's action-space
+            rows (the learned policy, the ``*-candidates`` heuristics; the method's action-space
             ablations, :mod:`packbench.env.action_spaces`): ``candidates`` (the convex-vertex
             candidates), ``complete`` (every feasible θ x Δg-grid position, sorted by lz and
             truncated to ``n_candidates``), ``inline`` (per θ and grid lx, the ly of lowest

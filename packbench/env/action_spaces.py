@@ -1,4 +1,4 @@
-"""The action spaces of the ablations (SPEC §5): which rows an observation offers a method.
+"""The action spaces of the method's ablations (docs/method/heuristics.md): which rows a method is offered.
 
 ``EnvConfig.action_space`` selects the rows that methods acting on the environment's rows (the
 learned policy, the ``*-candidates`` heuristics; ``Method.action_set == "candidates"``) choose

@@ -225,11 +225,11 @@ class LearnedPolicy:
             space = env_config.action_space
             want = weights_name(dataset.name, space)
             if want not in shipped:
-                where = "" if space == "candidates" else f" in action space {space!r}"
-                how = "" if space == "candidates" else f" --set env.action_space={space}"
-                raise CheckpointError(f"{root}: no shipped weights {want!r} for dataset {dataset.name!r}{where} "
+                where = "" if space == "candidates" else f" in action space {space!r} ({want!r})"
+                how = "" if space == "candidates" else f" --set env.action_space={space} --export DIR"
+                raise CheckpointError(f"{root}: no shipped weights for dataset {dataset.name!r}{where} "
                                       f"(have: {', '.join(shipped) or 'none'}); train them with `packbench train "
-                                      f"--dataset {dataset.name}{how} --export DIR` or pass a checkpoint")
+                                      f"--dataset {dataset.name}{how}` or pass a checkpoint")
             checkpoint = shipped[want]
         return cls(checkpoint, env_config, dataset=dataset.name, **kwargs)
 
