@@ -38,7 +38,8 @@ def _episode_choices(core, method, sequence, seed: int) -> list[tuple[int, int]]
     return picks
 
 
-def check_method(method: Any, dataset: Any, n_sequences: int = 2, buffer: int = 1, seed: int = 0) -> None:
+def check_method(method: Any, dataset: Any, n_sequences: int = 2, buffer: int = 1, seed: int = 0,
+                 env: dict | None = None) -> None:
     """Assert the method contract on a few sequences of ``dataset`` (kinematic physics, fast).
 
     Args:
@@ -48,9 +49,12 @@ def check_method(method: Any, dataset: Any, n_sequences: int = 2, buffer: int = 
         n_sequences: test sequences played (each twice, to check determinism).
         buffer: buffer size K the method is played with.
         seed: seed of the sequences and episodes.
+        env: further EnvConfig overrides (nested dict), e.g. ``{"action_space": "inline"}`` for
+            a method of an action-space ablation.
 
     Raises:
         AssertionError: naming the broken part of the contract.
+        ValueError: the method cannot act in that environment's action space.
     """
     from packbench.datasets.sequences import generate_sequences
     from packbench.datasets.store import PreparedDataset, load_dataset
@@ -62,7 +66,12 @@ def check_method(method: Any, dataset: Any, n_sequences: int = 2, buffer: int = 
     assert getattr(method, "action_set", None) in ("candidates", "complete"), (
         f"{method!r}: action_set must be 'candidates' or 'complete', got {getattr(method, 'action_set', None)!r}")
     assert isinstance(getattr(method, "name", None), str), f"{method!r}: needs a str name"
-    core = PackingCore(ds, env_config_for(ds, {"sim": {"mode": "kinematic"}, "buffer_size": buffer}))
+    from packbench.env.action_spaces import check_action_set
+
+    cfg = env_config_for(ds, {**(env or {}), "sim": {**(env or {}).get("sim", {}), "mode": "kinematic"},
+                              "buffer_size": buffer})
+    check_action_set(method.name, method.action_set, cfg)
+    core = PackingCore(ds, cfg)
     try:
         for s in generate_sequences(make_generator(ds)[0], n_sequences, seed, "test"):
             eseed = episode_seed(seed, s.sequence_id)

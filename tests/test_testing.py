@@ -7,8 +7,29 @@ from packbench.testing import check_env, check_method
 
 
 @pytest.mark.parametrize("method_id", [s.id for s in methods])
-def test_check_method__every_registered_method_keeps_the_contract(blockout_dataset, method_id):
-    check_method(methods.make(method_id, dataset=blockout_dataset), blockout_dataset, n_sequences=1)
+def test_check_method__every_registered_method_keeps_the_contract(blockout_dataset, method_id, tmp_path):
+    space = methods.spec(method_id).kwargs.get("action_space")
+    if space is None:
+        check_method(methods.make(method_id, dataset=blockout_dataset), blockout_dataset, n_sequences=1)
+        return
+    # an action-space ablation ships no weights: an untrained network of its space has the same contract
+    pytest.importorskip("torch")
+    from packbench.env.factory import env_config_for
+    from packbench.learned.checkpoint import save_checkpoint
+    from packbench.learned.networks import CandidateQNet, NetConfig
+    from packbench.learned.policy import policy_config
+
+    env = env_config_for(blockout_dataset, {"action_space": space})
+    net_cfg = NetConfig(container=env.container, dh=env.dh, n_points=env.n_points, n_candidates=env.n_candidates)
+    save_checkpoint(tmp_path / "p", CandidateQNet(net_cfg), policy_config(env, net_cfg))
+    method = methods.make(method_id, dataset=blockout_dataset, checkpoint=str(tmp_path / "p"), env_config=env)
+    check_method(method, blockout_dataset, n_sequences=1, env={"action_space": space})
+
+
+def test_check_method__refuses_a_method_that_cannot_act_in_the_action_space(blockout_dataset):
+    with pytest.raises(ValueError, match="scans the resolution-complete set itself"):
+        check_method(methods.make("blbf", dataset=blockout_dataset), blockout_dataset, n_sequences=1,
+                     env={"action_space": "inline"})
 
 
 def test_check_method__names_a_method_that_picks_a_masked_row(blockout_dataset):

@@ -43,22 +43,23 @@ __all__ = ["ACTION_SETS", "action_rows", "check_action_set"]
 ACTION_SETS = ("candidates", "complete")
 
 
-def check_action_set(method: str, action_set: str, cfg: EnvConfig) -> None:
+def check_action_set(method: str | None, action_set: str, cfg: EnvConfig) -> None:
     """Refuse a method whose action set cannot honour ``cfg.action_space``.
 
     Args:
-        method: the method's name (for the message).
+        method: the method's name (for the message; None where it is not known).
         action_set: its ``action_set``: ``candidates`` (the environment's rows, any space) or
             ``complete`` (its own resolution-complete scan: only with the default space).
 
     Raises:
         ValueError: an unknown action set, or a ``complete`` method under another space.
     """
+    who = f"method {method!r}" if method is not None else f"a method of action_set {action_set!r}"
     if action_set not in ACTION_SETS:
-        raise ValueError(f"method {method!r}: action_set must be one of {', '.join(ACTION_SETS)}, got {action_set!r}")
+        raise ValueError(f"{who}: action_set must be one of {', '.join(ACTION_SETS)}, got {action_set!r}")
     if action_set == "complete" and cfg.action_space != "candidates":
         raise ValueError(
-            f"method {method!r} scans the resolution-complete set itself, so it cannot act in "
+            f"{who} scans the resolution-complete set itself, so it cannot act in "
             f"env.action_space={cfg.action_space!r}; evaluate it without that setting, or use its "
             "'-candidates' form (e.g. hm-candidates), which scores the environment's rows")
 

@@ -213,7 +213,7 @@ class PackingCore:
         from packbench.env.action_spaces import action_rows, check_action_set
         from packbench.env.candidates import resolution_complete
 
-        check_action_set("this method", action_set, self.cfg)
+        check_action_set(None, action_set, self.cfg)
         maps = self.object_maps(item)
         if action_set == "complete":
             return resolution_complete(self.heightmap, maps, self.thetas, self.cfg), maps
