@@ -425,7 +425,6 @@ ENV_BEFORE_FIELD: dict[str, Any] = {
     "sim.cone_friction": True,
     "sim.merge_parts": False,
     "sim.rescan_tol_m": 0.0,
-    "action_space": "candidates",
 }
 
 

@@ -144,7 +144,8 @@ def make_method(method_id: str, dataset, env_cfg, order: str | None = None, chec
                          f"({spec.description}); --order is for the heuristics: evaluate {spec.name} without it")
     settings = {"order": make_order(order), "checkpoint": checkpoint, "env_config": env_cfg}
     method = methods.make(method_id, dataset=dataset, **{k: settings[k] for k in wanted})
-    check_action_set(spec.id, getattr(method, "action_set", None), env_cfg)
+    if env_cfg is not None:  # without an environment, the core checks when it observes
+        check_action_set(spec.id, getattr(method, "action_set", None), env_cfg)
     return method
 
 
