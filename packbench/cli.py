@@ -296,7 +296,8 @@ def _refuse_unused_eval_options(ctx, buffer: int) -> None:
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a TrainConfig field, e.g. --set lr=5e-5 --set teacher=blbf-candidates.")
 @click.option("--export", "export_to", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="After training, copy the best checkpoint to DIR/<dataset>.{pt,json}.")
+              help="After training, copy the best checkpoint to DIR/<dataset>.{pt,json} "
+                   "(DIR/<dataset>-<space> when trained with --set env.action_space=SPACE).")
 @click.pass_context
 def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, init_from, seed, sets, export_to):
     """Train the candidate-Q placement policy with asynchronous Rainbow (docs/method/policies.md)."""
