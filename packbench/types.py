@@ -239,7 +239,8 @@ class Candidates:
         mask: (N,) bool, True for real candidates.
         rot_index: (N,) int16 index into the rotation grid (-1 for padding).
         cell: (N, 2) int16 heightmap cell of the FLB corner (-1 for padding).
-        n_valid: number of real rows (they come first, sorted by ``lz``).
+        n_valid: number of real rows (they come first, sorted by ``lz``; in the ``heuristics``
+            action space in the order of ``labels`` instead).
         n_generated: number of valid candidates before truncation to ``n_candidates``
             (``>= n_valid``; -1 where unknown).
         labels: what each real row stands for where the action space names its rows (the

@@ -149,3 +149,20 @@ def test_check_action_set__refuses_an_own_scan_method_outside_the_candidates_spa
         check_action_set("hm", "complete", _cfg(action_space="inline"))
     with pytest.raises(ValueError, match="action_set must be one of"):
         check_action_set("odd", "everything", _cfg())
+
+
+def test_packing_core__observes_the_rows_of_its_action_space_and_refuses_an_own_scan(blockout_dataset):
+    from packbench.datasets.sequences import generate_sequences
+    from packbench.env.factory import make_core, make_generator
+
+    core = make_core(blockout_dataset, {"action_space": "inline", "sim": {"mode": "kinematic"}})
+    try:
+        core.reset(generate_sequences(make_generator(blockout_dataset)[0], 1, 0, "test")[0], seed=0)
+        obs = core.observe("candidates", with_points=False)
+        item = obs.buffer[0]
+        want = action_rows("inline", obs.heightmap, core.object_maps(item), core.thetas, core.cfg)
+        assert np.array_equal(obs.candidates.actions, want.actions) and obs.candidates.n_valid == want.n_valid
+        with pytest.raises(ValueError, match="scans the resolution-complete set itself.*'inline'"):
+            core.observe("complete", with_points=False)
+    finally:
+        core.close()
