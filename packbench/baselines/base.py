@@ -28,7 +28,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from packbench.env.placement_rules import lexsort_argmin, tie_keys as _default_tie_keys
+from packbench.env.placement_rules import lexsort_argmin
+from packbench.env.placement_rules import tie_keys as _default_tie_keys
 from packbench.types import Candidates, Observation
 
 __all__ = ["Action", "Method", "ScoredMethod", "OrderPolicy", "lexsort_argmin"]

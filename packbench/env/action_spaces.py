@@ -50,6 +50,7 @@ def check_action_set(method: str | None, action_set: str, cfg: EnvConfig) -> Non
         method: the method's name (for the message; None where it is not known).
         action_set: its ``action_set``: ``candidates`` (the environment's rows, any space) or
             ``complete`` (its own resolution-complete scan: only with the default space).
+        cfg: the environment (its ``action_space``).
 
     Raises:
         ValueError: an unknown action set, or a ``complete`` method under another space.

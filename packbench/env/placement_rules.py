@@ -48,6 +48,7 @@ def first_fit_score(grid_shape: tuple[int, int], cands: Candidates) -> np.ndarra
 
     Args:
         grid_shape: ``(nx, ny)`` heightmap cells.
+        cands: the candidate set scored.
     """
     nx, ny = grid_shape[0] + 1, grid_shape[1] + 1
     return (cands.rot_index.astype(np.float64) * nx + cands.cell[:, 0]) * ny + cands.cell[:, 1]

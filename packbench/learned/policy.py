@@ -88,8 +88,11 @@ def policy_config(env_cfg: EnvConfig, net_cfg: Any = None) -> dict:
 
 
 def weights_name(dataset: str, action_space: str = "candidates") -> str:
-    """The shipped weights' name of a dataset's policy: ``<dataset>``, or ``<dataset>-<space>``
-    for a policy trained in another action space than the candidates (``blockout-inline``)."""
+    """The shipped weights' name of a dataset's policy in an action space.
+
+    ``<dataset>`` on the candidates, ``<dataset>-<space>`` in another action space
+    (``blockout-inline``).
+    """
     return dataset if action_space == "candidates" else f"{dataset}-{action_space}"
 
 
