@@ -174,22 +174,37 @@ def datasets_list():
 @click.option("--split", type=click.Choice(["test", "train", "validation"]), default="test", show_default=True)
 @click.option("--generator", default=None,
               help="uniform or category (default: the dataset's, recorded by its recipe: category for Kitchen).")
+@click.option("--shapes", type=click.Choice(["all", "seen", "unseen"]), default="all", show_default=True,
+              help="Draw from all shapes, or from the seen / unseen (held-out) shapes of the seeded split.")
+@click.option("--shape-fraction", type=click.FloatRange(0.0, 1.0, min_open=True, max_open=True), default=None,
+              help="Share of the shapes held out (per category for a category-emitter dataset) [default: 0.2].")
+@click.option("--shape-seed", type=_NONNEG_INT, default=None, help="Seed of the shape split [default: 0].")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True, help="JSON-lines file.")
-def sequences(name_or_path, n, seed, split, generator, out):
-    """Generate N online sequences of a prepared dataset and write them with their SHA-256."""
+def sequences(name_or_path, n, seed, split, generator, shapes, shape_fraction, shape_seed, out):
+    """Generate N online sequences of a prepared dataset and write them with their SHA-256.
+
+    The header records the dataset build, the generator, the seed, the split and the shape
+    subset (with the held-out shapes' names when it is not ``all``).
+    """
+    from packbench.config import ConfigError, ShapeSplitConfig
     from packbench.datasets.sequences import generate_sequences, sequence_header, write_sequences
     from packbench.datasets.store import DatasetError, load_dataset
     from packbench.env.factory import make_generator
 
+    if shapes == "all" and (shape_fraction is not None or shape_seed is not None):
+        fail("--shape-fraction/--shape-seed: they set the held-out split, used only with --shapes seen or unseen")
     try:
+        split_cfg = ShapeSplitConfig(subset=shapes, fraction=0.2 if shape_fraction is None else shape_fraction,
+                                     seed=0 if shape_seed is None else shape_seed)
         ds = load_dataset(name_or_path)
-        gen, gen_id = make_generator(ds, generator)
-    except (DatasetError, ValueError, KeyError) as exc:
+        gen, gen_id = make_generator(ds, generator, shapes=split_cfg)
+    except (DatasetError, ConfigError, ValueError, KeyError) as exc:
         fail(str(exc))
     seqs = generate_sequences(gen, n, seed, split)
-    sha = write_sequences(out, seqs, sequence_header(ds, gen_id, seed, split))
+    sha = write_sequences(out, seqs, sequence_header(ds, gen_id, seed, split, shapes=split_cfg))
     mean_len = sum(len(s) for s in seqs) / max(1, len(seqs))
-    click.echo(f"wrote {len(seqs)} {split} sequences ({mean_len:.1f} items each) to {out}  sha256 {sha}")
+    which = "" if shapes == "all" else f" of the {shapes} shapes"
+    click.echo(f"wrote {len(seqs)} {split} sequences{which} ({mean_len:.1f} items each) to {out}  sha256 {sha}")
 
 
 # --------------------------------------------------------------------------- eval
@@ -212,6 +227,13 @@ def sequences(name_or_path, n, seed, split, generator, out):
 @click.option("--ray-address", default=None, help="Ray cluster address (default: a local Ray instance).")
 @click.option("--checkpoint", callback=_checkpoint_arg, default=None, metavar="PATH",
               help="Checkpoint for `ours`: its stem, .pt or .json (default: the shipped weights for the dataset).")
+@click.option("--weights", default=None, metavar="DATASET",
+              help="Transfer: the learned methods use the shipped weights of DATASET (e.g. general) instead of the "
+                   "evaluated dataset's; recorded in run.json, and Δθ/N/P follow the weights where they differ "
+                   "(said in the output). Exclusive with --checkpoint.")
+@click.option("--shapes", type=click.Choice(["all", "seen", "unseen"]), default=None,
+              help="Test on all shapes, or the seen / unseen ones of the seeded split (default all); the same as "
+                   "--set env.shapes.subset=...; fraction and seed: --set env.shapes.fraction=0.2 / .seed=0.")
 @click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default=None,
               help="Physics mode (default full, the test protocol); the same as --set env.sim.mode=MODE.")
 @click.option("--episode-timeout", type=_POS_SECONDS, default=600.0, show_default=True, help="Seconds per episode.")
@@ -224,7 +246,7 @@ def sequences(name_or_path, n, seed, split, generator, out):
 @click.option("--no-progress", is_flag=True)
 @click.pass_context
 def eval_cmd(ctx, dataset, methods, order, buffer, n, sequences, seed, workers, backend, ray_address, checkpoint,
-             sim_mode, episode_timeout, retries, sets, out, no_progress):
+             weights, shapes, sim_mode, episode_timeout, retries, sets, out, no_progress):
     """Benchmark methods on the same test sequences and write the paper's tables.
 
     Exit status: 0 when every episode has a result; 2 for bad input; 3 when some episodes
@@ -232,8 +254,8 @@ def eval_cmd(ctx, dataset, methods, order, buffer, n, sequences, seed, workers, 
     finished, failures.jsonl lists the rest, and re-running the command retries them).
     """
     from packbench.bench.report import format_table
-    from packbench.bench.runner import _HASH_EXCLUDE, EvalConfig, IncompleteRunError, evaluate
-    from packbench.config import ConfigError, config_hash
+    from packbench.bench.runner import EvalConfig, IncompleteRunError, evaluate, run_hash
+    from packbench.config import ConfigError
     from packbench.datasets.sequences import SequenceFileError
     from packbench.datasets.store import DatasetError
     from packbench.paths import data_root
@@ -241,15 +263,17 @@ def eval_cmd(ctx, dataset, methods, order, buffer, n, sequences, seed, workers, 
 
     env = env_sets(sets)
     one_door(env, "sim.mode", sim_mode, "--sim-mode", prefix="env.")
+    one_door(env, "shapes.subset", shapes, "--shapes", prefix="env.")
     buffer = one_door(env, "buffer_size", buffer, "--buffer", pop=True, prefix="env.") or 1
     _refuse_unused_eval_options(ctx, buffer)
     try:
         cfg = EvalConfig(dataset=dataset, methods=tuple(methods), order=order, buffer=buffer, n=n, seed=seed,
                          sequences=sequences, workers=workers, backend=backend, ray_address=ray_address,
-                         episode_timeout_s=episode_timeout, env=env, checkpoint=checkpoint, retries=retries)
+                         episode_timeout_s=episode_timeout, env=env, checkpoint=checkpoint, weights=weights,
+                         retries=retries)
     except ConfigError as exc:
         fail(str(exc))
-    out = out or data_root() / "runs" / f"{Path(dataset).name}-{config_hash(cfg, exclude=_HASH_EXCLUDE)[:8]}"
+    out = out or data_root() / "runs" / f"{Path(dataset).name}-{run_hash(cfg)[:8]}"
     try:
         _, summary = evaluate(cfg, out, progress=not no_progress)
     except IncompleteRunError as exc:
@@ -272,6 +296,12 @@ def _refuse_unused_eval_options(ctx, buffer: int) -> None:
         fail("--workers: not used with --backend ray (Ray schedules the episodes on its cluster's CPUs)")
     if p["sequences"] is not None and explicit(ctx, "n"):
         fail(f"-n {p['n']}: not used with --sequences (the file sets the test set and its size); give one")
+    if p["checkpoint"] is not None and p["weights"] is not None:
+        fail(f"--checkpoint {p['checkpoint']} and --weights {p['weights']}: give one (a checkpoint file, or the "
+             f"shipped weights of dataset {p['weights']})")
+    if p["sequences"] is not None and p["shapes"] not in (None, "all"):
+        fail(f"--shapes {p['shapes']}: not used with --sequences (the file sets the test set; make one of the "
+             f"{p['shapes']} shapes with `packbench sequences --shapes {p['shapes']}`); give one")
     if p["order"] is not None and buffer == 1:
         fail(f"--order {p['order']}: a buffer ordering needs --buffer K > 1 (with one object there is "
              f"nothing to order)")

@@ -29,6 +29,8 @@ __all__ = [
     "SourceConfig",
     "PrepareConfig",
     "SimConfig",
+    "ShapeSplitConfig",
+    "SHAPE_SUBSETS",
     "EnvConfig",
     "SIM_MODES",
     "FALLOUT_RULES",
@@ -413,6 +415,40 @@ class SimConfig(RangeChecked):
     unstable_energy_factor: float = bounded(3.0, 0.0, lo_open=True)
 
 
+#: Subsets of a dataset's shapes that sequences may draw from (see :class:`ShapeSplitConfig`).
+SHAPE_SUBSETS = ("all", "seen", "unseen")
+
+
+@dataclass(frozen=True)
+class ShapeSplitConfig(RangeChecked):
+    """Which of the dataset's shapes the sequences draw from: the unseen-shape split (docs/method/protocol.md).
+
+    A seeded ``fraction`` of the shapes is held out (*unseen*), per category on a dataset whose
+    own emitter is the category one (Kitchen), over all shapes otherwise; the rest are *seen*.
+    Training on ``seen`` and testing on ``unseen`` (and ``all``) measures generalisation to
+    new shapes. The split depends only on the dataset's object names (and categories),
+    ``fraction`` and ``seed``: see :func:`packbench.datasets.sequences.held_out_shapes`.
+
+    Attributes:
+        subset: ``all`` (every shape; the default), ``seen`` or ``unseen``.
+        fraction: share of each group's shapes held out, in (0, 1); a group of n >= 2 shapes
+            holds out round(fraction * n) of them, at least 1 and at most n - 1; a group of one
+            shape is never held out.
+        seed: seed of the split (independent of the sequences' seed).
+    """
+
+    subset: str = bounded("all", choices=SHAPE_SUBSETS)
+    fraction: float = bounded(0.2, 0.0, 1.0, lo_open=True)
+    seed: int = bounded(0, 0)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.fraction >= 1.0:
+            raise ConfigError(f"ShapeSplitConfig.fraction: {self.fraction!r} must be < 1 (some shapes must be seen)")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ConfigError(f"ShapeSplitConfig.seed: expected an integer >= 0, got {self.seed!r}")
+
+
 #: Environment fields (dotted, below ``env``) added after the behaviour they set existed, with
 #: the value that reproduces what packbench did before: a run folder that never recorded the
 #: field ran with this, not with today's default. The run-folder setup guard compares with it.
@@ -443,6 +479,8 @@ class EnvConfig(RangeChecked):
             much before it is out. A settled layer reads a fraction of a millimetre above its
             ideal height (collision margins, rest gaps), so an exact top test would forbid
             exactly fitting layers (five 6 cm BlockOut layers in the 0.30 m bin).
+        shapes: which shapes the environment's sequences draw from (the unseen-shape split;
+            ``--set env.shapes.subset=seen`` trains on the seen shapes only).
         fallout: what an object that ends outside the bin does: ``end`` the episode (the
             method's text) or ``discard`` it (the reference code: removed, not counted, the
             episode goes on).
@@ -461,6 +499,7 @@ class EnvConfig(RangeChecked):
     reward_scale: float = bounded(10.0, 0.0, lo_open=True)
     bounds_tol_m: float = bounded(0.005, 0.0)
     fallout: str = bounded("end", choices=FALLOUT_RULES)
+    shapes: ShapeSplitConfig = field(default_factory=ShapeSplitConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
 

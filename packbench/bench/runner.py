@@ -42,7 +42,7 @@ from packbench.env.episode import episode_seed, run_episode
 from packbench.types import EpisodeResult, ItemSequence
 
 __all__ = ["EvalConfig", "IncompleteRunError", "run_episode", "evaluate", "episode_seed", "load_episode_records",
-           "check_setup", "is_failure"]
+           "check_setup", "is_failure", "run_hash"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +64,10 @@ class EvalConfig:
         episode_timeout_s: wall-clock limit per episode.
         env: EnvConfig overrides (nested dict).
         checkpoint: checkpoint for ``ours`` (None = the shipped weights).
+        weights: a transfer run: the shipped weights of this dataset name for the learned
+            methods (``--weights general``), instead of the evaluated dataset's own; the
+            environment takes the weights' settings where :func:`~packbench.learned.policy.transfer_weights`
+            allows. Exclusive with ``checkpoint``.
         retries: times an episode whose worker crashed or timed out is played again.
     """
 
@@ -81,6 +85,7 @@ class EvalConfig:
     episode_timeout_s: float = 600.0
     env: dict = field(default_factory=dict)
     checkpoint: str | None = None
+    weights: str | None = None
     retries: int = 2
 
     def __post_init__(self) -> None:
@@ -92,10 +97,32 @@ class EvalConfig:
             raise ConfigError(f"EvalConfig.episode_timeout_s: expected seconds > 0, got {self.episode_timeout_s!r}")
         if not self.methods:
             raise ConfigError("EvalConfig.methods: give at least one method")
+        if self.checkpoint is not None and self.weights is not None:
+            raise ConfigError(f"checkpoint {self.checkpoint!r} and weights {self.weights!r}: give one; a checkpoint "
+                              f"is a file, --weights NAME the shipped weights of dataset NAME")
+        if self.sequences is not None and (self.env.get("shapes") or {}).get("subset", "all") != "all":
+            raise ConfigError(f"shapes {self.env['shapes']['subset']!r}: not used with sequences {self.sequences!r} "
+                              "(the file holds its sequences, whatever shapes they draw from; its header records "
+                              "them); give one")
 
 
 #: EvalConfig fields that do not change any episode (left out of the run's config hash)
 _HASH_EXCLUDE = ("workers", "backend", "ray_address", "retries")
+
+#: EvalConfig fields added after run folders were named by the hash: left out while unset, so a
+#: run without them keeps its folder name (and resumes there)
+_HASH_OMIT_UNSET = ("weights",)
+
+
+def run_hash(cfg: EvalConfig) -> str:
+    """The config hash that names a run's default folder and ``run.json``'s ``config_hash``."""
+    d = to_dict(cfg)
+    for key in _HASH_EXCLUDE:
+        d.pop(key)
+    for key in _HASH_OMIT_UNSET:
+        if d.get(key) is None:
+            d.pop(key)
+    return config_hash(d)
 
 
 # --------------------------------------------------------------------------- worker side
@@ -180,7 +207,7 @@ def _given_test_set(cfg: EvalConfig, ds) -> tuple[list[ItemSequence], str] | Non
     return seqs, sha
 
 
-def _test_set(cfg: EvalConfig, ds, out: Path, given: tuple | None) -> tuple[list[ItemSequence], str]:
+def _test_set(cfg: EvalConfig, ds, out: Path, given: tuple | None, env_cfg) -> tuple[list[ItemSequence], str]:
     from packbench.datasets.sequences import generate_sequences, read_sequences, sequence_header, write_sequences
     from packbench.env.factory import make_generator
 
@@ -196,9 +223,9 @@ def _test_set(cfg: EvalConfig, ds, out: Path, given: tuple | None) -> tuple[list
             raise ValueError(f"{path}: holds {len(seqs)} sequences of seed {header.get('seed')}, but this run asks "
                              f"for {cfg.n} of seed {cfg.seed}; use another --out")
     else:
-        gen, gen_id = make_generator(ds, cfg.generator)
+        gen, gen_id = make_generator(ds, cfg.generator, shapes=env_cfg.shapes)
         seqs = generate_sequences(gen, cfg.n, cfg.seed, "test")
-        sha = write_sequences(path, seqs, sequence_header(ds, gen_id, cfg.seed, "test"))
+        sha = write_sequences(path, seqs, sequence_header(ds, gen_id, cfg.seed, "test", shapes=env_cfg.shapes))
     for s in seqs:
         for it in s.items:
             ds.object(it.object)  # fail early, naming the object, if the set belongs elsewhere
@@ -390,14 +417,28 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         raise ConfigError(f"env.buffer_size {cfg.env['buffer_size']!r} contradicts buffer {cfg.buffer}; "
                           "they are one parameter (K): set one of them")
     env_overrides = {**cfg.env, "buffer_size": cfg.buffer}
-    env_cfg = env_config_for(ds, env_overrides)
     method_ids = [registry.spec(m).id for m in cfg.methods]
+    checkpoint, transfer = cfg.checkpoint, None
+    if cfg.weights is not None:
+        from packbench.learned.policy import transfer_weights
+
+        stem, env_overrides, adapted = transfer_weights(cfg.weights, ds, env_overrides)
+        checkpoint = str(stem)
+        transfer = {"weights": cfg.weights, "checkpoint": stem.name, "adapted_env": adapted}
+        for key, v in adapted.items():
+            log(f"transfer: env.{key} {v['dataset']!r} (dataset {ds.name}'s) -> {v['weights']!r}, the value the "
+                f"{cfg.weights} weights were trained with (every method of this run uses it; set --set "
+                f"env.{key}=... to keep another, which the weights then refuse)")
+        log(f"transfer: the learned methods use the shipped weights of dataset {cfg.weights!r} ({stem.name}) on "
+            f"dataset {ds.name!r}" + ("" if adapted else "; no environment setting needed adapting"))
+    env_cfg = env_config_for(ds, env_overrides)
     # construct once in the parent: a bad checkpoint fails before any work, and the setup guard
     # records the weights these very objects load
-    built = {m: make_method(m, ds, env_cfg, cfg.order, cfg.checkpoint) for m in method_ids}
+    built = {m: make_method(m, ds, env_cfg, cfg.order, checkpoint) for m in method_ids}
     takes_checkpoint = [m for m, b in built.items() if "checkpoint" in getattr(type(b), "run_settings", ())]
-    if cfg.checkpoint is not None and not takes_checkpoint:
-        raise ConfigError(f"checkpoint {cfg.checkpoint!r}: none of the methods {', '.join(method_ids)} takes a "
+    if checkpoint is not None and not takes_checkpoint:
+        what = f"checkpoint {cfg.checkpoint!r}" if cfg.weights is None else f"weights {cfg.weights!r}"
+        raise ConfigError(f"{what}: none of the methods {', '.join(method_ids)} takes a "
                           "checkpoint (a learned method such as 'ours' does)")
     given = _given_test_set(cfg, ds)  # read before anything is written: a bad file leaves no folder
     if out.exists() and not out.is_dir():
@@ -405,23 +446,27 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     out.mkdir(parents=True, exist_ok=True)
     lock = _lock(out)
     try:
-        seqs, sha = _test_set(cfg, ds, out, given)
+        seqs, sha = _test_set(cfg, ds, out, given, env_cfg)
         # the content hash covers every file and number episodes depend on; the config hash (which
         # settings built the dataset) is in run.json, but a new unrelated prepare field must not
         # orphan a folder whose data did not change
         setup = {"dataset_content_hash": ds.content_hash, "env_config": to_dict(env_cfg),
                  "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha, "seed": cfg.seed,
                  "buffer": cfg.buffer, "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
+        from packbench.datasets.sequences import shape_split_record
+
+        setup["shapes"] = shape_split_record(ds, env_cfg.shapes)  # also in env_config; here with its names
+        setup["transfer"] = transfer  # None: the learned methods' own (or --checkpoint's) weights
         folder_methods = list(check_setup(out, setup, {m: _method_identity(built[m]) for m in method_ids}))
         ep_path = out / "episodes.jsonl"
         done = {(r["method"], int(r["sequence_id"])) for r in _clean_episodes(ep_path, log)}
-        todo = [((m, s.sequence_id), (m, cfg.order, cfg.checkpoint, s.to_json(),
+        todo = [((m, s.sequence_id), (m, cfg.order, checkpoint, s.to_json(),
                                       episode_seed(cfg.seed, s.sequence_id), cfg.episode_timeout_s))
                 for s in seqs for m in method_ids if (m, s.sequence_id) not in done]  # interleaved: a
         # partial run holds every method on the same first sequences
         failures = _play(cfg, todo, ep_path, env_overrides, progress, log)
         return _write_tables(cfg, out, ds, env_cfg, seqs, sha, folder_methods, method_ids, failures,
-                             len(todo), t0)
+                             len(todo), t0, transfer)
     finally:
         lock.release()
 
@@ -472,7 +517,7 @@ def _play(cfg: EvalConfig, todo: list, ep_path: Path, env_overrides: dict, progr
 
 
 def _write_tables(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, folder_methods: list[str],
-                  method_ids: list[str], failed: dict, n_run: int, t0: float):
+                  method_ids: list[str], failed: dict, n_run: int, t0: float, transfer: dict | None = None):
     """Episode and summary tables over the complete sequences, ``failures.jsonl`` and ``run.json``."""
     from packbench.bench.metrics import complete_sequences, episodes_to_frame, summarize
     from packbench.bench.report import write_tables
@@ -497,7 +542,7 @@ def _write_tables(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, folde
         summary = summarize(complete, failed=missing)
         write_tables(summary, out)
     wall = round(time.time() - t0, 3)
-    _write_run_json(cfg, out, ds, env_cfg, seqs, sha, method_ids, records, n_run, len(failures), wall)
+    _write_run_json(cfg, out, ds, env_cfg, seqs, sha, method_ids, records, n_run, len(failures), wall, transfer)
     if failures:
         kinds = ", ".join(f"{k} {n}" for k, n in sorted(Counter(f["kind"] for f in failures).items()))
         raise IncompleteRunError(
@@ -561,7 +606,8 @@ def load_run_dataset(run_dir: str | Path):
 
 
 def _write_run_json(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, method_ids: list[str],
-                    records: list[dict], n_run: int, n_failed: int, wall: float) -> None:
+                    records: list[dict], n_run: int, n_failed: int, wall: float, transfer: dict | None = None) -> None:
+    from packbench.datasets.sequences import shape_split_record
     from packbench.paths import relative_to_data_root
 
     try:
@@ -571,11 +617,13 @@ def _write_run_json(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, met
     history.append({"methods": method_ids, "episodes_run": n_run, "episodes_failed": n_failed, "wall_time_s": wall,
                     "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     atomic_write_json(out / "run.json", {
-        "config": _recorded_config(cfg), "config_hash": config_hash(cfg, exclude=_HASH_EXCLUDE),
+        "config": _recorded_config(cfg), "config_hash": run_hash(cfg),
         "env_config": to_dict(env_cfg), "env_config_hash": config_hash(env_cfg),
         "dataset": ds.name, "dataset_path": relative_to_data_root(ds.root), "dataset_config_hash": ds.config_hash,
         "dataset_content_hash": ds.content_hash, "dataset_software": ds.software, "sequences_sha256": sha,
         "n_sequences": len(seqs), "packbench_version": packbench.__version__,
+        # which shapes the test set draws from, and whose weights the learned methods used
+        "shapes": shape_split_record(ds, env_cfg.shapes), "transfer": transfer,
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
         "wall_time_s": wall, "methods": method_ids,

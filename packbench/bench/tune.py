@@ -157,7 +157,7 @@ def tune_surface(cfg: TuneConfig, out: str | Path | None = None, log: Callable[[
     env = {**(cfg.env or {}), "sim": {**((cfg.env or {}).get("sim") or {}), "mode": cfg.sim_mode}}
     env_cfg = env_config_for(ds, env)
     reach = smallest_footprint_cells(ds, env_cfg.dh)
-    gen, _ = make_generator(ds)
+    gen, _ = make_generator(ds, shapes=env_cfg.shapes)
     rng_seq = np.random.SeedSequence(cfg.seed)
     state_path = out.with_name(out.name + ".state.json")
     key = config_hash({"cfg": to_dict(cfg), "content": ds.content_hash})

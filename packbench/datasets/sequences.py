@@ -13,6 +13,11 @@ Each generator draws until the summed object volume exceeds ``margin`` times the
 volume plus ``extra_items`` more objects, so an episode (even with a buffer of K) never runs out
 of objects before the bin is full.
 
+Shapes: :func:`select_shapes` restricts a generator to the *seen* or *unseen* shapes of a
+seeded held-out split (:class:`~packbench.config.ShapeSplitConfig`), per category where the
+dataset's emitter is the category one; :func:`shape_split_record` is what sequence files and
+run folders record of it.
+
 Seeds: sequence ``i`` of split ``s`` uses ``SeedSequence(seed, spawn_key=(SPLITS[s], i))``, so
 train and test streams are disjoint by construction (:func:`assert_disjoint` checks it) and a
 sequence does not depend on how many others are drawn. This module needs numpy only — no
@@ -48,6 +53,9 @@ __all__ = [
     "sequence_header",
     "assert_disjoint",
     "SequenceFileError",
+    "held_out_shapes",
+    "select_shapes",
+    "shape_split_record",
 ]
 
 #: Seed-stream keys of the splits; never reuse a key for another split.
@@ -248,13 +256,18 @@ def write_sequences(path: str | Path, sequences: Sequence[ItemSequence], meta: d
     return sha
 
 
-def sequence_header(dataset, generator: str, seed: int, split: str) -> dict:
+def sequence_header(dataset, generator: str, seed: int, split: str, shapes=None) -> dict:
     """Header of a generated set: what it was made from, and how.
 
-    It includes the dataset build's ``content_hash``, which ``packbench eval --sequences`` checks.
+    It includes the dataset build's ``content_hash``, which ``packbench eval --sequences`` checks,
+    and, with ``shapes`` (a :class:`~packbench.config.ShapeSplitConfig`), the shape subset the set
+    draws from (:func:`shape_split_record`).
     """
-    return {"dataset": dataset.name, "dataset_config_hash": dataset.config_hash,
+    head = {"dataset": dataset.name, "dataset_config_hash": dataset.config_hash,
             "dataset_content_hash": dataset.content_hash, "generator": generator, "seed": seed, "split": split}
+    if shapes is not None:
+        head["shapes"] = shape_split_record(dataset, shapes)
+    return head
 
 
 def read_sequences(path: str | Path) -> tuple[list[ItemSequence], str, dict]:
@@ -325,6 +338,89 @@ def read_sequences_for(path: str | Path, ds) -> tuple[list[ItemSequence], str, d
                                 f"regenerate the set with `packbench sequences` "
                                 f"or evaluate on the dataset it came from")
     return seqs, sha, header
+
+
+#: spawn-key root of the shape split's streams (distinct from every sequence split's key)
+_SHAPE_STREAM = 1000
+
+
+def _group_key(category: str | None) -> int:
+    """A stable integer for a category name (Python's ``hash`` of a str changes per process)."""
+    return int.from_bytes(hashlib.sha256(str(category or "").encode()).digest()[:4], "big")
+
+
+def held_out_shapes(objects: Sequence[PreparedObject], fraction: float, seed: int,
+                    by_category: bool) -> frozenset[str]:
+    """The names of the shapes held out (*unseen*) by a seeded split.
+
+    Args:
+        objects: the dataset's prepared objects.
+        fraction: share held out per group, in (0, 1).
+        seed: the split's seed.
+        by_category: split each category on its own (objects without one form one group),
+            so every category keeps seen and unseen shapes; else one group of all objects.
+
+    Returns:
+        The held-out names: in each group of n >= 2 shapes, round(fraction * n) of them (at
+        least 1, at most n - 1), drawn without replacement from the group's names in sorted
+        order with a generator keyed by (seed, group). The result depends only on the names,
+        categories, ``fraction`` and ``seed``: not on object order, other groups or the
+        process, so the split is the same in every run.
+    """
+    groups: dict[str | None, list[str]] = {}
+    for o in objects:
+        groups.setdefault(o.category if by_category else None, []).append(o.name)
+    out: set[str] = set()
+    for cat, names in groups.items():
+        names = sorted(names)
+        n = len(names)
+        if n < 2:
+            continue
+        k = min(max(int(math.floor(fraction * n + 0.5)), 1), n - 1)
+        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(_SHAPE_STREAM, _group_key(cat))))
+        out.update(names[i] for i in rng.choice(n, size=k, replace=False))
+    return frozenset(out)
+
+
+def _by_category(dataset) -> bool:
+    """Whether the dataset's split is per category: its own emitter is the category one (Kitchen)."""
+    return str(dataset.sequence_generator).startswith("category")
+
+
+def select_shapes(dataset, split) -> list[PreparedObject]:
+    """The dataset's objects in ``split.subset`` (``all``, ``seen``, ``unseen``) of the seeded split.
+
+    Args:
+        dataset: a :class:`~packbench.datasets.store.PreparedDataset`.
+        split: a :class:`~packbench.config.ShapeSplitConfig`.
+
+    Raises:
+        ValueError: the subset is empty (a dataset of one shape has no unseen shape).
+    """
+    if split.subset == "all":
+        return list(dataset.objects)
+    held = held_out_shapes(dataset.objects, split.fraction, split.seed, _by_category(dataset))
+    keep = [o for o in dataset.objects if (o.name in held) == (split.subset == "unseen")]
+    if not keep:
+        raise ValueError(f"dataset {dataset.name!r}: the {split.subset} shapes of the split (fraction "
+                         f"{split.fraction:g}, seed {split.seed}) are none: {len(dataset.objects)} shape(s) cannot "
+                         f"be split")
+    return keep
+
+
+def shape_split_record(dataset, split) -> dict:
+    """What a sequence file or run folder records of the shape split (``{"subset": "all"}`` for no split).
+
+    Returns:
+        ``{"subset", "fraction", "seed", "by_category", "n_shapes", "held_out"}``: the held-out
+        names sorted; ``n_shapes`` the shapes the subset draws from.
+    """
+    if split.subset == "all":
+        return {"subset": "all", "n_shapes": len(dataset.objects)}
+    held = held_out_shapes(dataset.objects, split.fraction, split.seed, _by_category(dataset))
+    return {"subset": split.subset, "fraction": split.fraction, "seed": split.seed,
+            "by_category": _by_category(dataset), "n_shapes": len(select_shapes(dataset, split)),
+            "held_out": sorted(held)}
 
 
 def assert_disjoint(a: Iterable[ItemSequence], b: Iterable[ItemSequence]) -> None:

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from packbench.config import EnvConfig, with_overrides
-from packbench.datasets.sequences import CategoryGenerator, SequenceGenerator, UniformGenerator
+from packbench.config import EnvConfig, ShapeSplitConfig, with_overrides
+from packbench.datasets.sequences import CategoryGenerator, SequenceGenerator, UniformGenerator, select_shapes
 from packbench.datasets.store import PreparedDataset, load_dataset
 from packbench.env.core import PackingCore
 
@@ -37,7 +37,8 @@ def make_core(dataset: str | PreparedDataset, env_overrides: dict | None = None)
     return PackingCore(ds, env_config_for(ds, env_overrides))
 
 
-def make_generator(dataset: PreparedDataset, name: str | None = None, **kwargs) -> tuple[SequenceGenerator, str]:
+def make_generator(dataset: PreparedDataset, name: str | None = None, shapes: ShapeSplitConfig | None = None,
+                   **kwargs) -> tuple[SequenceGenerator, str]:
     """The dataset's sequence generator and its id, ``(generator, id)``.
 
     Args:
@@ -45,16 +46,18 @@ def make_generator(dataset: PreparedDataset, name: str | None = None, **kwargs) 
         name: ``uniform`` or ``category`` (optionally ``-v0``); None: the dataset's own,
             :attr:`~packbench.datasets.store.PreparedDataset.sequence_generator` (its recipe's
             ``sequences.generator``: category for Kitchen, uniform for the others).
+        shapes: the shape subset to draw from (the environment's ``shapes``); None = all shapes.
         **kwargs: passed to the generator (e.g. ``margin``).
 
     Raises:
-        ValueError: an unknown generator name.
+        ValueError: an unknown generator name, or an empty shape subset.
     """
     if name is None:
         name = dataset.sequence_generator
+    objects = select_shapes(dataset, shapes) if shapes is not None else list(dataset.objects)
     common = dict(container=dataset.container, dataset=dataset.name, **kwargs)
     if name in ("uniform", "uniform-v0"):
-        return UniformGenerator(dataset.objects, **common), "uniform-v0"
+        return UniformGenerator(objects, **common), "uniform-v0"
     if name in ("category", "category-v0"):
-        return CategoryGenerator(dataset.objects, **common), "category-v0"
+        return CategoryGenerator(objects, **common), "category-v0"
     raise ValueError(f"unknown generator {name!r}; known: uniform, category")

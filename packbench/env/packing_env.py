@@ -61,7 +61,7 @@ class PackingEnv(gym.Env):
         self.dataset = dataset if isinstance(dataset, PreparedDataset) else load_dataset(dataset)
         self.config = config or env_config_for(self.dataset, overrides)
         self.core = PackingCore(self.dataset, self.config)
-        self.generator = generator or make_generator(self.dataset)[0]
+        self.generator = generator or make_generator(self.dataset, shapes=self.config.shapes)[0]
         self.render_mode = render_mode
         cfg = self.config
         nx, ny = cfg.container.grid_shape(cfg.dh)

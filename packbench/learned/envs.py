@@ -133,7 +133,7 @@ class EnvWorker:
         self.ds = load_dataset(dataset)
         self.cfg = env_config_for(self.ds, env_overrides)
         self.core = PackingCore(self.ds, self.cfg)
-        self.gen, _ = make_generator(self.ds)
+        self.gen, _ = make_generator(self.ds, shapes=self.cfg.shapes)  # env.shapes: e.g. seen only
         self.seed, self.stream = int(seed), int(stream)
         self.teacher = None
         if teacher:

@@ -37,7 +37,7 @@ from packbench.datasets.store import PreparedDataset
 from packbench.types import Observation
 
 __all__ = ["LearnedPolicy", "LearnedOrderHeuristic", "policy_config", "shipped_weights", "learned_order_for",
-           "WEIGHTS_DIR", "ORDERINGS"]
+           "transfer_weights", "WEIGHTS_DIR", "ORDERINGS", "TRANSFER_ADAPTABLE"]
 
 #: Shipped checkpoints: ``<dataset>.pt`` + ``<dataset>.json``, π_s beside as ``<dataset>-order.{pt,json}``.
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -91,6 +91,56 @@ def shipped_weights(weights_dir: Path | None = None) -> dict[str, Path]:
     root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
     return {p.stem: p.with_suffix("") for p in sorted(root.glob("*.json"))
             if p.with_suffix(".pt").exists() and not p.stem.endswith(ORDER_SUFFIX)}
+
+
+#: environment settings a transfer run (``eval --weights NAME``) takes from the weights' saved
+#: config when the target dataset's differ: the candidate set's rotation step and the policy's
+#: input sizes, which change what the policy sees and chooses from, not the problem. The
+#: container, Δh and the dataset schema are the problem and its data: a difference there is refused.
+TRANSFER_ADAPTABLE = ("dtheta", "n_candidates", "n_points")
+
+
+def transfer_weights(name: str, dataset: PreparedDataset, env_overrides: dict,
+                     weights_dir: str | Path | None = None) -> tuple[Path, dict, dict]:
+    """The shipped weights of dataset ``name`` for a run on another dataset, and the environment they need.
+
+    Args:
+        name: the dataset whose shipped weights are used (``--weights general``).
+        dataset: the dataset the run is on.
+        env_overrides: the run's EnvConfig overrides; a key of :data:`TRANSFER_ADAPTABLE` set here
+            (by the user) is never changed: when it differs from the weights' the checkpoint
+            load refuses it, naming the key.
+        weights_dir: where shipped weights live (default :data:`WEIGHTS_DIR`).
+
+    Returns:
+        ``(checkpoint stem, overrides, adapted)``: ``overrides`` are ``env_overrides`` with each
+        :data:`TRANSFER_ADAPTABLE` setting the user did not set and whose value for ``dataset``
+        (its recipe hint or the default) differs from the weights' saved one replaced by the
+        weights' value; ``adapted`` is ``{key: {"dataset": value, "weights": value}}`` of those.
+
+    Raises:
+        CheckpointError: no shipped weights of ``name`` (the message lists those there are).
+    """
+    from packbench.env.factory import env_config_for
+    from packbench.learned.checkpoint import CheckpointError, _same, read_checkpoint_meta
+
+    root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
+    shipped = shipped_weights(root)
+    if name not in shipped:
+        raise CheckpointError(f"--weights {name}: no shipped weights of dataset {name!r} in {root} (have: "
+                              f"{', '.join(shipped) or 'none'})")
+    stem = shipped[name]
+    saved = read_checkpoint_meta(stem).get("config", {}).get("env", {})
+    current = env_config_for(dataset, env_overrides)
+    overrides, adapted = dict(env_overrides), {}
+    for key in TRANSFER_ADAPTABLE:
+        if key in env_overrides or key not in saved:
+            continue
+        have = getattr(current, key)
+        if not _same(have, saved[key]):
+            overrides[key] = saved[key]
+            adapted[key] = {"dataset": have, "weights": saved[key]}
+    return stem, overrides, adapted
 
 
 def learned_order_for(placement: str | Path, env_config: EnvConfig, method: str, dataset: str | None = None,
@@ -205,7 +255,9 @@ class LearnedPolicy:
             if dataset.name not in shipped:
                 raise CheckpointError(f"{root}: no shipped weights for dataset {dataset.name!r} (have: "
                                       f"{', '.join(shipped) or 'none'}); train them with `packbench train "
-                                      f"--dataset {dataset.name}` or pass a checkpoint")
+                                      f"--dataset {dataset.name}` and pass the result with --checkpoint PATH, "
+                                      f"or evaluate another dataset's weights explicitly with --weights NAME "
+                                      f"(a transfer run, recorded as such)")
             checkpoint = shipped[dataset.name]
         return cls(checkpoint, env_config, dataset=dataset.name, **kwargs)
 

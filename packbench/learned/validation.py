@@ -34,8 +34,11 @@ class Validator:
         from packbench.env.core import PackingCore
         from packbench.env.factory import env_config_for, make_generator
 
-        self._core = PackingCore(self.ds, env_config_for(self.ds, self.env_overrides))
-        self._sequences = generate_sequences(make_generator(self.ds)[0], self.cfg.eval_episodes, self.cfg.seed,
+        env_cfg = env_config_for(self.ds, self.env_overrides)
+        self._core = PackingCore(self.ds, env_cfg)
+        # validation selects the policy, so it draws from the training shapes only (env.shapes)
+        self._sequences = generate_sequences(make_generator(self.ds, shapes=env_cfg.shapes)[0],
+                                             self.cfg.eval_episodes, self.cfg.seed,
                                              "validation")
 
     def utility(self, method) -> float:
