@@ -307,6 +307,77 @@ def _refuse_unused_eval_options(ctx, buffer: int) -> None:
              f"nothing to order)")
 
 
+# --------------------------------------------------------------------------- experiment
+#: experiment options besides -n, --seed, --workers, --sim-mode, --out: (parameter, flag)
+_EXPERIMENT_FLAGS = (("methods", "--method"), ("checkpoint", "--checkpoint"), ("weights", "--weights"),
+                     ("shape_fraction", "--shape-fraction"), ("shape_seed", "--shape-seed"))
+
+
+@main.command()
+@click.argument("name", type=click.Choice(["online", "buffered", "noise", "unseen", "transfer", "ablation"]))
+@click.option("--dataset", default="blockout", show_default=True, help="Prepared dataset name or folder.")
+@click.option("-n", "n", type=_POS_INT, default=2000, show_default=True, help="Test sequences per cell (the protocol).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Master seed of the test set.")
+@click.option("--workers", type=_NONNEG_INT, default=2, show_default=True, help="Worker processes (0 = in-process).")
+@click.option("--method", "methods", multiple=True,
+              help="Method id (repeatable), replacing the experiment's default list (transfer: the reference "
+                   "heuristics; ablation default: ours, ours-complete, ours-inline, ours-orientation, ours-heuristics).")
+@click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default=None,
+              help="Physics of every cell (default full, the test protocol).")
+@click.option("--checkpoint", callback=_checkpoint_arg, default=None, metavar="PATH",
+              help="Weights of the learned methods (unseen: required, the policy trained on the seen shapes).")
+@click.option("--weights", "weights", multiple=True, metavar="DATASET",
+              help="transfer: the datasets whose shipped weights `ours` uses (repeatable; default: every one shipped).")
+@click.option("--shape-fraction", type=click.FloatRange(0.0, 1.0, min_open=True, max_open=True), default=None,
+              help="unseen: share of the shapes held out, as in training [default: 0.2].")
+@click.option("--shape-seed", type=_NONNEG_INT, default=None, help="unseen: seed of the shape split [default: 0].")
+@click.option("--episode-timeout", type=_POS_SECONDS, default=600.0, show_default=True, help="Seconds per episode.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Experiment folder (default: <data root>/runs/experiments/NAME-<dataset>-<hash>). Re-running "
+                   "into it resumes.")
+@click.option("--no-progress", is_flag=True)
+@click.pass_context
+def experiment(ctx, name, dataset, n, seed, workers, methods, sim_mode, checkpoint, weights, shape_fraction,
+               shape_seed, episode_timeout, out, no_progress):
+    """Run one of the method's experiments: eval cells in one folder, one combined table.
+
+    \b
+    online    heuristics, surface-candidates and ours; paired Δ to the best heuristic
+    buffered  K = 1, 3, 5, 10: ours, pis-blbf, lfss-ours; heuristics with --order lfss / joint
+    noise     point noise σ = 0, 1, 3, 5, 10% of the AABB diagonal (env.noise_sigma)
+    unseen    --checkpoint (trained on the seen shapes) on the unseen shapes and on all
+    transfer  ours with each dataset's shipped weights (eval --weights W) vs the heuristics
+    ablation  the action-space variants of ours on one test set
+
+    Writes table.csv/.md/.tex (and utility_vs_sigma.png / utility_vs_k.png) into the folder.
+    Exit status: 0 done; 2 bad input; 3 some episodes still have no result (re-run to retry).
+    """
+    from packbench.bench.experiments import OPTIONS_USED, ExperimentConfig, ExperimentIncomplete, run_experiment
+    from packbench.config import ConfigError
+    from packbench.datasets.sequences import SequenceFileError
+    from packbench.datasets.store import DatasetError
+    from packbench.registry import RegistryError
+
+    for param, flag in _EXPERIMENT_FLAGS:
+        if explicit(ctx, param) and param not in OPTIONS_USED[name]:
+            uses = ", ".join(f for p, f in _EXPERIMENT_FLAGS if p in OPTIONS_USED[name])
+            fail(f"{flag}: not used by the {name} experiment (besides -n, --seed, --workers, --sim-mode and --out it "
+                 f"takes {uses})")
+    try:
+        cfg = ExperimentConfig(name=name, dataset=dataset, n=n, seed=seed, workers=workers,
+                               methods=tuple(methods) or None, sim_mode=sim_mode, checkpoint=checkpoint,
+                               weights=tuple(weights) or None, shape_fraction=shape_fraction, shape_seed=shape_seed,
+                               episode_timeout_s=episode_timeout)
+        result = run_experiment(cfg, out, progress=not no_progress)
+    except ExperimentIncomplete as exc:
+        fail(str(exc), code=3)
+    except (DatasetError, RegistryError, ConfigError, SequenceFileError, ValueError, ImportError) as exc:
+        fail(str(exc))
+    click.echo(result["paths"]["md"].read_text())
+    for p in result["paths"].values():
+        click.echo(f"wrote {p}")
+
+
 # --------------------------------------------------------------------------- train
 @main.command()
 @click.option("--dataset", default="blockout", show_default=True, help="Prepared dataset name or folder.")

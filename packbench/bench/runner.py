@@ -42,7 +42,7 @@ from packbench.env.episode import episode_seed, run_episode
 from packbench.types import EpisodeResult, ItemSequence
 
 __all__ = ["EvalConfig", "IncompleteRunError", "run_episode", "evaluate", "episode_seed", "load_episode_records",
-           "check_setup", "is_failure", "run_hash"]
+           "check_setup", "is_failure", "run_hash", "build_methods"]
 
 
 @dataclass(frozen=True)
@@ -389,30 +389,32 @@ def _lock(out: Path):
     return lock
 
 
-def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=None):
-    """Run every method on the same test set; write episodes, summary tables and ``run.json``.
+def build_methods(cfg: EvalConfig, ds, log=None):
+    """The run's environment and method objects, built as its episodes will use them.
 
-    An episode whose worker crashed or that ran past its time limit is retried up to
-    ``cfg.retries`` times; one that raised is not (it would raise again: episodes are
-    deterministic). An episode still without a result is never averaged in: it is listed in
-    ``failures.jsonl``, the tables cover the sequences every method finished, and
-    :class:`IncompleteRunError` is raised after they are written.
+    With ``cfg.weights`` the shipped weights of that dataset are resolved and the environment
+    adapted to them (:func:`~packbench.learned.policy.transfer_weights`), each change logged.
+    Building every method here makes a bad checkpoint, missing weights or an ordering a method
+    does not take fail before any episode (``packbench experiment`` calls it for every cell
+    before running the first).
+
+    Args:
+        cfg: the run.
+        ds: its prepared dataset.
+        log: receives the transfer notes (default: stderr).
 
     Returns:
-        ``(episodes DataFrame, summary DataFrame)``.
+        ``(method ids, env overrides, EnvConfig, checkpoint or None, transfer record or None,
+        {method id: method object})``.
 
     Raises:
-        IncompleteRunError: some episodes have no result (see above).
-        ValueError: the folder belongs to another setup, or another run holds its lock.
+        ConfigError: a checkpoint or weights that no method takes, or a buffer contradiction.
+        CheckpointError, RegistryError, ValueError: from the methods' construction.
     """
-    from packbench.datasets.store import load_dataset
     from packbench.env.factory import env_config_for
     from packbench.registry import methods as registry
 
     log = log or (lambda m: print(m, file=sys.stderr))
-    t0 = time.time()
-    out = Path(out_dir).expanduser().resolve()
-    ds = load_dataset(cfg.dataset)
     if "buffer_size" in cfg.env and cfg.env["buffer_size"] != cfg.buffer:
         raise ConfigError(f"env.buffer_size {cfg.env['buffer_size']!r} contradicts buffer {cfg.buffer}; "
                           "they are one parameter (K): set one of them")
@@ -440,6 +442,33 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         what = f"checkpoint {cfg.checkpoint!r}" if cfg.weights is None else f"weights {cfg.weights!r}"
         raise ConfigError(f"{what}: none of the methods {', '.join(method_ids)} takes a "
                           "checkpoint (a learned method such as 'ours' does)")
+    return method_ids, env_overrides, env_cfg, checkpoint, transfer, built
+
+
+def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=None):
+    """Run every method on the same test set; write episodes, summary tables and ``run.json``.
+
+    An episode whose worker crashed or that ran past its time limit is retried up to
+    ``cfg.retries`` times; one that raised is not (it would raise again: episodes are
+    deterministic). An episode still without a result is never averaged in: it is listed in
+    ``failures.jsonl``, the tables cover the sequences every method finished, and
+    :class:`IncompleteRunError` is raised after they are written.
+
+    Returns:
+        ``(episodes DataFrame, summary DataFrame)``.
+
+    Raises:
+        IncompleteRunError: some episodes have no result (see above).
+        ValueError: the folder belongs to another setup, or another run holds its lock.
+    """
+    from packbench.datasets.sequences import shape_split_record
+    from packbench.datasets.store import load_dataset
+
+    log = log or (lambda m: print(m, file=sys.stderr))
+    t0 = time.time()
+    out = Path(out_dir).expanduser().resolve()
+    ds = load_dataset(cfg.dataset)
+    method_ids, env_overrides, env_cfg, checkpoint, transfer, built = build_methods(cfg, ds, log)
     given = _given_test_set(cfg, ds)  # read before anything is written: a bad file leaves no folder
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder; give --out a folder")
@@ -453,8 +482,6 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
         setup = {"dataset_content_hash": ds.content_hash, "env_config": to_dict(env_cfg),
                  "env_config_hash": config_hash(env_cfg), "sequences_sha256": sha, "seed": cfg.seed,
                  "buffer": cfg.buffer, "order": cfg.order, "episode_timeout_s": cfg.episode_timeout_s}
-        from packbench.datasets.sequences import shape_split_record
-
         setup["shapes"] = shape_split_record(ds, env_cfg.shapes)  # also in env_config; here with its names
         setup["transfer"] = transfer  # None: the learned methods' own (or --checkpoint's) weights
         folder_methods = list(check_setup(out, setup, {m: _method_identity(built[m]) for m in method_ids}))

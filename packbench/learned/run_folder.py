@@ -135,9 +135,18 @@ class RunFolder:
 
     # ------------------------------------------------------------------ records
     def facts(self, counters: TrainCounters, updates: int, val: float | None = None) -> dict:
-        """What every checkpoint of the run records besides the weights (JSON-able)."""
+        """What every checkpoint of the run records besides the weights (JSON-able).
+
+        ``shapes`` is the shape subset the run trains on (env.shapes; with the held-out names when
+        it is not ``all``), which an unseen-shape evaluation checks.
+        """
+        from packbench.config import ShapeSplitConfig, from_dict
+        from packbench.datasets.sequences import shape_split_record
+
         ds = self.ds
+        shapes = from_dict(ShapeSplitConfig, self.cfg.env.get("shapes", {}), "TrainConfig.env.shapes")
         return {"dataset": ds.name, "dataset_objects": [o.name for o in ds.objects],
+                "shapes": shape_split_record(ds, shapes),
                 "dataset_config_hash": ds.config_hash, "val_utility": val, "env_steps": counters.env_steps,
                 "updates": int(updates), "train_hours": round(counters.wall_s / 3600.0, 4),
                 "sim_mode": self.cfg.sim_mode, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs"}
