@@ -114,3 +114,36 @@ def test_cli__datasets_verify_exit_codes(blockout_dataset, tmp_path):
     assert r.exit_code == 2 and "manifest.json: its entries no longer match" in r.output
     r = runner.invoke(main, ["datasets", "verify", str(tmp_path / "none")])
     assert r.exit_code == 2 and "no dataset manifest" in r.output
+
+
+def test_cli__eval_weights_refusal_combos(blockout_dataset, tmp_path):
+    from packbench.learned.policy import shipped_weights
+
+    ds = str(blockout_dataset.root)
+    r = CliRunner().invoke(main, ["eval", "--dataset", ds, "--method", "ours", "--weights", "general",
+                                  "--checkpoint", str(shipped_weights()["blockout"]), "--out", str(tmp_path / "a")])
+    assert r.exit_code == 2 and "give one" in r.output and not (tmp_path / "a").exists()
+    r = CliRunner().invoke(main, ["eval", "--dataset", ds, "--method", "hm-candidates", "--weights", "general",
+                                  "--out", str(tmp_path / "b")])
+    assert r.exit_code == 2 and "none of the methods" in r.output
+    r = CliRunner().invoke(main, ["eval", "--dataset", ds, "--method", "ours", "--weights", "abc", "-n", "1",
+                                  "--out", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "--weights abc: no shipped weights" in r.output
+
+
+def test_cli__sequences_unseen_shapes_and_refused_split_options(blockout_dataset, tmp_path):
+    from packbench.datasets.sequences import read_sequences
+
+    ds = str(blockout_dataset.root)
+    out = tmp_path / "u.jsonl"
+    r = CliRunner().invoke(main, ["sequences", ds, "-n", "3", "--shapes", "unseen", "--shape-seed", "2",
+                                  "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    seqs, _, header = read_sequences(out)
+    assert header["shapes"]["subset"] == "unseen" and header["shapes"]["seed"] == 2
+    assert {it.object for s in seqs for it in s.items} <= set(header["shapes"]["held_out"])
+    r = CliRunner().invoke(main, ["sequences", ds, "--shape-fraction", "0.3", "--out", str(tmp_path / "x.jsonl")])
+    assert r.exit_code == 2 and "only with --shapes seen or unseen" in r.output
+    r = CliRunner().invoke(main, ["eval", "--dataset", ds, "--method", "hm-candidates", "--sequences", str(out),
+                                  "--shapes", "unseen"])
+    assert r.exit_code == 2 and "--shapes unseen: not used with --sequences" in r.output

@@ -127,9 +127,9 @@ class ExperimentConfig:
                 raise ConfigError(f"{key} {getattr(self, key)!r}: not used by the {self.name} experiment "
                                   f"(it uses {', '.join(used)})")
         if self.name == "unseen" and self.checkpoint is None:
-            raise ConfigError("the unseen experiment needs --checkpoint: the policy trained on the seen shapes "
-                              "(`packbench train --dataset D --set env.shapes.subset=seen`), which it tests on the "
-                              "unseen shapes and on all")
+            raise ConfigError(f"the unseen experiment needs --checkpoint: the policy trained on the seen shapes "
+                              f"(`packbench train --dataset {self.dataset} --set env.shapes.subset=seen`), which it "
+                              f"tests on the unseen shapes and on all")
         if self.methods is not None and not self.methods:
             raise ConfigError("methods: give at least one")
 
@@ -453,7 +453,8 @@ def write_experiment_tables(name: str, rows: list[dict], out: Path) -> dict[str,
     def cells_of(r, tex: bool) -> list[str]:
         pm = r"$\pm$" if tex else "±"
         ci = "" if math.isnan(r["utility_ci95"]) else f" {pm} {_pct(r['utility_ci95'])}"
-        diff = "—" if math.isnan(r["diff_mean"]) else _pct(r["diff_mean"], sign=True) + (
+        none = "--" if tex else "—"
+        diff = none if math.isnan(r["diff_mean"]) else _pct(r["diff_mean"], sign=True) + (
             "" if math.isnan(r["diff_ci95"]) else f" {pm} {_pct(r['diff_ci95'])}")
         ref = r["reference"]
         vals = [_fmt_setting(c, r[c]) for c in setting] + [r["method"], _pct(r["utility_mean"]) + ci, diff, ref,

@@ -324,3 +324,64 @@ def test_env_config_diffs__a_folder_from_before_a_physics_field_ran_with_its_old
     changed = [k for k, v in ENV_BEFORE_FIELD.items() if now["sim"][k.split(".")[1]] != v]
     diffs = env_config_diffs(older, now)
     assert len(diffs) == len(changed) and all("ran before it existed" in d for d in diffs)
+
+
+# --------------------------------------------------------------------------- shapes and transfer
+def test_evaluate__unseen_shapes_recorded_in_setup_and_sequences(ds_path, tmp_path):
+    from packbench.datasets.sequences import read_sequences
+
+    out = tmp_path / "u"
+    evaluate(_cfg(ds_path, methods=("blbf-candidates",), n=2, env={"sim": {"mode": "kinematic"},
+                                                                    "shapes": {"subset": "unseen"}}), out,
+             progress=False)
+    setup = json.loads((out / "setup.json").read_text())["setup"]
+    held = setup["shapes"]["held_out"]
+    assert setup["shapes"]["subset"] == "unseen" and setup["env_config"]["shapes"]["subset"] == "unseen"
+    seqs, _, header = read_sequences(out / "sequences.jsonl")
+    assert header["shapes"]["held_out"] == held and {it.object for s in seqs for it in s.items} <= set(held)
+    assert json.loads((out / "run.json").read_text())["shapes"]["subset"] == "unseen"
+    with pytest.raises(ValueError, match="env.shapes.subset"):  # the same folder on all shapes: another setup
+        evaluate(_cfg(ds_path, methods=("blbf-candidates",), n=2), out, progress=False)
+
+
+def test_evaluate__weights_records_the_transfer_and_adapts_dtheta(ds_path, tmp_path):
+    lines = []
+    out = tmp_path / "t"
+    evaluate(_cfg(ds_path, methods=("ours",), n=1, weights="general"), out, progress=False, log=lines.append)
+    run = json.loads((out / "run.json").read_text())
+    adapted = run["transfer"]["adapted_env"]["dtheta"]
+    assert run["transfer"]["weights"] == "general" and run["config"]["weights"] == "general"
+    assert adapted == {"dataset": pytest.approx(np.pi / 2), "weights": pytest.approx(np.pi / 4)}
+    assert run["env_config"]["dtheta"] == pytest.approx(np.pi / 4)
+    assert json.loads((out / "setup.json").read_text())["setup"]["transfer"]["weights"] == "general"
+    assert any("transfer: env.dtheta" in m for m in lines)
+
+
+def test_evaluate__weights_keep_a_dtheta_the_user_set_and_refuse_it(ds_path, tmp_path):
+    from packbench.learned.checkpoint import CheckpointMismatchError
+
+    with pytest.raises(CheckpointMismatchError, match="dtheta"):
+        evaluate(_cfg(ds_path, methods=("ours",), n=1, weights="general",
+                      env={"sim": {"mode": "kinematic"}, "dtheta": float(np.pi / 2)}), tmp_path / "t", progress=False)
+
+
+def test_eval_config__weights_refusals(ds_path, tmp_path):
+    from packbench.config import ConfigError
+    from packbench.learned.checkpoint import CheckpointError
+
+    with pytest.raises(ConfigError, match="give one"):
+        _cfg(ds_path, methods=("ours",), checkpoint="x", weights="general")
+    with pytest.raises(ConfigError, match="none of the methods"):
+        evaluate(_cfg(ds_path, methods=("blbf-candidates",), weights="general"), tmp_path / "a", progress=False)
+    with pytest.raises(CheckpointError, match=r"--weights kitchen: .*have: blockout, general"):
+        evaluate(_cfg(ds_path, methods=("ours",), weights="kitchen"), tmp_path / "b", progress=False)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_run_hash__unchanged_for_runs_without_weights(ds_path):
+    from packbench.bench.runner import _HASH_EXCLUDE, run_hash
+    from packbench.config import config_hash, to_dict
+
+    cfg = _cfg(ds_path)
+    old = {k: v for k, v in to_dict(cfg).items() if k not in (*_HASH_EXCLUDE, "weights")}
+    assert run_hash(cfg) == config_hash(old) != run_hash(_cfg(ds_path, methods=("ours",), weights="general"))

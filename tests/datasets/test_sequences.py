@@ -133,3 +133,68 @@ def test_read_sequences_for__refuses_a_header_without_the_dataset_content_hash(t
     ds = type("Ds", (), {"root": tmp_path, "content_hash": "0123456789abcdef"})()
     with pytest.raises(SequenceFileError, match=r"t\.jsonl: its header records no dataset_content_hash"):
         read_sequences_for(path, ds)
+
+
+# --------------------------------------------------------------------------- the unseen-shape split
+def _kitchen_like():
+    """Three categories of 10, 5 and 2 shapes, and one shape without a category."""
+    objs = [_obj(f"bowl{i}", 1e-3, 1, "bowl") for i in range(10)]
+    objs += [_obj(f"cup{i}", 1e-3, 1, "cup") for i in range(5)]
+    objs += [_obj(f"pan{i}", 1e-3, 1, "pan") for i in range(2)]
+    return objs + [_obj("loner", 1e-3, 1)]
+
+
+def test_held_out_shapes__twenty_percent_per_category_seeded_and_order_free():
+    from packbench.datasets.sequences import held_out_shapes
+
+    objs = _kitchen_like()
+    held = held_out_shapes(objs, 0.2, 0, by_category=True)
+    per_cat = {c: sum(1 for o in objs if o.category == c and o.name in held) for c in ("bowl", "cup", "pan")}
+    assert per_cat == {"bowl": 2, "cup": 1, "pan": 1} and "loner" not in held  # a lone shape is never held out
+    assert held_out_shapes(list(reversed(objs)), 0.2, 0, by_category=True) == held  # input order does not matter
+    assert held_out_shapes(objs[:10], 0.2, 0, by_category=True) == {n for n in held if n.startswith("bowl")}
+    others = {held_out_shapes(objs, 0.2, s, by_category=True) for s in range(1, 6)}
+    assert any(h != held for h in others)  # the seed chooses the split
+    flat = held_out_shapes(objs, 0.2, 0, by_category=False)
+    assert len(flat) == 4  # round(0.2 * 18) over all shapes at once
+
+
+def test_held_out_shapes__same_split_in_another_process():
+    import subprocess
+    import sys
+
+    from packbench.datasets.sequences import held_out_shapes
+
+    code = ("import json, sys; sys.path.insert(0, 'tests/datasets'); from test_sequences import _kitchen_like; "
+            "from packbench.datasets.sequences import held_out_shapes; "
+            "print(json.dumps(sorted(held_out_shapes(_kitchen_like(), 0.2, 3, True))))")
+    other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                           env={**__import__("os").environ, "PYTHONHASHSEED": "12345"})
+    assert json.loads(other.stdout) == sorted(held_out_shapes(_kitchen_like(), 0.2, 3, True))
+
+
+def test_select_shapes__seen_and_unseen_are_disjoint_and_cover_the_dataset(blockout_dataset):
+    from packbench.config import ShapeSplitConfig
+    from packbench.datasets.sequences import select_shapes, shape_split_record
+    from packbench.env.factory import make_generator
+
+    ds = blockout_dataset
+    seen = {o.name for o in select_shapes(ds, ShapeSplitConfig("seen"))}
+    unseen = {o.name for o in select_shapes(ds, ShapeSplitConfig("unseen"))}
+    assert not seen & unseen and seen | unseen == {o.name for o in ds.objects}
+    assert len(unseen) == round(0.2 * len(ds.objects))  # BlockOut has no categories: one flat split
+    rec = shape_split_record(ds, ShapeSplitConfig("unseen"))
+    assert rec["held_out"] == sorted(unseen) and rec["by_category"] is False and rec["n_shapes"] == len(unseen)
+    gen, _ = make_generator(ds, shapes=ShapeSplitConfig("unseen"))
+    drawn = {it.object for s in generate_sequences(gen, 5, 0) for it in s.items}
+    assert drawn <= unseen
+
+
+def test_shape_split_config__refuses_a_fraction_outside_zero_one():
+    from packbench.config import ConfigError, ShapeSplitConfig
+
+    for bad in (0.0, 1.0, 1.5):
+        with pytest.raises(ConfigError, match="ShapeSplitConfig.fraction"):
+            ShapeSplitConfig("seen", bad)
+    with pytest.raises(ConfigError, match="ShapeSplitConfig.subset"):
+        ShapeSplitConfig("some")

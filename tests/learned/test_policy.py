@@ -162,3 +162,11 @@ def test_learned_policy__is_registered_as_ours(boxes, tmp_path):
     env_cfg = env_for(boxes)
     m = methods.make("ours", dataset=boxes, checkpoint=str(save_policy(tmp_path / "p", env_cfg)), env_config=env_cfg)
     assert isinstance(m, LearnedPolicy) and m.action_set == "candidates" and m.needs_points
+
+
+def test_for_dataset__missing_weights_name_both_ways_on(blockout_dataset, tmp_path):
+    from packbench.learned.checkpoint import CheckpointError
+    from packbench.learned.policy import LearnedPolicy
+
+    with pytest.raises(CheckpointError, match=r"no shipped weights for dataset 'blockout'.*--checkpoint.*--weights"):
+        LearnedPolicy.for_dataset(blockout_dataset, weights_dir=tmp_path)

@@ -1,0 +1,136 @@
+"""packbench experiment: each experiment's cells, the combined table, resuming and refused options."""
+
+import json
+
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from packbench.bench.experiments import (
+    ABLATION_METHODS,
+    BUFFER_HEURISTICS,
+    HEURISTICS,
+    NOISE_SIGMAS,
+    ExperimentConfig,
+    experiment_cells,
+    run_experiment,
+)
+from packbench.config import ConfigError
+from packbench.registry import RegistryError
+
+
+def _cells(name, **kw):
+    return experiment_cells(ExperimentConfig(name=name, **kw))
+
+
+def test_experiment_cells__online_is_one_cell_of_heuristics_surface_and_ours():
+    (cell,) = _cells("online")
+    assert cell.methods == (*HEURISTICS, "surface-candidates", "ours") and cell.buffer == 1
+
+
+def test_experiment_cells__noise_sweeps_noise_sigma_in_aabb_diagonal_fractions():
+    cells = _cells("noise", methods=("hm-candidates",))
+    assert [c.env["noise_sigma"] for c in cells] == [0.0, 0.01, 0.03, 0.05, 0.10] == list(NOISE_SIGMAS)
+    assert [c.key for c in cells] == ["sigma-0", "sigma-0.01", "sigma-0.03", "sigma-0.05", "sigma-0.1"]
+    assert all(c.methods == ("hm-candidates",) for c in cells) and _cells("noise")[0].methods == ("ours",)
+
+
+def test_experiment_cells__buffered_sizes_and_orders():
+    cells = _cells("buffered")
+    keys = {c.key: c for c in cells}
+    assert [c.key for c in cells][:4] == ["K1", "K3", "K3-lfss", "K3-joint"] and len(cells) == 1 + 3 * 3
+    assert keys["K1"].buffer == 1 and keys["K1"].order is None and set(BUFFER_HEURISTICS) <= set(keys["K1"].methods)
+    assert keys["K10"].methods == ("ours", "pis-blbf", "lfss-ours") and keys["K10"].order is None
+    assert keys["K5-lfss"].methods == BUFFER_HEURISTICS and (keys["K5-lfss"].buffer, keys["K5-lfss"].order) == (5, "lfss")
+    only_heur = _cells("buffered", methods=("hm-candidates",))
+    assert [c.key for c in only_heur] == ["K1", "K3-lfss", "K3-joint", "K5-lfss", "K5-joint", "K10-lfss", "K10-joint"]
+
+
+def test_experiment_cells__unseen_tests_the_checkpoint_on_unseen_and_all(tmp_path):
+    cells = _cells("unseen", checkpoint="ck", shape_fraction=0.3, shape_seed=2)
+    assert [c.key for c in cells] == ["unseen", "all"] and all(c.checkpoint == "ck" for c in cells)
+    assert cells[0].env == {"shapes": {"subset": "unseen", "fraction": 0.3, "seed": 2}} and cells[1].env == {}
+
+
+def test_experiment_cells__transfer_one_cell_per_shipped_weights():
+    cells = _cells("transfer")
+    assert cells[0].key == "heuristics" and "ours" not in cells[0].methods
+    assert [(c.key, c.weights, c.methods) for c in cells[1:]] == [("weights-blockout", "blockout", ("ours",)),
+                                                                   ("weights-general", "general", ("ours",))]
+    with pytest.raises(ConfigError, match="--weights kitchen: no shipped weights"):
+        _cells("transfer", weights=("kitchen",))
+    with pytest.raises(ConfigError, match="reference heuristics"):
+        _cells("transfer", methods=("ours",))
+
+
+def test_experiment_cells__ablation_takes_the_method_list():
+    assert ExperimentConfig("ablation").methods is None
+    assert ABLATION_METHODS == ("ours", "ours-complete", "ours-inline", "ours-orientation", "ours-heuristics")
+    (cell,) = _cells("ablation", methods=("ours", "lfss-ours"))
+    assert cell.methods == ("ours", "lfss-ours")
+    with pytest.raises(RegistryError, match="unknown method 'ours-nowhere'"):
+        _cells("ablation", methods=("ours", "ours-nowhere"))
+
+
+def test_experiment_config__refuses_options_the_experiment_does_not_use():
+    with pytest.raises(ConfigError, match="weights .* not used by the noise experiment"):
+        ExperimentConfig("noise", weights=("general",))
+    with pytest.raises(ConfigError, match="checkpoint .* not used by the ablation experiment"):
+        ExperimentConfig("ablation", checkpoint="x")
+    with pytest.raises(ConfigError, match="shape_fraction .* not used by the online"):
+        ExperimentConfig("online", shape_fraction=0.3)
+    with pytest.raises(ConfigError, match="needs --checkpoint: the policy trained on the seen shapes"):
+        ExperimentConfig("unseen")
+
+
+def _noise(ds, **kw):
+    return ExperimentConfig("noise", dataset=str(ds.root), methods=("hm-candidates",), sim_mode="kinematic",
+                            **{"n": 2, "workers": 0, **kw})
+
+
+def test_run_experiment__noise_writes_the_tables_and_resumes_without_replaying(blockout_dataset, tmp_path):
+    out = tmp_path / "noise"
+    result = run_experiment(_noise(blockout_dataset), out, progress=False, log=lambda m: None)
+    table = pd.read_csv(result["paths"]["csv"])
+    assert table["sigma"].tolist() == list(NOISE_SIGMAS) and (table["n_episodes"] == 2).all()
+    assert table["reference"].iloc[0] == "(reference)" and table["reference"].iloc[1] == "hm-candidates-v0@sigma-0"
+    assert table["diff_mean"].iloc[1:].abs().max() < 1e-12  # a heuristic reads no point cloud: noise changes nothing
+    assert "| 10% |" in result["paths"]["md"].read_text() and r"\begin{tabular}" in result["paths"]["tex"].read_text()
+    assert result["paths"]["plot"].name == "utility_vs_sigma.png" and result["paths"]["plot"].stat().st_size > 0
+    for cell in ("sigma-0", "sigma-0.1"):
+        assert json.loads((out / "cells" / cell / "setup.json").read_text())["setup"]["env_config"]["noise_sigma"] == \
+            float(cell.split("-")[1])
+    run_experiment(_noise(blockout_dataset), out, progress=False, log=lambda m: None)
+    history = json.loads((out / "cells" / "sigma-0.03" / "run.json").read_text())["history"]
+    assert [h["episodes_run"] for h in history] == [2, 0]
+    with pytest.raises(ConfigError, match="use another --out"):
+        run_experiment(_noise(blockout_dataset, seed=5), out, progress=False, log=lambda m: None)
+
+
+def test_default_out__named_by_everything_but_workers(blockout_dataset):
+    from packbench.bench.experiments import default_out
+
+    assert default_out(_noise(blockout_dataset)) == default_out(_noise(blockout_dataset, workers=2))
+    assert default_out(_noise(blockout_dataset)) != default_out(_noise(blockout_dataset, n=3))
+    assert default_out(_noise(blockout_dataset)).parent.name == "experiments"
+
+
+def test_run_experiment__unseen_refuses_a_checkpoint_not_trained_on_the_seen_shapes(blockout_dataset, tmp_path):
+    from packbench.learned.policy import shipped_weights
+
+    cfg = ExperimentConfig("unseen", dataset=str(blockout_dataset.root), n=2, workers=0,
+                           checkpoint=str(shipped_weights()["blockout"]))
+    with pytest.raises(ConfigError, match="records no training shapes"):
+        run_experiment(cfg, tmp_path / "u", progress=False)
+    assert not (tmp_path / "u").exists()
+
+
+def test_experiment_cli__refuses_unused_options_and_missing_checkpoint():
+    from packbench.cli import main
+
+    r = CliRunner().invoke(main, ["experiment", "noise", "--weights", "general"])
+    assert r.exit_code == 2 and "--weights: not used by the noise experiment" in r.output
+    r = CliRunner().invoke(main, ["experiment", "transfer", "--shape-seed", "1"])
+    assert r.exit_code == 2 and "--shape-seed: not used by the transfer experiment" in r.output
+    r = CliRunner().invoke(main, ["experiment", "unseen"])
+    assert r.exit_code == 2 and "needs --checkpoint" in r.output

@@ -1,0 +1,36 @@
+"""Training environments draw from the shapes env.shapes names (the unseen-shape split)."""
+
+from packbench.config import ShapeSplitConfig
+from packbench.datasets.sequences import select_shapes
+
+
+def test_env_worker__trains_on_the_seen_shapes_only(blockout_dataset):
+    from packbench.learned.envs import EnvWorker
+
+    seen = {o.name for o in select_shapes(blockout_dataset, ShapeSplitConfig("seen"))}
+    worker = EnvWorker(str(blockout_dataset.root), {"shapes": {"subset": "seen"}, "sim": {"mode": "kinematic"}},
+                       seed=0, stream=0)
+    assert {o.name for o in worker.gen.objects} == seen
+    everything = EnvWorker(str(blockout_dataset.root), {"sim": {"mode": "kinematic"}}, seed=0, stream=0)
+    assert len(everything.gen.objects) == len(blockout_dataset.objects) > len(seen)
+
+
+def test_validator__validates_on_the_training_shapes(blockout_dataset):
+    from packbench.learned.config import TrainConfig
+    from packbench.learned.validation import Validator
+
+    seen = {o.name for o in select_shapes(blockout_dataset, ShapeSplitConfig("seen"))}
+    v = Validator(blockout_dataset, {"shapes": {"subset": "seen"}}, TrainConfig(eval_episodes=3, eval_sim_mode="kinematic"))
+    v._setup()
+    assert {it.object for s in v._sequences for it in s.items} <= seen
+
+
+def test_run_folder__checkpoints_record_the_training_shapes(blockout_dataset, tmp_path):
+    from packbench.learned.config import TrainConfig, TrainCounters
+    from packbench.learned.run_folder import RunFolder
+
+    cfg = TrainConfig(dataset=str(blockout_dataset.root), env={"shapes": {"subset": "seen", "seed": 4}})
+    facts = RunFolder(tmp_path / "run", cfg, blockout_dataset).facts(TrainCounters(), 0)
+    assert facts["shapes"]["subset"] == "seen" and facts["shapes"]["seed"] == 4
+    assert facts["shapes"]["held_out"] and set(facts["shapes"]["held_out"]).isdisjoint(
+        o.name for o in select_shapes(blockout_dataset, ShapeSplitConfig("seen", seed=4)))
