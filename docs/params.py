@@ -78,6 +78,10 @@ def groups() -> dict[str, Group]:
                          "Set with `--set env.sim.KEY=VALUE` in `packbench eval`, `tune` and `train` "
                          "(`train` sets the mode by `sim_mode` only).",
                          flags={"mode": "eval --sim-mode"}),
+        "env.shapes": Group(c.ShapeSplitConfig, "env.shapes.",
+                            "Set with `--set env.shapes.KEY=VALUE` in `packbench eval`, `tune` and `train`; "
+                            "`packbench sequences` takes `--shapes`, `--shape-fraction`, `--shape-seed`.",
+                            flags={"subset": "eval/sequences --shapes"}),
         "train": Group(TrainConfig, "",
                        "Set with `packbench train --set KEY=VALUE`, or by the flag named in brackets.",
                        flags={"dataset": "--dataset", "hours": "--hours", "steps": "--steps",
@@ -100,7 +104,7 @@ def groups() -> dict[str, Group]:
                              "n": "-n", "seed": "--seed", "sequences": "--sequences", "workers": "--workers",
                              "backend": "--backend", "ray_address": "--ray-address",
                              "episode_timeout_s": "--episode-timeout", "env": "--set env.KEY=VALUE",
-                             "checkpoint": "--checkpoint", "retries": "--retries"},
+                             "checkpoint": "--checkpoint", "weights": "--weights", "retries": "--retries"},
                       python_only=("generator",)),
     }
     for name in ("stable", "verify", "dedup", "decompose", "watertight", "blockout", "scale", "source"):
@@ -257,6 +261,8 @@ UNITS: dict[str, str] = {
     "EvalConfig.ray_address": "address",
     "EvalConfig.env": "mapping (EnvConfig keys)",
     "EvalConfig.checkpoint": "checkpoint path",
+    "EvalConfig.weights": "dataset name",
+    "ShapeSplitConfig.fraction": "fraction of each group's shapes",
     "EvalConfig.retries": "retries",
 }
 
