@@ -321,7 +321,8 @@ _EXPERIMENT_FLAGS = (("methods", "--method"), ("checkpoint", "--checkpoint"), ("
 @click.option("--workers", type=_NONNEG_INT, default=2, show_default=True, help="Worker processes (0 = in-process).")
 @click.option("--method", "methods", multiple=True,
               help="Method id (repeatable), replacing the experiment's default list (transfer: the reference "
-                   "heuristics; ablation default: ours, ours-complete, ours-inline, ours-orientation, ours-heuristics).")
+                   "heuristics; ablation default: ours, ours-complete, ours-inline, ours-orientation, "
+                   "ours-heuristics).")
 @click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default=None,
               help="Physics of every cell (default full, the test protocol).")
 @click.option("--checkpoint", callback=_checkpoint_arg, default=None, metavar="PATH",
@@ -351,7 +352,7 @@ def experiment(ctx, name, dataset, n, seed, workers, methods, sim_mode, checkpoi
 
     Writes table.csv/.md/.tex (and utility_vs_sigma.png / utility_vs_k.png) into the folder.
     Exit status: 0 done; 2 bad input; 3 some episodes still have no result (re-run to retry).
-    """
+    """  # noqa: D301 (click's \b keeps the list's lines; a raw docstring would not)
     from packbench.bench.experiments import OPTIONS_USED, ExperimentConfig, ExperimentIncomplete, run_experiment
     from packbench.config import ConfigError
     from packbench.datasets.sequences import SequenceFileError

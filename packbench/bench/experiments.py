@@ -246,7 +246,8 @@ def default_out(cfg: ExperimentConfig) -> Path:
     """``<data root>/runs/experiments/<name>-<dataset>-<hash>``."""
     from packbench.paths import data_root
 
-    return data_root() / "runs" / "experiments" / f"{cfg.name}-{Path(cfg.dataset).name}-{config_hash(_identity(cfg))[:8]}"
+    tag = f"{cfg.name}-{Path(cfg.dataset).name}-{config_hash(_identity(cfg))[:8]}"
+    return data_root() / "runs" / "experiments" / tag
 
 
 def _eval_config(cfg: ExperimentConfig, cell: Cell):
@@ -374,8 +375,6 @@ def combine(name: str, cells: list[Cell], out: Path) -> list[dict]:
     ``diff_mean``, ``diff_ci95`` (fractions of the container volume; NaN for the reference
     itself, without one, or when the two cells hold different test sets).
     """
-    import numpy as np
-
     from packbench.bench.metrics import summarize
 
     frames, summaries, shas = {}, {}, {}

@@ -41,7 +41,8 @@ def test_experiment_cells__buffered_sizes_and_orders():
     assert [c.key for c in cells][:4] == ["K1", "K3", "K3-lfss", "K3-joint"] and len(cells) == 1 + 3 * 3
     assert keys["K1"].buffer == 1 and keys["K1"].order is None and set(BUFFER_HEURISTICS) <= set(keys["K1"].methods)
     assert keys["K10"].methods == ("ours", "pis-blbf", "lfss-ours") and keys["K10"].order is None
-    assert keys["K5-lfss"].methods == BUFFER_HEURISTICS and (keys["K5-lfss"].buffer, keys["K5-lfss"].order) == (5, "lfss")
+    lfss = keys["K5-lfss"]
+    assert lfss.methods == BUFFER_HEURISTICS and (lfss.buffer, lfss.order) == (5, "lfss")
     only_heur = _cells("buffered", methods=("hm-candidates",))
     assert [c.key for c in only_heur] == ["K1", "K3-lfss", "K3-joint", "K5-lfss", "K5-joint", "K10-lfss", "K10-joint"]
 

@@ -20,7 +20,8 @@ def test_validator__validates_on_the_training_shapes(blockout_dataset):
     from packbench.learned.validation import Validator
 
     seen = {o.name for o in select_shapes(blockout_dataset, ShapeSplitConfig("seen"))}
-    v = Validator(blockout_dataset, {"shapes": {"subset": "seen"}}, TrainConfig(eval_episodes=3, eval_sim_mode="kinematic"))
+    cfg = TrainConfig(eval_episodes=3, eval_sim_mode="kinematic")
+    v = Validator(blockout_dataset, {"shapes": {"subset": "seen"}}, cfg)
     v._setup()
     assert {it.object for s in v._sequences for it in s.items} <= seen
 
