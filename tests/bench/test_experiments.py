@@ -135,3 +135,38 @@ def test_experiment_cli__refuses_unused_options_and_missing_checkpoint():
     assert r.exit_code == 2 and "--shape-seed: not used by the transfer experiment" in r.output
     r = CliRunner().invoke(main, ["experiment", "unseen"])
     assert r.exit_code == 2 and "needs --checkpoint" in r.output
+
+
+def _seen_checkpoint(ds, tmp_path, seed=0):
+    """The shipped BlockOut weights, recorded as trained on the seen shapes of split ``seed``."""
+    import shutil
+
+    from packbench.config import ShapeSplitConfig
+    from packbench.datasets.sequences import shape_split_record
+    from packbench.learned.policy import shipped_weights
+
+    stem = shipped_weights()["blockout"]
+    dst = tmp_path / "seen"
+    shutil.copy(stem.with_suffix(".pt"), dst.with_suffix(".pt"))
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    meta["extra"]["shapes"] = shape_split_record(ds, ShapeSplitConfig("seen", seed=seed))
+    dst.with_suffix(".json").write_text(json.dumps(meta))
+    return str(dst)
+
+
+@pytest.mark.slow
+def test_run_experiment__unseen_tests_on_unseen_and_all_against_the_best_heuristic(blockout_dataset, tmp_path):
+    cfg = ExperimentConfig("unseen", dataset=str(blockout_dataset.root), n=2, workers=0, sim_mode="kinematic",
+                           methods=("ours", "hm-candidates"), checkpoint=_seen_checkpoint(blockout_dataset, tmp_path))
+    result = run_experiment(cfg, tmp_path / "u", progress=False, log=lambda m: None)
+    table = pd.read_csv(result["paths"]["csv"])
+    assert table["shapes"].tolist() == ["unseen"] * 2 + ["all"] * 2
+    ours = table[table["method"] == "ours-v0"]
+    assert ours["reference"].tolist() == ["hm-candidates-v0@unseen", "hm-candidates-v0@all"]
+    assert ours["diff_mean"].notna().all()
+    setup = json.loads((tmp_path / "u" / "cells" / "unseen" / "setup.json").read_text())["setup"]
+    assert setup["shapes"]["subset"] == "unseen"
+    other = ExperimentConfig("unseen", dataset=str(blockout_dataset.root), n=2, workers=0,
+                             checkpoint=_seen_checkpoint(blockout_dataset, tmp_path), shape_seed=3)
+    with pytest.raises(ConfigError, match="not on the seen shapes of this split"):
+        run_experiment(other, tmp_path / "v", progress=False)
