@@ -172,12 +172,11 @@ def _shipped() -> list[str]:
     return list(shipped_weights())
 
 
-def experiment_cells(cfg: ExperimentConfig, dataset_name: str | None = None) -> list[Cell]:
+def experiment_cells(cfg: ExperimentConfig) -> list[Cell]:
     """The cells of an experiment, in table order.
 
     Args:
         cfg: the experiment.
-        dataset_name: the dataset's name (unused today; cells do not depend on it).
 
     Raises:
         ConfigError: transfer without any shipped weights.
@@ -301,7 +300,7 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path | None = None, progres
 
     log = log or (lambda m: print(m, file=sys.stderr))
     ds = load_dataset(cfg.dataset)
-    cells = experiment_cells(cfg, ds.name)
+    cells = experiment_cells(cfg)
     if cfg.name == "unseen":
         _check_unseen_checkpoint(cfg, ds)
     for cell in cells:  # preflight: every method of every cell can be built
