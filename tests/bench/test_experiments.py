@@ -170,3 +170,17 @@ def test_run_experiment__unseen_tests_on_unseen_and_all_against_the_best_heurist
                              checkpoint=_seen_checkpoint(blockout_dataset, tmp_path), shape_seed=3)
     with pytest.raises(ConfigError, match="not on the seen shapes of this split"):
         run_experiment(other, tmp_path / "v", progress=False)
+
+
+@pytest.mark.slow
+def test_run_experiment__transfer_runs_ours_with_each_weights_against_the_heuristics(blockout_dataset, tmp_path):
+    cfg = ExperimentConfig("transfer", dataset=str(blockout_dataset.root), n=2, workers=0, sim_mode="kinematic",
+                           methods=("hm-candidates", "blbf-candidates"))
+    result = run_experiment(cfg, tmp_path / "t", progress=False, log=lambda m: None)
+    table = pd.read_csv(result["paths"]["csv"])
+    ours = table[table["method"] == "ours-v0"].set_index("weights")
+    assert set(ours.index) == {"blockout", "general"} and ours["diff_mean"].notna().all()
+    best = table[table["weights"] == "-"].sort_values("utility_mean").iloc[-1]["method"]
+    assert (ours["reference"] == f"{best}@heuristics").all()
+    run = json.loads((tmp_path / "t" / "cells" / "weights-general" / "run.json").read_text())
+    assert run["transfer"]["weights"] == "general" and "dtheta" in run["transfer"]["adapted_env"]
