@@ -428,7 +428,7 @@ def build_methods(cfg: EvalConfig, ds, log=None):
         checkpoint = str(stem)
         transfer = {"weights": cfg.weights, "checkpoint": stem.name, "adapted_env": adapted}
         for key, v in adapted.items():
-            log(f"transfer: env.{key} {v['dataset']!r} (dataset {ds.name}'s) -> {v['weights']!r}, the value the "
+            log(f"transfer: env.{key} {v['dataset']:.6g} (dataset {ds.name}'s) -> {v['weights']:.6g}, the value the "
                 f"{cfg.weights} weights were trained with (every method of this run uses it; set --set "
                 f"env.{key}=... to keep another, which the weights then refuse)")
         log(f"transfer: the learned methods use the shipped weights of dataset {cfg.weights!r} ({stem.name}) on "
