@@ -281,6 +281,20 @@ def _check_unseen_checkpoint(cfg: ExperimentConfig, ds) -> None:
                           f"{want['held_out']}); {how}, or give the split it used (--shape-fraction, --shape-seed)")
 
 
+def _portable(d: dict) -> dict:
+    """``d`` with its dataset and checkpoint paths as run.json records them (no machine folders)."""
+    from packbench.bench.runner import _recorded_path
+    from packbench.datasets.store import resolve_dataset_path
+
+    d = dict(d)
+    if d.get("checkpoint") is not None:
+        d["checkpoint"] = _recorded_path(d["checkpoint"])
+    v = d.get("dataset")
+    if v is not None and resolve_dataset_path(v) == Path(v).expanduser():  # a folder, not a name
+        d["dataset"] = _recorded_path(v)
+    return d
+
+
 def run_experiment(cfg: ExperimentConfig, out: str | Path | None = None, progress: bool = True, log=None) -> dict:
     """Run (or resume) every cell of an experiment and write the combined table and plot.
 
@@ -306,8 +320,8 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path | None = None, progres
     for cell in cells:  # preflight: every method of every cell can be built
         build_methods(_eval_config(cfg, cell), ds, log=lambda m: None)
     out = Path(out).expanduser().resolve() if out is not None else default_out(cfg)
-    record = {"experiment": cfg.name, "config": _identity(cfg), "dataset_content_hash": ds.content_hash,
-              "cells": [to_dict(c) for c in cells]}
+    record = {"experiment": cfg.name, "config": _portable(_identity(cfg)), "dataset_content_hash": ds.content_hash,
+              "cells": [_portable(to_dict(c)) for c in cells]}
     path = out / "experiment.json"
     if path.exists():
         saved = json.loads(path.read_text())
