@@ -6,6 +6,10 @@ datasets.register("blockout-v2", "packbench.build.catalog:blockout_recipe", "Blo
 datasets.register("general-v1", "packbench.build.catalog:general_recipe", "daily-life objects")
 datasets.register("kitchen-v1", "packbench.build.catalog:kitchen_recipe", "bowls, boards, fruit")
 datasets.register("abc-v1", "packbench.build.catalog:abc_recipe", "mechanical CAD parts")
+datasets.register("cut-v1", "packbench.build.catalog:cut_recipe", "known optimum: 8 Voronoi pieces per solid (CI set)")
+datasets.register("cut16-v1", "packbench.build.catalog:cut16_recipe", "known optimum: 16 Voronoi pieces")
+datasets.register("cut32-v1", "packbench.build.catalog:cut32_recipe", "known optimum: 32 Voronoi pieces")
+datasets.register("jigsaw16-v1", "packbench.build.catalog:jigsaw16_recipe", "known optimum: 16 non-convex pieces")
 
 generators.register("uniform-v0", "packbench.datasets.sequences:UniformGenerator", "shape, pose, yaw uniform")
 generators.register("category-v0", "packbench.datasets.sequences:CategoryGenerator", "Kitchen category emitter")

@@ -34,7 +34,7 @@ def main() -> None:
               help="Dataset folder (default: <data root>/datasets/NAME-vN).")
 @click.option("--workers", type=_NONNEG_INT, default=1, show_default=True,
               help="Supervised worker processes (0 = in-process, no crash isolation).")
-@click.option("--limit", type=_POS_INT, default=None, help="Prepare only the first N shapes (smoke tests).")
+@click.option("--limit", type=_POS_INT, default=None, help="Prepare only the first N shapes (instances for the cut recipes; smoke tests).")
 @click.option("--strict", is_flag=True, help="Exit non-zero if any input is rejected.")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a prepare config field, e.g. --set dedup.c=0.05 (repeatable).")
@@ -44,7 +44,7 @@ def main() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 @click.pass_context
 def prepare(ctx, name, sources, out, workers, limit, strict, sets, timeout, no_cache, no_progress, as_json):
-    """Build the dataset NAME (blockout, general, kitchen, abc) through the full pipeline.
+    """Build the dataset NAME (blockout, general, kitchen, abc, cut, cut16, cut32, jigsaw16) through the full pipeline.
 
     watertight -> stable poses -> convex parts -> simulator check -> dedup -> points.
     """
@@ -72,12 +72,22 @@ def prepare(ctx, name, sources, out, workers, limit, strict, sets, timeout, no_c
         )
     except PrepareError as exc:
         fail(str(exc))
+    instances = None
+    if recipe.finish is not None:
+        from packbench.build.certificate import CertificateError
+
+        try:
+            instances = recipe.finish(report.path, cfg, None if as_json else lambda m: click.echo(f"  {m}", err=True))
+        except CertificateError as exc:
+            fail(str(exc))
     summary = {
         "dataset": recipe.id, "path": str(report.path), "n_shapes": report.n_shapes,
         "n_raw_poses": report.n_raw_poses, "n_verified_poses": report.n_verified_poses,
         "n_poses": report.n_poses, "n_rejected": len(report.rejected), "n_reused": report.n_reused,
         "seconds": round(report.seconds, 3), "stage_seconds": {k: round(v, 3) for k, v in report.stage_seconds.items()},
     }
+    if instances is not None:
+        summary.update(n_instances=instances.n_emitted, n_instances_dropped=len(instances.dropped))
     if as_json:
         click.echo(json.dumps(summary))
         return
@@ -89,6 +99,9 @@ def prepare(ctx, name, sources, out, workers, limit, strict, sets, timeout, no_c
     click.echo(f"  rejected        {len(report.rejected)}")
     for r in report.rejected[:20]:
         click.echo(f"    - {r['name']}: {r['reason']}")
+    if instances is not None:
+        click.echo(f"  instances       {instances.n_emitted} with a certificate that survived physics "
+                   f"(dropped {len(instances.dropped)} of {instances.n_cut})")
     click.echo(f"  time            {report.seconds:.1f} s  " + ", ".join(
         f"{k} {v:.1f}s" for k, v in summary["stage_seconds"].items()))
 

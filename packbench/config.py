@@ -23,6 +23,7 @@ __all__ = [
     "DedupConfig",
     "DecomposeConfig",
     "WatertightConfig",
+    "CutConfig",
     "BlockoutConfig",
     "ScaleConfig",
     "ScaleMode",
@@ -309,6 +310,48 @@ class BlockoutConfig(RangeChecked):
 
 
 @dataclass(frozen=True)
+class CutConfig(RangeChecked):
+    """Known-optimum instances: pieces cut from a solid (read by the ``cut`` recipes only; :mod:`packbench.build.cut`).
+
+    Attributes:
+        mode: ``planar`` (recursive random planar cuts), ``voronoi`` (Voronoi cells of seeded
+            points) or ``jigsaw`` (Voronoi cells exchanging vertical tabs: non-convex pieces).
+        n_pieces: pieces per instance.
+        n_instances: instances (solids) cut; each is one test sequence.
+        fill: solid height over the bin height Sz; the solid spans the bin's footprint, so the
+            known optimum ``u*`` is ``fill`` less the gaps (see ``gap_m``).
+        spread: piece-size spread in [0, 1] (0: pieces of similar volume).
+        tabs: jigsaw: probability that a neighbouring pair exchanges a tab (how non-convex).
+        tab_size: jigsaw: tab radius over the square root of the shared face's area.
+        min_volume_ratio: smallest piece volume over the mean piece volume (smaller cuts are redrawn).
+        gap_m: the solid is inset by this from the walls and each piece shrunk so that its
+            smallest side loses it: put back, pieces do not touch (contact margins would push
+            them apart), at the cost of ``u*`` a little below ``fill``.
+        replay_drift_m / replay_rotation_rad: how far a piece may move (centre of mass, metres)
+            and turn (radians) when its certificate is replayed in the simulator; an instance
+            with a piece beyond either, or outside the bin, is not emitted.
+    """
+
+    mode: str = bounded("voronoi", choices=("planar", "voronoi", "jigsaw"))
+    n_pieces: int = bounded(8, 1, 256)
+    n_instances: int = bounded(3, 1, 100_000)
+    fill: float = bounded(0.85, 0.0, 1.0, lo_open=True)
+    spread: float = bounded(0.5, 0.0, 1.0)
+    tabs: float = bounded(0.5, 0.0, 1.0)
+    tab_size: float = bounded(0.2, 0.0, 0.5, lo_open=True)
+    min_volume_ratio: float = bounded(0.1, 0.0, 1.0)
+    gap_m: float = bounded(0.0005, 0.0, 0.01)
+    replay_drift_m: float = bounded(0.005, 0.0)
+    replay_rotation_rad: float = bounded(0.05, 0.0)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("n_pieces", "n_instances"):
+            if not isinstance(getattr(self, name), int):
+                raise ConfigError(f"CutConfig.{name}: expected an integer, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
 class PrepareConfig(RangeChecked):
     """Everything that determines a prepared dataset's content (and so its hash).
 
@@ -319,6 +362,7 @@ class PrepareConfig(RangeChecked):
             extent equals this (0 disables rescaling).
         stable / verify / dedup / decompose / watertight: stage configs.
         blockout: the procedural BlockOut source (read by the ``blockout`` recipe only).
+        cut: the known-optimum pieces (read by the ``cut`` recipes only).
         scale: how recipes size source objects for the bin, and the minimum object size.
         source: limits on reading source files.
         seed: seed for surface sampling, per-object size draws and any stochastic stage.
@@ -333,6 +377,7 @@ class PrepareConfig(RangeChecked):
     decompose: DecomposeConfig = field(default_factory=DecomposeConfig)
     watertight: WatertightConfig = field(default_factory=WatertightConfig)
     blockout: BlockoutConfig = field(default_factory=BlockoutConfig)
+    cut: CutConfig = field(default_factory=CutConfig)
     scale: ScaleConfig = field(default_factory=ScaleConfig)
     source: SourceConfig = field(default_factory=SourceConfig)
     seed: int = 0

@@ -22,7 +22,8 @@ import numpy as np
 
 from packbench.config import ConfigError, PrepareConfig, load_yaml, with_overrides
 
-__all__ = ["Recipe", "recipes_dir", "get_recipe", "blockout_recipe", "general_recipe", "kitchen_recipe", "abc_recipe"]
+__all__ = ["Recipe", "recipes_dir", "get_recipe", "blockout_recipe", "general_recipe", "kitchen_recipe", "abc_recipe",
+           "cut_recipe"]
 
 
 def recipes_dir() -> Path:
@@ -51,6 +52,9 @@ class Recipe:
         sequence_generator: the default sequence generator of the built dataset (``uniform`` or
             ``category``; the YAML's ``sequences.generator``), recorded in the manifest's
             ``sequences`` section and read by :func:`packbench.env.factory.make_generator`.
+        finish: ``finish(out: Path, cfg: PrepareConfig, log) -> report`` run after the pipeline
+            on the prepared folder (the ``cut`` recipes write their instances and certificates
+            there); None for the others.
     """
 
     name: str
@@ -60,6 +64,7 @@ class Recipe:
     overrides: dict = field(default_factory=dict)
     env_hints: dict = field(default_factory=dict)
     sequence_generator: str = "uniform"
+    finish: Callable[..., Any] | None = None
 
     @property
     def id(self) -> str:
@@ -425,6 +430,55 @@ def abc_recipe() -> Recipe:
     return Recipe("abc", 1, "mechanical CAD parts: --source folders, default procedural CSG parts",
                   _abc_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "abc"),
                   _sequence_generator(data, "abc"))
+
+
+# --------------------------------------------------------------------------- cut (known optimum)
+def _cut_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None, log=None):
+    from dataclasses import asdict
+
+    from packbench.build.cut import cut_shapes
+
+    if sources:
+        raise ValueError("the cut recipes are procedural and take no --source")
+    cfg = cfg or PrepareConfig()
+    if cfg.target_extent_m > 0:
+        raise ValueError(f"target_extent_m {cfg.target_extent_m:g}: the cut recipes keep the pieces' sizes "
+                         "(a rescaled piece no longer fits back into its solid)")
+    return cut_shapes(cfg, limit), [{"kind": "procedural", "generator": f"cut.{cfg.cut.mode}", **asdict(cfg.cut)}]
+
+
+def _cut_finish(out: Path, cfg: PrepareConfig, log=None):
+    from packbench.build.certificate import build_instances
+
+    return build_instances(out, cfg, log)
+
+
+def cut_recipe(name: str = "cut") -> Recipe:
+    """Known-optimum instances (``recipes/<name>.yaml``): a solid filling ``cut.fill`` of the bin, cut into pieces.
+
+    ``--limit`` counts instances. After the pipeline, :func:`packbench.build.certificate.build_instances`
+    writes each instance's sequence and certificate into the dataset folder.
+    """
+    data = _yaml(name)
+    c = with_overrides(PrepareConfig(), data.get("prepare", {})).cut
+    return Recipe(name, 1, f"known optimum: {c.n_instances} solids cut into {c.n_pieces} {c.mode} pieces",
+                  _cut_shapes, data, _hints(data, {"dtheta": math.pi / 4}, name), _sequence_generator(data, name),
+                  finish=_cut_finish)
+
+
+def cut16_recipe() -> Recipe:
+    """16 Voronoi pieces per solid (convex)."""
+    return cut_recipe("cut16")
+
+
+def cut32_recipe() -> Recipe:
+    """32 Voronoi pieces per solid (convex)."""
+    return cut_recipe("cut32")
+
+
+def jigsaw16_recipe() -> Recipe:
+    """16 jigsaw pieces per solid (non-convex: Voronoi cells exchanging tabs)."""
+    return cut_recipe("jigsaw16")
 
 
 def get_recipe(name: str) -> Recipe:
