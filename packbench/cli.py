@@ -216,7 +216,8 @@ def sequences(name_or_path, n, seed, split, generator, out):
                    "that pick the object themselves (ours, lfss-ours, pis-blbf).")
 @click.option("--buffer", type=_POS_INT, default=None,
               help="Buffer size K (default 1 = strictly online); the same as --set env.buffer_size=K.")
-@click.option("-n", "n", type=_POS_INT, default=2000, show_default=True, help="Number of test sequences.")
+@click.option("-n", "n", type=_POS_INT, default=None,
+              help="Number of test sequences (default 2000; on a known-optimum dataset such as cut, all its instances).")
 @click.option("--sequences", type=click.Path(exists=True, dir_okay=False), default=None,
               help="JSON-lines test set (from `packbench sequences`) instead of generating one.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Master seed of the test set.")

@@ -23,7 +23,9 @@ from packbench.types import EpisodeResult
 __all__ = [
     "EPISODE_COLUMNS",
     "SUMMARY_COLUMNS",
+    "OPTIMUM_COLUMNS",
     "MetricsError",
+    "with_optimality_gaps",
     "episodes_to_frame",
     "check_same_sequences",
     "complete_sequences",
@@ -79,6 +81,9 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "terminations",
     "sim_mode",
 )
+
+#: summary columns :func:`summarize` adds when the episode table has ``u_star`` (known-optimum instances)
+OPTIMUM_COLUMNS: tuple[str, ...] = ("u_star_mean", "opt_gap_mean", "opt_gap_max", "n_optimal")
 
 # Two-sided 95% quantile of the standard normal: the CI is a normal approximation of the mean.
 _Z95 = 1.96
@@ -257,7 +262,41 @@ def _method_row(method: str, g: pd.DataFrame) -> dict:
         "n_decisions": total_n,
         "terminations": _terminations(g["termination"]),
         "sim_mode": "+".join(modes),
+        **_optimum_stats(g),
     }
+
+
+def _optimum_stats(g: pd.DataFrame) -> dict:
+    """:data:`OPTIMUM_COLUMNS` of one method's episodes; none without ``u_star``."""
+    if "u_star" not in g:
+        return {}
+    gap = g["opt_gap"].to_numpy(dtype=np.float64)
+    return {"u_star_mean": float(g["u_star"].mean()), "opt_gap_mean": float(gap.mean()),
+            "opt_gap_max": float(gap.max()), "n_optimal": int((gap <= _GAP_TOL).sum())}
+
+
+#: an episode within this optimality gap (fraction) packed all of its instance
+_GAP_TOL = 1e-9
+
+
+def with_optimality_gaps(df: pd.DataFrame, u_star: dict[int, float]) -> pd.DataFrame:
+    """The episode table with ``u_star`` and ``opt_gap = (u* - u) / u*`` per episode.
+
+    Args:
+        df: per-episode table (:data:`EPISODE_COLUMNS`).
+        u_star: ``{sequence_id: u*}``, the known optimum of each instance (fraction of the bin).
+
+    Raises:
+        MetricsError: a sequence without a known optimum, or a u* that is not in (0, 1].
+    """
+    missing = sorted(set(df["sequence_id"].astype(int)) - set(u_star))
+    if missing:
+        raise MetricsError(f"episode table: sequence(s) {missing[:10]} have no known optimum")
+    bad = [k for k, v in u_star.items() if not (0.0 < v <= 1.0)]
+    if bad:
+        raise MetricsError(f"known optimum of sequence(s) {bad[:10]} is not in (0, 1]")
+    u = df["sequence_id"].astype(int).map(u_star).astype(np.float64)
+    return df.assign(u_star=u, opt_gap=(u - df["utility"].astype(np.float64)) / u)
 
 
 def _candidate_stats(g: pd.DataFrame) -> dict:
@@ -310,7 +349,10 @@ def summarize(df: pd.DataFrame, *, same_sequences: bool = True, failed: dict[str
         * ``n_episodes``, ``n_decisions``: counts;
         * ``n_failed``: episodes of the method that have no result (from ``failed``; 0 by default);
         * ``terminations``: ``"reason=count, ..."``, most frequent first;
-        * ``sim_mode``: the simulation mode(s) seen, joined by ``+``.
+        * ``sim_mode``: the simulation mode(s) seen, joined by ``+``;
+        * with a ``u_star`` column (:func:`with_optimality_gaps`), also :data:`OPTIMUM_COLUMNS`:
+          the mean known optimum, the mean and largest per-episode optimality gap
+          ``(u* - u) / u*`` and the number of episodes that reached it.
 
     Raises:
         MetricsError: malformed table, or mismatched sequence sets with ``same_sequences``.
@@ -328,7 +370,8 @@ def summarize(df: pd.DataFrame, *, same_sequences: bool = True, failed: dict[str
     out["gap"] = np.where(tied, 0.0, gap)
     key = out["utility_mean"].round(_TIE_DECIMALS)
     out = out.assign(_key=key).sort_values(["_key", "method"], ascending=[False, True], kind="mergesort")
-    return out.reset_index(drop=True)[list(SUMMARY_COLUMNS)]
+    extra = [c for c in OPTIMUM_COLUMNS if c in out.columns]
+    return out.reset_index(drop=True)[list(SUMMARY_COLUMNS) + extra]
 
 
 def method_order(df: pd.DataFrame) -> list[str]:

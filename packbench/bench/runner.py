@@ -54,7 +54,9 @@ class EvalConfig:
         methods: method ids (``blbf``, ``random-candidate``, ``ours``, ...).
         order: buffer ordering for heuristics (``lfss``, ``random``, ``joint``; None = joint).
         buffer: K (1 = strictly online).
-        n: number of test sequences (ignored with ``sequences``).
+        n: number of test sequences (ignored with ``sequences``); None: 2000 generated ones, or
+            every instance of a known-optimum dataset (one with ``certificates.json``: its
+            instances are the default test set, and an ``n`` above their count is refused).
         seed: master seed of the test set and of the episodes.
         sequences: a JSON-lines test set to use instead of generating one.
         generator: ``uniform`` / ``category`` (default by dataset).
@@ -71,7 +73,7 @@ class EvalConfig:
     methods: tuple[str, ...] = ("blbf",)
     order: str | None = None
     buffer: int = 1
-    n: int = 2000
+    n: int | None = None
     seed: int = 0
     sequences: str | None = None
     generator: str | None = None
@@ -84,8 +86,8 @@ class EvalConfig:
     retries: int = 2
 
     def __post_init__(self) -> None:
-        for name, value, lo in (("n", self.n, 1), ("buffer", self.buffer, 1), ("workers", self.workers, 0),
-                                ("retries", self.retries, 0)):
+        for name, value, lo in (("n", 1 if self.n is None else self.n, 1), ("buffer", self.buffer, 1),
+                                ("workers", self.workers, 0), ("retries", self.retries, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < lo:
                 raise ConfigError(f"EvalConfig.{name}: expected an integer >= {lo}, got {value!r}")
         if not (isinstance(self.episode_timeout_s, (int, float)) and self.episode_timeout_s > 0):
@@ -168,16 +170,53 @@ def load_episode_records(path: Path) -> list[dict]:
 
 
 # --------------------------------------------------------------------------- driver
+#: test-set size when neither ``n`` nor the dataset sets one
+DEFAULT_N = 2000
+
+
 def _given_test_set(cfg: EvalConfig, ds) -> tuple[list[ItemSequence], str] | None:
-    """The ``--sequences`` file's sequences (checked against ``ds``), or None without one."""
-    from packbench.datasets.sequences import SequenceFileError, read_sequences_for
+    """The ``--sequences`` file's sequences (checked against ``ds``), a known-optimum dataset's instances, or None.
+
+    A dataset with certificates (:mod:`packbench.build.certificate`) is evaluated on its own
+    instances unless ``sequences`` or ``generator`` asks for others: the first ``n`` of them
+    (all when ``n`` is None).
+
+    Raises:
+        ValueError: ``n`` exceeds the dataset's instances.
+    """
+    from packbench.build.certificate import has_certificates, load_certificates
+    from packbench.datasets.sequences import SequenceFileError, read_sequences_for, sequences_sha256
 
     if not cfg.sequences:
-        return None
+        if cfg.generator is not None or not has_certificates(ds):
+            return None
+        seqs = load_certificates(ds)[0]
+        if cfg.n is not None and cfg.n > len(seqs):
+            raise ValueError(f"-n {cfg.n}: {ds.root} holds {len(seqs)} known-optimum instances; ask for "
+                             f"{len(seqs)} or fewer, or prepare more (--set cut.n_instances=N)")
+        seqs = seqs[: cfg.n] if cfg.n is not None else seqs
+        return seqs, sequences_sha256(seqs)
     seqs, sha, _ = read_sequences_for(cfg.sequences, ds)
     if not seqs:
         raise SequenceFileError(f"{cfg.sequences}: holds no sequence; nothing to evaluate")
     return seqs, sha
+
+
+def known_optima(ds, seqs: list[ItemSequence]) -> dict[int, float] | None:
+    """``{sequence_id: u*}`` when ``seqs`` are known-optimum instances of ``ds``, else None.
+
+    They are when ``ds`` has certificates and every sequence is, item for item, the instance
+    of its id (a ``--sequences`` file or a generator's sequences are not, and get no gap).
+    """
+    from packbench.build.certificate import has_certificates, load_certificates
+
+    if not has_certificates(ds):
+        return None
+    inst, _, certs = load_certificates(ds)
+    by_id = {s.sequence_id: s.items for s in inst}
+    if not all(by_id.get(s.sequence_id) == s.items for s in seqs):
+        return None
+    return {s.sequence_id: float(certs[s.sequence_id]["u_star"]) for s in seqs}
 
 
 def _test_set(cfg: EvalConfig, ds, out: Path, given: tuple | None) -> tuple[list[ItemSequence], str]:
@@ -188,16 +227,18 @@ def _test_set(cfg: EvalConfig, ds, out: Path, given: tuple | None) -> tuple[list
     if given is not None:
         seqs, sha = given
         if not path.exists():
+            from packbench.build.certificate import INSTANCES_FILE
+
             write_sequences(path, seqs, {"dataset": ds.name, "dataset_content_hash": ds.content_hash,
-                                          "source": str(cfg.sequences)})
+                                          "source": str(cfg.sequences or Path(ds.root) / INSTANCES_FILE)})
     elif path.exists():
         seqs, sha, header = read_sequences(path)
-        if header.get("seed") != cfg.seed or len(seqs) != cfg.n:
+        if header.get("seed") != cfg.seed or len(seqs) != (cfg.n or DEFAULT_N):
             raise ValueError(f"{path}: holds {len(seqs)} sequences of seed {header.get('seed')}, but this run asks "
-                             f"for {cfg.n} of seed {cfg.seed}; use another --out")
+                             f"for {cfg.n or DEFAULT_N} of seed {cfg.seed}; use another --out")
     else:
         gen, gen_id = make_generator(ds, cfg.generator)
-        seqs = generate_sequences(gen, cfg.n, cfg.seed, "test")
+        seqs = generate_sequences(gen, cfg.n or DEFAULT_N, cfg.seed, "test")
         sha = write_sequences(path, seqs, sequence_header(ds, gen_id, cfg.seed, "test"))
     for s in seqs:
         for it in s.items:
@@ -419,15 +460,19 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
                                       episode_seed(cfg.seed, s.sequence_id), cfg.episode_timeout_s))
                 for s in seqs for m in method_ids if (m, s.sequence_id) not in done]  # interleaved: a
         # partial run holds every method on the same first sequences
-        failures = _play(cfg, todo, ep_path, env_overrides, progress, log)
+        optima = known_optima(ds, seqs)
+        failures = _play(cfg, todo, ep_path, env_overrides, progress, log, optima)
         return _write_tables(cfg, out, ds, env_cfg, seqs, sha, folder_methods, method_ids, failures,
-                             len(todo), t0)
+                             len(todo), t0, optima)
     finally:
         lock.release()
 
 
-def _play(cfg: EvalConfig, todo: list, ep_path: Path, env_overrides: dict, progress: bool, log) -> dict:
+def _play(cfg: EvalConfig, todo: list, ep_path: Path, env_overrides: dict, progress: bool, log,
+          optima: dict[int, float] | None = None) -> dict:
     """Play ``todo``, appending each result to ``ep_path``; retry crashes and time-outs.
+
+    With ``optima`` (``{sequence_id: u*}``), each record also gets ``u_star`` and ``opt_gap``.
 
     Returns:
         ``{(method, sequence_id): failure record}`` of the episodes left without a result.
@@ -451,6 +496,9 @@ def _play(cfg: EvalConfig, todo: list, ep_path: Path, env_overrides: dict, progr
                            "reason": str(result.reason)[:300], "attempts": result.attempts}
             log(said(key, result))
         else:
+            if optima is not None:
+                u_star = optima[int(result["sequence_id"])]
+                result = {**result, "u_star": u_star, "opt_gap": (u_star - float(result["utility"])) / u_star}
             _append(ep_path, result)
         bar.update(1)
 
@@ -472,15 +520,20 @@ def _play(cfg: EvalConfig, todo: list, ep_path: Path, env_overrides: dict, progr
 
 
 def _write_tables(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, folder_methods: list[str],
-                  method_ids: list[str], failed: dict, n_run: int, t0: float):
-    """Episode and summary tables over the complete sequences, ``failures.jsonl`` and ``run.json``."""
-    from packbench.bench.metrics import complete_sequences, episodes_to_frame, summarize
+                  method_ids: list[str], failed: dict, n_run: int, t0: float, optima: dict[int, float] | None = None):
+    """Episode and summary tables over the complete sequences, ``failures.jsonl`` and ``run.json``.
+
+    With ``optima`` (known-optimum instances), both tables carry the optimality gaps.
+    """
+    from packbench.bench.metrics import complete_sequences, episodes_to_frame, summarize, with_optimality_gaps
     from packbench.bench.report import write_tables
 
     # The tables cover every method in the folder (earlier runs' too), in the order they joined it.
     records = [r for r in load_episode_records(out / "episodes.jsonl") if r["method"] in folder_methods]
     records.sort(key=lambda r: (folder_methods.index(r["method"]), int(r["sequence_id"])))
     df = episodes_to_frame([EpisodeResult.from_json(r) for r in records])
+    if optima is not None:
+        df = with_optimality_gaps(df, optima)
     atomic_write_text(out / "episodes.csv", df.to_csv(index=False))
     have = {(r["method"], int(r["sequence_id"])) for r in records}
     previous = _read_failures(out)

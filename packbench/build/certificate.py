@@ -5,7 +5,9 @@ instance becomes:
 
 * one test sequence in ``instances.jsonl`` (the format of :mod:`packbench.datasets.sequences`):
   its pieces shuffled, each in a kept stable pose drawn uniformly with a uniform yaw, as the
-  uniform emitter draws them; sequence ``k`` uses ``sequence_rng(seed, instance, "test")``;
+  uniform emitter draws them, except that only poses in which the piece fits into the bin at
+  some yaw are drawn (see :func:`_fitting_poses`); sequence ``k`` uses
+  ``sequence_rng(seed, instance, "test")``;
 * its certificate in ``certificates.json``: the solid's volume, the pieces' volume (the solid's
   less the gaps, :mod:`packbench.build.cut`), ``u* = pieces' volume / bin volume`` and the pose
   (4x4, mesh frame -> bin frame) of every piece in the solution, i.e. the place it was cut from.
@@ -153,6 +155,30 @@ def _placement(ds, name: str, params: dict) -> np.ndarray | str:
     return T
 
 
+def _fitting_poses(ds, name: str, tol_m: float, n_yaw: int = 72) -> list[int]:
+    """Indices of the stable poses of ``name`` in which it can enter the bin at some yaw.
+
+    A pose fits when its resting height is at most Sz and, at one of ``n_yaw`` yaws, its
+    footprint's AABB fits Sx x Sy (each within ``tol_m``). A piece arriving in a pose that fits
+    at no yaw could not be packed by any method, which would make the instance unsolvable by
+    construction rather than hard.
+    """
+    v = ds.load_mesh(name)[0]
+    c = ds.container
+    angles = np.linspace(0.0, np.pi, n_yaw, endpoint=False)  # the AABB repeats after a half turn
+    rot = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    out = []
+    for k, pose in enumerate(ds.object(name).poses):
+        w = v @ np.asarray(pose.transform)[:3, :3].T
+        if float(np.ptp(w[:, 2])) > c.sz + tol_m:
+            continue
+        x = w[:, :2] @ rot.T  # (n, yaw): coordinate along each yawed x axis
+        y = w[:, :2] @ np.stack([-rot[:, 1], rot[:, 0]], axis=1).T
+        if np.any((np.ptp(x, axis=0) <= c.sx + tol_m) & (np.ptp(y, axis=0) <= c.sy + tol_m)):
+            out.append(k)
+    return out
+
+
 def _instance(ds, i: int, names: list[str], cfg, env_cfg, seed: int):
     """``(sequence, certificate)`` of instance ``i``, or ``(None, reason)``."""
     from packbench.datasets.sequences import _yaw, sequence_rng
@@ -173,8 +199,13 @@ def _instance(ds, i: int, names: list[str], cfg, env_cfg, seed: int):
                              cfg.cut.replay_rotation_rad)
     if not rep.ok:
         return None, f"certificate did not survive physics: {rep.reason}"
+    fitting = {}
+    for name in names:
+        fitting[name] = _fitting_poses(ds, name, env_cfg.bounds_tol_m)
+        if not fitting[name]:
+            return None, f"{name}: none of its stable poses fits into the bin at any yaw"
     rng = sequence_rng(seed, i, "test")
-    items = tuple(Item(names[k], int(rng.integers(len(ds.object(names[k]).poses))), _yaw(rng))
+    items = tuple(Item(names[k], fitting[names[k]][int(rng.integers(len(fitting[names[k]])))], _yaw(rng))
                   for k in rng.permutation(len(names)))
     cert = {"instance": i, "solid_volume_m3": solid, "pieces_volume_m3": volume,
             "u_star": volume / ds.container.volume, "pieces": pieces,
