@@ -163,3 +163,18 @@ def test_summarize__candidate_counts_pool_over_decisions_and_old_tables_give_nan
     old = episodes_to_frame(rs).drop(columns=["n_counted", "candidates_mean", "candidates_max",
                                               "candidates_generated_mean", "candidates_generated_max"])
     assert math.isnan(summarize(old).iloc[0]["candidates_mean"])
+
+
+def test_with_optimality_gaps__per_episode_and_in_the_summary():
+    from packbench.bench.metrics import with_optimality_gaps
+
+    df = episodes_to_frame([EpisodeResult(m, sid, u, 1, u, (0.01,), "sequence_end")
+                            for m, sid, u in (("a", 0, 0.4), ("a", 1, 0.5), ("b", 0, 0.5), ("b", 1, 0.25))])
+    g = with_optimality_gaps(df, {0: 0.5, 1: 0.5})
+    assert g["opt_gap"].tolist() == pytest.approx([0.2, 0.0, 0.0, 0.5])
+    s = summarize(g).set_index("method")
+    assert s.loc["a", "opt_gap_mean"] == pytest.approx(0.1) and s.loc["a", "opt_gap_max"] == pytest.approx(0.2)
+    assert s.loc["b", "n_optimal"] == 1 and s.loc["a", "u_star_mean"] == pytest.approx(0.5)
+    assert "opt_gap_mean" not in summarize(df).columns
+    with pytest.raises(MetricsError, match=r"sequence\(s\) \[1\] have no known optimum"):
+        with_optimality_gaps(df, {0: 0.5})

@@ -324,3 +324,37 @@ def test_env_config_diffs__a_folder_from_before_a_physics_field_ran_with_its_old
     changed = [k for k, v in ENV_BEFORE_FIELD.items() if now["sim"][k.split(".")[1]] != v]
     diffs = env_config_diffs(older, now)
     assert len(diffs) == len(changed) and all("ran before it existed" in d for d in diffs)
+
+
+def test_evaluate__a_known_optimum_dataset_is_played_on_its_instances_with_optimality_gaps(cut_dataset, tmp_path):
+    from packbench.bench.report import format_table
+    from packbench.build.certificate import load_certificates
+
+    ds, _, _ = cut_dataset
+    inst, sha, certs = load_certificates(ds)
+    cfg = EvalConfig(dataset=str(ds.root), methods=("blbf",), workers=0)  # n: every instance
+    df, summary = evaluate(cfg, tmp_path / "run", progress=False)
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["sequences_sha256"] == sha
+    assert sorted(df["sequence_id"]) == [s.sequence_id for s in inst]
+    for r in load_episode_records(tmp_path / "run" / "episodes.jsonl"):
+        u_star = certs[r["sequence_id"]]["u_star"]
+        assert r["u_star"] == u_star and r["opt_gap"] == pytest.approx((u_star - r["utility"]) / u_star)
+    assert summary["opt_gap_mean"].iloc[0] == pytest.approx(df["opt_gap"].mean())
+    assert 0.0 <= summary["opt_gap_mean"].iloc[0] <= 1.0
+    assert "opt-gap%" in format_table(summary) and "opt_gap" in (tmp_path / "run" / "episodes.csv").read_text()
+
+
+def test_evaluate__refuses_more_sequences_than_a_known_optimum_dataset_holds(cut_dataset, tmp_path):
+    ds, _, _ = cut_dataset
+    with pytest.raises(ValueError, match=r"-n 3: .* holds 2 known-optimum instances; ask for 2 or fewer"):
+        evaluate(EvalConfig(dataset=str(ds.root), methods=("blbf",), n=3, workers=0), tmp_path / "run",
+                 progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_evaluate__generated_sequences_on_a_known_optimum_dataset_get_no_gap(cut_dataset, tmp_path):
+    ds, _, _ = cut_dataset
+    cfg = EvalConfig(dataset=str(ds.root), methods=("blbf",), n=1, generator="uniform", workers=0,
+                     env={"sim": {"mode": "kinematic"}})
+    df, summary = evaluate(cfg, tmp_path / "run", progress=False)
+    assert "opt_gap" not in df.columns and "opt_gap_mean" not in summary.columns
