@@ -103,7 +103,7 @@ def groups() -> dict[str, Group]:
                              "checkpoint": "--checkpoint", "retries": "--retries"},
                       python_only=("generator",)),
     }
-    for name in ("stable", "verify", "dedup", "decompose", "watertight", "blockout", "scale", "source"):
+    for name in ("stable", "verify", "dedup", "decompose", "watertight", "blockout", "cut", "scale", "source"):
         cls = typing.get_type_hints(c.PrepareConfig)[name]
         out[f"prepare.{name}"] = Group(cls, f"{name}.", prep.format(path=f"{name}.KEY"))
     return out
@@ -250,6 +250,13 @@ UNITS: dict[str, str] = {
     "EvalConfig.order": "lfss, random, joint",
     "EvalConfig.buffer": "objects",
     "EvalConfig.n": "sequences",
+    "CutConfig.n_pieces": "pieces",
+    "CutConfig.n_instances": "instances",
+    "CutConfig.fill": "fraction of Sz",
+    "CutConfig.spread": "0 to 1",
+    "CutConfig.tabs": "probability",
+    "CutConfig.tab_size": "× √(shared face area)",
+    "CutConfig.min_volume_ratio": "× mean piece volume",
     "EvalConfig.sequences": "JSON-lines file",
     "EvalConfig.generator": "uniform, category",
     "EvalConfig.workers": "processes",

@@ -459,9 +459,14 @@ def cut_recipe(name: str = "cut") -> Recipe:
     ``--limit`` counts instances. After the pipeline, :func:`packbench.build.certificate.build_instances`
     writes each instance's sequence and certificate into the dataset folder.
     """
+    import dataclasses
+
+    from packbench.config import CutConfig
+
     data = _yaml(name)
-    c = with_overrides(PrepareConfig(), data.get("prepare", {})).cut
-    return Recipe(name, 1, f"known optimum: {c.n_instances} solids cut into {c.n_pieces} {c.mode} pieces",
+    # read from the file, not a built config: describing a recipe validates nothing
+    c = {f.name: f.default for f in dataclasses.fields(CutConfig)} | (data.get("prepare", {}).get("cut") or {})
+    return Recipe(name, 1, f"known optimum: {c['n_instances']} solids cut into {c['n_pieces']} {c['mode']} pieces",
                   _cut_shapes, data, _hints(data, {"dtheta": math.pi / 4}, name), _sequence_generator(data, name),
                   finish=_cut_finish)
 
