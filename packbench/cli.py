@@ -34,7 +34,8 @@ def main() -> None:
               help="Dataset folder (default: <data root>/datasets/NAME-vN).")
 @click.option("--workers", type=_NONNEG_INT, default=1, show_default=True,
               help="Supervised worker processes (0 = in-process, no crash isolation).")
-@click.option("--limit", type=_POS_INT, default=None, help="Prepare only the first N shapes (instances for the cut recipes; smoke tests).")
+@click.option("--limit", type=_POS_INT, default=None,
+              help="Prepare only the first N shapes (solids for the cut recipes; smoke tests).")
 @click.option("--strict", is_flag=True, help="Exit non-zero if any input is rejected.")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a prepare config field, e.g. --set dedup.c=0.05 (repeatable).")
@@ -217,7 +218,8 @@ def sequences(name_or_path, n, seed, split, generator, out):
 @click.option("--buffer", type=_POS_INT, default=None,
               help="Buffer size K (default 1 = strictly online); the same as --set env.buffer_size=K.")
 @click.option("-n", "n", type=_POS_INT, default=None,
-              help="Number of test sequences (default 2000; on a known-optimum dataset such as cut, all its instances).")
+              help="Number of test sequences (default 2000; on a known-optimum dataset such as cut, all of its "
+                   "instances).")
 @click.option("--sequences", type=click.Path(exists=True, dir_okay=False), default=None,
               help="JSON-lines test set (from `packbench sequences`) instead of generating one.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Master seed of the test set.")

@@ -114,3 +114,21 @@ def test_cli__datasets_verify_exit_codes(blockout_dataset, tmp_path):
     assert r.exit_code == 2 and "manifest.json: its entries no longer match" in r.output
     r = runner.invoke(main, ["datasets", "verify", str(tmp_path / "none")])
     assert r.exit_code == 2 and "no dataset manifest" in r.output
+
+
+def test_cli__prepare_cut_writes_instances_and_eval_prints_optimality_gaps(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "cut"
+    r = runner.invoke(main, ["prepare", "cut", "--workers", "0", "--limit", "1", "--set", "cut.n_pieces=3",
+                             "--set", "cut.fill=0.5", "--out", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output.strip().splitlines()[-1])
+    assert summary["n_shapes"] == 3 and summary["n_instances"] == 1 and summary["n_instances_dropped"] == 0
+    assert (out / "instances.jsonl").is_file() and (out / "certificates.json").is_file()
+    r = runner.invoke(main, ["eval", "--dataset", str(out), "--method", "blbf", "--workers", "0", "--no-progress",
+                             "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    assert "opt-gap%" in r.output and "u*%" in r.output
+    r = runner.invoke(main, ["eval", "--dataset", str(out), "--method", "blbf", "-n", "2", "--workers", "0",
+                             "--out", str(tmp_path / "run2")])
+    assert r.exit_code == 2 and "error: -n 2:" in r.output and "holds 1 known-optimum instances" in r.output

@@ -99,7 +99,8 @@ def replay_certificate(ds, pieces: list[dict], sim_cfg, bounds_tol_m: float, dri
         pieces: ``[{"object": name, "transform": 4x4 nested list}, ...]`` (mesh frame -> bin frame).
         sim_cfg: :class:`~packbench.config.SimConfig`; its ``mode`` must be ``full``.
         bounds_tol_m: the container tolerance (``EnvConfig.bounds_tol_m``).
-        drift_m / rotation_rad: tolerances on each piece's final pose.
+        drift_m: how far a piece's centre of mass may end from its pose, metres.
+        rotation_rad: how far a piece may end turned from its pose, radians.
 
     Raises:
         ValueError: ``sim_cfg.mode`` is not ``full`` (the check is the test protocol's physics).
@@ -304,7 +305,8 @@ def load_certificates(ds) -> tuple[list, str, dict[int, dict]]:
     except SequenceFileError as exc:
         raise CertificateError(str(exc)) from None
     if sha != data.get("sequences_sha256"):
-        raise CertificateError(f"{path}: its sequences_sha256 does not match {INSTANCES_FILE}; prepare the dataset again")
+        raise CertificateError(f"{path}: its sequences_sha256 does not match {INSTANCES_FILE}; "
+                               "prepare the dataset again")
     certs = {int(c["sequence_id"]): c for c in data["instances"]}
     if sorted(certs) != [s.sequence_id for s in seqs]:
         raise CertificateError(f"{path}: its instances do not match the sequences of {INSTANCES_FILE}")

@@ -190,3 +190,24 @@ def test_scale_source__uniform_folder_keeps_one_factor_and_none_keeps_sizes():
     cfg = with_overrides(PrepareConfig(), {"scale": {"mode": "none"}})
     out, desc = scale_source(ycb_like, cfg, 0, "X", log=lines.append)
     assert desc["scale_mode"] == "none" and [_extent(s) for s in out] == [_extent(s) for s in ycb_like]
+
+
+def test_cut_recipe__is_procedural_keeps_sizes_and_counts_instances_by_limit():
+    recipe = get_recipe("cut")
+    cfg = recipe.prepare_config({"cut": {"n_pieces": 3, "n_instances": 4}})
+    shapes, sources = recipe.shapes([], 2, cfg.seed, cfg)
+    assert len(shapes) == 6 and sources[0]["generator"] == "cut.voronoi"
+    assert {s.provenance["params"]["instance"] for s in shapes} == {0, 1}
+    with pytest.raises(ValueError, match="procedural and take no --source"):
+        recipe.shapes([Path(".")], None, 0, cfg)
+    with pytest.raises(ValueError, match="target_extent_m 0.1: the cut recipes keep the pieces' sizes"):
+        recipe.shapes([], None, 0, recipe.prepare_config({"target_extent_m": 0.1}))
+
+
+def test_cut_config__counts_must_be_integers_and_the_mode_a_known_one():
+    from packbench.config import ConfigError
+
+    with pytest.raises(ConfigError, match="n_pieces"):
+        get_recipe("cut").prepare_config({"cut": {"n_pieces": 2.5}})
+    with pytest.raises(ConfigError, match="'cubes' is not one of planar, voronoi, jigsaw"):
+        get_recipe("cut").prepare_config({"cut": {"mode": "cubes"}})

@@ -5,8 +5,13 @@ import manifold3d as m3d
 import numpy as np
 import pytest
 
-from packbench.build.certificate import (CERTIFICATES_FILE, CertificateError, build_instances, load_certificates,
-                                         replay_certificate)
+from packbench.build.certificate import (
+    CERTIFICATES_FILE,
+    CertificateError,
+    build_instances,
+    load_certificates,
+    replay_certificate,
+)
 
 
 def _placed(ds, piece):
