@@ -439,14 +439,20 @@ def _episodes_so_far(path: Path):
 @click.option("--method", default=None, help="Method id (default: the first in the run).")
 @click.option("--size", default="480x360", show_default=True, callback=parse_size, help="Image size WxH.")
 def render(run_dir, episode, method, size):
-    """PNG of the final packing and an animated GIF of the placement sequence (headless)."""
-    from packbench.bench.render import render_episode
+    """PNG of the final packing and an animated GIF of the placement sequence (headless).
+
+    On a known-optimum dataset's instances, also a PNG of the packing beside the certificate's.
+    """
+    from packbench.bench.render import render_beside_certificate, render_episode
 
     try:
         png, gif = render_episode(run_dir, episode, method, size)
+        beside = render_beside_certificate(run_dir, episode, method, size)
     except (ValueError, FileNotFoundError) as exc:
         fail(str(exc))
     click.echo(f"wrote {png}\nwrote {gif}")
+    if beside is not None:
+        click.echo(f"wrote {beside} (the packing beside the known optimum's certificate)")
 
 
 if __name__ == "__main__":  # pragma: no cover
