@@ -182,13 +182,18 @@ def _given_test_set(cfg: EvalConfig, ds) -> tuple[list[ItemSequence], str] | Non
     (all when ``n`` is None).
 
     Raises:
-        ValueError: ``n`` exceeds the dataset's instances.
+        ValueError: ``n`` exceeds the dataset's instances, or a cut dataset has no certificates.
     """
-    from packbench.build.certificate import has_certificates, load_certificates
+    from packbench.build.certificate import CERTIFICATES_FILE, has_certificates, is_cut_dataset, load_certificates
     from packbench.datasets.sequences import SequenceFileError, read_sequences_for, sequences_sha256
 
     if not cfg.sequences:
-        if cfg.generator is not None or not has_certificates(ds):
+        if cfg.generator is not None:
+            return None
+        if not has_certificates(ds):
+            if is_cut_dataset(ds):  # its pieces without their instances would be a different benchmark
+                raise ValueError(f"{ds.root}: a cut dataset without {CERTIFICATES_FILE} (prepared without its "
+                                 f"instances?); prepare it with `packbench prepare {ds.name}`")
             return None
         seqs = load_certificates(ds)[0]
         if cfg.n is not None and cfg.n > len(seqs):

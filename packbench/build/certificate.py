@@ -37,7 +37,7 @@ import numpy as np
 from packbench._io import atomic_write_json
 
 __all__ = ["INSTANCES_FILE", "CERTIFICATES_FILE", "CertificateError", "InstanceReport", "ReplayResult",
-           "build_instances", "replay_certificate", "load_certificates", "has_certificates"]
+           "build_instances", "replay_certificate", "load_certificates", "has_certificates", "is_cut_dataset"]
 
 INSTANCES_FILE = "instances.jsonl"
 CERTIFICATES_FILE = "certificates.json"
@@ -84,6 +84,11 @@ class ReplayResult:
 def has_certificates(ds) -> bool:
     """Whether the prepared dataset ``ds`` holds known-optimum instances (a certificates file)."""
     return (Path(ds.root) / CERTIFICATES_FILE).is_file()
+
+
+def is_cut_dataset(ds) -> bool:
+    """Whether ``ds`` was built from cut pieces (a ``cut.*`` source in its manifest)."""
+    return any(str(src.get("generator", "")).startswith("cut.") for src in ds.manifest.get("sources", []))
 
 
 def _rotation_angle(r: np.ndarray) -> float:

@@ -358,3 +358,16 @@ def test_evaluate__generated_sequences_on_a_known_optimum_dataset_get_no_gap(cut
                      env={"sim": {"mode": "kinematic"}})
     df, summary = evaluate(cfg, tmp_path / "run", progress=False)
     assert "opt_gap" not in df.columns and "opt_gap_mean" not in summary.columns
+
+
+def test_evaluate__refuses_a_cut_dataset_without_its_certificates(cut_dataset, tmp_path):
+    import shutil
+
+    from packbench.build.certificate import CERTIFICATES_FILE
+
+    ds, _, _ = cut_dataset
+    root = tmp_path / "copy"
+    shutil.copytree(ds.root, root)
+    (root / CERTIFICATES_FILE).unlink()
+    with pytest.raises(ValueError, match="a cut dataset without certificates.json"):
+        evaluate(EvalConfig(dataset=str(root), methods=("blbf",), workers=0), tmp_path / "run", progress=False)
