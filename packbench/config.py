@@ -322,7 +322,7 @@ class CutConfig(RangeChecked):
             known optimum ``u*`` is ``fill`` less the gaps (see ``gap_m``).
         spread: piece-size spread in [0, 1] (0: pieces of similar volume).
         tabs: jigsaw: probability that a neighbouring pair exchanges a tab (how non-convex).
-        tab_size: jigsaw: tab radius over the square root of the shared face's area.
+        tab_size: jigsaw: tab half-width (and half-depth) over the square root of the shared face's area.
         min_volume_ratio: smallest piece volume over the mean piece volume (smaller cuts are redrawn).
         gap_m: the solid is inset by this from the walls and each piece shrunk so that its
             smallest side loses it: put back, pieces do not touch (contact margins would push

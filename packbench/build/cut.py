@@ -16,9 +16,10 @@ any method can do with these pieces, and the arrangement they were cut from does
   bisector half-spaces towards every other point. ``spread`` blends the points from a jittered
   grid (0: cells of similar size) to uniform random points (1: sizes spread widely).
 * ``jigsaw``: Voronoi cells, then for a fraction ``tabs`` of the neighbouring pairs a vertical
-  cylindrical tab centred on the shared face moves the neighbour's material inside it to the
-  other piece (one gains a knob, the other a matching notch). Volume moves, it is never created
-  or lost, so the pieces still fill the solid exactly, and the pieces are non-convex.
+  box tab centred on their shared face moves the neighbour's material inside it to the other
+  piece (one gains a knob, the other a matching notch). Volume moves, it is never created or
+  lost, so the pieces still fill the solid exactly, and the pieces are non-convex. Their exact
+  convex parts are kept (see :func:`_jigsaw`).
 
 A cut that would leave a piece below ``min_extent_m`` or below ``min_volume_ratio`` of the mean
 piece volume, or split one into several bodies, is redrawn (a bounded number of times).
@@ -51,6 +52,8 @@ class CutPiece:
         volume: m^3.
         convex: whether the piece is convex (planar and Voronoi pieces are; jigsaw ones need not be).
         cut_volume: m^3, the piece as cut, before the gap (see :func:`cut_solid`).
+        parts: its exact convex decomposition, ``((vertices (n, 3), faces (m, 3)), ...)`` in the
+            same frame (the piece itself when convex).
     """
 
     vertices: np.ndarray
@@ -58,6 +61,7 @@ class CutPiece:
     volume: float
     convex: bool
     cut_volume: float
+    parts: tuple = ()
 
 
 def _box(size: tuple[float, float, float]):
@@ -164,38 +168,77 @@ def _shared_face(a, normal: np.ndarray, offset: float, eps: float = 1e-4) -> tup
     return _centroid(sliver), sliver.volume() / eps
 
 
-def _jigsaw(size, n, spread, tabs, tab_size, min_extent_m, min_volume, rng) -> list:
-    """Voronoi cells with vertical cylindrical tabs moved across a fraction ``tabs`` of the shared faces."""
+#: most convex parts a jigsaw piece may have: the pipeline merges more (``decompose.max_hulls``), which would fill its notches
+_MAX_PARTS = 16
+
+
+def _minus_box(part, c: np.ndarray, u: np.ndarray, v: np.ndarray, d: float, w: float) -> list:
+    """Convex ``part`` minus the vertical box ``|u.(x-c)| <= d, |v.(x-c)| <= w`` as disjoint convex slabs.
+
+    ``u`` and ``v`` are horizontal unit vectors, perpendicular; the box spans every height.
+    """
+    uc, vc = float(u @ c), float(v @ c)
+    mid = part.trim_by_plane(tuple(u), uc - d).trim_by_plane(tuple(-u), -(uc + d))
+    slabs = [part.trim_by_plane(tuple(-u), -(uc - d)), part.trim_by_plane(tuple(u), uc + d),
+             mid.trim_by_plane(tuple(-v), -(vc - w)), mid.trim_by_plane(tuple(v), vc + w)]
+    return [x for x in slabs if not x.is_empty() and x.volume() > 0]
+
+
+def _in_box(part, c: np.ndarray, u: np.ndarray, v: np.ndarray, d: float, w: float):
+    uc, vc = float(u @ c), float(v @ c)
+    return (part.trim_by_plane(tuple(u), uc - d).trim_by_plane(tuple(-u), -(uc + d))
+            .trim_by_plane(tuple(v), vc - w).trim_by_plane(tuple(-v), -(vc + w)))
+
+
+def _union(parts: list):
     import manifold3d as m3d
 
+    return m3d.Manifold.batch_boolean(parts, m3d.OpType.Add) if len(parts) > 1 else parts[0]
+
+
+def _jigsaw(size, n, spread, tabs, tab_size, min_extent_m, min_volume, rng) -> tuple[list, list]:
+    """Voronoi cells exchanging vertical box tabs across a fraction ``tabs`` of their shared faces.
+
+    Each piece is kept as a list of disjoint convex parts (a notch splits a part into slabs, a
+    knob is the neighbour's parts inside the box), so its exact convex decomposition is known:
+    an approximate one (CoACD's hulls bulge into the notches) would make neighbours overlap.
+    Only faces steeper than 60 degrees from horizontal carry a tab (a vertical box through a
+    near-horizontal face would cut a hole, not a knob).
+
+    Returns:
+        ``(pieces, parts)``: the solids and, per piece, its convex parts.
+    """
     cells, points = _voronoi(size, n, spread, min_extent_m, min_volume, rng)
-    height = float(size[2])
+    parts = [[c] for c in cells]
     for i in range(n):
         for j in range(i + 1, n):
             if rng.random() >= tabs:
                 continue
             normal = points[j] - points[i]
             normal = normal / np.linalg.norm(normal)
+            if np.hypot(normal[0], normal[1]) < np.cos(np.pi / 6):
+                continue
             face = _shared_face(cells[i], normal, float(normal @ (0.5 * (points[i] + points[j]))))
             if face is None or face[1] < (4.0 * min_extent_m) ** 2:
                 continue  # not neighbours, or a face too small to carry a tab
             centre, area = face
-            radius = tab_size * np.sqrt(area)
-            # Which side gains the knob is drawn, and the cylinder's axis sits inside the
-            # loser's side, so the knob reaches into it.
+            u = np.array([normal[0], normal[1], 0.0]) / np.hypot(normal[0], normal[1])
+            v = np.array([-u[1], u[0], 0.0])
+            half = tab_size * np.sqrt(area)  # half-width along the face; as deep on either side
             gain, lose = (i, j) if rng.random() < 0.5 else (j, i)
-            towards = normal if gain == i else -normal
-            axis = centre + towards * 0.6 * radius
-            tab = m3d.Manifold.cylinder(height + 0.02, float(radius), float(radius), 24).translate(
-                (float(axis[0]), float(axis[1]), -0.01))
-            moved = cells[lose] ^ tab
-            if moved.is_empty() or moved.volume() <= 0:
+            moved = [x for x in (_in_box(p, centre, u, v, half, half) for p in parts[lose])
+                     if not x.is_empty() and x.volume() > 0]
+            if not moved:
                 continue
-            got, left = cells[gain] + moved, cells[lose] - moved
-            if all(_one_body(x) and x.volume() >= min_volume and _extent_ok(x, min_extent_m) for x in (got, left)) \
-                    and got.genus() == 0 and left.genus() == 0:
-                cells[gain], cells[lose] = got, left
-    return cells
+            left = [q for p in parts[lose] for q in _minus_box(p, centre, u, v, half, half)]
+            got = parts[gain] + moved
+            if not left or len(left) > _MAX_PARTS or len(got) > _MAX_PARTS:
+                continue
+            a, b = _union(got), _union(left)
+            if all(_one_body(x) and x.volume() >= min_volume and _extent_ok(x, min_extent_m) for x in (a, b)) \
+                    and a.genus() == 0 and b.genus() == 0:
+                cells[gain], cells[lose], parts[gain], parts[lose] = a, b, got, left
+    return cells, parts
 
 
 def cut_solid(size: tuple[float, float, float], mode: str, n_pieces: int, rng: np.random.Generator, *,
@@ -210,7 +253,7 @@ def cut_solid(size: tuple[float, float, float], mode: str, n_pieces: int, rng: n
         rng: the only source of randomness.
         spread: size spread in [0, 1] (0: similar sizes).
         tabs: jigsaw only: probability that a neighbouring pair exchanges a tab (how non-convex).
-        tab_size: jigsaw only: tab radius over the square root of the shared face's area.
+        tab_size: jigsaw only: tab half-width (and half-depth) over the square root of the shared face's area.
         min_extent_m: smallest admissible AABB side of a piece, metres.
         min_volume_ratio: smallest admissible piece volume over the mean piece volume.
         gap_m: each piece is then scaled about its centroid so that its smallest AABB side loses
@@ -233,22 +276,26 @@ def cut_solid(size: tuple[float, float, float], mode: str, n_pieces: int, rng: n
     min_volume = min_volume_ratio * float(np.prod(size)) / n_pieces
     if mode == "planar":
         solids = _planar(size, n_pieces, spread, min_extent_m, min_volume, rng)
+        parts = [[x] for x in solids]
     elif mode == "voronoi":
         solids = _voronoi(size, n_pieces, spread, min_extent_m, min_volume, rng)[0]
+        parts = [[x] for x in solids]
     else:
-        solids = _jigsaw(size, n_pieces, spread, tabs, tab_size, min_extent_m, min_volume, rng)
+        solids, parts = _jigsaw(size, n_pieces, spread, tabs, tab_size, min_extent_m, min_volume, rng)
     out = []
-    for s in solids:
+    for s, ps in zip(solids, parts):
         hull = s.hull()
         convex = bool(hull.volume() - s.volume() <= 1e-9 * hull.volume())
         cut_volume = float(s.volume())
         if gap_m > 0:
             bb = np.asarray(s.bounding_box())
             k = 1.0 - gap_m / float(np.min(bb[3:] - bb[:3]))
-            c = _centroid(s)
-            s = s.translate(tuple(-c)).scale((k, k, k)).translate(tuple(c))
+            c = tuple(_centroid(s))
+            neg = tuple(-x for x in c)
+            s = s.translate(neg).scale((k, k, k)).translate(c)
+            ps = [p.translate(neg).scale((k, k, k)).translate(c) for p in ps]
         v, f = manifold_to_arrays(s)
-        out.append(CutPiece(v, f, float(s.volume()), convex, cut_volume))
+        out.append(CutPiece(v, f, float(s.volume()), convex, cut_volume, tuple(manifold_to_arrays(p) for p in ps)))
     return out
 
 
@@ -271,9 +318,9 @@ def cut_shapes(cfg, limit: int | None = None) -> list:
         limit: at most this many instances (None: ``cfg.cut.n_instances``).
 
     Returns:
-        shapes in the solid's coordinates (bin frame, metres). Convex pieces carry themselves as
-        their one exact convex part (nothing for CoACD to approximate); jigsaw pieces that are not
-        convex carry none and are decomposed like any mesh. Each provenance records the instance,
+        shapes in the solid's coordinates (bin frame, metres), each with its exact convex parts
+        (the piece itself when convex), which the pipeline takes as a source's own parts instead
+        of approximating them with CoACD. Each provenance records the instance,
         the piece, its volume and AABB in the solid, which place it back
         (:mod:`packbench.build.certificate`).
 
@@ -300,5 +347,5 @@ def cut_shapes(cfg, limit: int | None = None) -> list:
                                "cut_volume_m3": p.cut_volume, "solid_m": list(size), "convex": p.convex,
                                "aabb_min_m": v.min(axis=0).tolist(), "aabb_max_m": v.max(axis=0).tolist()}}
             out.append(Shape(piece_name(i, k), v, p.faces, prov, PROCEDURAL_LICENCE,
-                             ((v, p.faces),) if p.convex else None))
+                             tuple((pv + shift, pf) for pv, pf in p.parts)))
     return out

@@ -109,3 +109,20 @@ def test_load_certificates__refuses_a_file_from_another_build(cut_dataset, tmp_p
     path.write_text(json.dumps(data))
     with pytest.raises(CertificateError, match="certificates.json: made from a build of content hash 0000"):
         load_certificates(load_dataset(root))
+
+
+@pytest.mark.slow
+def test_build_instances__jigsaw_pieces_keep_their_exact_parts_and_their_certificate_survives(tmp_path):
+    from packbench.build.catalog import get_recipe
+    from packbench.build.prepare import prepare_dataset
+    from packbench.datasets.store import load_dataset
+
+    recipe = get_recipe("jigsaw16")
+    cfg = recipe.prepare_config({"cut": {"n_pieces": 5, "n_instances": 1, "fill": 0.5, "tabs": 1.0}})
+    shapes, sources = recipe.shapes([], None, cfg.seed, cfg)
+    prepare_dataset(shapes, tmp_path / "jig", cfg, name=recipe.name, sources=sources, workers=0, progress=False)
+    ds = load_dataset(tmp_path / "jig")
+    assert any(not o.source["params"]["convex"] for o in ds.objects)
+    assert {o.qa["decomposition"] for o in ds.objects} == {"source-parts"}
+    report = build_instances(tmp_path / "jig", cfg)
+    assert (report.n_emitted, report.dropped) == (1, [])

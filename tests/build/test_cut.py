@@ -69,3 +69,12 @@ def test_cut_solid__refuses_an_unknown_mode_and_an_impossible_piece_size():
         cut_solid(SIZE, "cubes", 4, np.random.default_rng(0))
     with pytest.raises(CutError, match="planar: no admissible cut"):
         cut_solid(SIZE, "planar", 64, np.random.default_rng(0), min_extent_m=0.1)
+
+
+@pytest.mark.parametrize("mode", ["voronoi", "jigsaw"])
+def test_cut_solid__the_parts_are_convex_disjoint_and_make_up_the_piece(mode):
+    for p in cut_solid(SIZE, mode, 8, np.random.default_rng(1), tabs=1.0, gap_m=0.0005):
+        parts = [_solid(type(p)(v, f, 0.0, True, 0.0)) for v, f in p.parts]
+        assert all(s.hull().volume() - s.volume() <= 1e-6 * s.hull().volume() for s in parts)
+        assert sum(s.volume() for s in parts) == pytest.approx(p.volume, rel=1e-6)
+        assert all((a ^ b).volume() <= 1e-9 for k, a in enumerate(parts) for b in parts[k + 1:])
