@@ -168,10 +168,6 @@ def _shared_face(a, normal: np.ndarray, offset: float, eps: float = 1e-4) -> tup
     return _centroid(sliver), sliver.volume() / eps
 
 
-#: most convex parts a jigsaw piece may have: the pipeline merges more (``decompose.max_hulls``), which would fill its notches
-_MAX_PARTS = 16
-
-
 def _minus_box(part, c: np.ndarray, u: np.ndarray, v: np.ndarray, d: float, w: float) -> list:
     """Convex ``part`` minus the vertical box ``|u.(x-c)| <= d, |v.(x-c)| <= w`` as disjoint convex slabs.
 
@@ -196,14 +192,16 @@ def _union(parts: list):
     return m3d.Manifold.batch_boolean(parts, m3d.OpType.Add) if len(parts) > 1 else parts[0]
 
 
-def _jigsaw(size, n, spread, tabs, tab_size, min_extent_m, min_volume, rng) -> tuple[list, list]:
+def _jigsaw(size, n, spread, tabs, tab_size, min_extent_m, min_volume, rng, max_parts) -> tuple[list, list]:
     """Voronoi cells exchanging vertical box tabs across a fraction ``tabs`` of their shared faces.
 
     Each piece is kept as a list of disjoint convex parts (a notch splits a part into slabs, a
     knob is the neighbour's parts inside the box), so its exact convex decomposition is known:
     an approximate one (CoACD's hulls bulge into the notches) would make neighbours overlap.
     Only faces steeper than 60 degrees from horizontal carry a tab (a vertical box through a
-    near-horizontal face would cut a hole, not a knob).
+    near-horizontal face would cut a hole, not a knob). A tab that would leave a piece with more
+    than ``max_parts`` parts is not made: the pipeline merges parts beyond ``decompose.max_hulls``
+    into hulls, which would fill the notches.
 
     Returns:
         ``(pieces, parts)``: the solids and, per piece, its convex parts.
@@ -232,7 +230,7 @@ def _jigsaw(size, n, spread, tabs, tab_size, min_extent_m, min_volume, rng) -> t
                 continue
             left = [q for p in parts[lose] for q in _minus_box(p, centre, u, v, half, half)]
             got = parts[gain] + moved
-            if not left or len(left) > _MAX_PARTS or len(got) > _MAX_PARTS:
+            if not left or len(left) > max_parts or len(got) > max_parts:
                 continue
             a, b = _union(got), _union(left)
             if all(_one_body(x) and x.volume() >= min_volume and _extent_ok(x, min_extent_m) for x in (a, b)) \
@@ -243,7 +241,7 @@ def _jigsaw(size, n, spread, tabs, tab_size, min_extent_m, min_volume, rng) -> t
 
 def cut_solid(size: tuple[float, float, float], mode: str, n_pieces: int, rng: np.random.Generator, *,
               spread: float = 0.5, tabs: float = 0.5, tab_size: float = 0.2, min_extent_m: float = 0.01,
-              min_volume_ratio: float = 0.1, gap_m: float = 0.0) -> list[CutPiece]:
+              min_volume_ratio: float = 0.1, gap_m: float = 0.0, max_parts: int = 16) -> list[CutPiece]:
     """Cut the box ``[0, size]`` into ``n_pieces`` pieces (see the module docstring for the modes).
 
     Args:
@@ -259,6 +257,7 @@ def cut_solid(size: tuple[float, float, float], mode: str, n_pieces: int, rng: n
         gap_m: each piece is then scaled about its centroid so that its smallest AABB side loses
             ``gap_m`` metres: pieces put back no longer touch, so the simulator's contact margins
             do not push them apart. 0 keeps the exact cut.
+        max_parts: jigsaw only: most convex parts per piece (``decompose.max_hulls``).
 
     Returns:
         the pieces in the bin frame. ``cut_volume`` sums to ``prod(size)`` (up to float rounding);
@@ -281,7 +280,7 @@ def cut_solid(size: tuple[float, float, float], mode: str, n_pieces: int, rng: n
         solids = _voronoi(size, n_pieces, spread, min_extent_m, min_volume, rng)[0]
         parts = [[x] for x in solids]
     else:
-        solids, parts = _jigsaw(size, n_pieces, spread, tabs, tab_size, min_extent_m, min_volume, rng)
+        solids, parts = _jigsaw(size, n_pieces, spread, tabs, tab_size, min_extent_m, min_volume, rng, max_parts)
     out = []
     for s, ps in zip(solids, parts):
         hull = s.hull()
@@ -314,7 +313,7 @@ def cut_shapes(cfg, limit: int | None = None) -> list:
 
     Args:
         cfg: the resolved :class:`~packbench.config.PrepareConfig` (``cut``, ``container``,
-            ``scale.min_extent_m``, ``seed``).
+            ``scale.min_extent_m``, ``decompose.max_hulls``, ``seed``).
         limit: at most this many instances (None: ``cfg.cut.n_instances``).
 
     Returns:
@@ -339,7 +338,7 @@ def cut_shapes(cfg, limit: int | None = None) -> list:
     for i in range(n_inst):
         pieces = cut_solid(size, c.mode, c.n_pieces, instance_rng(cfg.seed, i), spread=c.spread, tabs=c.tabs,
                            tab_size=c.tab_size, min_extent_m=cfg.scale.min_extent_m,
-                           min_volume_ratio=c.min_volume_ratio, gap_m=c.gap_m)
+                           min_volume_ratio=c.min_volume_ratio, gap_m=c.gap_m, max_parts=cfg.decompose.max_hulls)
         for k, p in enumerate(pieces):
             v = p.vertices + shift
             prov = {"kind": "procedural", "generator": f"cut.{c.mode}", "seed": int(cfg.seed),
