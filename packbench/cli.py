@@ -34,7 +34,8 @@ def main() -> None:
               help="Dataset folder (default: <data root>/datasets/NAME-vN).")
 @click.option("--workers", type=_NONNEG_INT, default=1, show_default=True,
               help="Supervised worker processes (0 = in-process, no crash isolation).")
-@click.option("--limit", type=_POS_INT, default=None, help="Prepare only the first N shapes (smoke tests).")
+@click.option("--limit", type=_POS_INT, default=None,
+              help="Prepare only the first N shapes (solids for the cut recipes; smoke tests).")
 @click.option("--strict", is_flag=True, help="Exit non-zero if any input is rejected.")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a prepare config field, e.g. --set dedup.c=0.05 (repeatable).")
@@ -44,7 +45,7 @@ def main() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 @click.pass_context
 def prepare(ctx, name, sources, out, workers, limit, strict, sets, timeout, no_cache, no_progress, as_json):
-    """Build the dataset NAME (blockout, general, kitchen, abc) through the full pipeline.
+    """Build the dataset NAME (blockout, general, kitchen, abc, cut, cut16, cut32, jigsaw16) through the full pipeline.
 
     watertight -> stable poses -> convex parts -> simulator check -> dedup -> points.
     """
@@ -72,12 +73,22 @@ def prepare(ctx, name, sources, out, workers, limit, strict, sets, timeout, no_c
         )
     except PrepareError as exc:
         fail(str(exc))
+    instances = None
+    if recipe.finish is not None:
+        from packbench.build.certificate import CertificateError
+
+        try:
+            instances = recipe.finish(report.path, cfg, None if as_json else lambda m: click.echo(f"  {m}", err=True))
+        except CertificateError as exc:
+            fail(str(exc))
     summary = {
         "dataset": recipe.id, "path": str(report.path), "n_shapes": report.n_shapes,
         "n_raw_poses": report.n_raw_poses, "n_verified_poses": report.n_verified_poses,
         "n_poses": report.n_poses, "n_rejected": len(report.rejected), "n_reused": report.n_reused,
         "seconds": round(report.seconds, 3), "stage_seconds": {k: round(v, 3) for k, v in report.stage_seconds.items()},
     }
+    if instances is not None:
+        summary.update(n_instances=instances.n_emitted, n_instances_dropped=len(instances.dropped))
     if as_json:
         click.echo(json.dumps(summary))
         return
@@ -89,6 +100,9 @@ def prepare(ctx, name, sources, out, workers, limit, strict, sets, timeout, no_c
     click.echo(f"  rejected        {len(report.rejected)}")
     for r in report.rejected[:20]:
         click.echo(f"    - {r['name']}: {r['reason']}")
+    if instances is not None:
+        click.echo(f"  instances       {instances.n_emitted} with a certificate that survived physics "
+                   f"(dropped {len(instances.dropped)} of {instances.n_cut})")
     click.echo(f"  time            {report.seconds:.1f} s  " + ", ".join(
         f"{k} {v:.1f}s" for k, v in summary["stage_seconds"].items()))
 
@@ -218,7 +232,9 @@ def sequences(name_or_path, n, seed, split, generator, shapes, shape_fraction, s
                    "that pick the object themselves (ours, lfss-ours, pis-blbf).")
 @click.option("--buffer", type=_POS_INT, default=None,
               help="Buffer size K (default 1 = strictly online); the same as --set env.buffer_size=K.")
-@click.option("-n", "n", type=_POS_INT, default=2000, show_default=True, help="Number of test sequences.")
+@click.option("-n", "n", type=_POS_INT, default=None,
+              help="Number of test sequences (default 2000; on a known-optimum dataset such as cut, all of its "
+                   "instances).")
 @click.option("--sequences", type=click.Path(exists=True, dir_okay=False), default=None,
               help="JSON-lines test set (from `packbench sequences`) instead of generating one.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Master seed of the test set.")
@@ -561,14 +577,20 @@ def _episodes_so_far(path: Path):
 @click.option("--method", default=None, help="Method id (default: the first in the run).")
 @click.option("--size", default="480x360", show_default=True, callback=parse_size, help="Image size WxH.")
 def render(run_dir, episode, method, size):
-    """PNG of the final packing and an animated GIF of the placement sequence (headless)."""
-    from packbench.bench.render import render_episode
+    """PNG of the final packing and an animated GIF of the placement sequence (headless).
+
+    On a known-optimum dataset's instances, also a PNG of the packing beside the certificate's.
+    """
+    from packbench.bench.render import render_beside_certificate, render_episode
 
     try:
         png, gif = render_episode(run_dir, episode, method, size)
+        beside = render_beside_certificate(run_dir, episode, method, size)
     except (ValueError, FileNotFoundError) as exc:
         fail(str(exc))
     click.echo(f"wrote {png}\nwrote {gif}")
+    if beside is not None:
+        click.echo(f"wrote {beside} (the packing beside the known optimum's certificate)")
 
 
 if __name__ == "__main__":  # pragma: no cover

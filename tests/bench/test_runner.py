@@ -385,3 +385,50 @@ def test_run_hash__unchanged_for_runs_without_weights(ds_path):
     cfg = _cfg(ds_path)
     old = {k: v for k, v in to_dict(cfg).items() if k not in (*_HASH_EXCLUDE, "weights")}
     assert run_hash(cfg) == config_hash(old) != run_hash(_cfg(ds_path, methods=("ours",), weights="general"))
+
+
+def test_evaluate__a_known_optimum_dataset_is_played_on_its_instances_with_optimality_gaps(cut_dataset, tmp_path):
+    from packbench.bench.report import format_table
+    from packbench.build.certificate import load_certificates
+
+    ds, _, _ = cut_dataset
+    inst, sha, certs = load_certificates(ds)
+    cfg = EvalConfig(dataset=str(ds.root), methods=("blbf",), workers=0)  # n: every instance
+    df, summary = evaluate(cfg, tmp_path / "run", progress=False)
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["sequences_sha256"] == sha
+    assert sorted(df["sequence_id"]) == [s.sequence_id for s in inst]
+    for r in load_episode_records(tmp_path / "run" / "episodes.jsonl"):
+        u_star = certs[r["sequence_id"]]["u_star"]
+        assert r["u_star"] == u_star and r["opt_gap"] == pytest.approx((u_star - r["utility"]) / u_star)
+    assert summary["opt_gap_mean"].iloc[0] == pytest.approx(df["opt_gap"].mean())
+    assert 0.0 <= summary["opt_gap_mean"].iloc[0] <= 1.0
+    assert "opt-gap%" in format_table(summary) and "opt_gap" in (tmp_path / "run" / "episodes.csv").read_text()
+
+
+def test_evaluate__refuses_more_sequences_than_a_known_optimum_dataset_holds(cut_dataset, tmp_path):
+    ds, _, _ = cut_dataset
+    with pytest.raises(ValueError, match=r"-n 3: .* holds 2 known-optimum instances; ask for 2 or fewer"):
+        evaluate(EvalConfig(dataset=str(ds.root), methods=("blbf",), n=3, workers=0), tmp_path / "run",
+                 progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_evaluate__generated_sequences_on_a_known_optimum_dataset_get_no_gap(cut_dataset, tmp_path):
+    ds, _, _ = cut_dataset
+    cfg = EvalConfig(dataset=str(ds.root), methods=("blbf",), n=1, generator="uniform", workers=0,
+                     env={"sim": {"mode": "kinematic"}})
+    df, summary = evaluate(cfg, tmp_path / "run", progress=False)
+    assert "opt_gap" not in df.columns and "opt_gap_mean" not in summary.columns
+
+
+def test_evaluate__refuses_a_cut_dataset_without_its_certificates(cut_dataset, tmp_path):
+    import shutil
+
+    from packbench.build.certificate import CERTIFICATES_FILE
+
+    ds, _, _ = cut_dataset
+    root = tmp_path / "copy"
+    shutil.copytree(ds.root, root)
+    (root / CERTIFICATES_FILE).unlink()
+    with pytest.raises(ValueError, match="a cut dataset without certificates.json"):
+        evaluate(EvalConfig(dataset=str(root), methods=("blbf",), workers=0), tmp_path / "run", progress=False)
