@@ -13,7 +13,7 @@ update), as in DQfD's combined loss.
 
 from __future__ import annotations
 
-__all__ = ["margin_loss", "equivalent_rows", "same_placement", "make_teacher"]
+__all__ = ["margin_loss", "equivalent_rows", "same_placement", "same_cloud", "make_teacher"]
 
 
 def margin_loss(q, mask, expert, margin: float, same=None):
@@ -86,6 +86,26 @@ def same_placement(inputs, expert):
     """
     _, points, candidates, mask = inputs
     return equivalent_rows(candidates, mask, points, expert)
+
+
+def same_cloud(inputs, expert):
+    """Buffer slots that hold the very cloud of the expert's slot: the ordering network's ``same`` hook.
+
+    Picking either of two identical objects (same object and pose, so the replay gives them the
+    same cloud) is the same decision, so the margin does not separate them.
+
+    Args:
+        inputs: tensors heightmap (B, nx, ny), points (B, K, P, 3), mask (B, K).
+        expert: (B,) int64 demonstrated slots.
+
+    Returns:
+        (B, K) bool, True at the expert's slot and at every slot with an identical cloud.
+    """
+    import torch
+
+    _, points, _ = inputs
+    picked = points[torch.arange(points.shape[0], device=points.device), expert]  # (B, P, 3)
+    return (points == picked[:, None]).flatten(2).all(dim=2)
 
 
 def make_teacher(name: str, dataset, order: str | None = None):

@@ -707,28 +707,38 @@ class OrderReplay(NStepReplay):
 
 @dataclass
 class OrderMemory:
-    """π_s's replay memory for the training loop (no demonstrations: the margin loss is π's).
+    """π_s's replay memory for the training loop, with the teacher's picks as its demonstrations.
 
     Attributes:
         replay: every joint decision, prioritised.
-        demo: always None.
+        demo: the teacher's decisions only (its slot picks), sampled uniformly for π_s's margin
+            loss; None without a teacher.
     """
 
     replay: OrderReplay
-    demo: None = None
+    demo: OrderReplay | None = None
 
     def add(self, t: "OrderTransition") -> None:
         """Store one compact π_s row from an actor."""
         self.replay.add(t.stream, t.heightmap, t.keys, t.mask, t.action, t.reward, t.done)
+        if t.demo and self.demo is not None:
+            self.demo.add(t.stream, t.heightmap, t.keys, t.mask, t.action, t.reward, t.done)
 
     def buffers(self) -> dict[str, OrderReplay]:
-        """``{"replay": ...}`` (what a checkpoint saves)."""
-        return {"replay": self.replay}
+        """``{"replay": ..., "demo": ...}``, the buffers that exist (what a checkpoint saves)."""
+        return {k: b for k, b in (("replay", self.replay), ("demo", self.demo)) if b is not None}
 
 
 def order_memory(cfg: "TrainConfig", rainbow, env: "EnvConfig", points_provider: PointsProvider) -> OrderMemory:
-    """π_s's replay for a training run: the placement replay's capacity, n, γ, α and clouds; seed ``cfg.seed + 5``."""
-    replay = OrderReplay(cfg.replay_capacity, env.container.grid_shape(env.dh), env.buffer_size, points_provider,
-                         n_step=rainbow.n_step, gamma=rainbow.gamma, alpha=rainbow.alpha,
-                         priority_eps=rainbow.priority_eps, seed=cfg.seed + 5)
-    return OrderMemory(replay)
+    """π_s's replay and demonstrations for a training run, as :func:`placement_memory` builds π's.
+
+    The replay has the placement replay's capacity, n, γ, α and clouds (seed ``cfg.seed + 5``);
+    with a teacher, the demonstrations ``cfg.demo_capacity`` decisions, α = 0 (seed ``+ 6``).
+    """
+    def buffer(capacity: int, alpha: float, seed: int) -> OrderReplay:
+        return OrderReplay(capacity, env.container.grid_shape(env.dh), env.buffer_size, points_provider,
+                           n_step=rainbow.n_step, gamma=rainbow.gamma, alpha=alpha,
+                           priority_eps=rainbow.priority_eps, seed=seed)
+
+    demo = buffer(cfg.demo_capacity, 0.0, cfg.seed + 6) if cfg.teacher else None
+    return OrderMemory(buffer(cfg.replay_capacity, rainbow.alpha, cfg.seed + 5), demo)

@@ -44,7 +44,9 @@ is a second entry of ``memories`` and of the learner (:meth:`~packbench.learned.
 name ``"order"``; the contract is in :mod:`.rainbow`). The actors let π_s pick the slot (noisy
 exploration, like π) and π place it; each step yields a π row and a π_s row sharing the reward,
 the loop stores each in its own memory, samples a batch from each, and one update sums their
-losses. Every policy checkpoint (``best``, ``evals/...``) then has π_s beside it as
+losses. π_s has demonstrations too: the teacher's picks (its ``teacher_order``) fill π_s's own
+demonstration buffer, and its large-margin term keeps the picked slot's Q ahead of every slot
+holding another object. Every policy checkpoint (``best``, ``evals/...``) then has π_s beside it as
 ``<stem>-order.{pt,json}``, as does ``last`` (whose full state holds both networks).
 """
 
@@ -97,7 +99,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     from packbench.env.factory import env_config_for
     from packbench.learned.actors import CloudProvider
     from packbench.learned.checkpoint import load_checkpoint
-    from packbench.learned.demos import same_placement
+    from packbench.learned.demos import same_cloud, same_placement
     from packbench.learned.experience import start_source
     from packbench.learned.networks import widen_state_dict
     from packbench.learned.policy import policy_config
@@ -137,10 +139,11 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     order_cfg = None
     if env_cfg.buffer_size > 1:  # π_s, trained jointly with π in the same updates
         order_cfg = _order_network_config(cfg, env_cfg, net_cfg, resumed=None if resumed is None else resumed[1])
-        learner.add_network(ORDER, *_order_networks(order_cfg))
+        order_demo = DemoLoss(cfg.demo_weight, cfg.margin, same_cloud) if cfg.teacher else None
+        learner.add_network(ORDER, *_order_networks(order_cfg), demo=order_demo)
         config["order_net"] = to_dict(order_cfg)
 
-    # Replay memories, one per trained network: the placement network's replay + demonstrations.
+    # Replay memories, one per trained network, each a replay + demonstrations (the teacher's rows).
     provider = CloudProvider(ds, cfg.learner_points, seed=cfg.seed + 2)
     memories = {PLACEMENT: placement_memory(cfg, rainbow, env_cfg, provider)}
     if order_cfg is not None:

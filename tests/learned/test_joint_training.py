@@ -134,6 +134,9 @@ def test_train__joint_run_updates_both_networks_and_writes_order_checkpoints(joi
     with open(out / "metrics.csv") as f:  # π_s's loss is logged beside π's
         final = list(csv.DictReader(f))[-1]
     assert float(final["order_loss"]) > 0 and float(final["loss"]) > 0 and final["order_q_taken"] != ""
+    extra = __import__("json").loads((out / "checkpoints" / "last.json").read_text())["extra"]
+    assert extra["order_demo"]["size"] > 0  # the teacher's picks are π_s's demonstrations
+    assert float(final["order_margin_loss"]) >= 0
 
 
 @pytest.mark.slow  # the shared joint run: ~10-30 s on a busy 2-core machine
@@ -233,7 +236,7 @@ def test_async_source__actor_process_acts_with_the_published_pi_s_weights(boxes)
 #: largest-first ordering and 74% with random ordering (kinematic, 20 sequences).
 ORDER_MATTERS = ((0.15, 0.15, 0.15), (0.05, 0.05, 0.05))
 #: the stated margin: π_s must beat random ordering by this many utility points (of ~7.5 available;
-#: the untrained π_s scores 4.6 points below random ordering, after 450 steps of this run 7.5 above)
+#: the untrained π_s scores 4.6 points below random ordering, after 450 steps of this run 6.3 above)
 LEARNED_MARGIN = 5.0
 
 

@@ -419,3 +419,12 @@ def test_train__margin_loss_is_in_every_update_and_resume_restores_the_counters_
     assert {k: v for k, v in after.items() if k != "wall_s"} == {k: v for k, v in before.items() if k != "wall_s"}
     assert after["wall_s"] >= before["wall_s"] and again["updates"] == first["updates"]
     assert not any("validation utility" in m for m in lines)
+
+
+def test_same_cloud__marks_the_expert_slot_and_identical_objects_only():
+    from packbench.learned.demos import same_cloud
+
+    a, b = torch.zeros(4, 3), torch.ones(4, 3)
+    points = torch.stack([torch.stack([a, b, a]), torch.stack([b, b, a])])  # (2, 3, 4, 3)
+    same = same_cloud((torch.zeros(2, 2, 2), points, torch.ones(2, 3, dtype=torch.bool)), torch.tensor([0, 2]))
+    assert same.tolist() == [[True, False, True], [False, False, True]]
