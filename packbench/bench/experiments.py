@@ -340,6 +340,8 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path | None = None, progres
             log(str(exc))
     rows = combine(cfg.name, cells, out)
     paths = write_experiment_tables(cfg.name, rows, out)
+    if cfg.name == "buffered":
+        paths.update(write_buffered_extras(cells, out))
     if incomplete:
         raise ExperimentIncomplete(f"{out}: cells {', '.join(incomplete)} have episodes without a result; the "
                                    "table covers the sequences they finished. Re-run the same command to retry them")
@@ -423,6 +425,76 @@ def combine(name: str, cells: list[Cell], out: Path) -> list[dict]:
                 row["reference"] = "(reference)"
             rows.append(row)
     return rows
+
+
+def write_buffered_extras(cells: list[Cell], out: Path) -> dict[str, Path]:
+    """The buffered experiment's comparisons at each K and what each ordering packs.
+
+    ``pairs.csv|md``: at every K > 1, each method (heuristics per ordering) against ``ours`` at
+    the same K, paired over the sequences both finished (all cells share one test set), in
+    utility points with a 95% interval. ``ordering.csv|md``: :mod:`packbench.bench.picks` per
+    method and K; ``pick_rank.png`` at the largest K.
+
+    Returns:
+        The paths written (none before a cell has finished a sequence; no pairs without ``ours``).
+    """
+    import dataclasses
+
+    import pandas as pd
+
+    from packbench.bench.picks import pick_summary, picks_frame, plot_pick_ranks
+    from packbench.bench.runner import load_episode_records
+    from packbench.registry import methods as registry
+    from packbench.types import EpisodeResult
+
+    series, results = {}, {}  # (K, label) -> utility per sequence; K -> labelled episode results
+    ours = {}  # K -> ours' label
+    for cell in cells:
+        folder = out / "cells" / cell.key
+        if not (folder / "episodes.csv").exists():
+            continue
+        k, order = int(cell.setting["K"]), cell.setting.get("order", "-")
+        complete, _, _ = _cell_frame(folder)
+        done = set(complete["sequence_id"])
+        for m, g in complete.groupby("method", sort=False):
+            label = m if order == "-" else f"{m} ({order})"
+            series[(k, label)] = g.set_index("sequence_id")["utility"]
+            if registry.spec(m).name == "ours":
+                ours[k] = label
+        for r in load_episode_records(folder / "episodes.jsonl"):
+            if "error" not in r and int(r["sequence_id"]) in done:
+                res = EpisodeResult.from_json(r)
+                label = res.method if order == "-" else f"{res.method} ({order})"
+                results.setdefault(k, []).append(dataclasses.replace(res, method=label))
+    paths: dict[str, Path] = {}
+    rows = []
+    for (k, label), u in series.items():
+        if k == 1 or k not in ours or label == ours[k]:
+            continue
+        d = (u - series[(k, ours[k])]).dropna().to_numpy(dtype=float)
+        if d.size:
+            rows.append({"K": k, "method": label, "vs": ours[k], "n": int(d.size), "diff_mean": float(d.mean()),
+                         "diff_ci95": float(1.96 * d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else float("nan")})
+    if rows:
+        table = pd.DataFrame(rows).sort_values(["K", "diff_mean"], ascending=[True, False], kind="stable")
+        paths["pairs_csv"] = atomic_write_text(out / "pairs.csv", table.to_csv(index=False))
+        md = ["| K | method | − ours (points, paired 95%) | n |", "|---:|:---|---:|---:|"]
+        md += [f"| {r.K} | {r.method} | {100 * r.diff_mean:+.2f} ± {100 * r.diff_ci95:.2f} | {r.n} |"
+               for r in table.itertuples()]
+        paths["pairs_md"] = atomic_write_text(out / "pairs.md", "\n".join(md) + "\n")
+    frames = {k: picks_frame(v) for k, v in results.items() if k > 1}
+    frames = {k: f for k, f in frames.items() if not f.empty}
+    if frames:
+        table = pd.concat([pick_summary(f).assign(K=k) for k, f in sorted(frames.items())], ignore_index=True)
+        paths["ordering_csv"] = atomic_write_text(out / "ordering.csv", table.to_csv(index=False, float_format="%.6g"))
+        md = ["| K | method | rank | rank early | rank middle | rank late | largest first |",
+              "|---:|:---|---:|---:|---:|---:|---:|"]
+        md += [f"| {r.K} | {r.method} | {r.rank_norm_mean:.3f} | {r.rank_norm_early:.3f} | {r.rank_norm_middle:.3f} | "
+               f"{r.rank_norm_late:.3f} | {100 * r.largest_first:.1f}% |" for r in table.itertuples()]
+        paths["ordering_md"] = atomic_write_text(out / "ordering.md", "\n".join(md) + "\n")
+        k = max(frames)
+        paths["pick_rank"] = plot_pick_ranks(frames[k], out / "pick_rank.png", f" (buffer K = {k})")
+    return paths
 
 
 #: the sweep column of each experiment's pivot table and plot (None: no sweep)

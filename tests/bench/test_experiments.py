@@ -184,3 +184,41 @@ def test_run_experiment__transfer_runs_ours_with_each_weights_against_the_heuris
     assert (ours["reference"] == f"{best}@heuristics").all()
     run = json.loads((tmp_path / "t" / "cells" / "weights-general" / "run.json").read_text())
     assert run["transfer"]["weights"] == "general" and "dtheta" in run["transfer"]["adapted_env"]
+
+
+def _fake_cell(out, key, results):
+    """A finished cell folder holding ``results`` (what ``evaluate`` leaves: episodes, run.json)."""
+    from packbench.bench.metrics import episodes_to_frame
+
+    folder = out / "cells" / key
+    folder.mkdir(parents=True)
+    (folder / "episodes.jsonl").write_text("".join(json.dumps(r.to_json()) + "\n" for r in results))
+    episodes_to_frame(results).to_csv(folder / "episodes.csv", index=False)
+    methods = list(dict.fromkeys(r.method for r in results))
+    (folder / "run.json").write_text(json.dumps({"table_methods": methods, "sequences_sha256": "same"}))
+
+
+def test_write_buffered_extras__pairs_against_ours_at_each_k_and_ordering_per_k(tmp_path):
+    from packbench.bench.experiments import write_buffered_extras
+    from packbench.types import EpisodeResult
+
+    def ep(method, seq, u, picks=()):
+        return EpisodeResult(method, seq, u, 3, u, (0.01,) * 3, "no_candidate", picks=picks)
+
+    cells = [c for c in _cells("buffered", methods=("ours", "hm-candidates")) if c.setting["K"] in (1, 3)]
+    first, last = ((0, 1, 3), (1, 1, 3)), ((2, 1, 3), (2, 1, 3))
+    _fake_cell(tmp_path, "K1", [ep("ours-v0", s, 0.5) for s in (0, 1)] + [ep("hm-candidates-v0", s, 0.4)
+                                                                          for s in (0, 1)])
+    _fake_cell(tmp_path, "K3", [ep("ours-v0", 0, 0.60, first), ep("ours-v0", 1, 0.70, first)])
+    _fake_cell(tmp_path, "K3-lfss", [ep("hm-candidates-v0", 0, 0.55, first), ep("hm-candidates-v0", 1, 0.61, first)])
+    _fake_cell(tmp_path, "K3-joint", [ep("hm-candidates-v0", 0, 0.50, last), ep("hm-candidates-v0", 1, 0.64, last)])
+    paths = write_buffered_extras(cells, tmp_path)
+    pairs = pd.read_csv(paths["pairs_csv"]).set_index("method")
+    assert set(pairs.index) == {"hm-candidates-v0 (lfss)", "hm-candidates-v0 (joint)"} and (pairs["K"] == 3).all()
+    assert pairs.loc["hm-candidates-v0 (lfss)", "diff_mean"] == pytest.approx(-0.07)  # (-0.05 - 0.09) / 2
+    assert pairs.loc["hm-candidates-v0 (joint)", "diff_mean"] == pytest.approx(-0.08)
+    assert "| 3 | hm-candidates-v0 (lfss) | -7.00 ±" in paths["pairs_md"].read_text()
+    ordering = pd.read_csv(paths["ordering_csv"]).set_index("method")
+    assert ordering.loc["hm-candidates-v0 (joint)", "rank_norm_mean"] == 1.0  # always the smallest
+    assert ordering.loc["ours-v0", "rank_norm_mean"] == pytest.approx(0.25) and (ordering["K"] == 3).all()
+    assert paths["pick_rank"].name == "pick_rank.png" and paths["pick_rank"].stat().st_size > 1000
