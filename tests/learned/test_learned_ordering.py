@@ -284,3 +284,15 @@ def test_train_config__order_net_is_refused_without_a_buffer():
     with pytest.raises(ConfigError, match=r"TrainConfig.order_net: the ordering network is trained only with a buffer"):
         TrainConfig.from_dict({"order_net": {"heads": 2}})
     assert TrainConfig().order_net == {}
+
+
+def test_shipped_blockout_pi_s__loads_beside_the_shipped_pi_up_to_k_10(blockout_dataset):
+    from packbench.env.factory import env_config_for
+    from packbench.learned.ordering import LearnedOrder
+
+    for k in (3, 10):
+        policy = LearnedPolicy.for_dataset(blockout_dataset, env_config=env_config_for(blockout_dataset,
+                                                                                        {"buffer_size": k}))
+        assert isinstance(policy.order, LearnedOrder) and policy.order.net.cfg.buffer_size == 10
+    with pytest.raises(CheckpointMismatchError, match="buffer_size: saved 10, expected >= 11"):
+        LearnedPolicy.for_dataset(blockout_dataset, env_config=env_config_for(blockout_dataset, {"buffer_size": 11}))
