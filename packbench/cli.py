@@ -433,10 +433,10 @@ def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, i
 
             from packbench.learned.train import default_run_dir, load_run_config
 
-            given = {k: v for k, v in parse_sets(sets).items()}
-            for name, key in flags.items():
-                if ctx.get_parameter_source(name) == ParameterSource.COMMANDLINE and name != "resume":
-                    given = merge_flags(ctx, given, {name: key})
+            typed = (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)
+            explicit = {name: key for name, key in flags.items()
+                        if name != "resume" and ctx.get_parameter_source(name) in typed}
+            given = merge_flags(ctx, parse_sets(sets), explicit)
             out = out if out is not None else default_run_dir(given.get("dataset", dataset))
             cfg = load_run_config(out, **given)
         else:

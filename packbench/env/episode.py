@@ -61,8 +61,7 @@ def volume_rank(obs, slot: int) -> tuple[int, int, int]:
     have more volume than the one in ``slot`` and ``equal`` (itself included) as much, within
     1e-12 m^3.
     """
-    sets = obs.candidates_per_item or (obs.candidates,)
-    live = [k for k, c in enumerate(sets) if c.n_valid > 0] or [slot]
+    live = [k for k, c in enumerate(_candidate_sets(obs)) if c.n_valid > 0] or [slot]
     volumes = np.array([obs.items[k].volume for k in live], np.float64)
     mine = float(obs.items[slot].volume)
     larger = int((volumes > mine + 1e-12).sum())
@@ -70,9 +69,14 @@ def volume_rank(obs, slot: int) -> tuple[int, int, int]:
     return larger, equal, len(live)
 
 
+def _candidate_sets(obs) -> tuple:
+    """The candidate set of each buffered object (one set when the observation has no buffer)."""
+    return obs.candidates_per_item or (obs.candidates,)
+
+
 def _candidate_count(obs) -> tuple[int, int]:
     """``(kept, generated)`` valid candidates of one decision, summed over the buffered objects."""
-    sets = obs.candidates_per_item or (obs.candidates,)
+    sets = _candidate_sets(obs)
     kept = sum(int(c.n_valid) for c in sets)
     # A set without a recorded pre-truncation count was not truncated.
     return kept, sum(int(c.n_generated) if c.n_generated >= 0 else int(c.n_valid) for c in sets)
