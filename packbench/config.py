@@ -313,6 +313,10 @@ class BlockoutConfig(RangeChecked):
     cell_m: float = bounded(0.059, 0.0, lo_open=True)
 
 
+#: how the pieces of a known-optimum instance arrive (CutConfig.arrival)
+CUT_ARRIVALS = ("stable", "cut")
+
+
 @dataclass(frozen=True)
 class CutConfig(RangeChecked):
     """Known-optimum instances: pieces cut from a solid (read by the ``cut`` recipes only; :mod:`packbench.build.cut`).
@@ -334,6 +338,11 @@ class CutConfig(RangeChecked):
         replay_drift_m / replay_rotation_rad: how far a piece may move (centre of mass, metres)
             and turn (radians) when its certificate is replayed in the simulator; an instance
             with a piece beyond either, or outside the bin, is not emitted.
+        arrival: how the instances' pieces arrive. ``stable``: each in one of its kept stable
+            poses, drawn uniformly, as the uniform emitter draws them. ``cut``: each in the
+            orientation it was cut in (kept as one more pose, flagged ``source_orientation``,
+            which need not rest on a plane), so that the certificate is reachable at rotation
+            0 up to the candidate grid.
     """
 
     mode: str = bounded("voronoi", choices=("planar", "voronoi", "jigsaw"))
@@ -347,6 +356,7 @@ class CutConfig(RangeChecked):
     gap_m: float = bounded(0.0005, 0.0, 0.01)
     replay_drift_m: float = bounded(0.005, 0.0)
     replay_rotation_rad: float = bounded(0.05, 0.0)
+    arrival: str = bounded("stable", choices=CUT_ARRIVALS)
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -29,6 +29,7 @@ __all__ = [
     "Shape",
     "PoseEvidence",
     "StablePose",
+    "drawable_poses",
     "PreparedObject",
     "Item",
     "ItemSequence",
@@ -88,6 +89,8 @@ class Shape:
             present and validated convex they replace CoACD.
         category: optional label (Kitchen: ``bowl``, ``board``, ``fruit``).
         scale: the uniform scale factor already applied to reach ``vertices`` from the source.
+        source_orientation: also keep the orientation ``vertices`` are given in as a pose
+            (:attr:`StablePose.source_orientation`), besides the planar-stable ones.
     """
 
     name: str
@@ -98,6 +101,7 @@ class Shape:
     parts: tuple[tuple[np.ndarray, np.ndarray], ...] | None = None
     category: str | None = None
     scale: float = 1.0
+    source_orientation: bool = False
 
     def to_trimesh(self):
         """Return a :class:`trimesh.Trimesh` (no processing beyond trimesh's defaults)."""
@@ -139,6 +143,10 @@ class StablePose:
         merged: indices (into the raw pose list) of the poses this one represents after dedup.
         knife_edge: the centre of mass projects onto the edge of the support polygon (a balance
             point, not strictly stable); only produced with ``stable.keep_knife_edges``.
+        source_orientation: the orientation the object's source gave it (the ``cut`` recipes'
+            cut orientation with ``cut.arrival: cut``), offered as an arrival although it need
+            not rest on a plane; probability 0, never drawn by the sequence emitters (only the
+            known-optimum instances use it). See :func:`drawable_poses`.
     """
 
     transform: np.ndarray
@@ -146,6 +154,12 @@ class StablePose:
     evidence: PoseEvidence | None = None
     merged: tuple[int, ...] = ()
     knife_edge: bool = False
+    source_orientation: bool = False
+
+
+def drawable_poses(poses) -> list[int]:
+    """Indices of the poses a sequence emitter may draw: all but ``source_orientation`` ones."""
+    return [k for k, p in enumerate(poses) if not p.source_orientation]
 
 
 @dataclass(frozen=True, eq=False)

@@ -4,9 +4,12 @@ After the pipeline has prepared the pieces (:func:`packbench.build.cut.cut_shape
 instance becomes:
 
 * one test sequence in ``instances.jsonl`` (the format of :mod:`packbench.datasets.sequences`):
-  its pieces shuffled, each in a kept stable pose drawn uniformly with a uniform yaw, as the
-  uniform emitter draws them, except that only poses in which the piece fits into the bin at
-  some yaw are drawn (see :func:`_fitting_poses`); sequence ``k`` uses
+  its pieces shuffled, each with a uniform yaw and, with ``cut.arrival: stable`` (the default),
+  in a kept stable pose drawn uniformly, as the uniform emitter draws them, except that only
+  poses in which the piece fits into the bin at some yaw are drawn (see :func:`_fitting_poses`);
+  with ``cut.arrival: cut``, in the orientation it was cut in (its ``source_orientation`` pose:
+  at rotation 0 every piece can take its certificate orientation, and only the candidate grid
+  stands between a method and the certificate's positions); sequence ``k`` uses
   ``sequence_rng(seed, instance, "test")``;
 * its certificate in ``certificates.json``: the solid's volume, the pieces' volume (the solid's
   less the gaps, :mod:`packbench.build.cut`), ``u* = pieces' volume / bin volume`` and the pose
@@ -21,8 +24,8 @@ pipeline, are not emitted; the file lists them under ``dropped`` with the reason
 
 The certificate is a static arrangement: it shows that ``u*`` is attained by a resting
 packing of exactly these pieces (no packing of them exceeds it). It does not claim that a
-top-down gripper could build it in some order, nor that the arrival poses of the sequence
-are the certificate's orientations.
+top-down gripper could build it in the sequence's order, nor (with ``cut.arrival: stable``)
+that the arrival poses are the certificate's orientations.
 """
 
 from __future__ import annotations
@@ -185,6 +188,16 @@ def _fitting_poses(ds, name: str, tol_m: float, n_yaw: int = 72) -> list[int]:
     return out
 
 
+def _arrival_poses(ds, name: str, arrival: str, tol_m: float) -> list[int] | str:
+    """The poses an instance may draw for piece ``name`` (``cut.arrival``), or why there is none."""
+    poses = ds.object(name).poses
+    if arrival == "cut":
+        out = [k for k, p in enumerate(poses) if p.source_orientation]
+        return out or f"{name}: no cut-orientation pose (the dataset was not prepared with cut.arrival: cut)"
+    out = [k for k in _fitting_poses(ds, name, tol_m) if not poses[k].source_orientation]
+    return out or f"{name}: none of its stable poses fits into the bin at any yaw"
+
+
 def _instance(ds, i: int, names: list[str], cfg, env_cfg, seed: int):
     """``(sequence, certificate)`` of instance ``i``, or ``(None, reason)``."""
     from packbench.datasets.sequences import _yaw, sequence_rng
@@ -207,9 +220,9 @@ def _instance(ds, i: int, names: list[str], cfg, env_cfg, seed: int):
         return None, f"certificate did not survive physics: {rep.reason}"
     fitting = {}
     for name in names:
-        fitting[name] = _fitting_poses(ds, name, env_cfg.bounds_tol_m)
-        if not fitting[name]:
-            return None, f"{name}: none of its stable poses fits into the bin at any yaw"
+        fitting[name] = _arrival_poses(ds, name, cfg.cut.arrival, env_cfg.bounds_tol_m)
+        if isinstance(fitting[name], str):
+            return None, fitting[name]
     rng = sequence_rng(seed, i, "test")
     items = tuple(Item(names[k], fitting[names[k]][int(rng.integers(len(fitting[names[k]])))], _yaw(rng))
                   for k in rng.permutation(len(names)))

@@ -319,7 +319,8 @@ def cut_shapes(cfg, limit: int | None = None) -> list:
     Returns:
         shapes in the solid's coordinates (bin frame, metres), each with its exact convex parts
         (the piece itself when convex), which the pipeline takes as a source's own parts instead
-        of approximating them with CoACD. Each provenance records the instance,
+        of approximating them with CoACD; with ``cut.arrival: cut`` each also keeps its cut
+        orientation as a pose (:attr:`~packbench.types.Shape.source_orientation`). Each provenance records the instance,
         the piece, its volume and AABB in the solid, which place it back
         (:mod:`packbench.build.certificate`).
 
@@ -346,5 +347,6 @@ def cut_shapes(cfg, limit: int | None = None) -> list:
                                "cut_volume_m3": p.cut_volume, "solid_m": list(size), "convex": p.convex,
                                "aabb_min_m": v.min(axis=0).tolist(), "aabb_max_m": v.max(axis=0).tolist()}}
             out.append(Shape(piece_name(i, k), v, p.faces, prov, PROCEDURAL_LICENCE,
-                             tuple((pv + shift, pf) for pv, pf in p.parts)))
+                             tuple((pv + shift, pf) for pv, pf in p.parts),
+                             source_orientation=c.arrival == "cut"))
     return out

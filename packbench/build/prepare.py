@@ -37,7 +37,7 @@ from packbench._io import atomic_save_npz, atomic_write_json, canonical_json
 from packbench._progress import progress_bar
 from packbench.build.inputs import safe_name
 from packbench.config import PrepareConfig, config_hash, from_dict, to_dict
-from packbench.types import PreparedObject, Shape, StablePose
+from packbench.types import PoseEvidence, PreparedObject, Shape, StablePose
 
 __all__ = ["PrepareReport", "prepare_dataset", "prepare_object", "shape_hash", "PrepareError"]
 
@@ -63,7 +63,7 @@ class PrepareReport:
 
 
 def shape_hash(shape: Shape) -> str:
-    """Content hash of a shape's geometry (vertices rounded to 1e-9 m, faces, parts, scale)."""
+    """Content hash of a shape's geometry (vertices rounded to 1e-9 m, faces, parts, scale, source orientation)."""
     h = hashlib.sha256()
     h.update(np.round(np.asarray(shape.vertices, np.float64), 9).tobytes())
     h.update(np.asarray(shape.faces, np.int64).tobytes())
@@ -71,6 +71,8 @@ def shape_hash(shape: Shape) -> str:
         h.update(np.round(np.asarray(v, np.float64), 9).tobytes())
         h.update(np.asarray(f, np.int64).tobytes())
     h.update(repr(float(shape.scale)).encode())
+    if shape.source_orientation:  # one more pose (absent otherwise, so other hashes keep their values)
+        h.update(b"source_orientation")
     return h.hexdigest()
 
 
@@ -150,6 +152,18 @@ def _poses_from_json(data: list[dict]) -> list[StablePose]:
     from packbench.datasets.store import pose_from_entry
 
     return [pose_from_entry(d) for d in data]
+
+
+def _source_orientation_pose(verts: np.ndarray) -> StablePose:
+    """The object as its source oriented it (rotation identity, FLB corner at the origin).
+
+    Not checked on a plane: it is where the ``cut`` recipes' piece was cut, resting on its
+    neighbours in the certificate (:mod:`packbench.build.certificate` replays that).
+    """
+    T = np.eye(4)
+    T[:3, 3] = -np.asarray(verts, np.float64).min(axis=0)
+    note = "source orientation (the cut orientation): an arrival of the known-optimum instances, not checked on a plane"
+    return StablePose(T, 0.0, PoseEvidence(0.0, 0.0, 0.0, False, note), source_orientation=True)
 
 
 def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | None) -> dict:
@@ -236,6 +250,8 @@ def prepare_object(shape: Shape, cfg_dict: dict, out_dir: str, cache_dir: str | 
         lambda: _poses_to_json(dedup_poses(mesh, verified, cfg.dedup)),
     )
     kept = _poses_from_json(kept_json)
+    if shape.source_orientation:
+        kept.append(_source_orientation_pose(verts))
     lap("dedup")
 
     name = shape.name

@@ -37,7 +37,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from packbench._io import atomic_write_text, canonical_json
-from packbench.types import Container, Item, ItemSequence, PreparedObject
+from packbench.types import Container, Item, ItemSequence, PreparedObject, drawable_poses
 
 __all__ = [
     "SPLITS",
@@ -138,14 +138,18 @@ class UniformGenerator(SequenceGenerator):
         if not objects:
             raise ValueError("UniformGenerator needs at least one object")
         self.objects = list(objects)
+        self._poses = {o.name: drawable_poses(o.poses) for o in self.objects}
+        if any(not p for p in self._poses.values()):
+            raise ValueError("UniformGenerator: objects without a drawable pose: "
+                             + ", ".join(n for n, p in self._poses.items() if not p))
         self._volume = {o.name: o.volume for o in self.objects}
         self.budget = _VolumeBudget(container, margin, extra_items)
         self.dataset = dataset
 
     def _pick(self, rng: np.random.Generator) -> Item:
         obj = self.objects[int(rng.integers(len(self.objects)))]
-        pose = int(rng.integers(len(obj.poses)))
-        return Item(obj.name, pose, _yaw(rng))
+        poses = self._poses[obj.name]
+        return Item(obj.name, poses[int(rng.integers(len(poses)))], _yaw(rng))
 
     def __call__(self, rng: np.random.Generator) -> ItemSequence:
         """Draw items (object, pose, yaw) until the volume budget is spent; uses only ``rng``."""
@@ -183,7 +187,8 @@ class CategoryGenerator(SequenceGenerator):
         self.by_cat = {c: by_cat[c] for c in cats}
         # Most stable pose = highest probability; ties -> lowest index (deterministic).
         self._best_pose = {
-            o.name: int(np.argmax([p.probability for p in o.poses])) for c in cats for o in by_cat[c]
+            o.name: max(drawable_poses(o.poses), key=lambda k: (o.poses[k].probability, -k))
+            for c in cats for o in by_cat[c]
         }
         self._volume = {o.name: o.volume for c in cats for o in by_cat[c]}
         self.budget = _VolumeBudget(container, margin, extra_items)

@@ -104,7 +104,8 @@ def manifest_content_hash(manifest: dict) -> str:
 
     Covers the container, the environment hints, the ``sequences`` section when its generator is
     not ``uniform`` (Kitchen's ``category``), and per object (in manifest order) its name,
-    category, ``volume_m3``, kept poses (transform, probability) and its files' relative paths
+    category, ``volume_m3``, kept poses (transform, probability, and the ``source_orientation``
+    flag where it is set) and its files' relative paths
     with their digests (``files_sha256``). Values are hashed exactly as stored in the JSON
     manifest, so the hash recomputed at load equals the one written at prepare time unless an
     entry changed. ``config_hash`` only says which settings built a dataset: the same settings
@@ -116,7 +117,8 @@ def manifest_content_hash(manifest: dict) -> str:
         KeyError, TypeError, ValueError: a malformed manifest (missing keys, NaN values).
     """
     rows = [[o["name"], o.get("category"), o["volume_m3"],
-             [[p["transform"], p["probability"]] for p in o["poses"]],
+             [[p["transform"], p["probability"], *([True] if p.get("source_orientation") else [])]
+              for p in o["poses"]],
              [[o[r], o["files_sha256"][r]] for r in FILE_ROLES]] for o in manifest["objects"]]
     body = {"container_m": manifest["container_m"], "env_hints": manifest.get("env_hints") or {}, "objects": rows}
     # The default sequence generator decides which sequences a build yields, so it is hashed, but
@@ -143,10 +145,13 @@ def pose_to_entry(p: StablePose) -> dict:
     """Serialise a :class:`StablePose` to its manifest entry (plain JSON data).
 
     The transform and probability are rounded to 12 decimals, the evidence's distances and
-    angles to 9 and its settle time to 6; ``knife_edge`` is written only when true.
+    angles to 9 and its settle time to 6; ``knife_edge`` and ``source_orientation`` are written
+    only when true (so manifests without such poses keep their bytes and hashes).
     """
     e = p.evidence
     extra = {"knife_edge": True} if p.knife_edge else {}  # absent (False) for every other pose
+    if p.source_orientation:
+        extra["source_orientation"] = True
     return extra | {
         "transform": np.round(np.asarray(p.transform, dtype=np.float64), 12).tolist(),
         "probability": round(float(p.probability), 12),
@@ -173,6 +178,7 @@ def pose_from_entry(d: dict) -> StablePose:
         evidence=evidence,
         merged=tuple(int(i) for i in d.get("merged", ())),
         knife_edge=bool(d.get("knife_edge", False)),
+        source_orientation=bool(d.get("source_orientation", False)),
     )
 
 

@@ -220,7 +220,10 @@ def _check_poses(mpath: Path, name: str, poses: list, mesh, out: list[str]) -> N
         except (KeyError, TypeError, ValueError):
             out.append(f"{where}: malformed (needs a 4x4 transform and a probability)")
             continue
-        if not (np.isfinite(prob) and 0.0 < prob <= 1.0):
+        if pose.get("source_orientation") is True:  # an arrival the emitters never draw: probability 0
+            if prob != 0.0:
+                out.append(f"{where}: a source-orientation pose has probability {prob!r}, not 0")
+        elif not (np.isfinite(prob) and 0.0 < prob <= 1.0):
             out.append(f"{where}: probability {prob!r} is not in (0, 1]")
         else:
             total += prob

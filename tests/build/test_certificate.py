@@ -126,3 +126,41 @@ def test_build_instances__jigsaw_pieces_keep_their_exact_parts_and_their_certifi
     assert {o.qa["decomposition"] for o in ds.objects} == {"source-parts"}
     report = build_instances(tmp_path / "jig", cfg)
     assert (report.n_emitted, report.dropped) == (1, [])
+
+
+def test_build_instances__cut_arrival_offers_each_piece_in_its_cut_orientation(tmp_path, monkeypatch):
+    from packbench.build.catalog import get_recipe
+    from packbench.build.prepare import prepare_dataset
+    from packbench.datasets.sequences import UniformGenerator
+    from packbench.datasets.store import load_dataset
+    from packbench.datasets.verify import verify_dataset
+    from packbench.env.core import PackingCore
+    from packbench.env.factory import env_config_for
+    from packbench.types import drawable_poses
+
+    monkeypatch.setenv("PACKBENCH_HOME", str(tmp_path / "home"))
+    recipe = get_recipe("cut")
+    cfg = recipe.prepare_config({"cut": {"n_pieces": 4, "n_instances": 1, "fill": 0.5, "arrival": "cut"}})
+    shapes, sources = recipe.shapes([], None, cfg.seed, cfg)
+    prepare_dataset(shapes, tmp_path / "c", cfg, name=recipe.name, sources=sources, env_hints=recipe.env_hints,
+                    workers=0, progress=False)
+    ds = load_dataset(tmp_path / "c")
+    assert build_instances(tmp_path / "c", cfg).n_emitted == 1
+    assert verify_dataset(tmp_path / "c")[1] == []  # a rigid pose, FLB corner at the origin
+    seqs, _, certs = load_certificates(ds)
+    core = PackingCore(ds, env_config_for(ds))
+    for it in seqs[0].items:
+        poses = ds.object(it.object).poses
+        flagged = [k for k, p in enumerate(poses) if p.source_orientation]
+        assert flagged == [len(poses) - 1] and it.pose == flagged[0]  # one more pose, after the stable ones
+        assert drawable_poses(poses) == list(range(len(poses) - 1))
+        assert poses[it.pose].probability == 0.0 and "source orientation" in poses[it.pose].evidence.note
+        # at rotation 0 the piece takes its certificate orientation; the offset is a translation
+        cert = next(np.asarray(p["transform"]) for p in certs[0]["pieces"] if p["object"] == it.object)
+        maps = core.object_maps(it)[0]
+        assert np.allclose(maps.transform[:3, :3], cert[:3, :3], atol=1e-12)
+    # the emitters never draw the cut orientation
+    gen = UniformGenerator(ds.objects, ds.container)
+    rng = np.random.default_rng(0)
+    drawn = [it for _ in range(20) for it in gen(rng).items]
+    assert not any(ds.object(it.object).poses[it.pose].source_orientation for it in drawn)
