@@ -1,0 +1,76 @@
+"""Paired differences of two eval run folders played on the same sequences, per method.
+
+    python benchmarks/paired_runs.py RUN_B RUN_A [--column utility]
+
+For every method present in both folders, the sequences both finished are paired by
+``sequence_id`` and the table prints the mean of ``B - A`` (percentage points for utilities and
+gaps), its 95% half-width (normal, 1.96 standard errors), and how many sequences went up, stayed
+and went down. Use it where two runs differ in something eval's own table cannot pair: two
+builds of one dataset (e.g. the ``cut`` levels with ``cut.arrival: stable`` and ``cut``, whose
+instances keep the pieces' order and yaws), or two physics settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import pandas as pd
+
+
+def _episodes(folder: Path) -> pd.DataFrame:
+    path = folder / "episodes.jsonl"
+    if not path.is_file():
+        raise SystemExit(f"{path}: missing; pass an eval run folder")
+    df = pd.read_json(path, lines=True)
+    if "opt_gap" not in df and "u_star" in df:
+        df["opt_gap"] = (df["u_star"] - df["utility"]) / df["u_star"]
+    return df
+
+
+#: columns that are fractions, printed in percent (points for their differences)
+_PERCENT = ("utility", "product_utility", "opt_gap", "u_star")
+
+
+def paired_table(b: pd.DataFrame, a: pd.DataFrame, column: str) -> pd.DataFrame:
+    """One row per method in both frames: n, mean A, mean B, mean(B - A) and its 95% half-width."""
+    k = 100.0 if column in _PERCENT else 1.0
+    rows = []
+    for method in sorted(set(a["method"]) & set(b["method"])):
+        x = a[a["method"] == method].drop_duplicates("sequence_id", keep="last").set_index("sequence_id")[column]
+        y = b[b["method"] == method].drop_duplicates("sequence_id", keep="last").set_index("sequence_id")[column]
+        both = x.index.intersection(y.index)
+        if len(both) == 0:
+            continue
+        d = (y[both] - x[both]) * k
+        half = 1.96 * float(d.std(ddof=1)) / math.sqrt(len(d)) if len(d) > 1 else float("nan")
+        rows.append({"method": method, "n": len(d), "A": k * float(x[both].mean()),
+                     "B": k * float(y[both].mean()), "B - A": float(d.mean()), "95%": half,
+                     "up / same / down": f"{int((d > 1e-9).sum())} / {int((d.abs() <= 1e-9).sum())} / "
+                                          f"{int((d < -1e-9).sum())}"})
+    return pd.DataFrame(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run_b", type=Path)
+    ap.add_argument("run_a", type=Path)
+    ap.add_argument("--column", default="utility", help="episode column to pair (utility, opt_gap, n_packed)")
+    args = ap.parse_args()
+    a, b = _episodes(args.run_a), _episodes(args.run_b)
+    if args.column not in a or args.column not in b:
+        raise SystemExit(f"column {args.column!r} is not in both runs' episodes")
+    table = paired_table(b, a, args.column)
+    if table.empty:
+        raise SystemExit("no method has sequences in both runs")
+    unit = " (%, differences in points)" if args.column in _PERCENT else ""
+    print(f"B = {args.run_b}\nA = {args.run_a}\ncolumn: {args.column}{unit}\n")
+    cols = list(table.columns)
+    print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
+    for _, r in table.iterrows():
+        print("| " + " | ".join(f"{v:.2f}" if isinstance(v, float) else str(v) for v in r) + " |")
+
+
+if __name__ == "__main__":
+    main()
