@@ -56,10 +56,10 @@ def test_experiment_cells__unseen_tests_the_checkpoint_on_unseen_and_all(tmp_pat
 def test_experiment_cells__transfer_one_cell_per_shipped_weights():
     cells = _cells("transfer")
     assert cells[0].key == "heuristics" and "ours" not in cells[0].methods
-    assert [(c.key, c.weights, c.methods) for c in cells[1:]] == [("weights-blockout", "blockout", ("ours",)),
-                                                                   ("weights-general", "general", ("ours",))]
-    with pytest.raises(ConfigError, match="--weights kitchen: no shipped weights"):
-        _cells("transfer", weights=("kitchen",))
+    assert [(c.key, c.weights, c.methods) for c in cells[1:]] == [
+        (f"weights-{w}", w, ("ours",)) for w in ("blockout", "general", "kitchen")]
+    with pytest.raises(ConfigError, match="--weights cut16: no shipped weights"):
+        _cells("transfer", weights=("cut16",))
     with pytest.raises(ConfigError, match="reference heuristics"):
         _cells("transfer", methods=("ours",))
 
@@ -175,7 +175,7 @@ def test_run_experiment__unseen_tests_on_unseen_and_all_against_the_best_heurist
 @pytest.mark.slow
 def test_run_experiment__transfer_runs_ours_with_each_weights_against_the_heuristics(blockout_dataset, tmp_path):
     cfg = ExperimentConfig("transfer", dataset=str(blockout_dataset.root), n=2, workers=0, sim_mode="kinematic",
-                           methods=("hm-candidates", "blbf-candidates"))
+                           methods=("hm-candidates", "blbf-candidates"), weights=("blockout", "general"))
     result = run_experiment(cfg, tmp_path / "t", progress=False, log=lambda m: None)
     table = pd.read_csv(result["paths"]["csv"])
     ours = table[table["method"] == "ours-v0"].set_index("weights")
