@@ -13,20 +13,19 @@ instances keep the pieces' order and yaws), or two physics settings.
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import pandas as pd
 
 
 def _episodes(folder: Path) -> pd.DataFrame:
+    """The finished episodes of a run folder (a running one too: a torn last line is skipped)."""
+    from packbench.bench.runner import load_episode_records
+
     path = folder / "episodes.jsonl"
     if not path.is_file():
         raise SystemExit(f"{path}: missing; pass an eval run folder")
-    df = pd.read_json(path, lines=True)
-    if "opt_gap" not in df and "u_star" in df:
-        df["opt_gap"] = (df["u_star"] - df["utility"]) / df["u_star"]
-    return df
+    return pd.DataFrame([r for r in load_episode_records(path) if "error" not in r])
 
 
 #: columns that are fractions, printed in percent (points for their differences)
@@ -35,18 +34,20 @@ _PERCENT = ("utility", "product_utility", "opt_gap", "u_star")
 
 def paired_table(b: pd.DataFrame, a: pd.DataFrame, column: str) -> pd.DataFrame:
     """One row per method in both frames: n, mean A, mean B, mean(B - A) and its 95% half-width."""
+    from packbench.bench.metrics import paired_difference
+
     k = 100.0 if column in _PERCENT else 1.0
     rows = []
     for method in sorted(set(a["method"]) & set(b["method"])):
         x = a[a["method"] == method].drop_duplicates("sequence_id", keep="last").set_index("sequence_id")[column]
         y = b[b["method"] == method].drop_duplicates("sequence_id", keep="last").set_index("sequence_id")[column]
         both = x.index.intersection(y.index)
-        if len(both) == 0:
+        mean, half, n = paired_difference(k * y[both], k * x[both])
+        if n == 0:
             continue
         d = (y[both] - x[both]) * k
-        half = 1.96 * float(d.std(ddof=1)) / math.sqrt(len(d)) if len(d) > 1 else float("nan")
-        rows.append({"method": method, "n": len(d), "A": k * float(x[both].mean()),
-                     "B": k * float(y[both].mean()), "B - A": float(d.mean()), "95%": half,
+        rows.append({"method": method, "n": n, "A": k * float(x[both].mean()), "B": k * float(y[both].mean()),
+                     "B - A": mean, "95%": half,
                      "up / same / down": f"{int((d > 1e-9).sum())} / {int((d.abs() <= 1e-9).sum())} / "
                                           f"{int((d < -1e-9).sum())}"})
     return pd.DataFrame(rows)

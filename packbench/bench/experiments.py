@@ -390,7 +390,7 @@ def combine(name: str, cells: list[Cell], out: Path) -> list[dict]:
     ``diff_mean``, ``diff_ci95`` (fractions of the container volume; NaN for the reference
     itself, without one, or when the two cells hold different test sets).
     """
-    from packbench.bench.metrics import summarize
+    from packbench.bench.metrics import paired_difference, summarize
 
     frames, summaries, shas = {}, {}, {}
     for cell in cells:
@@ -416,11 +416,8 @@ def combine(name: str, cells: list[Cell], out: Path) -> list[dict]:
                 b = frames[ref[0]]
                 ua = a[a["method"] == m].set_index("sequence_id")["utility"]
                 ub = b[b["method"] == ref[1]].set_index("sequence_id")["utility"]
-                d = (ua - ub).dropna().to_numpy(dtype=float)
                 row["reference"] = f"{ref[1]}@{ref[0]}"
-                if d.size:
-                    row["diff_mean"] = float(d.mean())
-                    row["diff_ci95"] = float(1.96 * d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else float("nan")
+                row["diff_mean"], row["diff_ci95"], _ = paired_difference(ua, ub)
             elif ref == (cell.key, m):
                 row["reference"] = "(reference)"
             rows.append(row)
@@ -442,6 +439,7 @@ def write_buffered_extras(cells: list[Cell], out: Path) -> dict[str, Path]:
 
     import pandas as pd
 
+    from packbench.bench.metrics import paired_difference
     from packbench.bench.picks import pick_summary, picks_frame, plot_pick_ranks
     from packbench.bench.runner import load_episode_records
     from packbench.registry import methods as registry
@@ -471,10 +469,9 @@ def write_buffered_extras(cells: list[Cell], out: Path) -> dict[str, Path]:
     for (k, label), u in series.items():
         if k == 1 or k not in ours or label == ours[k]:
             continue
-        d = (u - series[(k, ours[k])]).dropna().to_numpy(dtype=float)
-        if d.size:
-            rows.append({"K": k, "method": label, "vs": ours[k], "n": int(d.size), "diff_mean": float(d.mean()),
-                         "diff_ci95": float(1.96 * d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else float("nan")})
+        mean, ci, n = paired_difference(u, series[(k, ours[k])])
+        if n:
+            rows.append({"K": k, "method": label, "vs": ours[k], "n": n, "diff_mean": mean, "diff_ci95": ci})
     if rows:
         table = pd.DataFrame(rows).sort_values(["K", "diff_mean"], ascending=[True, False], kind="stable")
         paths["pairs_csv"] = atomic_write_text(out / "pairs.csv", table.to_csv(index=False))

@@ -25,6 +25,7 @@ __all__ = [
     "SUMMARY_COLUMNS",
     "OPTIMUM_COLUMNS",
     "MetricsError",
+    "paired_difference",
     "with_optimality_gaps",
     "episodes_to_frame",
     "check_same_sequences",
@@ -226,6 +227,19 @@ def _terminations(reasons: pd.Series) -> str:
     counts = norm.value_counts()
     ordered = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
     return ", ".join(f"{k}={int(v)}" for k, v in ordered)
+
+
+def paired_difference(a: pd.Series, b: pd.Series) -> tuple[float, float, int]:
+    """Mean of ``a - b`` over the index both hold (e.g. ``sequence_id``), its 95% half-width and n.
+
+    The half-width is the normal approximation ``1.96 · sd(a_i − b_i) / √n`` (NaN for n < 2);
+    the mean is NaN when the two share no index.
+    """
+    d = (a - b).dropna().to_numpy(dtype=np.float64)
+    n = int(d.size)
+    mean = float(d.mean()) if n else float("nan")
+    ci = float(_Z95 * d.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    return mean, ci, n
 
 
 def _method_row(method: str, g: pd.DataFrame) -> dict:

@@ -38,6 +38,7 @@ from typing import Callable
 import numpy as np
 
 from packbench._io import atomic_write_json
+from packbench.types import drawable_poses
 
 __all__ = ["INSTANCES_FILE", "CERTIFICATES_FILE", "CertificateError", "InstanceReport", "ReplayResult",
            "build_instances", "replay_certificate", "load_certificates", "has_certificates", "is_cut_dataset"]
@@ -176,9 +177,10 @@ def _fitting_poses(ds, name: str, tol_m: float, n_yaw: int = 72) -> list[int]:
     c = ds.container
     angles = np.linspace(0.0, np.pi, n_yaw, endpoint=False)  # the AABB repeats after a half turn
     rot = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    poses = ds.object(name).poses
     out = []
-    for k, pose in enumerate(ds.object(name).poses):
-        w = v @ np.asarray(pose.transform)[:3, :3].T
+    for k in drawable_poses(poses):  # the stable ones: a source-orientation pose is no stable arrival
+        w = v @ np.asarray(poses[k].transform)[:3, :3].T
         if float(np.ptp(w[:, 2])) > c.sz + tol_m:
             continue
         x = w[:, :2] @ rot.T  # (n, yaw): coordinate along each yawed x axis
@@ -190,12 +192,10 @@ def _fitting_poses(ds, name: str, tol_m: float, n_yaw: int = 72) -> list[int]:
 
 def _arrival_poses(ds, name: str, arrival: str, tol_m: float) -> list[int] | str:
     """The poses an instance may draw for piece ``name`` (``cut.arrival``), or why there is none."""
-    poses = ds.object(name).poses
     if arrival == "cut":
-        out = [k for k, p in enumerate(poses) if p.source_orientation]
+        out = [k for k, p in enumerate(ds.object(name).poses) if p.source_orientation]
         return out or f"{name}: no cut-orientation pose (the dataset was not prepared with cut.arrival: cut)"
-    out = [k for k in _fitting_poses(ds, name, tol_m) if not poses[k].source_orientation]
-    return out or f"{name}: none of its stable poses fits into the bin at any yaw"
+    return _fitting_poses(ds, name, tol_m) or f"{name}: none of its stable poses fits into the bin at any yaw"
 
 
 def _instance(ds, i: int, names: list[str], cfg, env_cfg, seed: int):

@@ -178,3 +178,17 @@ def test_with_optimality_gaps__per_episode_and_in_the_summary():
     assert "opt_gap_mean" not in summarize(df).columns
     with pytest.raises(MetricsError, match=r"sequence\(s\) \[1\] have no known optimum"):
         with_optimality_gaps(df, {0: 0.5})
+
+
+def test_paired_difference__pairs_on_the_shared_index_with_a_normal_95_interval():
+    from packbench.bench.metrics import paired_difference
+
+    a = pd.Series([0.5, 0.6, 0.7, 0.9], index=[0, 1, 2, 3])
+    b = pd.Series([0.4, 0.6, 0.5], index=[0, 1, 2])  # sequence 3 only in a: not paired
+    mean, ci, n = paired_difference(a, b)
+    d = np.array([0.1, 0.0, 0.2])
+    assert n == 3 and mean == pytest.approx(d.mean()) and ci == pytest.approx(1.96 * d.std(ddof=1) / np.sqrt(3))
+    mean, ci, n = paired_difference(a.iloc[:1], b.iloc[:1])
+    assert n == 1 and mean == pytest.approx(0.1) and np.isnan(ci)
+    mean, ci, n = paired_difference(a.iloc[3:], b)
+    assert n == 0 and np.isnan(mean) and np.isnan(ci)
