@@ -35,6 +35,8 @@ __all__ = [
     "EnvConfig",
     "SIM_MODES",
     "FALLOUT_RULES",
+    "OBJECT_MAP_GEOMETRY",
+    "HEIGHTMAP_READS",
     "ACTION_SPACES",
     "ActionSpace",
     "ENV_BEFORE_FIELD",
@@ -402,6 +404,12 @@ class PrepareConfig(RangeChecked):
 SIM_MODES = ("full", "partial", "kinematic")
 #: what an object that leaves the bin does (EnvConfig.fallout)
 FALLOUT_RULES = ("end", "discard")
+#: how the container heightmap is read (SimConfig.heightmap)
+HeightmapRead = Literal["rays", "cover"]
+HEIGHTMAP_READS: tuple[str, ...] = typing.get_args(HeightmapRead)
+#: the geometry the object heightmaps are rasterised from (EnvConfig.object_maps)
+ObjectMapGeometry = Literal["parts", "mesh"]
+OBJECT_MAP_GEOMETRY: tuple[str, ...] = typing.get_args(ObjectMapGeometry)
 #: which action rows the environment offers (EnvConfig.action_space; packbench.env.action_spaces)
 ActionSpace = Literal["candidates", "complete", "inline", "orientation", "heuristics"]
 ACTION_SPACES: tuple[str, ...] = typing.get_args(ActionSpace)
@@ -439,6 +447,16 @@ class SimConfig(RangeChecked):
             rescan. A tolerance saves rays, but an edge that moved less than it can sit on the
             wrong side of a cell centre; 0.1 mm cost HM about 0.5 points on BlockOut.
         rescan_full_fraction: re-cast the whole map when more than this fraction of it is due.
+        heightmap: how the container heightmap is read: ``rays`` (the default, as the reference
+            code) casts one ray through each cell centre; ``cover`` also rasterises each
+            object's collision parts at its pose and raises a cell to the highest surface over
+            it (cells shrunk by 2 mm) wherever that is more than 1 mm above the ray. A centre
+            ray misses a wall thinner than a cell standing between two centres (an ABC
+            profile's flange, a pipe's rim), and a candidate then lands the next object
+            through it (measured on ABC: 5 cm deep after one U profile). ``cover`` is
+            conservative at every object's edge as well (an edge reaching over 2 mm into a
+            cell claims it, where a ray lets 5 mm pass), so it changes outcomes everywhere;
+            ABC's recipe sets it.
         linear_speed_tol: an object is at rest below this speed (m/s) ...
         angular_speed_tol: ... and below this angular speed (rad/s).
         check_every: test the rest condition every this many steps.
@@ -465,6 +483,7 @@ class SimConfig(RangeChecked):
     release_clearance_m: float = bounded(0.002, 0.0)
     rescan_tol_m: float = bounded(0.0, 0.0)
     rescan_full_fraction: float = bounded(0.5, 0.0, 1.0)
+    heightmap: HeightmapRead = bounded("rays", choices=HEIGHTMAP_READS)
     linear_speed_tol: float = bounded(0.01, 0.0, lo_open=True)
     angular_speed_tol: float = bounded(0.2, 0.0, lo_open=True)
     check_every: int = bounded(6, 1)
@@ -516,6 +535,7 @@ ENV_BEFORE_FIELD: dict[str, Any] = {
     "sim.cone_friction": True,
     "sim.merge_parts": False,
     "sim.rescan_tol_m": 0.0,
+    "object_maps": "mesh",
 }
 
 
@@ -544,6 +564,14 @@ class EnvConfig(RangeChecked):
         fallout: what an object that ends outside the bin does: ``end`` the episode (the
             method's text) or ``discard`` it (the reference code: removed, not counted, the
             episode goes on).
+        object_maps: the geometry the object's bottom/top heightmaps (landing heights, the
+            heuristics' scores, the kinematic map update) are rasterised from: ``parts``, the
+            convex collision parts the simulator uses (as the reference code, which rasterises
+            its V-HACD meshes), or ``mesh``, the watertight visual mesh. Where the parts fill a
+            cavity of the mesh (a bowl, a pipe's bore) the mesh's maps offer placements inside
+            it that the simulator cannot honour: the object is released into collision
+            geometry the candidates never saw and the simulation blows up (``unstable``).
+            ``mesh`` reproduces runs made before this setting.
         action_space: the action rows offered to the methods that act on the environment's
             rows (the learned policy, the ``*-candidates`` heuristics; the method's action-space
             ablations, :mod:`packbench.env.action_spaces`): ``candidates`` (the convex-vertex
@@ -567,6 +595,7 @@ class EnvConfig(RangeChecked):
     reward_scale: float = bounded(10.0, 0.0, lo_open=True)
     bounds_tol_m: float = bounded(0.005, 0.0)
     fallout: str = bounded("end", choices=FALLOUT_RULES)
+    object_maps: ObjectMapGeometry = bounded("parts", choices=OBJECT_MAP_GEOMETRY)
     action_space: ActionSpace = bounded("candidates", choices=ACTION_SPACES)
     shapes: ShapeSplitConfig = field(default_factory=ShapeSplitConfig)
     sim: SimConfig = field(default_factory=SimConfig)

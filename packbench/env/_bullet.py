@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -108,6 +108,7 @@ class CollisionShape:
         rot: (3, 3) body axes in the mesh frame: ``x_mesh = rot @ x_body`` (same origin).
         points: (n, 3) hull vertices in the body frame, metres (for exact AABBs).
         volume: m^3.
+        faces: (k, 3) hull triangles, indices into ``points`` (for the heightmap's cover).
     """
 
     shape_id: int
@@ -116,6 +117,7 @@ class CollisionShape:
     rot: np.ndarray
     points: np.ndarray
     volume: float
+    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
 
 def build_shape(p, cid: int, parts, volume: float, density: float, scale: float, path: Path,
@@ -166,7 +168,9 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
     if shape_id < 0:
         raise RuntimeError(f"{where}: PyBullet rejected the parts file {path}")
     points = np.concatenate([v for v, _ in body_parts])
-    return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume))
+    starts = np.cumsum([0] + [len(v) for v, _ in body_parts[:-1]])
+    faces = np.concatenate([np.asarray(f, dtype=np.int64) + s for (_, f), s in zip(body_parts, starts)])
+    return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume), faces)
 
 
 def colour(name: str) -> list[float]:

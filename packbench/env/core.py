@@ -112,8 +112,16 @@ class PackingCore:
 
     # ------------------------------------------------------------------ data access
     def _mesh_provider(self, name: str, pose: int):
+        """The triangles the object maps are rasterised from (``cfg.object_maps``), and the pose."""
         if name not in self._meshes:
-            self._meshes[name] = self.dataset.load_mesh(name)
+            if self.cfg.object_maps == "parts":
+                # the union's lowest and highest surface per cell are those of the triangle soup
+                parts = self.dataset.load_parts(name)
+                starts = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+                self._meshes[name] = (np.concatenate([v for v, _ in parts]),
+                                      np.concatenate([f + s for (_, f), s in zip(parts, starts)]))
+            else:
+                self._meshes[name] = self.dataset.load_mesh(name)
         v, f = self._meshes[name]
         return v, f, self.dataset.object(name).poses[pose].transform
 
@@ -167,6 +175,8 @@ class PackingCore:
 
         T = self.dataset.object(item.object).poses[item.pose].transform
         grid = f"{self.dataset.config_hash}-dh{self.cfg.dh:g}-r{len(self.thetas)}"
+        if self.cfg.object_maps != "mesh":
+            grid += f"-{self.cfg.object_maps}"
         h = hashlib.sha256(np.round(T, 9).tobytes() + self.thetas.tobytes()).hexdigest()[:16]
         return cache_root() / "maps" / grid / f"{item.object}__{item.pose}__{h}.npz"
 

@@ -39,7 +39,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["ObjectMaps", "object_maps", "ObjectMapCache", "rotation_grid", "CELL_EPS_M"]
+__all__ = ["ObjectMaps", "object_maps", "ObjectMapCache", "rotation_grid", "surface_top", "CELL_EPS_M"]
 
 #: Cells are shrunk by this much (metres) on every side before intersecting them with the
 #: surface. A face lying exactly on a cell border (every BlockOut cube face at dh = 1 cm) then
@@ -173,14 +173,45 @@ def object_maps(
     )
 
 
-def _pairs(tri: np.ndarray, dh: float, w: int, l: int) -> tuple[np.ndarray, ...]:
+def surface_top(tri: np.ndarray, dh: float, shape: tuple[int, int],
+                eps: float = CELL_EPS_M) -> tuple[int, int, np.ndarray]:
+    """Highest surface over each cell of a grid, for triangles in the grid's frame.
+
+    Exact for triangles spanning several cells; a triangle inside one cell counts with its
+    highest vertex (which may lie up to ``eps`` outside the shrunk cell).
+
+    Args:
+        tri: (m, 3, 3) triangles, metres; cell ``(i, j)`` covers ``[i dh, (i+1) dh) x [j dh, (j+1) dh)``.
+        dh: cell size, metres.
+        shape: ``(nx, ny)`` of the grid; triangles beyond it are clipped away.
+        eps: each cell is shrunk by this much on every side first (a surface reaching less
+            than ``eps`` into a cell does not count for it).
+
+    Returns:
+        ``(i0, j0, top)``: the covered block's first cell and its (w, l) float32 map of the
+        highest surface, ``-inf`` where no triangle meets a cell. ``top`` is empty (0, 0) when
+        no triangle meets the grid.
+    """
+    tri = np.asarray(tri, dtype=np.float64)
+    lo, hi = tri[:, :, :2].min((0, 1)), tri[:, :, :2].max((0, 1))
+    i0, j0 = (max(0, int(math.floor((v + eps) / dh))) for v in lo)
+    i1 = min(shape[0], int(math.ceil((hi[0] - eps) / dh)))
+    j1 = min(shape[1], int(math.ceil((hi[1] - eps) / dh)))
+    if i1 <= i0 or j1 <= j0:
+        return i0, j0, np.zeros((0, 0), np.float32)
+    shifted = tri - np.array([i0 * dh, j0 * dh, 0.0])
+    _, top = _rasterise(shifted, dh, i1 - i0, j1 - j0, eps)
+    return i0, j0, top
+
+
+def _pairs(tri: np.ndarray, dh: float, w: int, l: int, eps: float = CELL_EPS_M) -> tuple[np.ndarray, ...]:
     """Every (triangle, cell) pair whose shrunk cell meets the triangle's xy bounding box.
 
     Returns ``(tid, ci, cj, alone)``; ``alone`` marks triangles that meet a single cell.
     """
     lo, hi = tri[:, :, :2].min(1), tri[:, :, :2].max(1)
-    c0 = np.floor((lo + CELL_EPS_M) / dh).astype(np.int64)
-    c1 = np.ceil((hi - CELL_EPS_M) / dh).astype(np.int64) - 1
+    c0 = np.floor((lo + eps) / dh).astype(np.int64)
+    c1 = np.ceil((hi - eps) / dh).astype(np.int64) - 1
     c0 = np.maximum(c0, 0)
     c1 = np.minimum(c1, [w - 1, l - 1])
     ni = np.maximum(c1[:, 0] - c0[:, 0] + 1, 0)
@@ -194,17 +225,17 @@ def _pairs(tri: np.ndarray, dh: float, w: int, l: int) -> tuple[np.ndarray, ...]
     return tid, ci, cj, counts[tid] == 1
 
 
-def _rasterise(tri: np.ndarray, dh: float, w: int, l: int) -> tuple[np.ndarray, np.ndarray]:
+def _rasterise(tri: np.ndarray, dh: float, w: int, l: int, eps: float = CELL_EPS_M) -> tuple[np.ndarray, np.ndarray]:
     """Min/max surface height over each cell; see the module docstring.
 
     Most triangles of a fine mesh lie within one cell (plus at most the 1 µm rim): their vertex
     extremes are the answer (conservative by at most slope x 1 µm), so only triangles that span
     several cells go through the exact clipping.
     """
-    tid, ci, cj, alone = _pairs(tri, dh, w, l)
+    tid, ci, cj, alone = _pairs(tri, dh, w, l, eps)
     zt = tri[tid[alone], :, 2]
     zmin_a, zmax_a = zt.min(1), zt.max(1)
-    zmin_m, zmax_m = _clipped_extremes(tri[tid[~alone]], ci[~alone], cj[~alone], dh)
+    zmin_m, zmax_m = _clipped_extremes(tri[tid[~alone]], ci[~alone], cj[~alone], dh, eps)
     cell = np.concatenate([ci[alone] * l + cj[alone], ci[~alone] * l + cj[~alone]])
     bottom = np.full(w * l, np.inf)
     top = np.full(w * l, -np.inf)
@@ -215,16 +246,17 @@ def _rasterise(tri: np.ndarray, dh: float, w: int, l: int) -> tuple[np.ndarray, 
     return bottom.reshape(w, l).astype(np.float32), top.reshape(w, l).astype(np.float32)
 
 
-def _clipped_extremes(t: np.ndarray, ci: np.ndarray, cj: np.ndarray, dh: float) -> tuple[np.ndarray, np.ndarray]:
+def _clipped_extremes(t: np.ndarray, ci: np.ndarray, cj: np.ndarray, dh: float,
+                      eps: float = CELL_EPS_M) -> tuple[np.ndarray, np.ndarray]:
     """Exact min/max height of triangles ``t`` (P, 3, 3) over the shrunk cells ``(ci, cj)``.
 
     Pairs that turn out not to intersect give ``(+inf, -inf)``.
     """
     x, y, z = t[..., 0], t[..., 1], t[..., 2]
-    x0 = ci * dh + CELL_EPS_M
-    x1 = (ci + 1) * dh - CELL_EPS_M
-    y0 = cj * dh + CELL_EPS_M
-    y1 = (cj + 1) * dh - CELL_EPS_M
+    x0 = ci * dh + eps
+    x1 = (ci + 1) * dh - eps
+    y0 = cj * dh + eps
+    y1 = (cj + 1) * dh - eps
     zs, ok = [], []
 
     def inside(px, py):

@@ -114,6 +114,17 @@ class _Body:
     dynamic: bool
 
 
+#: The heightmap's cover (SimConfig.heightmap = "cover", :meth:`PackingSim._covered`): cells are
+#: shrunk by _COVER_EDGE_M before the objects' surfaces are rasterised into them, so a surface
+#: reaching less than that into a cell does not claim it (a centre ray lets an object's edge reach
+#: up to half a cell, 5 mm, into a neighbouring cell unseen; the cover, 2 mm) while every wall of
+#: 4 mm or more meets a shrunk cell; a cell is raised where the cover is over _COVER_RISE_M above
+#: its centre ray; an object is re-rasterised once one of its hull vertices moved _COVER_MOVE_M.
+_COVER_EDGE_M = 2e-3
+_COVER_RISE_M = 1e-3
+_COVER_MOVE_M = 5e-4
+
+
 class PackingSim:
     """One PyBullet DIRECT world holding a container and the objects packed into it.
 
@@ -140,6 +151,8 @@ class PackingSim:
         self._shapes: dict[str, CollisionShape] = {}
         self._bodies: dict[int, _Body] = {}
         self._scanned: dict[int, tuple[tuple, np.ndarray]] = {}  # poses of the last heightmap scan
+        # per object: (hull vertices when rasterised, dh, i0, j0, highest-surface block); see _covered
+        self._cover: dict[int, tuple[np.ndarray, float, int, int, np.ndarray]] = {}
         p.setGravity(0, 0, -_GRAVITY * self._scale, physicsClientId=self._cid)
         p.setPhysicsEngineParameter(
             fixedTimeStep=cfg.time_step_s,
@@ -179,6 +192,7 @@ class PackingSim:
         for body in list(self._bodies):
             self.remove_object(body)
         self._scanned = {}
+        self._cover = {}
 
     # ------------------------------------------------------------------ scene
     def _build_container(self, walls: bool) -> list[int]:
@@ -453,13 +467,14 @@ class PackingSim:
         nx, ny = self.container.grid_shape(dh)
         if rect is None:
             self._scanned = self._poses()
-            return self._cast(np.ones((nx, ny), bool), np.zeros((nx, ny), np.float32), dh)
+            return self._covered(self._cast(np.ones((nx, ny), bool), np.zeros((nx, ny), np.float32), dh), dh,
+                                 self._scanned)
         if base is None or np.shape(base) != (nx, ny):
             raise ValueError(f"PackingSim.heightmap: rect needs a base map of shape {(nx, ny)}")
         i0, i1, j0, j1 = rect
         cells = np.zeros((nx, ny), bool)
         cells[i0:i1, j0:j1] = True
-        return self._cast(cells, np.array(base, dtype=np.float32), dh)
+        return self._covered(self._cast(cells, np.array(base, dtype=np.float32), dh), dh)
 
     def rescan(self, dh: float, base: np.ndarray, moved_tol_m: float = 0.0,
                full_fraction: float = 0.5) -> tuple[np.ndarray, int]:
@@ -511,7 +526,40 @@ class PackingSim:
         if cells.mean() > full_fraction:
             return self.heightmap(dh), nx * ny
         self._scanned = {b: now[b] if b in moved else self._scanned[b] for b in now}
-        return self._cast(cells, np.array(base, dtype=np.float32), dh), int(cells.sum())
+        return self._covered(self._cast(cells, np.array(base, dtype=np.float32), dh), dh, now), int(cells.sum())
+
+    def _covered(self, rays: np.ndarray, dh: float, now: dict | None = None) -> np.ndarray:
+        """``rays`` raised to the objects' highest collision surface where a centre ray missed it.
+
+        With ``cfg.heightmap == "cover"``, each object's hull triangles are rasterised at its pose
+        (:func:`packbench.env.heightmap.surface_top`, cells shrunk by ``_COVER_EDGE_M``) and a
+        cell takes that height wherever it is more than ``_COVER_RISE_M`` above the ray's. An
+        object is re-rasterised only after a hull vertex moved ``_COVER_MOVE_M`` from where it
+        was rasterised (settled piles creep by micrometres at every placement). Cells whose
+        rays saw the highest surface (every cell of a grid-aligned BlockOut stack) keep their
+        ray heights exactly. Returns ``rays`` itself (modified) or it unchanged.
+        """
+        if self.cfg.heightmap != "cover" or not self._bodies:
+            self._cover = {}
+            return rays
+        from packbench.env.heightmap import surface_top
+
+        now = self._poses() if now is None else now
+        cover = np.full(rays.shape, -np.inf, np.float32)
+        for b, (_, pts) in now.items():
+            c = self._cover.get(b)
+            if c is None or c[1] != dh or float(np.abs(pts - c[0]).max()) > _COVER_MOVE_M:
+                tri = pts[self._bodies[b].shape.faces]
+                c = (pts, dh, *surface_top(tri, dh, rays.shape, _COVER_EDGE_M))
+                self._cover[b] = c
+            _, _, i0, j0, top = c
+            if top.size:
+                block = cover[i0:i0 + top.shape[0], j0:j0 + top.shape[1]]
+                np.maximum(block, top, out=block)
+        self._cover = {b: c for b, c in self._cover.items() if b in now}
+        rise = cover > rays + _COVER_RISE_M
+        rays[rise] = cover[rise]
+        return rays
 
     def _poses(self) -> dict[int, tuple[tuple, np.ndarray]]:
         """Every object's raw pose (Bullet's position + quaternion) and world hull vertices."""

@@ -310,18 +310,27 @@ def test_episode_result__json_round_trip_and_old_records():
     assert (back.fallout, back.n_discarded, back.sim_mode) == ("end", 0, "full")
 
 
-def test_env_config_diffs__a_folder_from_before_a_physics_field_ran_with_its_old_value():
+def test_env_config_diffs__a_folder_from_before_a_field_ran_with_its_old_value():
     from packbench.bench.runner import env_config_diffs
     from packbench.config import ENV_BEFORE_FIELD, EnvConfig, to_dict
 
+    def at(d, key):  # the dict holding a dotted key's last part, and that part
+        *parents, last = key.split(".")
+        for p in parents:
+            d = d[p]
+        return d, last
+
     now = to_dict(EnvConfig())
     older = json.loads(json.dumps(now))
-    for key in ENV_BEFORE_FIELD:  # written before the fused parts, the pyramid and the rescan tolerance
-        del older["sim"][key.split(".")[1]]
     legacy = json.loads(json.dumps(now))
-    legacy["sim"].update({k.split(".")[1]: v for k, v in ENV_BEFORE_FIELD.items()})
+    for key, old_value in ENV_BEFORE_FIELD.items():  # written before these fields existed
+        d, last = at(older, key)
+        del d[last]
+        d, last = at(legacy, key)
+        d[last] = old_value
     assert env_config_diffs(older, legacy) == []
-    changed = [k for k, v in ENV_BEFORE_FIELD.items() if now["sim"][k.split(".")[1]] != v]
+    changed = [k for k, v in ENV_BEFORE_FIELD.items() if at(now, k)[0][at(now, k)[1]] != v]
+    assert "object_maps" in changed
     diffs = env_config_diffs(older, now)
     assert len(diffs) == len(changed) and all("ran before it existed" in d for d in diffs)
 
