@@ -175,10 +175,7 @@ def object_maps(
 
 def surface_top(tri: np.ndarray, dh: float, shape: tuple[int, int],
                 eps: float = CELL_EPS_M) -> tuple[int, int, np.ndarray]:
-    """Highest surface over each cell of a grid, for triangles in the grid's frame.
-
-    Exact for triangles spanning several cells; a triangle inside one cell counts with its
-    highest vertex (which may lie up to ``eps`` outside the shrunk cell).
+    """Highest surface over each cell of a grid, for triangles in the grid's frame (exact).
 
     Args:
         tri: (m, 3, 3) triangles, metres; cell ``(i, j)`` covers ``[i dh, (i+1) dh) x [j dh, (j+1) dh)``.
@@ -200,7 +197,7 @@ def surface_top(tri: np.ndarray, dh: float, shape: tuple[int, int],
     if i1 <= i0 or j1 <= j0:
         return i0, j0, np.zeros((0, 0), np.float32)
     shifted = tri - np.array([i0 * dh, j0 * dh, 0.0])
-    _, top = _rasterise(shifted, dh, i1 - i0, j1 - j0, eps)
+    _, top = _rasterise(shifted, dh, i1 - i0, j1 - j0, eps, exact=True)
     return i0, j0, top
 
 
@@ -225,7 +222,8 @@ def _pairs(tri: np.ndarray, dh: float, w: int, l: int, eps: float = CELL_EPS_M) 
     return tid, ci, cj, counts[tid] == 1
 
 
-def _rasterise(tri: np.ndarray, dh: float, w: int, l: int, eps: float = CELL_EPS_M) -> tuple[np.ndarray, np.ndarray]:
+def _rasterise(tri: np.ndarray, dh: float, w: int, l: int, eps: float = CELL_EPS_M,
+               exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Min/max surface height over each cell; see the module docstring.
 
     Most triangles of a fine mesh lie within one cell (plus at most the 1 µm rim): their vertex
@@ -233,6 +231,8 @@ def _rasterise(tri: np.ndarray, dh: float, w: int, l: int, eps: float = CELL_EPS
     several cells go through the exact clipping.
     """
     tid, ci, cj, alone = _pairs(tri, dh, w, l, eps)
+    if exact:  # no vertex shortcut: a vertex in the rim beyond the shrunk cell must not count
+        alone = np.zeros_like(alone)
     zt = tri[tid[alone], :, 2]
     zmin_a, zmax_a = zt.min(1), zt.max(1)
     zmin_m, zmax_m = _clipped_extremes(tri[tid[~alone]], ci[~alone], cj[~alone], dh, eps)

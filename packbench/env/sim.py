@@ -443,10 +443,13 @@ class PackingSim:
         """
         return self._rect(*self.aabb(body), dh, pad_m)
 
-    def _rect(self, lo: np.ndarray, hi: np.ndarray, dh: float, pad_m: float = 1e-3) -> tuple[int, int, int, int]:
+    def _rect(self, lo: np.ndarray, hi: np.ndarray, dh: float, pad_m: float = 1e-3,
+              centres: bool = True) -> tuple[int, int, int, int]:
+        """Cells whose centre (``centres``; else any of whose area) lies in the AABB grown by ``pad_m``."""
         nx, ny = self.container.grid_shape(dh)
-        i0, j0 = (max(0, math.ceil((v - pad_m) / dh - 0.5)) for v in lo[:2])
-        i1, j1 = (math.floor((v + pad_m) / dh - 0.5) + 1 for v in hi[:2])
+        half = 0.5 if centres else 0.0
+        i0, j0 = (max(0, math.ceil((v - pad_m) / dh - half) - (0 if centres else 1)) for v in lo[:2])
+        i1, j1 = (math.floor((v + pad_m) / dh - half) + 1 for v in hi[:2])
         i1, j1 = min(nx, i1), min(ny, j1)
         return i0, max(i0, i1), j0, max(j0, j1)
 
@@ -507,8 +510,8 @@ class PackingSim:
         cells = np.zeros((nx, ny), bool)
         moved = set()
 
-        def mark(pts):
-            i0, i1, j0, j1 = self._rect(pts.min(axis=0), pts.max(axis=0), dh)
+        def mark(pts):  # the cover reads a cell's whole area, the rays its centre
+            i0, i1, j0, j1 = self._rect(pts.min(axis=0), pts.max(axis=0), dh, centres=self.cfg.heightmap != "cover")
             cells[i0:i1, j0:j1] = True
 
         for b, (pose, pts) in now.items():

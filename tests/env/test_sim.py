@@ -396,3 +396,48 @@ def test_sim__settle_caps_at_max_sim_time_and_reports_unsettled():
         res = sim.settle(body)
         assert not res.settled and not res.unstable
         assert res.sim_time_s == pytest.approx(0.05, abs=sim.cfg.time_step_s * sim.cfg.check_every)
+
+
+# --------------------------------------------------------------------------- the heightmap's cover
+def test_sim__centre_rays_miss_a_thin_wall_between_cell_centres_and_the_cover_sees_it():
+    # a 4 mm plate standing between the centres of cells 1 and 2 (x in [16.5, 20.5] mm)
+    for read, seen in (("rays", False), ("cover", True)):
+        with sim_with("kinematic", heightmap=read) as sim:
+            add_box(sim, (0.004, 0.1, 0.08), 0.0185, 0.15, 0.04)
+            hm = sim.heightmap(0.01)
+            assert bool(np.all(np.abs(hm[1, 11:19] - 0.08) < 2e-4)) is seen
+            assert hm[:, :10].max() == 0.0 and hm[2:].max() == 0.0  # 0.5 mm into cell 2: not claimed
+
+
+def test_sim__cover_ignores_an_edge_reaching_under_2_mm_into_a_cell_and_claims_one_reaching_more():
+    # a 6 cm cube from x = 20 mm: its far face 1.5 mm (first) or 3 mm (second) into cell 8
+    for far, claimed in ((0.0815, False), (0.083, True)):
+        with sim_with("kinematic", heightmap="cover") as sim:
+            add_box(sim, (far - 0.02, CUBE, CUBE), (far + 0.02) / 2, 0.15, CUBE / 2)
+            hm = sim.heightmap(0.01)
+            np.testing.assert_allclose(hm[2:8, 13:18], CUBE, atol=2e-4)  # centres covered: the rays
+            assert bool(np.all(hm[8, 13:18] > 0)) is claimed
+
+
+def test_sim__rescan_with_the_cover_equals_a_full_scan_after_settles_and_removals():
+    with sim_with(heightmap="cover") as sim:
+        hm = sim.heightmap(0.01)
+        for _ in _pile(sim, 8):
+            hm, _ = sim.rescan(0.01, hm, 0.0)
+            np.testing.assert_array_equal(hm, sim.heightmap(0.01))
+        sim.remove_object(sim.bodies[2])
+        hm, _ = sim.rescan(0.01, hm, 0.0)
+        np.testing.assert_array_equal(hm, sim.heightmap(0.01))
+        assert set(sim._cover) == set(sim.bodies)
+
+
+def test_sim__cover_follows_an_object_that_moved():
+    with sim_with("kinematic", heightmap="cover") as sim:
+        body = add_box(sim, (0.004, 0.1, 0.08), 0.0185, 0.15, 0.04)
+        hm = sim.heightmap(0.01)
+        assert hm[1].max() > 0.07
+        # moved 5 mm: its wall now meets shrunk cell 2 only; re-rasterised, cell 1 cleared
+        (x, y, z), q = sim._p.getBasePositionAndOrientation(body, physicsClientId=sim._cid)
+        sim._p.resetBasePositionAndOrientation(body, [x + 0.05, y, z], q, physicsClientId=sim._cid)
+        hm, _ = sim.rescan(0.01, hm, 0.0)
+        assert hm[1].max() == 0.0 and (hm[2, 11:19] > 0.07).all()
