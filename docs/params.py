@@ -597,7 +597,7 @@ def recipes_table() -> str:
     for spec in datasets:
         recipe = spec.load()()
         prep = ", ".join(f"`{k}: {fmt_value(v)}`" for k, v in _flat(recipe.overrides.get("prepare", {}))) or "none"
-        hints = ", ".join(f"`{k}: {fmt_value(v, k)}`" for k, v in sorted(recipe.env_hints.items())) or "none"
+        hints = ", ".join(f"`{k}: {fmt_value(v, k)}`" for k, v in sorted(_flat(recipe.env_hints))) or "none"
         lines.append(f"| `{recipe.id}` | {_clean(recipe.description)} | {prep} | {hints} |")
     return "\n".join(lines)
 
