@@ -348,8 +348,14 @@ def env_config_diffs(saved: dict, current: dict) -> list[str]:
     diffs += [f"env.{k}: the folder's episodes ran with it ({a[k]!r}); this packbench has no such setting"
               for k in a if k not in b]
     diffs += [f"env.{k}: {b[k]!r}, but the folder's episodes ran before it existed (as with "
-              f"{default.get(k)!r})" for k in b if k not in a and b[k] != default.get(k)]
+              f"{default.get(k)!r}; --set env.{k}={_cli_value(default.get(k))} continues them)"
+              for k in b if k not in a and b[k] != default.get(k)]
     return diffs
+
+
+def _cli_value(v) -> str:
+    """``v`` as a ``--set`` value (booleans lower-case, as YAML reads them)."""
+    return str(v).lower() if isinstance(v, bool) else str(v)
 
 
 def _drop_torn_tail(path: Path) -> None:

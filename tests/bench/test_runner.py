@@ -333,6 +333,7 @@ def test_env_config_diffs__a_folder_from_before_a_field_ran_with_its_old_value()
     assert "object_maps" in changed
     diffs = env_config_diffs(older, now)
     assert len(diffs) == len(changed) and all("ran before it existed" in d for d in diffs)
+    assert any("--set env.object_maps=mesh continues them" in d for d in diffs)
 
 
 # --------------------------------------------------------------------------- shapes and transfer
