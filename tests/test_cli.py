@@ -126,9 +126,9 @@ def test_cli__eval_weights_refusal_combos(blockout_dataset, tmp_path):
     r = CliRunner().invoke(main, ["eval", "--dataset", ds, "--method", "hm-candidates", "--weights", "general",
                                   "--out", str(tmp_path / "b")])
     assert r.exit_code == 2 and "none of the methods" in r.output
-    r = CliRunner().invoke(main, ["eval", "--dataset", ds, "--method", "ours", "--weights", "abc", "-n", "1",
+    r = CliRunner().invoke(main, ["eval", "--dataset", ds, "--method", "ours", "--weights", "cut16", "-n", "1",
                                   "--out", str(tmp_path / "c")])
-    assert r.exit_code == 2 and "--weights abc: no shipped weights" in r.output
+    assert r.exit_code == 2 and "--weights cut16: no shipped weights" in r.output
 
 
 def test_cli__sequences_unseen_shapes_and_refused_split_options(blockout_dataset, tmp_path):

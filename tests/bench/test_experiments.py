@@ -57,7 +57,7 @@ def test_experiment_cells__transfer_one_cell_per_shipped_weights():
     cells = _cells("transfer")
     assert cells[0].key == "heuristics" and "ours" not in cells[0].methods
     assert [(c.key, c.weights, c.methods) for c in cells[1:]] == [
-        (f"weights-{w}", w, ("ours",)) for w in ("blockout", "general", "kitchen")]
+        (f"weights-{w}", w, ("ours",)) for w in ("abc", "blockout", "general", "kitchen")]
     with pytest.raises(ConfigError, match="--weights cut16: no shipped weights"):
         _cells("transfer", weights=("cut16",))
     with pytest.raises(ConfigError, match="reference heuristics"):

@@ -383,7 +383,7 @@ def test_eval_config__weights_refusals(ds_path, tmp_path):
         _cfg(ds_path, methods=("ours",), checkpoint="x", weights="general")
     with pytest.raises(ConfigError, match="none of the methods"):
         evaluate(_cfg(ds_path, methods=("blbf-candidates",), weights="general"), tmp_path / "a", progress=False)
-    with pytest.raises(CheckpointError, match=r"--weights cut16: .*have: blockout, general, kitchen"):
+    with pytest.raises(CheckpointError, match=r"--weights cut16: .*have: abc, blockout, general, kitchen"):
         evaluate(_cfg(ds_path, methods=("ours",), weights="cut16"), tmp_path / "b", progress=False)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
