@@ -538,9 +538,9 @@ class PackingSim:
         (:func:`packbench.env.heightmap.surface_top`, cells shrunk by ``_COVER_EDGE_M``) and a
         cell takes that height wherever it is more than ``_COVER_RISE_M`` above the ray's. An
         object is re-rasterised only after a hull vertex moved ``_COVER_MOVE_M`` from where it
-        was rasterised (settled piles creep by micrometres at every placement). Cells whose
-        rays saw the highest surface (every cell of a grid-aligned BlockOut stack) keep their
-        ray heights exactly. Returns ``rays`` itself (modified) or it unchanged.
+        was rasterised (settled piles creep by micrometres at every placement). A cell whose
+        ray saw within 1 mm of the highest surface over it keeps its ray height exactly.
+        Returns ``rays`` itself (modified) or it unchanged.
         """
         if self.cfg.heightmap != "cover" or not self._bodies:
             self._cover = {}
