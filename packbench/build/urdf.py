@@ -21,6 +21,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from packbench.build.inputs import REASON_EMPTY, Names, Rejected, SourceFileError, file_provenance, make_shape, readable
+from packbench.datasets.hulls import concat_parts
 from packbench.types import Shape
 
 __all__ = ["UrdfSource", "RandomUrdfsSource", "PYBULLET_DATA_LICENCE", "UrdfPathError", "referenced_meshes",
@@ -182,11 +183,6 @@ def _is_convex(v: np.ndarray, f: np.ndarray, tol: float = 0.01) -> bool:
     return hull > 0 and abs(volume - hull) <= tol * hull
 
 
-def _concat(pieces: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    offsets = np.cumsum([0] + [len(v) for v, _ in pieces])[:-1]
-    return np.concatenate([v for v, _ in pieces]), np.concatenate([f + o for (_, f), o in zip(pieces, offsets)])
-
-
 def _urdf_links(urdf: Path, root: Path | None = None,
                 max_bytes: int | None = None) -> list[tuple[str, list, list, dict]]:
     """(link name, visual pieces, collision pieces, record) of every link that has geometry."""
@@ -296,7 +292,7 @@ def urdf_items(urdf: Path, stem: str, names: Names, licence: str, root: Path | N
     if not links:
         yield Rejected(names(stem, "urdf"), prov, f"{REASON_EMPTY}: {readable(urdf)} has no link with geometry")
     for link, visual, collision, record, convex in links:
-        v, f = _concat(visual or collision)
+        v, f = concat_parts(visual or collision)
         p = {**prov, "link": link, **record, "parts": "collision" if convex else None}
         name = names(stem if len(links) == 1 else f"{stem}__{link}", "urdf")
         yield make_shape(name, v, f, p, licence, parts=tuple(collision) if convex else None)

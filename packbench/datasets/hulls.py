@@ -9,6 +9,16 @@ import numpy as np
 
 Part = tuple[np.ndarray, np.ndarray]
 
+def concat_parts(parts) -> Part:
+    """One triangle soup ``(vertices, faces)`` of several parts, faces re-indexed into it.
+
+    Vertices keep their dtype; faces are int64.
+    """
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts])[:-1]
+    return (np.concatenate([np.asarray(v) for v, _ in parts]),
+            np.concatenate([np.asarray(f, dtype=np.int64) + o for (_, f), o in zip(parts, offsets)]))
+
+
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Signed volume (m^3) enclosed by a closed triangle mesh; negative when faces point inward."""
     tri = vertices[faces]

@@ -141,7 +141,7 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
         merge_parts: fuse parts whose union is convex first
             (:func:`packbench.datasets.hulls.merge_convex_parts`).
     """
-    from packbench.datasets.hulls import merge_convex_parts
+    from packbench.datasets.hulls import concat_parts, merge_convex_parts
     from packbench.datasets.meshio import read_parts_obj, write_parts_obj
 
     where = f"PackingSim.add_object({name!r})"
@@ -167,9 +167,7 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
                                           physicsClientId=cid)
     if shape_id < 0:
         raise RuntimeError(f"{where}: PyBullet rejected the parts file {path}")
-    points = np.concatenate([v for v, _ in body_parts])
-    starts = np.cumsum([0] + [len(v) for v, _ in body_parts[:-1]])
-    faces = np.concatenate([np.asarray(f, dtype=np.int64) + s for (_, f), s in zip(body_parts, starts)])
+    points, faces = concat_parts(body_parts)
     return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume), faces)
 
 

@@ -115,11 +115,10 @@ class PackingCore:
         """The triangles the object maps are rasterised from (``cfg.object_maps``), and the pose."""
         if name not in self._meshes:
             if self.cfg.object_maps == "parts":
+                from packbench.datasets.hulls import concat_parts
+
                 # the union's lowest and highest surface per cell are those of the triangle soup
-                parts = self.dataset.load_parts(name)
-                starts = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
-                self._meshes[name] = (np.concatenate([v for v, _ in parts]),
-                                      np.concatenate([f + s for (_, f), s in zip(parts, starts)]))
+                self._meshes[name] = concat_parts(self.dataset.load_parts(name))
             else:
                 self._meshes[name] = self.dataset.load_mesh(name)
         v, f = self._meshes[name]
