@@ -7,6 +7,7 @@ commands so ``packbench --help`` is instant.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import click
@@ -497,12 +498,19 @@ def tune(ctx, dataset, population, iterations, episodes, sim_mode, workers, seed
 # --------------------------------------------------------------------------- report / render
 @main.command()
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
-def report(run_dir):
-    """Tables and PNG plots (utility distribution, utility vs objects, decision time) of a run."""
+@click.option("--against", "against", multiple=True, metavar="METHOD",
+              help="Also pair every method's utility against METHOD (repeatable; the best method is "
+                   "always a reference). A method id with or without its -vN suffix.")
+def report(run_dir, against):
+    """Tables and PNG plots (utility distribution, utility vs objects, decision time) of a run.
+
+    With two or more methods it also writes paired.md / paired.csv: every method minus the best
+    one (and minus each --against METHOD), paired by sequence, with 95% intervals.
+    """
     import pandas as pd
 
     from packbench.bench.metrics import MetricsError, complete_sequences
-    from packbench.bench.report import format_table, write_report
+    from packbench.bench.report import format_table, write_paired, write_report
 
     path = run_dir / "episodes.csv"
     partial = not path.exists() and (run_dir / "episodes.jsonl").exists()
@@ -521,6 +529,13 @@ def report(run_dir):
         if partial:  # sequences not played yet are not failures
             missing = {m: 0 for m in missing}
         summary, paths = write_report(complete, run_dir, failed=missing)
+        paired = ""
+        if complete["method"].nunique() > 1:
+            refs = [str(summary["method"].iloc[0])] + [_tabled_method(m, complete) for m in against]
+            paired, more = write_paired(complete, run_dir, refs)
+            paths.update(more)
+        elif against:
+            fail(f"{run_dir}: --against needs two or more methods in the table")
     except MetricsError as exc:
         fail(f"{path}: {exc}")
     paths.update(_pick_report(run_dir, set(complete["method"].astype(str)), set(complete["sequence_id"])))
@@ -528,11 +543,22 @@ def report(run_dir):
         click.echo(f"{run_dir}: no final table yet; this one covers the {complete['sequence_id'].nunique()} "
                    f"sequence(s) every method has finished ({len(df)} episodes recorded)")
     click.echo(format_table(summary))
+    if paired:
+        click.echo("\n" + paired)
     if any(missing.values()):
         click.echo(f"{sum(missing.values())} episode(s) without a result are left out (the 'failed' column); "
                    f"see {run_dir / 'failures.jsonl'}")
     for p in paths.values():
         click.echo(f"wrote {p}")
+
+
+def _tabled_method(name: str, df) -> str:
+    """The episode table's method id for ``name`` (``hm`` or ``hm-v0``); refused when absent."""
+    methods = list(dict.fromkeys(df["method"].astype(str)))
+    hits = [m for m in methods if m == name] or [m for m in methods if re.fullmatch(re.escape(name) + r"-v\d+", m)]
+    if len(hits) != 1:
+        fail(f"--against {name}: not one method of the table ({', '.join(methods)})")
+    return hits[0]
 
 
 def _pick_report(run_dir: Path, methods: set[str], sequences: set) -> dict:

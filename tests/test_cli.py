@@ -66,8 +66,12 @@ def test_cli__sequences_and_eval_end_to_end(tmp_path, monkeypatch, _packbench_ho
     assert "blbf-v0" in r.output and (out / "summary.md").exists()
     run = json.loads((out / "run.json").read_text())
     assert (run["dataset_path"], run["config"]["sequences"]) == ("datasets/blockout-v2", "test.jsonl")
-    r = runner.invoke(main, ["report", str(out)])
+    assert (out / "paired.md").exists()  # eval pairs every method against the best one
+    r = runner.invoke(main, ["report", str(out), "--against", "random-candidate"])
     assert r.exit_code == 0 and (out / "utility_distribution.png").exists()
+    assert "Paired against random-candidate-v0" in r.output and "| blbf-v0 | 2 |" in r.output
+    r = runner.invoke(main, ["report", str(out), "--against", "hm"])
+    assert r.exit_code == 2 and "--against hm: not one method of the table (blbf-v0, random-candidate-v0)" in r.output
     # A run still going (no final table yet): the table of the sequences every method finished.
     lines = (out / "episodes.jsonl").read_text().splitlines()
     blbf_first = [ln for ln in lines if '"blbf-v0"' in ln][:1]

@@ -26,6 +26,7 @@ __all__ = [
     "OPTIMUM_COLUMNS",
     "MetricsError",
     "paired_difference",
+    "paired_against",
     "with_optimality_gaps",
     "episodes_to_frame",
     "check_same_sequences",
@@ -240,6 +241,44 @@ def paired_difference(a: pd.Series, b: pd.Series) -> tuple[float, float, int]:
     mean = float(d.mean()) if n else float("nan")
     ci = float(_Z95 * d.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
     return mean, ci, n
+
+
+def paired_against(df: pd.DataFrame, reference: str, column: str = "utility") -> pd.DataFrame:
+    """Every other method of an episode table minus ``reference``, paired by ``sequence_id``.
+
+    Args:
+        df: per-episode table (``method``, ``sequence_id`` and ``column``).
+        reference: a method of ``df``.
+        column: the episode column to pair.
+
+    Returns:
+        One row per other method, largest difference first: ``method``, ``n``
+        (sequences both finished), ``diff`` (mean of method − reference), ``ci95`` (its 95%
+        half-width, :func:`paired_difference`), ``better``, ``equal``, ``worse`` (sequences
+        where the method's value is above, within 1e-9 of, below the reference's).
+
+    Raises:
+        MetricsError: ``reference`` or ``column`` is not in the table.
+    """
+    if column not in df.columns:
+        raise MetricsError(f"paired_against: no column {column!r} in the episode table")
+    methods = list(dict.fromkeys(df["method"].astype(str)))
+    if reference not in methods:
+        raise MetricsError(f"paired_against: no method {reference!r}; the table has {', '.join(methods)}")
+    by = {m: g.drop_duplicates("sequence_id", keep="last").set_index("sequence_id")[column].astype(float)
+          for m, g in df.groupby(df["method"].astype(str), sort=False)}
+    ref = by[reference]
+    rows = []
+    for m in methods:
+        if m == reference:
+            continue
+        both = by[m].index.intersection(ref.index)
+        mean, ci, n = paired_difference(by[m][both], ref[both])
+        d = (by[m][both] - ref[both]).to_numpy(dtype=np.float64)
+        rows.append({"method": m, "n": n, "diff": mean, "ci95": ci, "better": int((d > 1e-9).sum()),
+                     "equal": int((np.abs(d) <= 1e-9).sum()), "worse": int((d < -1e-9).sum())})
+    out = pd.DataFrame(rows, columns=["method", "n", "diff", "ci95", "better", "equal", "worse"])
+    return out.sort_values("diff", ascending=False, kind="stable", ignore_index=True)
 
 
 def _method_row(method: str, g: pd.DataFrame) -> dict:

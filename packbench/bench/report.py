@@ -20,9 +20,9 @@ import numpy as np
 import pandas as pd
 
 from packbench._io import atomic_write_bytes, atomic_write_text
-from packbench.bench.metrics import SUMMARY_COLUMNS, MetricsError, method_order, summarize
+from packbench.bench.metrics import SUMMARY_COLUMNS, MetricsError, method_order, paired_against, summarize
 
-__all__ = ["format_table", "write_tables", "read_summary", "plot_report", "write_report"]
+__all__ = ["format_table", "write_tables", "read_summary", "plot_report", "write_report", "write_paired"]
 
 
 # --------------------------------------------------------------------------- number formats
@@ -222,6 +222,40 @@ def write_tables(summary: pd.DataFrame, out_dir: str | Path) -> dict[str, Path]:
         "md": atomic_write_text(out / "summary.md", _markdown(summary)),
         "tex": atomic_write_text(out / "summary.tex", _latex(summary)),
     }
+
+
+def write_paired(df: pd.DataFrame, out_dir: str | Path, references: list[str]) -> tuple[str, dict[str, Path]]:
+    """Paired utility differences of every method against each reference: ``paired.csv`` / ``paired.md``.
+
+    Args:
+        df: per-episode table, one row per (method, sequence) (the tabled, complete sequences).
+        out_dir: folder.
+        references: methods to pair against (:func:`~packbench.bench.metrics.paired_against`).
+
+    Returns:
+        ``(markdown, {"paired_csv": path, "paired_md": path})``; differences are in percentage
+        points of utility, with their 95% half-width and the better / equal / worse counts.
+
+    Raises:
+        MetricsError: a reference is not in ``df``.
+    """
+    tables = []
+    for ref in dict.fromkeys(references):
+        t = paired_against(df, ref)
+        t.insert(1, "reference", ref)
+        tables.append(t)
+    both = pd.concat(tables, ignore_index=True)
+    lines = []
+    for ref, t in both.groupby("reference", sort=False):
+        lines += [f"Paired against {ref} (utility, percentage points, 95% half-width):", "",
+                  "| method | n | method − reference | 95% | better / equal / worse |", "|---|---|---|---|---|"]
+        lines += [f"| {r.method} | {r.n} | {100 * r.diff:+.2f} | ±{100 * r.ci95:.2f} | "
+                  f"{r.better} / {r.equal} / {r.worse} |" for r in t.itertuples()]
+        lines.append("")
+    md = "\n".join(lines)
+    out = Path(out_dir)
+    return md, {"paired_csv": atomic_write_text(out / "paired.csv", both.to_csv(index=False)),
+                "paired_md": atomic_write_text(out / "paired.md", md)}
 
 
 def read_summary(path: str | Path) -> pd.DataFrame:

@@ -7,6 +7,8 @@ Layout of a run folder::
     episodes.csv        the per-episode table of every method in the folder (rewritten at the end)
     setup.json          what the episodes depend on (written first; see :func:`check_setup`)
     summary.{csv,md,tex}, run.json
+    paired.{csv,md}     with two or more methods: each minus the best one, paired by sequence
+                        (:func:`packbench.bench.report.write_paired`)
                         run.json records no machine paths: a dataset, test-set or checkpoint
                         path is written relative to the data root, or by its file name when it
                         lies outside it (``dataset_path`` is then null; the hashes beside
@@ -615,7 +617,7 @@ def _write_tables(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, folde
     With ``optima`` (known-optimum instances), both tables carry the optimality gaps.
     """
     from packbench.bench.metrics import complete_sequences, episodes_to_frame, summarize, with_optimality_gaps
-    from packbench.bench.report import write_tables
+    from packbench.bench.report import write_paired, write_tables
 
     # The tables cover every method in the folder (earlier runs' too), in the order they joined it.
     records = [r for r in load_episode_records(out / "episodes.jsonl") if r["method"] in folder_methods]
@@ -638,6 +640,8 @@ def _write_tables(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, folde
     if not complete.empty:
         summary = summarize(complete, failed=missing)
         write_tables(summary, out)
+        if complete["method"].nunique() > 1:  # every method against the best one, paired by sequence
+            write_paired(complete, out, [str(summary["method"].iloc[0])])
     wall = round(time.time() - t0, 3)
     _write_run_json(cfg, out, ds, env_cfg, seqs, sha, method_ids, records, n_run, len(failures), wall, transfer)
     if failures:

@@ -192,3 +192,23 @@ def test_paired_difference__pairs_on_the_shared_index_with_a_normal_95_interval(
     assert n == 1 and mean == pytest.approx(0.1) and np.isnan(ci)
     mean, ci, n = paired_difference(a.iloc[3:], b)
     assert n == 0 and np.isnan(mean) and np.isnan(ci)
+
+
+def test_paired_against__differences_counts_and_order_by_hand():
+    from packbench.bench.metrics import paired_against
+
+    df = pd.DataFrame({"method": ["a"] * 3 + ["b"] * 3 + ["c"] * 2,
+                       "sequence_id": [0, 1, 2, 0, 1, 2, 0, 1],
+                       "utility": [0.5, 0.6, 0.7, 0.4, 0.6, 0.9, 0.7, 0.8]})
+    t = paired_against(df, "a")
+    assert list(t["method"]) == ["c", "b"]  # largest difference first
+    b = t[t["method"] == "b"].iloc[0]
+    d = np.array([-0.1, 0.0, 0.2])
+    assert (b.n, b.better, b.equal, b.worse) == (3, 1, 1, 1)
+    assert b["diff"] == pytest.approx(d.mean()) and b.ci95 == pytest.approx(1.96 * d.std(ddof=1) / np.sqrt(3))
+    c = t[t["method"] == "c"].iloc[0]
+    assert c.n == 2 and c["diff"] == pytest.approx(0.2)  # only the sequences both finished
+    with pytest.raises(MetricsError, match="no method 'z'; the table has a, b, c"):
+        paired_against(df, "z")
+    with pytest.raises(MetricsError, match="no column 'gap'"):
+        paired_against(df, "a", "gap")
