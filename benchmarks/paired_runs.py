@@ -34,7 +34,7 @@ _PERCENT = ("utility", "product_utility", "opt_gap", "u_star")
 
 def paired_table(b: pd.DataFrame, a: pd.DataFrame, column: str) -> pd.DataFrame:
     """One row per method in both frames: n, mean A, mean B, mean(B - A) and its 95% half-width."""
-    from packbench.bench.metrics import paired_difference
+    from packbench.bench.metrics import paired_summary
 
     k = 100.0 if column in _PERCENT else 1.0
     rows = []
@@ -42,14 +42,12 @@ def paired_table(b: pd.DataFrame, a: pd.DataFrame, column: str) -> pd.DataFrame:
         x = a[a["method"] == method].drop_duplicates("sequence_id", keep="last").set_index("sequence_id")[column]
         y = b[b["method"] == method].drop_duplicates("sequence_id", keep="last").set_index("sequence_id")[column]
         both = x.index.intersection(y.index)
-        mean, half, n = paired_difference(k * y[both], k * x[both])
-        if n == 0:
+        p = paired_summary(k * y, k * x)
+        if p["n"] == 0:
             continue
-        d = (y[both] - x[both]) * k
-        rows.append({"method": method, "n": n, "A": k * float(x[both].mean()), "B": k * float(y[both].mean()),
-                     "B - A": mean, "95%": half,
-                     "up / same / down": f"{int((d > 1e-9).sum())} / {int((d.abs() <= 1e-9).sum())} / "
-                                          f"{int((d < -1e-9).sum())}"})
+        rows.append({"method": method, "n": p["n"], "A": k * float(x[both].mean()), "B": k * float(y[both].mean()),
+                     "B - A": p["diff"], "95%": p["ci95"],
+                     "up / same / down": f"{p['better']} / {p['equal']} / {p['worse']}"})
     return pd.DataFrame(rows)
 
 

@@ -27,6 +27,7 @@ __all__ = [
     "MetricsError",
     "paired_difference",
     "paired_against",
+    "paired_summary",
     "with_optimality_gaps",
     "episodes_to_frame",
     "check_same_sequences",
@@ -243,6 +244,20 @@ def paired_difference(a: pd.Series, b: pd.Series) -> tuple[float, float, int]:
     return mean, ci, n
 
 
+def paired_summary(a: pd.Series, b: pd.Series, tol: float = 1e-9) -> dict:
+    """Paired ``a − b`` over the index both hold, with its counts.
+
+    Returns:
+        ``n``, ``diff`` and ``ci95`` (:func:`paired_difference`), and how many pairs are
+        ``better`` (a above b by more than ``tol``), ``equal`` and ``worse``.
+    """
+    both = a.index.intersection(b.index)
+    mean, ci, n = paired_difference(a[both], b[both])
+    d = (a[both] - b[both]).to_numpy(dtype=np.float64)
+    return {"n": n, "diff": mean, "ci95": ci, "better": int((d > tol).sum()),
+            "equal": int((np.abs(d) <= tol).sum()), "worse": int((d < -tol).sum())}
+
+
 def paired_against(df: pd.DataFrame, reference: str, column: str = "utility") -> pd.DataFrame:
     """Every other method of an episode table minus ``reference``, paired by ``sequence_id``.
 
@@ -267,16 +282,7 @@ def paired_against(df: pd.DataFrame, reference: str, column: str = "utility") ->
         raise MetricsError(f"paired_against: no method {reference!r}; the table has {', '.join(methods)}")
     by = {m: g.drop_duplicates("sequence_id", keep="last").set_index("sequence_id")[column].astype(float)
           for m, g in df.groupby(df["method"].astype(str), sort=False)}
-    ref = by[reference]
-    rows = []
-    for m in methods:
-        if m == reference:
-            continue
-        both = by[m].index.intersection(ref.index)
-        mean, ci, n = paired_difference(by[m][both], ref[both])
-        d = (by[m][both] - ref[both]).to_numpy(dtype=np.float64)
-        rows.append({"method": m, "n": n, "diff": mean, "ci95": ci, "better": int((d > 1e-9).sum()),
-                     "equal": int((np.abs(d) <= 1e-9).sum()), "worse": int((d < -1e-9).sum())})
+    rows = [{"method": m, **paired_summary(by[m], by[reference])} for m in methods if m != reference]
     out = pd.DataFrame(rows, columns=["method", "n", "diff", "ci95", "better", "equal", "worse"])
     return out.sort_values("diff", ascending=False, kind="stable", ignore_index=True)
 
