@@ -332,6 +332,11 @@ def test_train__init_from_an_older_narrower_checkpoint_widens_it_and_keeps_every
     untrained = train(quick(boxes, steps=10, demo_steps=100, init_from=str(tmp_path / "narrow")), tmp_path / "same",
                       log=lambda m: None)
     assert untrained["updates"] == 0
+    # One that does not fit the run's environment is refused before the run folder is written.
+    with pytest.raises(Exception, match="env.action_space: saved 'candidates', expected 'orientation'"):
+        train(quick(boxes, steps=10, init_from=str(tmp_path / "narrow"), env={"action_space": "orientation"}),
+              tmp_path / "refused", log=lambda m: None)
+    assert not (tmp_path / "refused" / "config.json").exists()
     state, saved = load_checkpoint(tmp_path / "same" / "checkpoints" / "last")
     wide = CandidateQNet(NetConfig.from_dict(saved["net"])).eval()
     wide.load_state_dict(state["online"])
