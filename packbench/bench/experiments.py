@@ -30,8 +30,9 @@ Experiments (defaults; ``--method`` replaces the method list):
   the same split.
 * ``transfer``: ``ours`` with the shipped weights of each dataset (``eval --weights W``)
   against the dataset's heuristics (their best is the reference).
-* ``ablation``: the action-space variants :data:`ABLATION_METHODS` on one test set; the
-  reference is ``ours``.
+* ``ablation``: the action-space variants :data:`ABLATION_METHODS` on one test set, one cell
+  per action space (``ours-inline`` runs with ``env.action_space=inline``, and so on; other
+  methods go to the ``candidates`` cell); the reference is ``ours`` in the candidates cell.
 
 Paired differences: Δ = mean over the common sequences of (method − reference) utility, with
 the 95% interval 1.96 · sd(Δ_i) / √n, when both cells hold the same test set.
@@ -190,11 +191,14 @@ def experiment_cells(cfg: ExperimentConfig) -> list[Cell]:
     if name == "online":
         return [Cell("online", tuple(given or (*HEURISTICS, "surface-candidates", "ours")), {},
                      checkpoint=cfg.checkpoint)]
-    if name == "ablation":
-        methods = tuple(given or ABLATION_METHODS)
-        for m in methods:
-            registry.spec(m)
-        return [Cell("ablation", methods, {})]
+    if name == "ablation":  # one cell per action space: each variant acts in its own env.action_space
+        by_space: dict[str, list[str]] = {}
+        for m in given or ABLATION_METHODS:
+            space = registry.spec(m).kwargs.get("action_space") or "candidates"
+            by_space.setdefault(space, []).append(m)
+        return [Cell(space, tuple(ms), {"action_space": space},
+                     env={} if space == "candidates" else {"action_space": space})
+                for space, ms in sorted(by_space.items(), key=lambda kv: kv[0] != "candidates")]
     if name == "noise":
         methods = tuple(given or ("ours",))
         return [Cell(f"sigma-{s:g}", methods, {"sigma": s}, env={"noise_sigma": s}, checkpoint=cfg.checkpoint)
@@ -371,9 +375,9 @@ def _reference(name: str, cells: list[Cell], summaries: dict) -> dict:
         for m in summaries.get(cell.key, {}):
             if name in ("noise", "buffered"):
                 ref[(cell.key, m)] = (first, m)
-            elif name == "ablation":
-                base = next((x for x in summaries[cell.key] if registry.spec(x).name == "ours"), None)
-                ref[(cell.key, m)] = (cell.key, base) if base else None
+            elif name == "ablation":  # ours in the candidate set, paired across the spaces' cells
+                base = next((x for x in summaries.get("candidates", {}) if registry.spec(x).name == "ours"), None)
+                ref[(cell.key, m)] = ("candidates", base) if base else None
             else:  # online, unseen: the cell's best heuristic; transfer: the heuristics cell's best
                 where = "heuristics" if name == "transfer" else cell.key
                 heur = {x: r for x, r in summaries.get(where, {}).items() if not _is_learned(x)}

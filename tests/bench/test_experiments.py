@@ -68,7 +68,13 @@ def test_experiment_cells__ablation_takes_the_method_list():
     assert ExperimentConfig("ablation").methods is None
     assert ABLATION_METHODS == ("ours", "ours-complete", "ours-inline", "ours-orientation", "ours-heuristics")
     (cell,) = _cells("ablation", methods=("ours", "lfss-ours"))
-    assert cell.methods == ("ours", "lfss-ours")
+    assert cell.methods == ("ours", "lfss-ours") and cell.env == {}
+    cells = _cells("ablation")  # each variant in its own action space, the candidate set first
+    assert [(c.key, c.methods, c.env) for c in cells] == [
+        ("candidates", ("ours",), {}), ("complete", ("ours-complete",), {"action_space": "complete"}),
+        ("inline", ("ours-inline",), {"action_space": "inline"}),
+        ("orientation", ("ours-orientation",), {"action_space": "orientation"}),
+        ("heuristics", ("ours-heuristics",), {"action_space": "heuristics"})]
     with pytest.raises(RegistryError, match="unknown method 'ours-nowhere'"):
         _cells("ablation", methods=("ours", "ours-nowhere"))
 
