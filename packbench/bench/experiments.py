@@ -170,7 +170,7 @@ def _is_learned(method_id: str) -> bool:
 def _shipped() -> list[str]:
     from packbench.learned.policy import shipped_weights
 
-    return list(shipped_weights())
+    return list(shipped_weights(ablations=False))  # transfer: the candidate-set weights
 
 
 def experiment_cells(cfg: ExperimentConfig) -> list[Cell]:

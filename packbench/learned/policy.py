@@ -96,17 +96,20 @@ def weights_name(dataset: str, action_space: str = "candidates") -> str:
     return dataset if action_space == "candidates" else f"{dataset}-{action_space}"
 
 
-def shipped_weights(weights_dir: Path | None = None) -> dict[str, Path]:
+def shipped_weights(weights_dir: Path | None = None, ablations: bool = True) -> dict[str, Path]:
     """``{weights name: checkpoint stem}`` of the shipped placement checkpoints (both files present).
 
     A name is :func:`weights_name`'s (``blockout``, ``blockout-inline``). Ordering weights
-    (``<name>-order``) are not listed: they belong to the placement weights of their name.
+    (``<name>-order``) are not listed: they belong to the placement weights of their name. With
+    ``ablations=False`` only the candidate-set weights are listed (those a transfer run uses).
     """
+    from packbench.config import ACTION_SPACES
     from packbench.learned.ordering import ORDER_SUFFIX
 
     root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
+    skip = (ORDER_SUFFIX,) if ablations else (ORDER_SUFFIX, *(f"-{a}" for a in ACTION_SPACES if a != "candidates"))
     return {p.stem: p.with_suffix("") for p in sorted(root.glob("*.json"))
-            if p.with_suffix(".pt").exists() and not p.stem.endswith(ORDER_SUFFIX)}
+            if p.with_suffix(".pt").exists() and not p.stem.endswith(skip)}
 
 
 #: environment settings a transfer run (``eval --weights NAME``) takes from the weights' saved
@@ -141,7 +144,7 @@ def transfer_weights(name: str, dataset: PreparedDataset, env_overrides: dict,
     from packbench.learned.checkpoint import CheckpointError, _same, read_checkpoint_meta
 
     root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
-    shipped = shipped_weights(root)
+    shipped = shipped_weights(root, ablations=False)
     if name not in shipped:
         raise CheckpointError(f"--weights {name}: no shipped weights of dataset {name!r} in {root} (have: "
                               f"{', '.join(shipped) or 'none'})")
