@@ -365,7 +365,7 @@ def experiment(ctx, name, dataset, n, seed, workers, methods, sim_mode, checkpoi
     noise     point noise σ = 0, 1, 3, 5, 10% of the AABB diagonal (env.noise_sigma)
     unseen    --checkpoint (trained on the seen shapes) on the unseen shapes and on all
     transfer  ours with each dataset's shipped weights (eval --weights W) vs the heuristics
-    ablation  the action-space variants of ours on one test set
+    ablation  the action-space variants of ours, each in its own env.action_space; Δ to ours
 
     Writes table.csv/.md/.tex (and utility_vs_sigma.png / utility_vs_k.png) into the folder.
     Exit status: 0 done; 2 bad input; 3 some episodes still have no result (re-run to retry).
