@@ -23,22 +23,17 @@ import argparse
 import numpy as np
 
 
-def _manifold(v, f):
-    from packbench.build.fusion import to_manifold
-
-    return to_manifold(v, f)
-
-
 def volumes(mesh, parts) -> tuple[float, float]:
     """``(vol(union) / vol(mesh), cavity share filled)`` for one object; NaN share without a cavity."""
     import manifold3d as m3d
 
+    from packbench.build.fusion import to_manifold
     from packbench.datasets.hulls import hull_mesh
 
     v, f = mesh
-    body = _manifold(v, f)
-    union = m3d.Manifold.batch_boolean([_manifold(pv, pf) for pv, pf in parts], m3d.OpType.Add)
-    hull = _manifold(*hull_mesh(np.asarray(v, np.float64)))
+    body = to_manifold(v, f)
+    union = m3d.Manifold.batch_boolean([to_manifold(pv, pf) for pv, pf in parts], m3d.OpType.Add)
+    hull = to_manifold(*hull_mesh(np.asarray(v, np.float64)))
     vol_mesh, vol_union, vol_hull = body.volume(), union.volume(), hull.volume()
     outside = (union - body).volume()
     cavity = vol_hull - vol_mesh
@@ -53,7 +48,7 @@ def compare(dataset, category: str | None) -> dict:
     from packbench.env.heightmap import object_maps
 
     dh = env_config_for(dataset, {}).dh  # the cell the dataset's recipe evaluates with
-    same, diffs, ratios, shares, n_obj = 0, [], [], [], 0
+    same, differs, diffs, ratios, shares, n_obj = 0, 0, [], [], [], 0
     for obj in dataset.objects:
         if category is not None and obj.category != category:
             continue
@@ -65,7 +60,7 @@ def compare(dataset, category: str | None) -> dict:
             a = object_maps(*mesh, pose.transform, 0.0, dh)
             b = object_maps(*soup, pose.transform, 0.0, dh)
             if a.shape != b.shape or not np.array_equal(a.covered, b.covered):
-                diffs.append(np.inf)
+                differs += 1
                 continue
             c = a.covered
             d = max(float(np.abs(a.bottom[c] - b.bottom[c]).max(initial=0.0)),
@@ -75,12 +70,11 @@ def compare(dataset, category: str | None) -> dict:
         r, s = volumes(mesh, parts)
         ratios.append(r)
         shares.append(s)
-    finite = [d for d in diffs if np.isfinite(d)]
     shares = [s for s in shares if np.isfinite(s)]
     return {"dataset": dataset.name + (f" ({category})" if category else ""), "objects": n_obj,
-            "dh": dh, "poses": len(diffs), "identical": same, "coverage_differs": len(diffs) - len(finite),
-            "median_mm": 1e3 * float(np.median(finite)) if finite else float("nan"),
-            "max_mm": 1e3 * float(np.max(finite)) if finite else float("nan"),
+            "dh": dh, "poses": len(diffs) + differs, "identical": same, "coverage_differs": differs,
+            "median_mm": 1e3 * float(np.median(diffs)) if diffs else float("nan"),
+            "max_mm": 1e3 * float(np.max(diffs)) if diffs else float("nan"),
             "union_ratio": float(np.median(ratios)) if ratios else float("nan"),
             "union_over_1_3": int(sum(r > 1.3 for r in ratios)),
             "cavity_objects": len(shares),

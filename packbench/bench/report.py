@@ -239,19 +239,17 @@ def write_paired(df: pd.DataFrame, out_dir: str | Path, references: list[str]) -
     Raises:
         MetricsError: a reference is not in ``df``.
     """
-    tables = []
+    tables, lines = [], []
     for ref in dict.fromkeys(references):
         t = paired_against(df, ref)
         t.insert(1, "reference", ref)
         tables.append(t)
-    both = pd.concat(tables, ignore_index=True)
-    lines = []
-    for ref, t in both.groupby("reference", sort=False):
         lines += [f"Paired against {ref} (utility, percentage points, 95% half-width):", "",
                   "| method | n | method − reference | 95% | better / equal / worse |", "|---|---|---|---|---|"]
         lines += [f"| {r.method} | {r.n} | {100 * r.diff:+.2f} | ±{100 * r.ci95:.2f} | "
                   f"{r.better} / {r.equal} / {r.worse} |" for r in t.itertuples()]
         lines.append("")
+    both = pd.concat(tables, ignore_index=True)
     md = "\n".join(lines)
     out = Path(out_dir)
     return md, {"paired_csv": atomic_write_text(out / "paired.csv", both.to_csv(index=False)),
