@@ -128,11 +128,17 @@ class RunFolder:
     @property
     def last(self) -> Path:
         """Stem of the full training checkpoint."""
-        return self.path / "checkpoints" / "last"
+        return self.last_of(self.path)
 
-    def has_last(self) -> bool:
-        """Whether a full training checkpoint exists (a resume then continues from it)."""
-        return self.last.with_suffix(".json").exists()
+    @staticmethod
+    def last_of(path: Path) -> Path:
+        """Stem of the full training checkpoint of the run folder ``path`` (opened or not)."""
+        return Path(path) / "checkpoints" / "last"
+
+    @staticmethod
+    def has_last(path: Path) -> bool:
+        """Whether the run folder ``path`` holds a full training checkpoint (a resume continues from it)."""
+        return RunFolder.last_of(path).with_suffix(".json").exists()
 
     # ------------------------------------------------------------------ records
     def facts(self, counters: TrainCounters, updates: int, val: float | None = None) -> dict:

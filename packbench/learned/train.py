@@ -118,21 +118,20 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     env_overrides = {**cfg.env, "sim": {**cfg.env.get("sim", {}), "mode": cfg.sim_mode}}
     env_cfg = env_config_for(ds, env_overrides)
     expected = policy_config(env_cfg)  # what every checkpoint this run reads must match
-    # an --init-from that does not fit is refused before the run folder is written, so the same
-    # --out can be used again
-    init = load_checkpoint(cfg.init_from, expected_config=expected) if cfg.init_from and not cfg.resume else None
-    run = RunFolder(Path(out_dir if out_dir is not None else default_run_dir(cfg.dataset)).expanduser().resolve(),
-                    cfg, ds)
+    path = Path(out_dir if out_dir is not None else default_run_dir(cfg.dataset)).expanduser().resolve()
+    resuming = cfg.resume and RunFolder.has_last(path)
+    # --init-from seeds a run without a checkpoint of its own; one that does not fit is refused
+    # before the run folder is written, so the same --out can be used again
+    init = load_checkpoint(cfg.init_from, expected_config=expected) if cfg.init_from and not resuming else None
+    run = RunFolder(path, cfg, ds)
     schedule = Schedule(cfg)
 
     # Networks: fresh, as the resumed run saved them, or from --init-from (widened if older).
-    resumed = run.load_last(expected) if cfg.resume and run.has_last() else None  # (state, config, extra)
+    resumed = run.load_last(expected) if resuming else None  # (state, config, extra)
     if resumed is not None and ("order_net" in resumed[1]) != (env_cfg.buffer_size > 1):
         trained = "with π_s (env.buffer_size > 1)" if "order_net" in resumed[1] else "without π_s (env.buffer_size 1)"
         raise ConfigError(f"{run.last}.json: the run was trained {trained}; resume it with the same "
                           f"env.buffer_size, not {env_cfg.buffer_size}")
-    if init is None and cfg.init_from and resumed is None:  # --resume of a folder without a checkpoint yet
-        init = load_checkpoint(cfg.init_from, expected_config=expected)
     net_cfg = _network_config(cfg, env_cfg, resumed=None if resumed is None else resumed[1],
                               init=None if init is None else init[1])
     rainbow = with_overrides(RainbowConfig(lr=cfg.lr, batch_size=cfg.batch_size, n_step=cfg.n_step,
