@@ -333,7 +333,9 @@ def test_train__init_from_an_older_narrower_checkpoint_widens_it_and_keeps_every
                       log=lambda m: None)
     assert untrained["updates"] == 0
     # One that does not fit the run's environment is refused before the run folder is written.
-    with pytest.raises(Exception, match="env.action_space: saved 'candidates', expected 'orientation'"):
+    from packbench.learned.checkpoint import CheckpointMismatchError
+
+    with pytest.raises(CheckpointMismatchError, match="env.action_space: saved 'candidates', expected 'orientation'"):
         train(quick(boxes, steps=10, init_from=str(tmp_path / "narrow"), env={"action_space": "orientation"}),
               tmp_path / "refused", log=lambda m: None)
     assert not (tmp_path / "refused" / "config.json").exists()
