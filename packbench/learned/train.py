@@ -168,7 +168,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
         learner.target.load_state_dict(weights)
         log(f"[train] initialised from {cfg.init_from}" + ("" if order_cfg is None else " (π only; π_s starts fresh)"))
 
-    log(f"[train] {ds.name} ({len(ds.objects)} objects) -> {run.path}: {schedule.describe()}")
+    log(f"[train] {ds.name} ({_shapes_line(run.facts(counters, learner.updates)['shapes'], len(ds.objects))}) "
+        f"-> {run.path}: {schedule.describe()}")
     validator = Validator(ds, env_overrides, cfg)
     metrics = MetricsLog(run.path, log)
     progress = Progress(counters, learner.updates, schedule)  # this start's clock and throughput marks
@@ -471,3 +472,11 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
                        "exported_from": portable_path(order_stem), "train_config": recorded}
         save_checkpoint(order_weights_path(out), order_net, order_saved, order_extra)
     return save_checkpoint(out, net, saved, extra)
+
+
+def _shapes_line(shapes: dict, n_objects: int) -> str:
+    """``8 objects`` or ``6 of 8 objects: the seen shapes, held out A, B`` for the start line."""
+    if shapes["subset"] == "all":
+        return f"{n_objects} objects"
+    return (f"{shapes['n_shapes']} of {n_objects} objects: the {shapes['subset']} shapes, held out "
+            f"{', '.join(shapes['held_out'])}")

@@ -35,3 +35,17 @@ def test_run_folder__checkpoints_record_the_training_shapes(blockout_dataset, tm
     assert facts["shapes"]["subset"] == "seen" and facts["shapes"]["seed"] == 4
     assert facts["shapes"]["held_out"] and set(facts["shapes"]["held_out"]).isdisjoint(
         o.name for o in select_shapes(blockout_dataset, ShapeSplitConfig("seen", seed=4)))
+
+
+def test_train_start_line__names_the_held_out_shapes(blockout_dataset, tmp_path):
+    from packbench.learned.config import TrainConfig, TrainCounters
+    from packbench.learned.run_folder import RunFolder
+    from packbench.learned.train import _shapes_line
+
+    n = len(blockout_dataset.objects)
+    cfg = TrainConfig(dataset=str(blockout_dataset.root), env={"shapes": {"subset": "seen"}})
+    shapes = RunFolder(tmp_path / "run", cfg, blockout_dataset).facts(TrainCounters(), 0)["shapes"]
+    line = _shapes_line(shapes, n)
+    assert line.startswith(f"{shapes['n_shapes']} of {n} objects: the seen shapes, held out ")
+    assert all(name in line for name in shapes["held_out"])
+    assert _shapes_line({"subset": "all", "n_shapes": n}, n) == f"{n} objects"
