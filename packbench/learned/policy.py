@@ -101,15 +101,24 @@ def shipped_weights(weights_dir: Path | None = None, ablations: bool = True) -> 
 
     A name is :func:`weights_name`'s (``blockout``, ``blockout-inline``). Ordering weights
     (``<name>-order``) are not listed: they belong to the placement weights of their name. With
-    ``ablations=False`` only the candidate-set weights are listed (those a transfer run uses).
+    ``ablations=False`` only the candidate-set weights are listed (those a transfer run uses):
+    the weights whose saved config records ``env.action_space`` ``candidates`` (or none: the
+    weights from before the ablations existed).
     """
-    from packbench.config import ACTION_SPACES
     from packbench.learned.ordering import ORDER_SUFFIX
 
     root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
-    skip = (ORDER_SUFFIX,) if ablations else (ORDER_SUFFIX, *(f"-{a}" for a in ACTION_SPACES if a != "candidates"))
     return {p.stem: p.with_suffix("") for p in sorted(root.glob("*.json"))
-            if p.with_suffix(".pt").exists() and not p.stem.endswith(skip)}
+            if p.with_suffix(".pt").exists() and not p.stem.endswith(ORDER_SUFFIX)
+            and (ablations or _saved_action_space(p) == "candidates")}
+
+
+def _saved_action_space(meta_path: Path) -> str:
+    """The action space a checkpoint's JSON sidecar records (``candidates`` where it records none)."""
+    from packbench.learned.checkpoint import read_checkpoint_meta
+
+    return read_checkpoint_meta(meta_path.with_suffix("")).get("config", {}).get("env", {}).get(
+        "action_space", "candidates")
 
 
 #: environment settings a transfer run (``eval --weights NAME``) takes from the weights' saved

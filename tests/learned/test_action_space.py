@@ -116,3 +116,14 @@ def test_train__in_an_action_space_trains_there_and_exports_under_its_name(boxes
     with pytest.raises(CheckpointMismatchError, match="action_space"):
         methods.make("ours", dataset=boxes, checkpoint=str(tmp_path / "weights" / "boxes-inline"),
                      env_config=env_for(boxes))
+
+
+def test_shipped_weights__tells_ablation_weights_by_their_saved_space_not_their_name(boxes, tmp_path):
+    from packbench.learned.policy import shipped_weights
+
+    weights = tmp_path / "weights"
+    save_policy(weights / "boxes", env_for(boxes), boxes)
+    save_policy(weights / "boxes-inline", env_for(boxes, action_space="inline"), boxes)
+    save_policy(weights / "shelf-inline", env_for(boxes), boxes)  # a dataset named *-inline, candidates space
+    assert sorted(shipped_weights(weights)) == ["boxes", "boxes-inline", "shelf-inline"]
+    assert sorted(shipped_weights(weights, ablations=False)) == ["boxes", "shelf-inline"]
