@@ -343,7 +343,8 @@ _EXPERIMENT_FLAGS = (("methods", "--method"), ("checkpoint", "--checkpoint"), ("
 @click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default=None,
               help="Physics of every cell (default full, the test protocol).")
 @click.option("--checkpoint", callback=_checkpoint_arg, default=None, metavar="PATH",
-              help="Weights of the learned methods (unseen: required, the policy trained on the seen shapes).")
+              help="Weights of the learned methods (unseen: required, the policy trained on the seen shapes; "
+                   "transfer: one more cell, `ours` with this checkpoint, the environment adapted to it).")
 @click.option("--weights", "weights", multiple=True, metavar="DATASET",
               help="transfer: the datasets whose shipped weights `ours` uses (repeatable; default: every one shipped).")
 @click.option("--shape-fraction", type=click.FloatRange(0.0, 1.0, min_open=True, max_open=True), default=None,
@@ -364,7 +365,7 @@ def experiment(ctx, name, dataset, n, seed, workers, methods, sim_mode, checkpoi
     buffered  K = 1, 3, 5, 10: ours, pis-blbf, lfss-ours; heuristics with --order lfss / joint
     noise     point noise σ = 0, 1, 3, 5, 10% of the AABB diagonal (env.noise_sigma)
     unseen    --checkpoint (trained on the seen shapes) on the unseen shapes and on all
-    transfer  ours with each dataset's shipped weights (eval --weights W) vs the heuristics
+    transfer  ours with each dataset's shipped weights (eval --weights W) and --checkpoint vs the heuristics
     ablation  the action-space variants of ours, each in its own env.action_space; Δ to ours
 
     Writes table.csv/.md/.tex (and utility_vs_sigma.png / utility_vs_k.png) into the folder.

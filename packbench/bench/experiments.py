@@ -29,7 +29,9 @@ Experiments (defaults; ``--method`` replaces the method list):
   cell's best heuristic. The checkpoint must record that it was trained on the seen shapes of
   the same split.
 * ``transfer``: ``ours`` with the shipped weights of each dataset (``eval --weights W``)
-  against the dataset's heuristics (their best is the reference).
+  against the dataset's heuristics (their best is the reference); with ``--checkpoint`` also
+  with a checkpoint of your own (e.g. a policy trained on a subset of N shapes), the
+  environment adapted to it as ``--weights`` adapts it (:func:`~packbench.learned.policy.transfer_env`).
 * ``ablation``: the action-space variants :data:`ABLATION_METHODS` on one test set, one cell
   per action space (``ours-inline`` runs with ``env.action_space=inline``, and so on; other
   methods go to the ``candidates`` cell); the reference is ``ours`` in the candidates cell.
@@ -81,7 +83,7 @@ OPTIONS_USED = {
     "buffered": ("methods", "checkpoint"),
     "noise": ("methods", "checkpoint"),
     "unseen": ("methods", "checkpoint", "shape_fraction", "shape_seed"),
-    "transfer": ("methods", "weights"),
+    "transfer": ("methods", "weights", "checkpoint"),
     "ablation": ("methods",),
 }
 
@@ -234,8 +236,30 @@ def experiment_cells(cfg: ExperimentConfig) -> list[Cell]:
     if learned:
         raise ConfigError(f"--method {learned[0]}: the transfer experiment's --method lists the reference "
                           "heuristics; the learned policy runs with each --weights")
-    return [Cell("heuristics", reference, {"weights": "-"}),
-            *(Cell(f"weights-{w}", ("ours",), {"weights": w}, weights=w) for w in weights)]
+    cells = [Cell("heuristics", reference, {"weights": "-"}),
+             *(Cell(f"weights-{w}", ("ours",), {"weights": w}, weights=w) for w in weights)]
+    if cfg.checkpoint is not None:
+        cells.append(_checkpoint_transfer_cell(cfg))
+    return cells
+
+
+def _checkpoint_transfer_cell(cfg: ExperimentConfig) -> Cell:
+    """The transfer cell of ``--checkpoint``: ``ours`` with it, the environment adapted to it.
+
+    Its ``weights`` column names the checkpoint's training data, e.g. ``checkpoint: general,
+    97 of 973 shapes`` (from the checkpoint's record).
+    """
+    from packbench.datasets.store import load_dataset
+    from packbench.learned.checkpoint import read_checkpoint_meta
+    from packbench.learned.policy import transfer_env
+
+    extra = read_checkpoint_meta(cfg.checkpoint).get("extra", {})
+    label = f"checkpoint: {extra.get('dataset', Path(cfg.checkpoint).name)}"
+    shapes, n_all = extra.get("shapes") or {}, len(extra.get("dataset_objects") or ())
+    if shapes.get("subset", "all") != "all":
+        label += f", {shapes['n_shapes']} of {n_all} shapes"
+    env, _ = transfer_env(cfg.checkpoint, load_dataset(cfg.dataset), {})
+    return Cell("checkpoint", ("ours",), {"weights": label}, env=env, checkpoint=cfg.checkpoint)
 
 
 def _identity(cfg: ExperimentConfig) -> dict:

@@ -41,7 +41,7 @@ from packbench.datasets.store import PreparedDataset
 from packbench.types import Observation
 
 __all__ = ["LearnedPolicy", "LearnedOrderHeuristic", "policy_config", "shipped_weights", "learned_order_for",
-           "weights_name", "transfer_weights", "WEIGHTS_DIR", "ORDERINGS", "TRANSFER_ADAPTABLE"]
+           "weights_name", "transfer_weights", "transfer_env", "WEIGHTS_DIR", "ORDERINGS", "TRANSFER_ADAPTABLE"]
 
 #: Shipped checkpoints: ``<dataset>.pt`` + ``<dataset>.json``, π_s beside as ``<dataset>-order.{pt,json}``.
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -149,8 +149,7 @@ def transfer_weights(name: str, dataset: PreparedDataset, env_overrides: dict,
     Raises:
         CheckpointError: no shipped weights of ``name`` (the message lists those there are).
     """
-    from packbench.env.factory import env_config_for
-    from packbench.learned.checkpoint import CheckpointError, _same, read_checkpoint_meta
+    from packbench.learned.checkpoint import CheckpointError
 
     root = Path(weights_dir) if weights_dir is not None else WEIGHTS_DIR
     shipped = shipped_weights(root, ablations=False)
@@ -158,7 +157,28 @@ def transfer_weights(name: str, dataset: PreparedDataset, env_overrides: dict,
         raise CheckpointError(f"--weights {name}: no shipped weights of dataset {name!r} in {root} (have: "
                               f"{', '.join(shipped) or 'none'})")
     stem = shipped[name]
-    saved = read_checkpoint_meta(stem).get("config", {}).get("env", {})
+    return (stem, *transfer_env(stem, dataset, env_overrides))
+
+
+def transfer_env(checkpoint: str | Path, dataset: PreparedDataset, env_overrides: dict) -> tuple[dict, dict]:
+    """The environment a checkpoint needs on ``dataset``: :data:`TRANSFER_ADAPTABLE` taken from it.
+
+    Args:
+        checkpoint: a checkpoint stem (shipped weights or a run's ``checkpoints/best``).
+        dataset: the dataset the run is on.
+        env_overrides: the run's EnvConfig overrides; a key of :data:`TRANSFER_ADAPTABLE` set here
+            is never changed (the checkpoint load then refuses a value it was not trained with).
+
+    Returns:
+        ``(overrides, adapted)`` as :func:`transfer_weights` describes them.
+
+    Raises:
+        CheckpointError: the checkpoint's metadata is missing or unreadable.
+    """
+    from packbench.env.factory import env_config_for
+    from packbench.learned.checkpoint import _same, read_checkpoint_meta
+
+    saved = read_checkpoint_meta(checkpoint).get("config", {}).get("env", {})
     current = env_config_for(dataset, env_overrides)
     overrides, adapted = dict(env_overrides), {}
     for key in TRANSFER_ADAPTABLE:
@@ -168,7 +188,7 @@ def transfer_weights(name: str, dataset: PreparedDataset, env_overrides: dict,
         if not _same(have, saved[key]):
             overrides[key] = saved[key]
             adapted[key] = {"dataset": have, "weights": saved[key]}
-    return stem, overrides, adapted
+    return overrides, adapted
 
 
 def learned_order_for(placement: str | Path, env_config: EnvConfig, method: str, dataset: str | None = None,

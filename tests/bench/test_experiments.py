@@ -228,3 +228,26 @@ def test_write_buffered_extras__pairs_against_ours_at_each_k_and_ordering_per_k(
     assert ordering.loc["hm-candidates-v0 (joint)", "rank_norm_mean"] == 1.0  # always the smallest
     assert ordering.loc["ours-v0", "rank_norm_mean"] == pytest.approx(0.25) and (ordering["K"] == 3).all()
     assert paths["pick_rank"].name == "pick_rank.png" and paths["pick_rank"].stat().st_size > 1000
+
+
+def test_experiment_cells__transfer_adds_a_cell_for_a_checkpoint_of_ones_own(blockout_dataset, tmp_path):
+    import math
+    import shutil
+
+    from packbench.config import ShapeSplitConfig
+    from packbench.datasets.sequences import shape_split_record
+    from packbench.learned.policy import shipped_weights
+
+    stem = shipped_weights()["general"]  # General's weights, recorded as trained on some of its shapes
+    dst = tmp_path / "subset"
+    shutil.copy(stem.with_suffix(".pt"), dst.with_suffix(".pt"))
+    meta = json.loads(stem.with_suffix(".json").read_text())
+    meta["extra"].update(dataset="general", dataset_objects=[f"o{i}" for i in range(10)],
+                         shapes={**shape_split_record(blockout_dataset, ShapeSplitConfig("seen")), "n_shapes": 6})
+    dst.with_suffix(".json").write_text(json.dumps(meta))
+    cells = _cells("transfer", dataset=str(blockout_dataset.root), weights=("blockout",), checkpoint=str(dst))
+    assert [c.key for c in cells] == ["heuristics", "weights-blockout", "checkpoint"]
+    cell = cells[-1]
+    assert cell.methods == ("ours",) and cell.checkpoint == str(dst) and cell.weights is None
+    assert cell.setting == {"weights": "checkpoint: general, 6 of 10 shapes"}
+    assert math.isclose(cell.env["dtheta"], math.pi / 4)  # General's rotation step, not BlockOut's π/2
