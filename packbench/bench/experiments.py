@@ -257,7 +257,7 @@ def _checkpoint_transfer_cell(cfg: ExperimentConfig) -> Cell:
     label = f"checkpoint: {extra.get('dataset', Path(cfg.checkpoint).name)}"
     shapes, n_all = extra.get("shapes") or {}, len(extra.get("dataset_objects") or ())
     if shapes.get("subset", "all") != "all":
-        label += f", {shapes['n_shapes']} of {n_all} shapes"
+        label += f", {shapes['n_shapes']} of {n_all} shapes" if n_all else f", {shapes['n_shapes']} shapes"
     env, _ = transfer_env(cfg.checkpoint, load_dataset(cfg.dataset), {})
     return Cell("checkpoint", ("ours",), {"weights": label}, env=env, checkpoint=cfg.checkpoint)
 
