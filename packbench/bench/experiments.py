@@ -223,10 +223,10 @@ def experiment_cells(cfg: ExperimentConfig) -> list[Cell]:
         return [Cell("unseen", methods, {"shapes": "unseen"}, env={"shapes": split}, checkpoint=cfg.checkpoint),
                 Cell("all", methods, {"shapes": "all"}, checkpoint=cfg.checkpoint)]
     # transfer
-    weights = list(cfg.weights) if cfg.weights is not None else _shipped()
+    have = _shipped()
+    weights = list(cfg.weights) if cfg.weights is not None else have
     if not weights:
         raise ConfigError("transfer: no shipped weights to transfer (packbench/learned/weights/ holds none)")
-    have = _shipped()
     unknown = [w for w in weights if w not in have]
     if unknown:
         raise ConfigError(f"--weights {unknown[0]}: no shipped weights of dataset {unknown[0]!r} (have: "
@@ -360,7 +360,8 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path | None = None, progres
     atomic_write_json(path, {**record, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     incomplete = []
     for i, cell in enumerate(cells, 1):
-        log(f"[experiment {cfg.name}] cell {i}/{len(cells)}: {cell.key} ({', '.join(cell.methods)})")
+        env = f"; env {json.dumps(cell.env, sort_keys=True)}" if cell.env else ""  # e.g. Δθ a checkpoint needs
+        log(f"[experiment {cfg.name}] cell {i}/{len(cells)}: {cell.key} ({', '.join(cell.methods)}{env})")
         try:
             evaluate(_eval_config(cfg, cell), out / "cells" / cell.key, progress=progress, log=log)
         except IncompleteRunError as exc:
