@@ -327,7 +327,7 @@ def _refuse_unused_eval_options(ctx, buffer: int) -> None:
 # --------------------------------------------------------------------------- experiment
 #: experiment options besides -n, --seed, --workers, --sim-mode, --out: (parameter, flag)
 _EXPERIMENT_FLAGS = (("methods", "--method"), ("checkpoint", "--checkpoint"), ("weights", "--weights"),
-                     ("shape_fraction", "--shape-fraction"), ("shape_seed", "--shape-seed"))
+                     ("shape_fraction", "--shape-fraction"), ("shape_seed", "--shape-seed"), ("control", "--control"))
 
 
 @main.command()
@@ -350,6 +350,9 @@ _EXPERIMENT_FLAGS = (("methods", "--method"), ("checkpoint", "--checkpoint"), ("
 @click.option("--shape-fraction", type=click.FloatRange(0.0, 1.0, min_open=True, max_open=True), default=None,
               help="unseen: share of the shapes held out, as in training [default: 0.2].")
 @click.option("--shape-seed", type=_NONNEG_INT, default=None, help="unseen: seed of the shape split [default: 0].")
+@click.option("--control", callback=_checkpoint_arg, default=None, metavar="PATH",
+              help="unseen: a checkpoint trained on all shapes (e.g. packbench/learned/weights/<dataset>), one more "
+                   "cell on the unseen shapes; its Δ to the held-out policy is what holding the shapes out cost.")
 @click.option("--episode-timeout", type=_POS_SECONDS, default=600.0, show_default=True, help="Seconds per episode.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Experiment folder (default: <data root>/runs/experiments/NAME-<dataset>-<hash>). Re-running "
@@ -357,14 +360,14 @@ _EXPERIMENT_FLAGS = (("methods", "--method"), ("checkpoint", "--checkpoint"), ("
 @click.option("--no-progress", is_flag=True)
 @click.pass_context
 def experiment(ctx, name, dataset, n, seed, workers, methods, sim_mode, checkpoint, weights, shape_fraction,
-               shape_seed, episode_timeout, out, no_progress):
+               shape_seed, control, episode_timeout, out, no_progress):
     """Run one of the method's experiments: eval cells in one folder, one combined table.
 
     \b
     online    heuristics, surface-candidates and ours; paired Δ to the best heuristic
     buffered  K = 1, 3, 5, 10: ours, pis-blbf, lfss-ours; heuristics with --order lfss / joint
     noise     point noise σ = 0, 1, 3, 5, 10% of the AABB diagonal (env.noise_sigma)
-    unseen    --checkpoint (trained on the seen shapes) on the unseen shapes and on all
+    unseen    --checkpoint (trained on the seen shapes) on unseen shapes and on all (--control: all-shapes weights too)
     transfer  ours with each dataset's shipped weights (eval --weights W) and --checkpoint vs the heuristics
     ablation  the action-space variants of ours, each in its own env.action_space; Δ to ours
 
@@ -386,7 +389,7 @@ def experiment(ctx, name, dataset, n, seed, workers, methods, sim_mode, checkpoi
         cfg = ExperimentConfig(name=name, dataset=dataset, n=n, seed=seed, workers=workers,
                                methods=tuple(methods) or None, sim_mode=sim_mode, checkpoint=checkpoint,
                                weights=tuple(weights) or None, shape_fraction=shape_fraction, shape_seed=shape_seed,
-                               episode_timeout_s=episode_timeout)
+                               control=control, episode_timeout_s=episode_timeout)
         result = run_experiment(cfg, out, progress=not no_progress)
     except ExperimentIncomplete as exc:
         fail(str(exc), code=3)

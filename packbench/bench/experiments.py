@@ -27,7 +27,10 @@ Experiments (defaults; ``--method`` replaces the method list):
 * ``unseen``: a checkpoint trained on the seen shapes (``train --set env.shapes.subset=seen``)
   tested on the unseen shapes and on all shapes, beside two heuristics; the reference is the
   cell's best heuristic. The checkpoint must record that it was trained on the seen shapes of
-  the same split.
+  the same split. With ``--control`` (a checkpoint trained on all shapes of the dataset, e.g.
+  its shipped weights ``packbench/learned/weights/<dataset>``, or one trained with the same
+  recipe and budget) one more cell, ``unseen-control``, tests it on the same unseen shapes;
+  its reference is the held-out policy there, so its Δ is what holding the shapes out cost.
 * ``transfer``: ``ours`` with the shipped weights of each dataset (``eval --weights W``)
   against the dataset's heuristics (their best is the reference); with ``--checkpoint`` also
   with a checkpoint of your own (e.g. a policy trained on a subset of N shapes), the
@@ -75,6 +78,8 @@ NOISE_SIGMAS = (0.0, 0.01, 0.03, 0.05, 0.10)
 BUFFER_SIZES = (1, 3, 5, 10)
 #: methods of the unseen-shape experiment besides the checkpoint's
 UNSEEN_HEURISTICS = ("hm-candidates", "blbf-candidates")
+#: the ``shapes`` column of the unseen experiment's control cell
+CONTROL_SHAPES = "unseen (control: trained on all)"
 
 #: the options (beyond -n, --seed, --workers, --sim-mode, --out) each experiment uses; any
 #: other given is refused
@@ -82,7 +87,7 @@ OPTIONS_USED = {
     "online": ("methods", "checkpoint"),
     "buffered": ("methods", "checkpoint"),
     "noise": ("methods", "checkpoint"),
-    "unseen": ("methods", "checkpoint", "shape_fraction", "shape_seed"),
+    "unseen": ("methods", "checkpoint", "shape_fraction", "shape_seed", "control"),
     "transfer": ("methods", "weights", "checkpoint"),
     "ablation": ("methods",),
 }
@@ -105,6 +110,8 @@ class ExperimentConfig:
         weights: transfer: the datasets whose shipped weights ``ours`` uses (None = every one shipped).
         shape_fraction, shape_seed: unseen: the held-out split (None = 0.2 and 0, the defaults
             of ``env.shapes``); they must be the split the checkpoint was trained with.
+        control: unseen: a checkpoint trained on all shapes, tested on the unseen ones as the
+            held-out policy's control (None = no control cell).
         episode_timeout_s: wall-clock limit per episode.
     """
 
@@ -119,13 +126,14 @@ class ExperimentConfig:
     weights: tuple[str, ...] | None = None
     shape_fraction: float | None = None
     shape_seed: int | None = None
+    control: str | None = None
     episode_timeout_s: float = 600.0
 
     def __post_init__(self) -> None:
         if self.name not in EXPERIMENTS:
             raise ConfigError(f"experiment {self.name!r}: unknown; known: {', '.join(EXPERIMENTS)}")
         used = OPTIONS_USED[self.name]
-        for key in ("methods", "checkpoint", "weights", "shape_fraction", "shape_seed"):
+        for key in ("methods", "checkpoint", "weights", "shape_fraction", "shape_seed", "control"):
             if getattr(self, key) is not None and key not in used:
                 raise ConfigError(f"{key} {getattr(self, key)!r}: not used by the {self.name} experiment "
                                   f"(it uses {', '.join(used)})")
@@ -220,8 +228,16 @@ def experiment_cells(cfg: ExperimentConfig) -> list[Cell]:
         methods = tuple(given or ("ours", *UNSEEN_HEURISTICS))
         split = {"subset": "unseen", "fraction": 0.2 if cfg.shape_fraction is None else cfg.shape_fraction,
                  "seed": 0 if cfg.shape_seed is None else cfg.shape_seed}
-        return [Cell("unseen", methods, {"shapes": "unseen"}, env={"shapes": split}, checkpoint=cfg.checkpoint),
-                Cell("all", methods, {"shapes": "all"}, checkpoint=cfg.checkpoint)]
+        cells = [Cell("unseen", methods, {"shapes": "unseen"}, env={"shapes": split}, checkpoint=cfg.checkpoint),
+                 Cell("all", methods, {"shapes": "all"}, checkpoint=cfg.checkpoint)]
+        if cfg.control is not None:
+            learned = tuple(m for m in methods if _is_learned(m))
+            if not learned:
+                raise ConfigError(f"--control {cfg.control}: no learned method in the experiment's list to run it "
+                                  f"with ({', '.join(methods)})")
+            cells.append(Cell("unseen-control", learned, {"shapes": CONTROL_SHAPES}, env={"shapes": split},
+                              checkpoint=cfg.control))
+        return cells
     # transfer
     have = _shipped()
     weights = list(cfg.weights) if cfg.weights is not None else have
@@ -263,9 +279,14 @@ def _checkpoint_transfer_cell(cfg: ExperimentConfig) -> Cell:
 
 
 def _identity(cfg: ExperimentConfig) -> dict:
-    """What the experiment's episodes depend on (its folder's identity): every field but ``workers``."""
+    """What the experiment's episodes depend on (its folder's identity): every field but ``workers``.
+
+    ``control`` counts only when given, so folders written before it existed keep their identity.
+    """
     d = to_dict(cfg)
     d.pop("workers")
+    if d.get("control") is None:
+        d.pop("control", None)
     return d
 
 
@@ -309,14 +330,31 @@ def _check_unseen_checkpoint(cfg: ExperimentConfig, ds) -> None:
                           f"{want['held_out']}); {how}, or give the split it used (--shape-fraction, --shape-seed)")
 
 
+def _check_unseen_control(cfg: ExperimentConfig, ds) -> None:
+    """Refuse a control checkpoint that records training on a subset of the shapes or on another dataset."""
+    from packbench.learned.checkpoint import read_checkpoint_meta
+
+    extra = read_checkpoint_meta(cfg.control).get("extra", {})
+    shapes = extra.get("shapes") if isinstance(extra.get("shapes"), dict) else {}
+    if shapes.get("subset", "all") != "all":
+        raise ConfigError(f"--control {cfg.control}: trained on the {shapes['subset']} shapes (held out: "
+                          f"{shapes.get('held_out', [])}); the control is a policy trained on all shapes")
+    trained_on = extra.get("dataset")
+    if trained_on is not None and trained_on != ds.name:
+        raise ConfigError(f"--control {cfg.control}: trained on dataset {trained_on!r}, not {ds.name!r}; the control "
+                          f"is a policy trained on all shapes of {ds.name!r} (its shipped weights, or `packbench "
+                          f"train --dataset {ds.name}` with the held-out policy's recipe)")
+
+
 def _portable(d: dict) -> dict:
     """``d`` with its dataset and checkpoint paths as run.json records them (no machine folders)."""
     from packbench.bench.runner import _recorded_path
     from packbench.datasets.store import resolve_dataset_path
 
     d = dict(d)
-    if d.get("checkpoint") is not None:
-        d["checkpoint"] = _recorded_path(d["checkpoint"])
+    for key in ("checkpoint", "control"):
+        if d.get(key) is not None:
+            d[key] = _recorded_path(d[key])
     v = d.get("dataset")
     if v is not None and resolve_dataset_path(v) == Path(v).expanduser():  # a folder, not a name
         d["dataset"] = _recorded_path(v)
@@ -345,6 +383,8 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path | None = None, progres
     cells = experiment_cells(cfg)
     if cfg.name == "unseen":
         _check_unseen_checkpoint(cfg, ds)
+        if cfg.control is not None:
+            _check_unseen_control(cfg, ds)
     for cell in cells:  # preflight: every method of every cell can be built
         build_methods(_eval_config(cfg, cell), ds, log=lambda m: None)
     out = Path(out).expanduser().resolve() if out is not None else default_out(cfg)
@@ -400,6 +440,8 @@ def _reference(name: str, cells: list[Cell], summaries: dict) -> dict:
         for m in summaries.get(cell.key, {}):
             if name in ("noise", "buffered"):
                 ref[(cell.key, m)] = (first, m)
+            elif cell.key == "unseen-control":  # the all-shapes policy against the held-out one, same shapes
+                ref[(cell.key, m)] = ("unseen", m) if m in summaries.get("unseen", {}) else None
             elif name == "ablation":  # ours in the candidate set, paired across the spaces' cells
                 base = next((x for x in summaries.get("candidates", {}) if registry.spec(x).name == "ours"), None)
                 ref[(cell.key, m)] = ("candidates", base) if base else None

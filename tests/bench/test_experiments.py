@@ -53,6 +53,41 @@ def test_experiment_cells__unseen_tests_the_checkpoint_on_unseen_and_all(tmp_pat
     assert cells[0].env == {"shapes": {"subset": "unseen", "fraction": 0.3, "seed": 2}} and cells[1].env == {}
 
 
+def test_experiment_cells__unseen_control_tests_the_all_shapes_weights_on_the_unseen_shapes():
+    cells = _cells("unseen", checkpoint="ck", control="all", methods=("ours", "hm-candidates"), shape_seed=2)
+    assert [c.key for c in cells] == ["unseen", "all", "unseen-control"]
+    control = cells[-1]
+    assert control.methods == ("ours",) and control.checkpoint == "all"  # heuristics: nothing to control
+    assert control.env == cells[0].env == {"shapes": {"subset": "unseen", "fraction": 0.2, "seed": 2}}
+    with pytest.raises(ConfigError, match="no learned method"):
+        _cells("unseen", checkpoint="ck", control="all", methods=("hm-candidates",))
+    with pytest.raises(ConfigError, match="control 'all': not used by the noise experiment"):
+        ExperimentConfig("noise", control="all")
+
+
+def test_experiment_identity__an_absent_control_leaves_earlier_folders_their_identity():
+    from packbench.bench.experiments import _identity
+
+    assert "control" not in _identity(ExperimentConfig("unseen", checkpoint="ck"))
+    assert _identity(ExperimentConfig("unseen", checkpoint="ck", control="c"))["control"] == "c"
+
+
+def test_run_experiment__unseen_refuses_a_control_trained_on_a_subset_or_another_dataset(blockout_dataset,
+                                                                                        tmp_path):
+    seen = _seen_checkpoint(blockout_dataset, tmp_path)
+    cfg = ExperimentConfig("unseen", dataset=str(blockout_dataset.root), n=2, workers=0, checkpoint=seen,
+                           control=seen)
+    with pytest.raises(ConfigError, match="trained on the seen shapes .*the control is a policy trained on all"):
+        run_experiment(cfg, tmp_path / "u", progress=False)
+    from packbench.learned.policy import shipped_weights
+
+    cfg = ExperimentConfig("unseen", dataset=str(blockout_dataset.root), n=2, workers=0, checkpoint=seen,
+                           control=str(shipped_weights()["general"]))
+    with pytest.raises(ConfigError, match="trained on dataset 'general', not 'blockout'"):
+        run_experiment(cfg, tmp_path / "u", progress=False)
+    assert not (tmp_path / "u").exists()
+
+
 def test_experiment_cells__transfer_one_cell_per_shipped_weights():
     cells = _cells("transfer")
     assert cells[0].key == "heuristics" and "ours" not in cells[0].methods
@@ -162,14 +197,20 @@ def _seen_checkpoint(ds, tmp_path, seed=0):
 
 @pytest.mark.slow
 def test_run_experiment__unseen_tests_on_unseen_and_all_against_the_best_heuristic(blockout_dataset, tmp_path):
+    from packbench.bench.experiments import CONTROL_SHAPES
+    from packbench.learned.policy import shipped_weights
+
     cfg = ExperimentConfig("unseen", dataset=str(blockout_dataset.root), n=2, workers=0, sim_mode="kinematic",
-                           methods=("ours", "hm-candidates"), checkpoint=_seen_checkpoint(blockout_dataset, tmp_path))
+                           methods=("ours", "hm-candidates"), checkpoint=_seen_checkpoint(blockout_dataset, tmp_path),
+                           control=str(shipped_weights()["blockout"]))
     result = run_experiment(cfg, tmp_path / "u", progress=False, log=lambda m: None)
     table = pd.read_csv(result["paths"]["csv"])
-    assert table["shapes"].tolist() == ["unseen"] * 2 + ["all"] * 2
+    assert table["shapes"].tolist() == ["unseen"] * 2 + ["all"] * 2 + [CONTROL_SHAPES]
     ours = table[table["method"] == "ours-v0"]
-    assert ours["reference"].tolist() == ["hm-candidates-v0@unseen", "hm-candidates-v0@all"]
+    assert ours["reference"].tolist() == ["hm-candidates-v0@unseen", "hm-candidates-v0@all", "ours-v0@unseen"]
     assert ours["diff_mean"].notna().all()
+    control = ours.iloc[-1]  # the same weights in both cells here: a paired difference of zero
+    assert control["diff_mean"] == 0 and control["utility_mean"] == ours.iloc[0]["utility_mean"]
     setup = json.loads((tmp_path / "u" / "cells" / "unseen" / "setup.json").read_text())["setup"]
     assert setup["shapes"]["subset"] == "unseen"
     other = ExperimentConfig("unseen", dataset=str(blockout_dataset.root), n=2, workers=0,
