@@ -245,6 +245,17 @@ def test_evaluate__run_folder_records_paths_relative_to_the_data_root(home_ds_pa
     assert load_run_dataset(out).root == moved / "datasets" / "blockout-v2"
 
 
+def test_recorded_config__names_shipped_weights_by_their_package_path(tmp_path):
+    from packbench.bench.runner import EvalConfig, _recorded_config
+    from packbench.learned.policy import shipped_weights
+
+    stem = shipped_weights()["blockout"]
+    rec = _recorded_config(EvalConfig(dataset="blockout", methods=("ours",), checkpoint=str(stem)))
+    assert rec["checkpoint"] == "packbench/learned/weights/blockout"
+    rec = _recorded_config(EvalConfig(dataset="blockout", methods=("ours",), checkpoint=str(tmp_path / "x" / "best")))
+    assert rec["checkpoint"] == "best"  # outside the data root and the package: its file name only
+
+
 def test_load_run_dataset__finds_an_outside_dataset_by_name_and_checks_its_content(ds_path, tmp_path,
                                                                                     _packbench_home):
     import shutil
