@@ -662,8 +662,11 @@ _PATH_FIELDS = ("dataset", "sequences", "checkpoint")
 
 
 def _recorded_path(value: str) -> str:
-    """A path as run.json records it: relative to the data root, else ``packbench/...`` inside the
-    installed package (e.g. shipped weights), else its file name only."""
+    """A path as run.json records it, without this machine's folders.
+
+    Relative to the data root, else ``packbench/...`` inside the installed package (e.g. shipped
+    weights), else its file name only.
+    """
     from packbench.paths import portable_path, relative_to_data_root
 
     return relative_to_data_root(value) or portable_path(value)
