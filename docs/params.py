@@ -197,6 +197,7 @@ UNITS: dict[str, str] = {
     "TrainConfig.margin": "return units",
     "TrainConfig.demo_weight": "factor",
     "TrainConfig.margin_every": "updates",
+    "TrainConfig.demo_anneal": "updates",
     "TrainConfig.publish_every": "updates",
     "TrainConfig.eval_every": "updates",
     "TrainConfig.eval_episodes": "sequences",
@@ -297,6 +298,8 @@ MEANINGS: dict[str, str] = {
     "TrainConfig.margin": "Margin m of the large-margin loss, in return units.",
     "TrainConfig.demo_weight": "Weight of the large-margin loss (0 turns it off).",
     "TrainConfig.margin_every": "Add the large-margin term to the loss of every this many updates.",
+    "TrainConfig.demo_anneal": ("Updates after pretraining over which the large-margin weight falls linearly to 0 "
+                                "(0 keeps `demo_weight` throughout)."),
     "TrainConfig.eval_every": "Validate every this many updates (and once when pretraining ends).",
     "TrainConfig.eval_episodes": "Validation sequences per evaluation (0 turns validation off).",
     "TrainConfig.eval_sim_mode": "Physics of the validation episodes.",

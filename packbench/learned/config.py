@@ -62,6 +62,8 @@ class TrainConfig:
         demo_capacity / demo_batch / margin / demo_weight / margin_every: the permanent
             demonstration buffer and its large-margin loss (margin in return units), a term
             of every ``margin_every``-th update's loss.
+        demo_anneal: updates after pretraining over which the large-margin term's weight falls
+            linearly from ``demo_weight`` to 0 (0: it keeps ``demo_weight`` throughout).
         publish_every: push weights to the actor every this many updates.
         eval_every / eval_episodes / eval_sim_mode: validation (held-out split) cadence in
             updates, size and physics. keep_evals: also keep every evaluated policy as
@@ -105,6 +107,7 @@ class TrainConfig:
     margin: float = 0.2
     demo_weight: float = 1.0
     margin_every: int = 1
+    demo_anneal: int = 0
     publish_every: int = 25
     eval_every: int = 1000
     eval_episodes: int = 32
@@ -126,6 +129,8 @@ class TrainConfig:
             raise ConfigError(f"TrainConfig: steps must be >= 1 and hours > 0, got {self.steps}, {self.hours}")
         if self.workers < 0 or self.sync_envs < 1 or self.replay_ratio <= 0:
             raise ConfigError("TrainConfig: need workers >= 0, sync_envs >= 1 and replay_ratio > 0")
+        if self.demo_anneal < 0:
+            raise ConfigError(f"TrainConfig.demo_anneal: updates must be >= 0, got {self.demo_anneal}")
         for key in ("sim_mode", "eval_sim_mode"):
             if getattr(self, key) not in ("full", "partial", "kinematic"):
                 raise ConfigError(

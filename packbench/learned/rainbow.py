@@ -191,7 +191,7 @@ class Update:
             cross-entropy, as in Rainbow) for ``update_priorities``.
         metrics: per network name: ``loss`` (IS-weighted TD loss), ``loss_unweighted``,
             ``q_taken`` (mean Q of the taken actions) and, with a demonstration batch,
-            ``margin_loss`` (weighted by λ).
+            ``margin_loss`` (weighted by λ and the step's ``demo_scale``).
     """
 
     loss: float
@@ -300,13 +300,16 @@ class Learner:
         return torch.where(torch.isfinite(q).any(dim=1), idx, -1).cpu().numpy()
 
     # ------------------------------------------------------------------ learning
-    def update(self, batches: Mapping[str, Batch], demos: Mapping[str, Batch] | None = None) -> Update:
+    def update(self, batches: Mapping[str, Batch], demos: Mapping[str, Batch] | None = None,
+               demo_scale: float = 1.0) -> Update:
         """One update: every network's TD loss (+ demonstration loss), one Adam step.
 
         Args:
             batches: per network name, a replay batch sampled with :meth:`beta`.
             demos: per network name, a demonstration batch for its :class:`DemoLoss` (only
                 networks with one; leave a network out to skip its margin term this step).
+            demo_scale: factor on every demonstration loss's weight λ this step (the
+                schedule's ``demo_anneal`` ramp).
 
         Raises:
             ValueError: no replay batch at all.
@@ -342,7 +345,7 @@ class Learner:
             out.priorities[name] = per_sample.cpu().numpy().astype(np.float64)
             if name in demos:
                 # 7. DQfD: the expert's Q leads every other valid action by the margin.
-                margin = self._demo_loss(net, demos[name])
+                margin = demo_scale * self._demo_loss(net, demos[name])
                 out.metrics[name]["margin_loss"] = float(margin.detach())
                 loss = loss + margin
             total = loss if total is None else total + loss

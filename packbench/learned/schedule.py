@@ -129,10 +129,22 @@ class Schedule:
             return False
         return updates % max(1, cfg.eval_every) == 0 or (cfg.teacher is not None and updates == self.pretrain)
 
+    def margin_scale(self, updates: int) -> float:
+        """Factor on ``demo_weight`` for update number ``updates + 1``: 1, or the ``demo_anneal`` ramp to 0.
+
+        The ramp starts when pretraining ends: update ``pretrain + k`` (k >= 0) gets
+        ``max(0, 1 - k / demo_anneal)``.
+        """
+        cfg = self.cfg
+        if cfg.demo_anneal <= 0:
+            return 1.0
+        return max(0.0, 1.0 - max(0, updates - self.pretrain) / cfg.demo_anneal)
+
     def margin_due(self, updates: int) -> bool:
         """Whether update number ``updates + 1`` includes the demonstration (margin) loss."""
         cfg = self.cfg
-        return cfg.teacher is not None and cfg.demo_weight > 0 and (updates + 1) % max(1, cfg.margin_every) == 0
+        return (cfg.teacher is not None and cfg.demo_weight > 0 and self.margin_scale(updates) > 0
+                and (updates + 1) % max(1, cfg.margin_every) == 0)
 
     def budget_left(self, env_steps: int, wall_s: float) -> bool:
         """Whether the ``steps`` / ``hours`` budgets (totals over resumes) still allow a step."""

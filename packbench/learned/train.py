@@ -23,7 +23,8 @@ Order of a run (units: environment steps, learner updates, wall-clock seconds):
    transitions per environment step, receive weights every ``publish_every`` updates, and a
    share ``teacher_mix`` of the episodes is still the teacher's. Throughout (pretraining
    included) every ``margin_every``-th update's loss adds ``demo_weight`` x the large-margin
-   loss (``margin`` in return units) over ``demo_batch`` demonstrations;
+   loss (``margin`` in return units) over ``demo_batch`` demonstrations, a weight that
+   ``demo_anneal`` lets fall to 0 over that many updates after pretraining;
 4. every ``eval_every`` updates the greedy policy plays ``eval_episodes`` validation sequences
    (``eval_sim_mode`` physics); the best is kept as ``checkpoints/best``, and with
    ``keep_evals`` every one, for a second selection round on fresh sequences;
@@ -218,7 +219,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
                              and schedule.margin_due(learner.updates)}
 
                     # ---- update: the whole loss (TD + margin), one optimiser step, new priorities
-                    result = learner.update(batches, demos)
+                    result = learner.update(batches, demos, demo_scale=schedule.margin_scale(learner.updates))
                     for name, batch in batches.items():
                         memories[name].replay.update_priorities(batch.indices, result.priorities[name])
                     counters.margin_updates += int(bool(demos))

@@ -194,6 +194,9 @@ def test_learner__update_takes_one_step_on_td_plus_margin_loss():
     assert m["margin_loss"] == pytest.approx(float(margin), rel=1e-5)
     plain = Learner(dataclasses.replace(NET, noisy_std=0.0), RainbowConfig(lr=1e-3))
     assert "margin_loss" not in plain.update({PLACEMENT: batch}).metrics[PLACEMENT]
+    c = _demo_learner(weight=0.7)  # the schedule's demo_anneal ramp scales λ for one step
+    scaled = c.update({PLACEMENT: batch}, {PLACEMENT: demo}, demo_scale=0.25).metrics[PLACEMENT]
+    assert scaled["margin_loss"] == pytest.approx(0.25 * float(margin), rel=1e-5)
 
 
 def test_learner__margin_term_pulls_the_expert_ahead():

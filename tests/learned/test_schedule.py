@@ -2,6 +2,7 @@
 
 import pytest
 
+from packbench.config import ConfigError
 from packbench.learned.config import TrainConfig
 from packbench.learned.schedule import Schedule
 
@@ -38,6 +39,16 @@ def test_schedule__phases_teacher_share_and_margin():
     assert s.teacher_prob(299) == 1.0 and s.teacher_prob(300) == 0.25
     assert [s.margin_due(u) for u in range(6)] == [False, False, True, False, False, True]  # update u + 1
     assert not sched(teacher=None).margin_due(2) and not sched(demo_weight=0.0).margin_due(0)
+
+
+def test_schedule__demo_anneal_ramps_the_margin_weight_to_zero_after_pretraining():
+    assert [sched().margin_scale(u) for u in (0, 50, 10_000)] == [1.0, 1.0, 1.0]  # 0: constant
+    s = sched(demo_anneal=20)  # pretraining ends at update 50
+    ramp = [s.margin_scale(u) for u in (0, 49, 50, 55, 60, 69, 70, 500)]
+    assert ramp == pytest.approx([1, 1, 1, 0.75, 0.5, 0.05, 0, 0])
+    assert s.margin_due(69) and not s.margin_due(70) and not s.margin_due(500)
+    with pytest.raises(ConfigError, match="demo_anneal"):
+        TrainConfig(demo_anneal=-1)
 
 
 def test_schedule__validation_cadence_and_budgets():
