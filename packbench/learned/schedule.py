@@ -107,6 +107,8 @@ class Schedule:
         if cfg.teacher:
             start = (f"{cfg.teacher} demonstrates the first {cfg.demo_steps} env steps, then {self.pretrain} "
                      "pretraining updates")
+            if cfg.demo_anneal > 0 and cfg.demo_weight > 0:
+                start += f", then the margin weight falls to 0 over {cfg.demo_anneal} updates"
         else:
             start = f"{cfg.warmup_steps} warm-up env steps"
         plan = (f"budget {budget}; {start}; learning from env step {self.learning_start} at {cfg.replay_ratio:g} "
