@@ -47,7 +47,7 @@ def test_schedule__demo_anneal_ramps_the_margin_weight_to_zero_after_pretraining
     ramp = [s.margin_scale(u) for u in (0, 49, 50, 55, 60, 69, 70, 500)]
     assert ramp == pytest.approx([1, 1, 1, 0.75, 0.5, 0.05, 0, 0])
     assert s.margin_due(69) and not s.margin_due(70) and not s.margin_due(500)
-    assert "margin weight falls to 0 over 20 updates" in s.plan() and "falls" not in sched().plan()
+    assert "margin weight falls to 0 over 20 updates" in s.describe() and "falls" not in sched().describe()
     with pytest.raises(ConfigError, match="demo_anneal"):
         TrainConfig(demo_anneal=-1)
 
