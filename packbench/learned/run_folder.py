@@ -343,11 +343,12 @@ class Progress:
         return {"wall_s": round(counters.wall_s, 1), "env_steps": counters.env_steps, "updates": int(updates),
                 "episodes": counters.episodes, "env_steps_per_s": steps_s, "updates_per_s": updates_s,
                 "loss": self.last.get("loss"), "q_taken": self.last.get("q_taken"),
-                "margin_loss": self.last.get("margin_loss"),
-                **{k: self.last.get(k) for k in ("order_loss", "order_q_taken", "order_margin_loss")},
+                **{k: self.last.get(k) for k in ("margin_loss", "order_loss", "order_q_taken", "order_margin_loss")},
                 "recent_utility": None if ru is None else round(ru, 4), "val_teacher": counters.val_teacher,
                 "replay_size": int(replay_size), "teacher_prob": self.schedule.teacher_prob(counters.env_steps),
-                "suspended": self.last.get("suspended", 0), "killed": self.last.get("killed", 0)}
+                "suspended": self.last.get("suspended", 0), "killed": self.last.get("killed", 0),
+                # after a demo_anneal ramp no update has the term: its last value would be stale
+                **({} if self.schedule.margin_scale(updates) > 0 else {"margin_loss": None, "order_margin_loss": None})}
 
     def reset_mark(self, counters: TrainCounters, updates: int) -> None:
         """Measure the next rates from now."""

@@ -45,6 +45,15 @@ def test_progress__order_metrics_fill_their_own_columns():
     assert progress.row(TrainCounters(), 2, replay_size=0)["order_loss"] == 0.25
 
 
+def test_progress__margin_columns_end_with_the_demo_anneal_ramp():
+    progress = Progress(TrainCounters(), 0, Schedule(TrainConfig(pretrain_updates=10, demo_anneal=5)))
+    progress.note_update({"loss": 1.5, "q_taken": 2.0, "margin_loss": 0.01}, {"loss": 0.2, "margin_loss": 0.02})
+    early = progress.row(TrainCounters(), 14, 0)  # update 15 still has the term (weight 1/5)
+    assert (early["margin_loss"], early["order_margin_loss"]) == (0.01, 0.02)
+    late = progress.row(TrainCounters(), 15, 0)
+    assert late["margin_loss"] is None and late["order_margin_loss"] is None and late["loss"] == 1.5
+
+
 def test_metrics_log__a_resumed_file_keeps_its_own_header(tmp_path):
     (tmp_path / "metrics.csv").write_text("wall_s,env_steps,loss\n1.0,3,0.5\n")
     log = MetricsLog(tmp_path, lambda line: None)
