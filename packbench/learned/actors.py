@@ -437,10 +437,11 @@ def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teac
         shared_order: the ordering network's published weights (buffered training), else None.
     """
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    parent = os.getppid()
     actor = Actor(spec)
     seen = seen_order = -1
     try:
-        while not stop.is_set():
+        while not stop.is_set() and os.getppid() == parent:  # the learner gone (killed): stop too
             seen = shared.pull(actor.net, seen)
             if shared_order is not None:
                 seen_order = shared_order.pull(actor.order_net, seen_order)
@@ -452,7 +453,7 @@ def actor_main(spec: ActorSpec, shared: SharedWeights, out_q, stop, budget, teac
             if not (transitions or episodes):
                 continue
             msg = actor_message(actor, transitions, episodes, seen, seen_order)
-            while not stop.is_set():
+            while not stop.is_set() and os.getppid() == parent:
                 try:
                     out_q.put(msg, timeout=0.2)
                     break

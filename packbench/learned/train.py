@@ -189,6 +189,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
         interrupted = False
 
         # ============================================================ the loop
+        restore_term = _sigterm_interrupts()  # kill / a scheduler's time limit stops like Ctrl-C: checkpoint
         try:
             while schedule.budget_left(counters.env_steps, progress.tick(counters)):
                 # ---- collect: actors step their environments, throttled to the replay ratio
@@ -251,6 +252,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
         except KeyboardInterrupt:
             interrupted = True
             log("[train] interrupted: writing a checkpoint")
+        finally:
+            restore_term()
 
         # ============================================================ finish
         if (not interrupted and cfg.eval_episodes > 0 and learner.updates > 0
@@ -277,6 +280,26 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
             source.close()
         validator.close()
         metrics.close()
+
+
+def _sigterm_interrupts() -> Callable[[], None]:
+    """Make SIGTERM raise KeyboardInterrupt (as Ctrl-C) in this thread; returns the undo.
+
+    A background run ignores SIGINT (a shell starts ``&`` jobs so), and ``kill`` or a job
+    scheduler sends SIGTERM: either way the run then stops through the same path as Ctrl-C,
+    writing its checkpoint. Outside the main thread (no signal handlers there) it does nothing.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    return lambda: signal.signal(signal.SIGTERM, previous)
 
 
 def _network_config(cfg: TrainConfig, env_cfg, resumed: dict | None, init: dict | None):

@@ -268,6 +268,34 @@ def test_train__resumes_after_a_kill_and_continues_the_counters(boxes, tmp_path)
     assert after["wall_s"] > before["wall_s"]
 
 
+def test_train__sigterm_stops_the_run_like_ctrl_c_with_a_checkpoint_and_its_actor(boxes, tmp_path):
+    """kill (SIGTERM; a background run ignores SIGINT) takes the Ctrl-C path: a final checkpoint, exit 0."""
+    from packbench.config import to_dict
+    from packbench.learned.checkpoint import read_checkpoint_meta
+
+    run = tmp_path / "run"
+    cfg = quick(boxes, steps=100_000, workers=1, checkpoint_every_s=3600.0, log_every_s=0.5)
+    script = tmp_path / "child.py"
+    script.write_text(_CHILD)
+    proc = subprocess.Popen([sys.executable, str(script), json.dumps(to_dict(cfg)), str(run)], env=dict(os.environ))
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            rows = (run / "metrics.csv").read_text().splitlines() if (run / "metrics.csv").exists() else []
+            if len(rows) > 1 and int(rows[-1].split(",")[2] or 0) > 0:  # the learner has updated
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "training child exited early"
+        proc.terminate()
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    counters = read_checkpoint_meta(run / "checkpoints" / "last.json")["extra"]["counters"]
+    assert counters["env_steps"] > 0
+
+
 # --------------------------------------------------------------------------- learning
 @pytest.mark.slow
 def test_train__short_run_beats_random_candidate_by_a_margin(boxes, tmp_path):
