@@ -24,6 +24,9 @@ _POS_SECONDS = click.FloatRange(min=0.0, min_open=True)
 @click.version_option(package_name="packbench")
 def main() -> None:
     """packbench: packing datasets and benchmarks for online 3D packing (Zhao et al., TOG 2023)."""
+    from packbench._signals import sigterm_interrupts
+
+    sigterm_interrupts()  # kill / a scheduler's time limit stops a command as Ctrl-C does
 
 
 # --------------------------------------------------------------------------- prepare

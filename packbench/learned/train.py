@@ -59,6 +59,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from packbench._signals import sigterm_interrupts
 from packbench.config import ConfigError
 from packbench.learned.config import ORDER, PLACEMENT, RESUMABLE, TrainConfig, TrainCounters
 
@@ -189,7 +190,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
         interrupted = False
 
         # ============================================================ the loop
-        restore_term = _sigterm_interrupts()  # kill / a scheduler's time limit stops like Ctrl-C: checkpoint
+        restore_term = sigterm_interrupts()  # kill / a scheduler's time limit stops like Ctrl-C: checkpoint
         try:
             while schedule.budget_left(counters.env_steps, progress.tick(counters)):
                 # ---- collect: actors step their environments, throttled to the replay ratio
@@ -280,26 +281,6 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
             source.close()
         validator.close()
         metrics.close()
-
-
-def _sigterm_interrupts() -> Callable[[], None]:
-    """Make SIGTERM raise KeyboardInterrupt (as Ctrl-C) in this thread; returns the undo.
-
-    A background run ignores SIGINT (a shell starts ``&`` jobs so), and ``kill`` or a job
-    scheduler sends SIGTERM: either way the run then stops through the same path as Ctrl-C,
-    writing its checkpoint. Outside the main thread (no signal handlers there) it does nothing.
-    """
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    return lambda: signal.signal(signal.SIGTERM, previous)
 
 
 def _network_config(cfg: TrainConfig, env_cfg, resumed: dict | None, init: dict | None):
