@@ -268,7 +268,7 @@ def test_train__resumes_after_a_kill_and_continues_the_counters(boxes, tmp_path)
     assert after["wall_s"] > before["wall_s"]
 
 
-def test_train__sigterm_stops_the_run_like_ctrl_c_with_a_checkpoint_and_its_actor(boxes, tmp_path):
+def test_train__sigterm_stops_a_run_with_an_actor_process_like_ctrl_c_with_a_checkpoint(boxes, tmp_path):
     """kill (SIGTERM; a background run ignores SIGINT) takes the Ctrl-C path: a final checkpoint, exit 0."""
     from packbench.config import to_dict
     from packbench.learned.checkpoint import read_checkpoint_meta
