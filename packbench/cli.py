@@ -12,7 +12,17 @@ from pathlib import Path
 
 import click
 
-from packbench.cli_util import SafeGroup, env_sets, explicit, fail, merge_flags, one_door, parse_sets, parse_size
+from packbench.cli_util import (
+    SafeGroup,
+    env_sets,
+    explicit,
+    fail,
+    merge_flags,
+    one_door,
+    parse_sets,
+    parse_size,
+    refuse_inert_split,
+)
 from packbench.cli_util import checkpoint_arg as _checkpoint_arg
 
 _POS_INT = click.IntRange(min=1)
@@ -61,9 +71,15 @@ def prepare(ctx, name, sources, out, workers, limit, strict, sets, timeout, no_c
 
     if workers == 0 and explicit(ctx, "timeout"):
         fail(f"--timeout {timeout:g}: needs --workers >= 1 (an in-process object cannot be stopped)")
+    overrides = parse_sets(sets)
+    coacd_limit = (overrides.get("decompose") or {}).get("timeout_s") if isinstance(overrides.get("decompose"),
+                                                                                      dict) else None
+    if workers >= 1 and coacd_limit is not None:
+        fail(f"--set decompose.timeout_s={coacd_limit}: CoACD's own time limit, used with --workers 0 (where it "
+             f"runs in a child process); with worker processes --timeout limits each object")
     try:
         recipe = get_recipe(name)
-        cfg = recipe.prepare_config(parse_sets(sets))
+        cfg = recipe.prepare_config(overrides)
         shapes, source_desc = recipe.shapes(list(sources), limit, cfg.seed, cfg)
     except (RegistryError, ConfigError, ValueError) as exc:
         fail(str(exc))
@@ -284,7 +300,9 @@ def eval_cmd(ctx, dataset, methods, order, buffer, n, sequences, seed, workers, 
     env = env_sets(sets)
     one_door(env, "sim.mode", sim_mode, "--sim-mode", prefix="env.")
     one_door(env, "shapes.subset", shapes, "--shapes", prefix="env.")
-    buffer = one_door(env, "buffer_size", buffer, "--buffer", pop=True, prefix="env.") or 1
+    buffer = one_door(env, "buffer_size", buffer, "--buffer", pop=True, prefix="env.")
+    buffer = 1 if buffer is None else buffer  # 0 or a negative K is refused by EvalConfig, not replaced
+    refuse_inert_split(env)
     _refuse_unused_eval_options(ctx, buffer)
     try:
         cfg = EvalConfig(dataset=dataset, methods=tuple(methods), order=order, buffer=buffer, n=n, seed=seed,
@@ -448,14 +466,27 @@ def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, i
             out = out if out is not None else default_run_dir(given.get("dataset", dataset))
             cfg = load_run_config(out, **given)
         else:
-            cfg = TrainConfig.from_dict(merge_flags(ctx, parse_sets(sets), flags))
+            overrides = parse_sets(sets)
+            if isinstance(overrides.get("env"), dict):
+                refuse_inert_split(overrides["env"])
+            cfg = TrainConfig.from_dict(merge_flags(ctx, overrides, flags))
+            _refuse_inert_train_settings(overrides, cfg)
         summary = run_training(cfg, out)
     except (ConfigError, ValueError, ImportError, FileNotFoundError) as exc:
         fail(str(exc))
     click.echo(json.dumps(summary, indent=2, default=str))
     if export_to is not None:
-        pt, js = export_policy(summary.get("out_dir", out), export_to)
+        pt, js = export_policy(summary.get("out_dir", out), export_to, log=click.echo)
         click.echo(f"exported {pt} and {js}")
+
+
+def _refuse_inert_train_settings(overrides: dict, cfg) -> None:
+    """Refuse a ``--set`` of train that the run's other settings leave without effect."""
+    given = {k: v for k, v in overrides.items() if not isinstance(v, dict)}
+    given.update({f"{k}.{sub}": x for k, v in overrides.items() if isinstance(v, dict) for sub, x in v.items()})
+    for key, why in cfg.inert_settings().items():
+        if key in given:
+            fail(f"--set {key}={given[key]}: not used by this run: {why}")
 
 
 # --------------------------------------------------------------------------- tune
@@ -484,6 +515,7 @@ def tune(ctx, dataset, population, iterations, episodes, sim_mode, workers, seed
     from packbench.datasets.store import DatasetError
 
     env = env_sets(sets)
+    refuse_inert_split(env)
     # --sim-mode and --set env.sim.mode are one parameter: TuneConfig.sim_mode overrides env.sim.mode,
     # so a --set value is passed on as sim_mode instead of being overridden by the flag's default.
     sim_mode = one_door(env, "sim.mode", sim_mode if explicit(ctx, "sim_mode") else None, "--sim-mode", pop=True,
@@ -519,9 +551,11 @@ def report(run_dir, against):
     from packbench.bench.metrics import MetricsError, complete_sequences
     from packbench.bench.report import format_table, write_paired, write_report
 
-    path = run_dir / "episodes.csv"
-    partial = not path.exists() and (run_dir / "episodes.jsonl").exists()
-    if partial:  # a run still going or interrupted: the sequences every method has finished so far
+    path, records = run_dir / "episodes.csv", run_dir / "episodes.jsonl"
+    # a run still going or interrupted (also one adding methods to a finished folder, whose
+    # records are then newer than its table): the sequences every method has finished so far
+    partial = records.exists() and (not path.exists() or records.stat().st_mtime > path.stat().st_mtime)
+    if partial:
         path = run_dir / "episodes.jsonl"
         df = _episodes_so_far(path)
     elif not path.exists():

@@ -99,6 +99,21 @@ def env_sets(sets: tuple[str, ...] | list[str]) -> dict:
     return env
 
 
+def refuse_inert_split(env: dict, prefix: str = "env.") -> None:
+    """Refuse a held-out split's fraction or seed set while the shape subset is ``all``.
+
+    They only choose which shapes are seen and unseen; with every shape in play they would
+    change nothing but the run's config hash (``packbench sequences`` refuses the same).
+    """
+    shapes = env.get("shapes")
+    if not isinstance(shapes, dict) or shapes.get("subset", "all") != "all":
+        return
+    given = [k for k in ("fraction", "seed") if k in shapes]
+    if given:
+        fail(f"--set {prefix}shapes.{given[0]}={shapes[given[0]]}: it sets the held-out split, used only with "
+             f"{prefix}shapes.subset seen or unseen (--shapes); this run draws from all shapes")
+
+
 def explicit(ctx, name: str) -> bool:
     """Whether the option ``name`` was given (command line or environment), not left at its default."""
     from click.core import ParameterSource

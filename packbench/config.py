@@ -182,7 +182,9 @@ class DecomposeConfig:
         max_hull_vertices: cap on vertices per part.
         convex_tol: an object whose volume is within this fraction of its hull's is treated as
             convex and not decomposed.
-        timeout_s: per-object time limit for CoACD (in a worker process).
+        timeout_s: time limit for CoACD on one object, in a child process, with ``prepare
+            --workers 0``; with worker processes ``--timeout`` limits each whole object instead
+            (and a ``--set`` of this field is refused).
         preprocess: CoACD ``preprocess_mode`` (``off`` is right for watertight input).
         seed: CoACD's random seed; fixed so a decomposition is reproducible.
         drop_detached_parts: drop the source convex parts that lie outside the watertight body

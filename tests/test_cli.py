@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -81,6 +82,11 @@ def test_cli__sequences_and_eval_end_to_end(tmp_path, monkeypatch, _packbench_ho
     r = runner.invoke(main, ["report", str(out)])
     assert r.exit_code == 0, r.output
     assert "no final table yet; this one covers the 1 sequence(s) every method has finished" in r.output
+    # a finished table that a later run is adding episodes to: its records are newer, and they count
+    (out / "episodes.csv").write_text("method,sequence_id,utility,n_packed\nblbf-v0,0,0.5,3\n")
+    os.utime(out / "episodes.csv", (1, 1))
+    r = runner.invoke(main, ["report", str(out)])
+    assert r.exit_code == 0 and "no final table yet; this one covers the 1 sequence(s)" in r.output, r.output
 
 
 def test_cli__checkpoint_takes_a_stem_and_names_a_missing_one(tmp_path, blockout_dataset):
@@ -169,3 +175,6 @@ def test_cli__prepare_cut_writes_instances_and_eval_prints_optimality_gaps(tmp_p
     r = runner.invoke(main, ["eval", "--dataset", str(out), "--method", "blbf", "-n", "2", "--workers", "0",
                              "--out", str(tmp_path / "run2")])
     assert r.exit_code == 2 and "error: -n 2:" in r.output and "holds 1 known-optimum instances" in r.output
+    r = runner.invoke(main, ["eval", "--dataset", str(out), "--method", "blbf", "--shapes", "unseen", "--workers",
+                             "0", "--out", str(tmp_path / "run3")])
+    assert r.exit_code == 2 and "--shapes unseen:" in r.output and "known-optimum instances" in r.output, r.output

@@ -34,6 +34,9 @@ def _one_error(r, *needles):
     (["--set", "dg=1"], "spelt env.KEY=VALUE"),
     (["--sim-mode", "full", "--set", "env.sim.mode=kinematic"], "contradicts --set env.sim.mode"),
     (["--buffer", "2", "--set", "env.buffer_size=3"], "contradicts --set env.buffer_size"),
+    (["--set", "env.buffer_size=0"], "EvalConfig.buffer: expected an integer >= 1, got 0"),
+    (["--set", "env.shapes.fraction=0.3"], "env.shapes.fraction=0.3: it sets the held-out split"),
+    (["--shapes", "all", "--set", "env.shapes.seed=2"], "env.shapes.seed=2: it sets the held-out split"),
 ])
 def test_cli_eval__out_of_range_and_contradicting_options_are_refused(blockout_dataset, tmp_path, args, needle):
     out = tmp_path / "run"
@@ -148,3 +151,38 @@ def test_cli_prepare__timeout_without_workers_is_refused(tmp_path):
     r = _run(["prepare", "blockout", "--workers", "0", "--timeout", "5", "--out", str(tmp_path / "d")])
     _one_error(r, "--timeout 5: needs --workers >= 1")
     assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--set", "warmup_steps=10"], "--set warmup_steps=10: not used by this run: the teacher's demonstrations"),
+    (["--set", "teacher=null", "--set", "margin=0.5"], "--set margin=0.5: not used by this run"),
+    (["--set", "teacher=null", "--set", "demo_steps=100"], "--set demo_steps=100: not used by this run"),
+    (["--workers", "2", "--set", "sync_envs=3"], "--set sync_envs=3: not used by this run"),
+    (["--workers", "0", "--set", "env_kind=process"], "--set env_kind=process: not used by this run"),
+    (["--set", "eval_episodes=0", "--set", "keep_evals=true"], "--set keep_evals=True: not used by this run"),
+    (["--init-from", "INIT", "--set", "net.state_dim=64"], "--set net.state_dim=64: not used by this run: the network "
+                                                        "keeps the widths of the init_from checkpoint"),
+    (["--backend", "ray", "--workers", "0"], "backend ray needs workers >= 1"),
+    (["--set", "env.shapes.seed=1"], "env.shapes.seed=1: it sets the held-out split"),
+])
+def test_cli_train__settings_the_run_leaves_without_effect_are_refused(blockout_dataset, tmp_path, args, needle):
+    init = tmp_path / "init.pt"
+    init.write_bytes(b"")
+    init.with_suffix(".json").write_text("{}")
+    out = tmp_path / "run"
+    r = _run(["train", "--dataset", str(blockout_dataset.root), "--steps", "10", "--out", str(out),
+              *[str(init) if a == "INIT" else a for a in args]])
+    _one_error(r, needle)
+    assert not out.exists()
+
+
+def test_cli_prepare__settings_the_recipe_does_not_read_are_refused(tmp_path):
+    for args, needle in ((["blockout", "--set", "cut.n_pieces=8"], "the blockout recipe does not read cut.*"),
+                         (["kitchen", "--set", "scale.mode=none"], "the kitchen recipe does not read scale.*"),
+                         (["general", "--set", "blockout.cell_m=0.06"], "the general recipe does not read blockout.*"),
+                         (["kitchen", "--limit", "5"], "--limit must be a multiple of 3"),
+                         (["blockout", "--set", "decompose.timeout_s=5"], "CoACD's own time limit, used with "
+                                                                            "--workers 0")):
+        r = _run(["prepare", *args, "--no-progress", "--out", str(tmp_path / "d")])
+        _one_error(r, needle)
+        assert not (tmp_path / "d").exists()

@@ -226,6 +226,24 @@ def surface_features(H: np.ndarray, maps: Sequence, cands: Candidates, container
     return out
 
 
+def weights_notes(path: Path, weights: "SurfaceWeights", dataset) -> tuple[str, ...]:
+    """What a run should say about the weights it loaded.
+
+    A file under the data root shadowing the shipped one, or weights tuned on another build of
+    the dataset (another content hash).
+    """
+    notes = []
+    if path.parent != shipped_weights_dir():
+        notes.append(f"weights {path}, tuned under the data root (they take precedence over the shipped "
+                     f"{shipped_weights_dir() / path.name})")
+    tuned_on = (weights.meta or {}).get("dataset_content_hash")
+    build = getattr(dataset, "content_hash", None)
+    if tuned_on and build and tuned_on != build:
+        notes.append(f"weights tuned on build {tuned_on} of dataset {dataset.name!r}; this build is "
+                     f"{build} (same recipe, other geometry digits or settings)")
+    return tuple(notes)
+
+
 class SurfaceEval(ScoredMethod):
     """One-step argmin of the tuned surface evaluation (see the module docstring).
 
@@ -237,6 +255,8 @@ class SurfaceEval(ScoredMethod):
 
     name = "surface"
     action_set = "candidates"
+    #: what the run should say about the loaded weights (set by :meth:`for_dataset`)
+    notes: tuple[str, ...] = ()
 
     def __init__(self, weights: SurfaceWeights, action_set: str | None = None, order: OrderPolicy | None = None):
         super().__init__(action_set=action_set, order=order)
@@ -258,7 +278,9 @@ class SurfaceEval(ScoredMethod):
         if not path.exists():
             raise ValueError(f"surface: no tuned weights for dataset {name!r} (looked for {path}); tune them on "
                              f"its training sequences with `packbench tune --dataset {name}`")
-        return cls(SurfaceWeights.read(path), **kwargs)
+        method = cls(SurfaceWeights.read(path), **kwargs)
+        method.notes = weights_notes(path, method.weights, dataset)
+        return method
 
     def weights_identity(self) -> str:
         """A short hash of the weights, recorded in run folders so different weights never mix."""

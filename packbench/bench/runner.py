@@ -191,15 +191,26 @@ def _episode_task(core, method_id: str, order: str | None, checkpoint: str | Non
 
 
 def load_episode_records(path: Path) -> list[dict]:
-    """Records of ``episodes.jsonl``; a torn last line (killed mid-write) is ignored."""
+    """Records of ``episodes.jsonl``; a torn last line (killed mid-write) is ignored.
+
+    Raises:
+        ValueError: naming the file and line, for any other line that is not JSON (a damaged
+            file: skipping it would drop an episode from the tables without a word).
+    """
     if not path.exists():
         return []
     out = []
-    for line in path.read_text().splitlines():
+    lines = path.read_text().splitlines()
+    for lineno, line in enumerate(lines, 1):
         try:
             out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
+        except json.JSONDecodeError as exc:
+            if lineno == len(lines):
+                continue
+            if not line.strip():
+                continue
+            raise ValueError(f"{path}:{lineno}: not an episode record ({exc.msg}); the file is damaged (only a "
+                             f"torn last line is skipped): repair or remove that line") from None
     return out
 
 
@@ -208,7 +219,7 @@ def load_episode_records(path: Path) -> list[dict]:
 DEFAULT_N = 2000
 
 
-def _given_test_set(cfg: EvalConfig, ds) -> tuple[list[ItemSequence], str] | None:
+def _given_test_set(cfg: EvalConfig, ds, log=None) -> tuple[list[ItemSequence], str, str] | None:
     """The ``--sequences`` file's sequences (checked against ``ds``), a known-optimum dataset's instances, or None.
 
     A dataset with certificates (:mod:`packbench.build.certificate`) is evaluated on its own
@@ -229,16 +240,26 @@ def _given_test_set(cfg: EvalConfig, ds) -> tuple[list[ItemSequence], str] | Non
                 raise ValueError(f"{ds.root}: a cut dataset without {CERTIFICATES_FILE} (prepared without its "
                                  f"instances?); prepare it with `packbench prepare {ds.name}`")
             return None
+        shapes = cfg.env.get("shapes")
+        subset = shapes.get("subset", "all") if isinstance(shapes, dict) else "all"
+        if subset != "all":
+            raise ValueError(f"--shapes {subset}: {ds.root} is evaluated on its known-optimum instances, each cut "
+                             f"from one container and using all of its pieces, so they cannot be drawn from a "
+                             f"subset of the shapes; leave --shapes at all")
         seqs = load_certificates(ds)[0]
         if cfg.n is not None and cfg.n > len(seqs):
             raise ValueError(f"-n {cfg.n}: {ds.root} holds {len(seqs)} known-optimum instances; ask for "
                              f"{len(seqs)} or fewer, or prepare more (--set cut.n_instances=N)")
         seqs = seqs[: cfg.n] if cfg.n is not None else seqs
-        return seqs, sequences_sha256(seqs)
-    seqs, sha, _ = read_sequences_for(cfg.sequences, ds)
+        return seqs, sequences_sha256(seqs), "test"
+    seqs, sha, header = read_sequences_for(cfg.sequences, ds)
     if not seqs:
         raise SequenceFileError(f"{cfg.sequences}: holds no sequence; nothing to evaluate")
-    return seqs, sha
+    split = header.get("split")
+    if split not in (None, "test") and log is not None:
+        log(f"{cfg.sequences}: sequences of the {split} split, not the test split: this run's tables are "
+            f"{split} results (run.json records the split)")
+    return seqs, sha, split or "test"
 
 
 def known_optima(ds, seqs: list[ItemSequence]) -> dict[int, float] | None:
@@ -264,11 +285,11 @@ def _test_set(cfg: EvalConfig, ds, out: Path, given: tuple | None, env_cfg) -> t
 
     path = out / "sequences.jsonl"
     if given is not None:
-        seqs, sha = given
+        seqs, sha, split = given
         if not path.exists():
             from packbench.build.certificate import INSTANCES_FILE
 
-            write_sequences(path, seqs, {"dataset": ds.name, "dataset_content_hash": ds.content_hash,
+            write_sequences(path, seqs, {"dataset": ds.name, "dataset_content_hash": ds.content_hash, "split": split,
                                           "source": str(cfg.sequences or Path(ds.root) / INSTANCES_FILE)})
     elif path.exists():
         seqs, sha, header = read_sequences(path)
@@ -496,11 +517,18 @@ def build_methods(cfg: EvalConfig, ds, log=None):
     # construct once in the parent: a bad checkpoint fails before any work, and the setup guard
     # records the weights these very objects load
     built = {m: make_method(m, ds, env_cfg, cfg.order, checkpoint) for m in method_ids}
-    takes_checkpoint = [m for m, b in built.items() if "checkpoint" in getattr(type(b), "run_settings", ())]
+    for m, b in built.items():
+        for note in getattr(b, "notes", ()):
+            log(f"{m}: {note}")
+    # a method reads the checkpoint when its class takes one and, where it says so, it loads
+    # weights in this setting (pis-blbf only with a buffer: at K = 1 it is its heuristic)
+    takes_checkpoint = [m for m, b in built.items() if "checkpoint" in getattr(type(b), "run_settings", ())
+                        and getattr(b, "loads_weights", True)]
     if checkpoint is not None and not takes_checkpoint:
         what = f"checkpoint {cfg.checkpoint!r}" if cfg.weights is None else f"weights {cfg.weights!r}"
-        raise ConfigError(f"{what}: none of the methods {', '.join(method_ids)} takes a "
-                          "checkpoint (a learned method such as 'ours' does)")
+        raise ConfigError(f"{what}: none of the methods {', '.join(method_ids)} reads a "
+                          f"checkpoint at K = {cfg.buffer} (a learned method such as 'ours' does; "
+                          f"pis-blbf only with a buffer, --buffer K > 1)")
     return method_ids, env_overrides, env_cfg, checkpoint, transfer, built
 
 
@@ -528,7 +556,7 @@ def evaluate(cfg: EvalConfig, out_dir: str | Path, progress: bool = True, log=No
     out = Path(out_dir).expanduser().resolve()
     ds = load_dataset(cfg.dataset)
     method_ids, env_overrides, env_cfg, checkpoint, transfer, built = build_methods(cfg, ds, log)
-    given = _given_test_set(cfg, ds)  # read before anything is written: a bad file leaves no folder
+    given = _given_test_set(cfg, ds, log)  # read before anything is written: a bad file leaves no folder
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder; give --out a folder")
     out.mkdir(parents=True, exist_ok=True)
@@ -710,6 +738,16 @@ def load_run_dataset(run_dir: str | Path):
     return ds
 
 
+def _folder_split(out: Path) -> str:
+    """The split of the run folder's test set (``test`` unless a ``--sequences`` file said otherwise)."""
+    try:
+        with open(out / "sequences.jsonl") as f:
+            header = json.loads(f.readline())
+    except (OSError, json.JSONDecodeError):
+        return "test"
+    return str(header.get("split") or "test") if isinstance(header, dict) else "test"
+
+
 def _write_run_json(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, method_ids: list[str],
                     records: list[dict], n_run: int, n_failed: int, wall: float, transfer: dict | None = None) -> None:
     from packbench.datasets.sequences import shape_split_record
@@ -726,7 +764,7 @@ def _write_run_json(cfg: EvalConfig, out: Path, ds, env_cfg, seqs, sha: str, met
         "env_config": to_dict(env_cfg), "env_config_hash": config_hash(env_cfg),
         "dataset": ds.name, "dataset_path": relative_to_data_root(ds.root), "dataset_config_hash": ds.config_hash,
         "dataset_content_hash": ds.content_hash, "dataset_software": ds.software, "sequences_sha256": sha,
-        "n_sequences": len(seqs), "packbench_version": packbench.__version__,
+        "n_sequences": len(seqs), "sequences_split": _folder_split(out), "packbench_version": packbench.__version__,
         # which shapes the test set draws from, and whose weights the learned methods used
         "shapes": shape_split_record(ds, env_cfg.shapes), "transfer": transfer,
         "machine": {"platform": platform.platform(), "python": platform.python_version(),

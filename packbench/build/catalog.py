@@ -55,6 +55,9 @@ class Recipe:
         finish: ``finish(out: Path, cfg: PrepareConfig, log) -> report`` run after the pipeline
             on the prepared folder (the ``cut`` recipes write their instances and certificates
             there); None for the others.
+        reads: which of the recipe-specific config sections (:data:`RECIPE_SECTIONS`) this
+            recipe reads; a ``--set`` into another one is refused (it would change the config
+            hash and nothing else). ``scale.min_extent_m`` applies to every recipe.
     """
 
     name: str
@@ -65,6 +68,7 @@ class Recipe:
     env_hints: dict = field(default_factory=dict)
     sequence_generator: str = "uniform"
     finish: Callable[..., Any] | None = None
+    reads: tuple[str, ...] = ()
 
     @property
     def id(self) -> str:
@@ -72,9 +76,32 @@ class Recipe:
         return f"{self.name}-v{self.version}"
 
     def prepare_config(self, extra: dict | None = None) -> PrepareConfig:
-        """The resolved config: defaults <- recipe YAML <- ``extra`` overrides."""
+        """The resolved config: defaults <- recipe YAML <- ``extra`` overrides.
+
+        Raises:
+            ConfigError: an ``extra`` setting in a section this recipe does not read.
+        """
+        for section, used_by in RECIPE_SECTIONS.items():
+            given = (extra or {}).get(section)
+            keys = sorted(given) if isinstance(given, dict) else ([] if given is None else [""])
+            keys = [k for k in keys if (section, k) not in _EVERY_RECIPE]
+            if keys and section not in self.reads:
+                where = f"{section}.{keys[0]}" if keys[0] else section
+                raise ConfigError(f"--set {where}=...: the {self.name} recipe does not read {section}.* "
+                                  f"(used by {used_by})")
         cfg = with_overrides(PrepareConfig(), self.overrides.get("prepare", {}))
         return with_overrides(cfg, extra or {}) if extra else cfg
+
+
+#: config sections only some recipes read, with who reads them
+RECIPE_SECTIONS = {
+    "blockout": "the blockout recipe",
+    "cut": "the known-optimum recipes cut, cut16, cut32, jigsaw16",
+    "scale": "the recipes that size a source for the bin: general, abc",
+    "source": "the recipes that read --source folders: general, kitchen, abc",
+}
+#: (section, key) that every recipe reads
+_EVERY_RECIPE = {("scale", "min_extent_m")}
 
 
 def _yaml(name: str) -> dict:
@@ -188,7 +215,7 @@ def blockout_recipe() -> Recipe:
     data = _yaml("blockout")
     return Recipe("blockout", 2, "8 BlockOut polycubes, 0.059 m cells, 23 axis-aligned poses (docs/method/datasets.md)",
                   _blockout_shapes, data, _hints(data, {"dtheta": math.pi / 2}, "blockout"),
-                  _sequence_generator(data, "blockout"))
+                  _sequence_generator(data, "blockout"), reads=("blockout",))
 
 
 # --------------------------------------------------------------------------- general
@@ -364,7 +391,7 @@ def general_recipe() -> Recipe:
     data = _yaml("general")
     return Recipe("general", 1, "daily-life objects: --source folders, default pybullet_data random_urdfs",
                   _general_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "general"),
-                  _sequence_generator(data, "general"))
+                  _sequence_generator(data, "general"), reads=("scale", "source"))
 
 
 # --------------------------------------------------------------------------- kitchen
@@ -374,9 +401,11 @@ def _kitchen_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None,
     from packbench.types import Shape
 
     rng = np.random.default_rng(seed)
-    if sources:  # ShapeNet bowls supplied by the user (sized to 8-18 cm diameter like ours)
-        bowl_shapes = [s if not isinstance(s, Shape) else _with_category(s, "bowl")
-                       for _, items in _read_folders(sources, cfg or PrepareConfig(), None) for s in items]
+    if sources:  # the user's bowls (e.g. ShapeNet's), each sized like ours: 8-18 cm across
+        items = [s for _, got in _read_folders(sources, cfg or PrepareConfig(), None) for s in got]
+        across = np.random.default_rng([seed, 1]).uniform(*_BOWL_ACROSS_M, size=len(items))
+        bowl_shapes = [s if not isinstance(s, Shape) else _with_category(src.rescale(s, float(d)), "bowl")
+                       for s, d in zip(items, across)]
     else:
         bowl_shapes = bowls(54, rng)
     # "Fruit": the 106 most compact objects of the General default (largest extent / smallest
@@ -386,11 +415,20 @@ def _kitchen_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None,
     sizes = rng.uniform(0.04, 0.07, size=106)
     fruit = [_with_category(src.rescale(s, float(e)), "fruit") for s, e in zip(fruit[:106], sizes)]
     board_shapes = boards(20, rng)
-    n = None if limit is None else max(1, limit // 3)
+    if limit is not None and (limit < 3 or limit % 3):
+        raise ValueError(f"--limit {limit}: the kitchen recipe takes the same number of bowls, boards and fruit, "
+                         f"so --limit must be a multiple of 3 (e.g. {max(3, limit - limit % 3)})")
+    n = None if limit is None else limit // 3
     shapes = _limit(bowl_shapes, n) + _limit(board_shapes, n) + _limit(fruit, n)
-    desc = [{"kind": "procedural", "generator": "bowls" if not sources else "folder"},
+    bowl_desc = ({"kind": "procedural", "generator": "bowls"} if not sources else
+                 {"kind": "folder", "role": "bowl", "largest_extent_m": list(_BOWL_ACROSS_M)})
+    desc = [bowl_desc,
             {"kind": "procedural", "generator": "boards"}, {"kind": "pybullet_data.random_urdfs", "role": "fruit"}]
     return shapes, desc
+
+
+#: largest extent of a Kitchen bowl, metres: the procedural bowls' rim diameters (radius 4-9 cm)
+_BOWL_ACROSS_M = (0.08, 0.18)
 
 
 def _elongation(shape) -> float:
@@ -409,7 +447,7 @@ def kitchen_recipe() -> Recipe:
     data = _yaml("kitchen")
     return Recipe("kitchen", 1, "bowls, flat boards and small fruit-like objects (3 categories)",
                   _kitchen_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "kitchen"),
-                  _sequence_generator(data, "kitchen"))
+                  _sequence_generator(data, "kitchen"), reads=("source",))
 
 
 # --------------------------------------------------------------------------- abc
@@ -429,7 +467,7 @@ def abc_recipe() -> Recipe:
     data = _yaml("abc")
     return Recipe("abc", 1, "mechanical CAD parts: --source folders, default procedural CSG parts",
                   _abc_shapes, data, _hints(data, {"dtheta": math.pi / 4}, "abc"),
-                  _sequence_generator(data, "abc"))
+                  _sequence_generator(data, "abc"), reads=("scale", "source"))
 
 
 # --------------------------------------------------------------------------- cut (known optimum)
@@ -468,7 +506,7 @@ def cut_recipe(name: str = "cut") -> Recipe:
     c = {f.name: f.default for f in dataclasses.fields(CutConfig)} | (data.get("prepare", {}).get("cut") or {})
     return Recipe(name, 1, f"known optimum: {c['n_instances']} solids cut into {c['n_pieces']} {c['mode']} pieces",
                   _cut_shapes, data, _hints(data, {"dtheta": math.pi / 4}, name), _sequence_generator(data, name),
-                  finish=_cut_finish)
+                  finish=_cut_finish, reads=("cut",))
 
 
 def cut16_recipe() -> Recipe:

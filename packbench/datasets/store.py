@@ -353,13 +353,26 @@ class PreparedDataset:
 
 
 def resolve_dataset_path(name_or_path: str | Path) -> Path:
-    """A path to a dataset folder, or a dataset name under the data root (highest version)."""
+    """A path to a dataset folder, or a dataset name under the data root.
+
+    A built-in recipe's name (``blockout``) or id (``blockout-v2``) resolves to the folder of
+    that recipe version (a bare name: the current one), never to a build of an earlier version
+    left under the data root, whose data differ; any other name resolves to its highest
+    version present (a user's ``--source`` dataset).
+    """
     from packbench.paths import dataset_dir
+    from packbench.registry import RegistryError, datasets, parse_id
 
     p = Path(name_or_path).expanduser()
     if (p / "manifest.json").exists() or p.is_absolute() or str(name_or_path).startswith("."):
         return p
-    return dataset_dir(str(name_or_path))
+    try:
+        name, version = parse_id(str(name_or_path))
+        if version is None and str(name_or_path) in datasets:
+            version = datasets.spec(name).version
+    except RegistryError:  # not a well-formed id: a folder name, reported by the loader
+        return dataset_dir(str(name_or_path))
+    return dataset_dir(name, version) if version is not None else dataset_dir(name)
 
 
 def read_manifest(root: Path, name_or_path: str | Path | None = None) -> tuple[Path, dict, tuple[PreparedObject, ...]]:
@@ -414,7 +427,13 @@ def _missing_hint(name_or_path: str | Path | None) -> str:
     from packbench.registry import datasets
 
     if str(name_or_path) in datasets:
-        return f"; prepare it first: packbench prepare {name_or_path}"
+        from packbench.paths import dataset_dir
+
+        spec = datasets.spec(str(name_or_path))
+        older = [f"{spec.name}-v{v}" for v in range(spec.version - 1, 0, -1) if dataset_dir(spec.name, v).is_dir()]
+        note = (f" ({', '.join(older)} under the data root was built by an earlier version of this recipe and "
+                f"is not used)") if older else ""
+        return f"; prepare it first: packbench prepare {spec.name}{note}"
     return (f"; {str(name_or_path)!r} is neither a dataset folder nor a dataset recipe (recipes and prepared "
             f"datasets: packbench datasets list)")
 

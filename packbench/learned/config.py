@@ -156,6 +156,40 @@ class TrainConfig:
                                   f"this run has {lacks}")
         if self.env_kind not in ("auto", "local", "process") or self.backend not in ("local", "ray"):
             raise ConfigError(f"TrainConfig: env_kind {self.env_kind!r} / backend {self.backend!r} unknown")
+        if self.backend == "ray" and self.workers == 0:
+            raise ConfigError("TrainConfig: backend ray needs workers >= 1 (its actors step the environments); "
+                              "workers 0 is the synchronous in-process mode, which uses no backend")
+
+    def inert_settings(self) -> dict[str, str]:
+        """Settings this run's other settings leave without effect, each with the reason.
+
+        Keys are dotted paths as ``--set`` spells them (``warmup_steps``, ``net.width``).
+        ``packbench train`` refuses such a setting when it is given; defaults stay silent.
+        """
+        out: dict[str, str] = {}
+
+        def inert(keys, why):
+            out.update(dict.fromkeys(keys, why))
+
+        if self.teacher:
+            inert(("warmup_steps",), "the teacher's demonstrations (demo_steps) precede the first update; "
+                                     "warm-up steps are used only with teacher=null")
+        else:
+            inert(("demo_steps", "pretrain_updates", "teacher_mix", "demo_capacity", "demo_batch", "margin",
+                   "demo_weight", "margin_every", "demo_anneal"),
+                  "it sets the teacher's demonstrations or margin term, and this run has teacher=null")
+        if self.workers >= 1:
+            inert(("sync_envs",), f"the synchronous mode's environment count, used only with workers 0 "
+                                  f"(this run steps {self.workers} workers)")
+        if self.workers == 0 or self.backend == "ray":
+            inert(("env_kind",), "where the local actor's env workers run, used only with workers >= 1 and the "
+                                 "local backend")
+        if self.eval_episodes == 0:
+            inert(("eval_every", "eval_sim_mode", "keep_evals"), "it sets the validations, and eval_episodes is 0")
+        if self.init_from:
+            inert((f"net.{k}" for k in self.net if k != "footprint_features"),
+                  "the network keeps the widths of the init_from checkpoint (only net.footprint_features applies)")
+        return out
 
     @classmethod
     def from_dict(cls, data: dict) -> "TrainConfig":

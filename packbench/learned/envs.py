@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["KEY_SIZE", "Transition", "OrderTransition",
-           "EpisodeStats", "EnvReply", "EnvWorker", "LocalEnv", "ProcessEnv",
+           "EpisodeStats", "EnvReply", "EnvWorker", "EnvWorkerError", "LocalEnv", "ProcessEnv",
            "RayEnv", "make_env", "episode_rng_seed"]
 
 KEY_SIZE = 3  # replay key (object index, pose index, 0): the cloud is canonical, θ is per row
@@ -213,6 +213,10 @@ class EnvWorker:
 
 
 # --------------------------------------------------------------------------- env handles
+class EnvWorkerError(RuntimeError):
+    """A reset or step that raised in an env worker process (sent back and raised in the actor)."""
+
+
 def _env_server(conn, args: tuple) -> None:
     """Process-worker main loop: ("reset", index, teacher) / ("step", row[, slot]) / None to stop."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -224,8 +228,11 @@ def _env_server(conn, args: tuple) -> None:
                 return
             try:
                 reply = env.reset(msg[1], msg[2]) if msg[0] == "reset" else env.step(*msg[1:])
-            except Exception as exc:  # the worker survives; the episode is reported failed
-                reply = EnvReply(env.stream, None, 0.0, True, EpisodeStats(0.0, 0, f"error: {exc}"[:200], False))
+            except Exception as exc:  # raised in the actor, as an EnvWorker in its own process would
+                import traceback
+
+                reply = EnvWorkerError(f"env worker of stream {env.stream}: {type(exc).__name__}: {exc}\n"
+                                       f"{traceback.format_exc()}")
             conn.send(reply)
     except (KeyboardInterrupt, EOFError):  # Ctrl-C, or the actor is gone
         pass
@@ -286,8 +293,16 @@ class ProcessEnv:
         return self.conn.poll()
 
     def take(self) -> EnvReply:
-        """The child's reply (blocks until it arrives)."""
-        return self.conn.recv()
+        """The child's reply (blocks until it arrives).
+
+        Raises:
+            EnvWorkerError: the request raised in the child (its traceback in the message);
+                it is not turned into an ended episode, which would enter the replay.
+        """
+        reply = self.conn.recv()
+        if isinstance(reply, EnvWorkerError):
+            raise reply
+        return reply
 
     def close(self) -> None:
         """Ask the child to stop, kill it if it has not within 2 s, and close the pipe."""

@@ -492,6 +492,11 @@ class LearnedOrderHeuristic:
             order = learned_order_for(stem, env_config, name, dataset.name, device)
         return cls(methods.make(heuristic, dataset=dataset), order, name)
 
+    @property
+    def loads_weights(self) -> bool:
+        """Whether a checkpoint is read: only with a buffer (K > 1), where π_s picks the object."""
+        return self.order is not None
+
     def reset(self, seed: int | None = None) -> None:
         """Start an episode (the heuristic's; π_s is deterministic)."""
         self.placement.reset(seed)

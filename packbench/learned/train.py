@@ -122,6 +122,9 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     expected = policy_config(env_cfg)  # what every checkpoint this run reads must match
     path = Path(out_dir if out_dir is not None else default_run_dir(cfg.dataset)).expanduser().resolve()
     resuming = cfg.resume and RunFolder.has_last(path)
+    if cfg.resume and not resuming:
+        log(f"[train] --resume: {path} holds no checkpoints/last (stopped before its first checkpoint, or a new "
+            f"folder); the run starts from the beginning")
     # --init-from seeds a run without a checkpoint of its own; one that does not fit is refused
     # before the run folder is written, so the same --out can be used again
     init = load_checkpoint(cfg.init_from, expected_config=expected) if cfg.init_from and not resuming else None
@@ -419,7 +422,7 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
 
 
 def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = None,
-                  checkpoint: str | None = None) -> tuple[Path, Path]:
+                  checkpoint: str | None = None, log=None) -> tuple[Path, Path]:
     """Copy a run's policy to ``dest/<name>.{pt,json}`` (and a buffered run's π_s to ``dest/<name>-order``).
 
     ``<name>`` is :func:`~packbench.learned.policy.weights_name`: the dataset's name, or
@@ -430,7 +433,9 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
         dest: output folder (default: the shipped ``packbench/learned/weights/``).
         checkpoint: which one, relative to the run's ``checkpoints/`` folder: ``"best"``,
             ``"last"`` or a kept evaluation such as ``"evals/u0008000"`` (chosen in a second,
-            larger selection round). Default: the best by validation utility, else the last.
+            larger selection round). Default: the best by validation utility, else the last
+            (said through ``log``).
+        log: callable for that message (default: standard error).
 
     Raises:
         FileNotFoundError: no such checkpoint in the run.
@@ -448,6 +453,10 @@ def export_policy(run_dir: str | os.PathLike, dest: str | os.PathLike | None = N
     recorded = json.loads((run / "config.json").read_text())
     if checkpoint is None:
         checkpoint = "best" if (run / "checkpoints" / "best.json").exists() else "last"
+        if checkpoint == "last":
+            (log or _stderr)(
+                f"export: {run} has no validated best checkpoint (eval_episodes 0, or stopped before its first "
+                f"validation); exporting checkpoints/last")
     stem = run / "checkpoints" / checkpoint
     if not stem.with_suffix(".json").exists():
         raise FileNotFoundError(f"{stem}.json: no such checkpoint in the run {run}")

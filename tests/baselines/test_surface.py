@@ -118,6 +118,8 @@ def test_cli_tune_then_eval_uses_the_tuned_weights(blockout_dataset, tmp_path):
                                   "-n", "1", "--workers", "0", "--sim-mode", "kinematic", "--out",
                                   str(tmp_path / "run"), "--no-progress"])
     assert r.exit_code == 0, r.output
+    # the run says which weights it used: the tuned file shadows the shipped one
+    assert "surface-candidates-v0: weights " in r.output and "tuned under the data root" in r.output
     setup = json.loads((tmp_path / "run" / "setup.json").read_text())
     assert setup["methods"]["surface-candidates-v0"] == SurfaceWeights.read(
         data_root() / "tuned" / "surface-blockout.json").identity()

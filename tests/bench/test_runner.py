@@ -184,8 +184,17 @@ def test_make_method__ours_on_a_dataset_without_weights_is_refused(blockout_data
 def test_evaluate__refuses_a_checkpoint_no_method_takes(ds_path, tmp_path):
     from packbench.config import ConfigError
 
-    with pytest.raises(ConfigError, match="none of the methods blbf-candidates-v0 takes a checkpoint"):
+    with pytest.raises(ConfigError, match="none of the methods blbf-candidates-v0 reads a checkpoint at K = 1"):
         evaluate(_cfg(ds_path, methods=("blbf-candidates",), checkpoint="policy.pt"), tmp_path / "r", progress=False)
+    assert not (tmp_path / "r").exists()
+
+
+def test_evaluate__refuses_a_checkpoint_for_pis_blbf_without_a_buffer(ds_path, tmp_path):
+    # at K = 1 pis-blbf is its heuristic: the checkpoint would be recorded and never read
+    from packbench.config import ConfigError
+
+    with pytest.raises(ConfigError, match="pis-blbf only with a buffer"):
+        evaluate(_cfg(ds_path, methods=("pis-blbf",), checkpoint="policy.pt"), tmp_path / "r", progress=False)
     assert not (tmp_path / "r").exists()
 
 
@@ -453,3 +462,33 @@ def test_evaluate__refuses_a_cut_dataset_without_its_certificates(cut_dataset, t
     (root / CERTIFICATES_FILE).unlink()
     with pytest.raises(ValueError, match="a cut dataset without certificates.json"):
         evaluate(EvalConfig(dataset=str(root), methods=("blbf",), workers=0), tmp_path / "run", progress=False)
+
+
+def test_evaluate__a_sequences_file_of_another_split_is_said_and_recorded(blockout_dataset, ds_path, tmp_path):
+    import json
+
+    from packbench.datasets.sequences import generate_sequences, sequence_header, write_sequences
+    from packbench.env.factory import make_generator
+
+    gen, gen_id = make_generator(blockout_dataset)
+    path = tmp_path / "val.jsonl"
+    write_sequences(path, generate_sequences(gen, 2, 1, "validation"),
+                    sequence_header(blockout_dataset, gen_id, 1, "validation"))
+    lines = []
+    evaluate(_cfg(ds_path, methods=("blbf-candidates",), n=None, sequences=str(path)), tmp_path / "r",
+             progress=False, log=lines.append)
+    assert any("sequences of the validation split, not the test split" in ln for ln in lines), lines
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["sequences_split"] == "validation"
+    evaluate(_cfg(ds_path, methods=("blbf-candidates",), n=2), tmp_path / "t", progress=False, log=lines.append)
+    assert json.loads((tmp_path / "t" / "run.json").read_text())["sequences_split"] == "test"
+
+
+def test_load_episode_records__skips_only_a_torn_last_line(tmp_path):
+    from packbench.bench.runner import load_episode_records
+
+    path = tmp_path / "episodes.jsonl"
+    path.write_text('{"method": "a", "sequence_id": 0}\n{"method": "a", "seq')
+    assert load_episode_records(path) == [{"method": "a", "sequence_id": 0}]
+    path.write_text('{"method": "a", "sequence_id": 0}\n{"meth\n{"method": "a", "sequence_id": 2}\n')
+    with pytest.raises(ValueError, match=r"episodes\.jsonl:2: not an episode record .*the file is damaged"):
+        load_episode_records(path)

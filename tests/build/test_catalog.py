@@ -211,3 +211,23 @@ def test_cut_config__counts_must_be_integers_and_the_mode_a_known_one():
         get_recipe("cut").prepare_config({"cut": {"n_pieces": 2.5}})
     with pytest.raises(ConfigError, match="'cubes' is not one of planar, voronoi, jigsaw"):
         get_recipe("cut").prepare_config({"cut": {"mode": "cubes"}})
+
+
+def test_kitchen_recipe__source_bowls_are_sized_like_the_procedural_ones(tmp_path):
+    # the user's bowls (ShapeNet's are about a unit across) get a largest extent in 8-18 cm,
+    # the procedural bowls' rim diameters; boards and fruit stay as without --source
+    import numpy as np
+    import trimesh
+
+    from packbench.build.catalog import get_recipe
+
+    for i in range(3):
+        trimesh.creation.cylinder(radius=0.5 + 0.1 * i, height=0.4).export(tmp_path / f"b{i}.obj")
+    recipe = get_recipe("kitchen")
+    shapes, desc = recipe.shapes([tmp_path], 6, 0, recipe.prepare_config())
+    bowls = [s for s in shapes if s.category == "bowl"]
+    assert [s.name for s in bowls] == ["b0", "b1"]
+    assert all(0.08 <= np.ptp(np.asarray(s.vertices), axis=0).max() <= 0.18 for s in bowls)
+    assert desc[0] == {"kind": "folder", "role": "bowl", "largest_extent_m": [0.08, 0.18]}
+    plain, _ = recipe.shapes([], 6, 0, recipe.prepare_config())
+    assert [s.name for s in shapes if s.category != "bowl"] == [s.name for s in plain if s.category != "bowl"]

@@ -62,3 +62,19 @@ def test_load_dataset__missing_hint_suggests_prepare_only_for_a_recipe():
                                            r"packbench datasets list") as exc:
         load_dataset("kitchn")
     assert "packbench prepare" not in str(exc.value)
+
+
+def test_load_dataset__a_recipe_name_never_resolves_to_an_earlier_recipe_version(copy, tmp_path):
+    # blockout is version 2 (0.059 m cells, 23 poses): a v1 build left under the data root has
+    # other data and must not stand in for it; asked for by its id, it is loaded
+    import os
+    import shutil
+    from pathlib import Path
+
+    old = Path(os.environ["PACKBENCH_HOME"]) / "datasets" / "blockout-v1"
+    shutil.copytree(copy, old)
+    with pytest.raises(DatasetError, match=r"blockout-v2/manifest\.json: no dataset manifest; prepare it first: "
+                                           r"packbench prepare blockout \(blockout-v1 under the data root was "
+                                           r"built by an earlier version of this recipe and is not used\)"):
+        load_dataset("blockout")
+    assert load_dataset("blockout-v1").root == old

@@ -49,3 +49,21 @@ def test_train_start_line__names_the_held_out_shapes(blockout_dataset, tmp_path)
     assert line.startswith(f"{shapes['n_shapes']} of {n} objects: the seen shapes, held out ")
     assert all(name in line for name in shapes["held_out"])
     assert _shapes_line({"subset": "all", "n_shapes": n}, n) == f"{n} objects"
+
+
+def test_process_env__a_raising_request_is_raised_in_the_actor_not_stored_as_an_episode(blockout_dataset):
+    # a step that raises in an env worker process comes back as EnvWorkerError (as it would
+    # raise with the worker in the actor's own process), never as an ended, zero-reward episode
+    import pytest
+
+    from packbench.learned.envs import EnvWorkerError, ProcessEnv
+
+    env = ProcessEnv((str(blockout_dataset.root), {"sim": {"mode": "kinematic"}}, 0, 3))
+    try:
+        env.submit(("step", 0))  # no open decision: the worker raises
+        with pytest.raises(EnvWorkerError, match="env worker of stream 3: RuntimeError: EnvWorker.step: no open"):
+            env.take()
+        env.submit(("reset", 1, False))  # the worker survives for the next request
+        assert env.take().obs is not None
+    finally:
+        env.close()

@@ -151,7 +151,13 @@ def test_actor__watchdog_suspends_a_slow_worker_and_lets_it_rejoin(boxes):
 def test_train__refuses_an_existing_run_and_a_changed_config_on_resume(boxes, tmp_path):
     from packbench.config import ConfigError
 
-    train(quick(boxes, steps=40, teacher=None, warmup_steps=20), tmp_path / "run", log=lambda m: None)
+    lines = []
+    train(quick(boxes, steps=40, teacher=None, warmup_steps=20, resume=True), tmp_path / "run", log=lines.append)
+    # a resume with nothing to resume from says that it starts the run from the beginning
+    assert any("holds no checkpoints/last" in ln and "starts from the beginning" in ln for ln in lines), lines
+    said = []
+    export_policy(tmp_path / "run", tmp_path / "w", log=said.append)  # eval_episodes 0: no best checkpoint
+    assert len(said) == 1 and "no validated best checkpoint" in said[0] and "exporting checkpoints/last" in said[0]
     with pytest.raises(ConfigError, match="already holds a training run"):
         train(quick(boxes, steps=80, teacher=None), tmp_path / "run", log=lambda m: None)
     with pytest.raises(ConfigError, match="lr: run has 0.0001, asked 0.001"):
@@ -398,6 +404,8 @@ def test_train__init_from_an_older_narrower_checkpoint_widens_it_and_keeps_every
 #: teacher (with one it differs on purpose: the margin loss now shares the TD loss's optimiser
 #: step); they were re-recorded when the cloud provider began drawing one subsample per key and
 #: batch (every figure moved in the fourth digit or later, except the last validation episode).
+#: Counts and validation utilities are exact; sums, losses and Q values are compared to 1e-5
+#: relative: on another x86-64 CPU model (other vectorised kernels) they moved in the 7th digit.
 _BEFORE = {"env_steps": 200, "updates": 34, "episodes": 4, "weights": [3500.6722023021257, 3390.760826821282],
            "evals": [[102, 10, 3.9283580780029297, 5.03515100479126, 0.41328124999999993],
                      [141, 20, 3.0436978340148926, 5.036204814910889, 0.41328124999999993],
@@ -419,11 +427,12 @@ def test_train__reproduces_the_previous_loop_under_a_fixed_seed(boxes, tmp_path)
         k: _BEFORE[k] for k in ("env_steps", "updates", "episodes")}
     w = load_checkpoint(tmp_path / "run" / "checkpoints" / "last")[0]["online"]
     stats = [float(sum(v.double().sum() for v in w.values())), float(sum((v.double() ** 2).sum() for v in w.values()))]
-    assert stats == pytest.approx(_BEFORE["weights"], rel=1e-9)
+    assert stats == pytest.approx(_BEFORE["weights"], rel=1e-5)
     with open(tmp_path / "run" / "metrics.csv") as f:
         evals = [[int(r["env_steps"]), int(r["updates"]), float(r["loss"]), float(r["q_taken"]),
                   float(r["val_utility"])] for r in csv.DictReader(f) if r["val_utility"]]
-    assert evals == [pytest.approx(e, rel=1e-9) for e in _BEFORE["evals"]]
+    assert [e[:2] + e[4:] for e in evals] == [e[:2] + e[4:] for e in _BEFORE["evals"]]  # counts, utility: exact
+    assert evals == [pytest.approx(e, rel=1e-5) for e in _BEFORE["evals"]]
 
 
 def test_train__says_what_it_does_from_the_start_and_counts_updates(boxes, tmp_path):
