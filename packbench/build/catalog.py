@@ -20,6 +20,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from packbench import _libm as libm
 from packbench.config import ConfigError, PrepareConfig, load_yaml, with_overrides
 
 __all__ = ["Recipe", "recipes_dir", "get_recipe", "blockout_recipe", "general_recipe", "kitchen_recipe", "abc_recipe",
@@ -262,11 +263,11 @@ def size_spread(shapes: list) -> float:
     100x apart give 40x.
     """
     ext = [float(np.ptp(np.asarray(s.vertices), axis=0).max()) for s in shapes if hasattr(s, "vertices")]
-    logs = np.log([e for e in ext if e > 0 and math.isfinite(e)])
+    logs = libm.log([e for e in ext if e > 0 and math.isfinite(e)])
     if len(logs) == 0:
         return 1.0
     lo, hi = np.percentile(logs, [10, 90])
-    return float(np.exp(hi - lo))
+    return libm.exp(float(hi - lo))
 
 
 def _drawn_extent(seed: int, name: str, typical: float, cfg: PrepareConfig) -> float:

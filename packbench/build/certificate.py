@@ -31,12 +31,14 @@ that the arrival poses are the certificate's orientations.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from packbench import _libm as libm
 from packbench._io import atomic_write_json
 from packbench.types import drawable_poses
 
@@ -96,7 +98,7 @@ def is_cut_dataset(ds) -> bool:
 
 
 def _rotation_angle(r: np.ndarray) -> float:
-    return float(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+    return math.acos(float(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def replay_certificate(ds, pieces: list[dict], sim_cfg, bounds_tol_m: float, drift_m: float,
@@ -176,7 +178,7 @@ def _fitting_poses(ds, name: str, tol_m: float, n_yaw: int = 72) -> list[int]:
     v = ds.load_mesh(name)[0]
     c = ds.container
     angles = np.linspace(0.0, np.pi, n_yaw, endpoint=False)  # the AABB repeats after a half turn
-    rot = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    rot = np.stack([libm.cos(angles), libm.sin(angles)], axis=1)
     poses = ds.object(name).poses
     out = []
     for k in drawable_poses(poses):  # the stable ones: a source-orientation pose is no stable arrival

@@ -28,9 +28,12 @@ All randomness comes from the ``numpy.random.Generator`` passed in.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from packbench import _libm as libm
 
 __all__ = ["CutPiece", "cut_solid", "CutError"]
 
@@ -121,7 +124,7 @@ def _seed_points(size, n: int, spread: float, rng: np.random.Generator) -> np.nd
     """``n`` points in the box: a jittered grid blended towards uniform points by ``spread``."""
     size = np.asarray(size, np.float64)
     # grid of about n cells, proportioned like the box
-    per = np.maximum(1, np.round(size / np.cbrt(np.prod(size) / n))).astype(int)
+    per = np.maximum(1, np.round(size / math.cbrt(float(np.prod(size)) / n))).astype(int)
     while np.prod(per) < n:
         per[int(np.argmax(size / per))] += 1
     cells = np.stack(np.meshgrid(*[np.arange(k) for k in per], indexing="ij"), -1).reshape(-1, 3)
@@ -214,13 +217,13 @@ def _jigsaw(size, n, spread, tabs, tab_size, min_extent_m, min_volume, rng, max_
                 continue
             normal = points[j] - points[i]
             normal = normal / np.linalg.norm(normal)
-            if np.hypot(normal[0], normal[1]) < np.cos(np.pi / 6):
+            if libm.hypot(normal[0], normal[1]) < math.cos(math.pi / 6):
                 continue
             face = _shared_face(cells[i], normal, float(normal @ (0.5 * (points[i] + points[j]))))
             if face is None or face[1] < (4.0 * min_extent_m) ** 2:
                 continue  # not neighbours, or a face too small to carry a tab
             centre, area = face
-            u = np.array([normal[0], normal[1], 0.0]) / np.hypot(normal[0], normal[1])
+            u = np.array([normal[0], normal[1], 0.0]) / libm.hypot(normal[0], normal[1])
             v = np.array([-u[1], u[0], 0.0])
             half = tab_size * np.sqrt(area)  # half-width along the face; as deep on either side
             gain, lose = (i, j) if rng.random() < 0.5 else (j, i)

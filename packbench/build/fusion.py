@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from packbench import _libm as libm
+
 __all__ = ["reconstruct", "simplify_to_budget", "sample_surface", "cluster", "areas", "to_manifold",
            "SurfaceDistance", "FusionError", "EmptyReconstruction"]
 
@@ -226,7 +228,7 @@ def _fibonacci(n: int) -> np.ndarray:
     z = 1 - 2 * k / n
     phi = np.pi * (1 + 5**0.5) * k
     r = np.sqrt(1 - z * z)
-    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+    return np.column_stack([r * libm.cos(phi), r * libm.sin(phi), z])
 
 
 def _grid_axes(lo: np.ndarray, h: float, dims: tuple[int, ...]) -> list[np.ndarray]:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import manifold3d as m3d
 import numpy as np
 
+from packbench import _libm as libm
 from packbench.build.procedural import draw_seeds, manifold_to_arrays, q, shape_from_manifold
 from packbench.types import Shape
 
@@ -38,9 +39,9 @@ def _profile_blend(kind: str, s: np.ndarray, p: float) -> np.ndarray:
     if kind == "conical":
         return s
     if kind == "flat":  # superellipse corner: a flat floor turning into steep walls
-        return (1.0 - (1.0 - s) ** p) ** (1.0 / p)
+        return libm.power(1.0 - libm.power(1.0 - s, p), 1.0 / p)
     if kind == "flared":  # walls that open out towards the rim
-        return s**p
+        return libm.power(s, p)
     raise ValueError(f"bowl profile: unknown kind {kind!r}; known: {BOWL_PROFILES}")
 
 

@@ -14,11 +14,13 @@ stepped shafts with a keyway, V-groove pulleys, slotted plates and hinge leaves.
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import manifold3d as m3d
 import numpy as np
 
+from packbench import _libm as libm
 from packbench.build.procedural import as_generator, draw_seeds, q, shape_from_manifold
 from packbench.types import Shape
 
@@ -173,7 +175,7 @@ def _build_flange(p: dict) -> M:
     cut = [_cyl(h, p["bore_r"]).translate((0, 0, -EPS))]
     for k in range(p["n_bolts"]):
         a = 2 * np.pi * k / p["n_bolts"]
-        xy = (p["bolt_circle"] * np.cos(a), p["bolt_circle"] * np.sin(a), -EPS)
+        xy = (p["bolt_circle"] * math.cos(a), p["bolt_circle"] * math.sin(a), -EPS)
         cut.append(_cyl(t + 2 * EPS, p["bolt_r"]).translate(xy))
     return _minus(body, cut)
 
@@ -202,7 +204,7 @@ def _gear_outline(n: int, mod: float) -> np.ndarray:
         for r, h in reversed(half):
             pts.append((r, c + h))
     pts = np.asarray(pts)
-    return np.c_[pts[:, 0] * np.cos(pts[:, 1]), pts[:, 0] * np.sin(pts[:, 1])]
+    return np.c_[pts[:, 0] * libm.cos(pts[:, 1]), pts[:, 0] * libm.sin(pts[:, 1])]
 
 
 def _build_gear(p: dict) -> M:
@@ -223,7 +225,7 @@ def _build_gear(p: dict) -> M:
             for k in range(5):
                 a = 2 * np.pi * (k + 0.5) / 5
                 rc = (r_in + r_out) / 2
-                cut.append(_cyl(face + 2 * EPS, rh).translate((rc * np.cos(a), rc * np.sin(a), -EPS)))
+                cut.append(_cyl(face + 2 * EPS, rh).translate((rc * math.cos(a), rc * math.sin(a), -EPS)))
     return _minus(body, cut)
 
 

@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from packbench import _libm as libm
 from packbench.config import DedupConfig
 from packbench.poses.stable import convex_hull_2d
 from packbench.types import StablePose
@@ -71,9 +72,9 @@ def canonical_yaws(xy: np.ndarray, com_xy: np.ndarray) -> list[float]:
     scale = float(np.ptp(hull, axis=0).max())
     tol = _REL_TOL * scale
     d = np.roll(hull, -1, axis=0) - hull
-    psi = np.mod(-np.arctan2(d[:, 1], d[:, 0]), math.pi / 2)
+    psi = np.mod(-libm.arctan2(d[:, 1], d[:, 0]), math.pi / 2)
     psi[psi > math.pi / 2 - 1e-9] = 0.0  # pi/2 - eps is the same rectangle as 0
-    c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
+    c, s = libm.cos(psi)[:, None], libm.sin(psi)[:, None]
     area = np.ptp(c * hull[:, 0] - s * hull[:, 1], axis=1) * np.ptp(s * hull[:, 0] + c * hull[:, 1], axis=1)
     base = sorted({round(float(p), 9) for p in psi[area <= area.min() + tol * scale]})
     yaws = [b + k * math.pi / 2 for b in base for k in range(4)]

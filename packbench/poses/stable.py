@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from packbench import _libm as libm
 from packbench.config import StableConfig
 from packbench.types import StablePose
 
@@ -223,7 +224,7 @@ def _solid_angles(tris: np.ndarray, com: np.ndarray) -> np.ndarray:
     num = np.abs(np.einsum("ij,ij->i", a, np.cross(b, c)))
     den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", a, c) * lb
            + np.einsum("ij,ij->i", b, c) * la)
-    return 2.0 * np.arctan2(num, den)
+    return 2.0 * libm.arctan2(num, den)
 
 
 def diameter(points: np.ndarray) -> float:
