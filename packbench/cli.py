@@ -485,8 +485,9 @@ def _refuse_inert_train_settings(overrides: dict, cfg) -> None:
     given = {k: v for k, v in overrides.items() if not isinstance(v, dict)}
     given.update({f"{k}.{sub}": x for k, v in overrides.items() if isinstance(v, dict) for sub, x in v.items()})
     for key, why in cfg.inert_settings().items():
-        if key in given:
-            fail(f"--set {key}={given[key]}: not used by this run: {why}")
+        if key in given and not (key == "backend" and given[key] == "local"):  # local: the flag's default
+            door = "--backend " if key == "backend" else f"--set {key}="
+            fail(f"{door}{given[key]}: not used by this run: {why}")
 
 
 # --------------------------------------------------------------------------- tune
@@ -553,8 +554,8 @@ def report(run_dir, against):
 
     path, records = run_dir / "episodes.csv", run_dir / "episodes.jsonl"
     # a run still going or interrupted (also one adding methods to a finished folder, whose
-    # records are then newer than its table): the sequences every method has finished so far
-    partial = records.exists() and (not path.exists() or records.stat().st_mtime > path.stat().st_mtime)
+    # records then hold episodes its table lacks): the sequences every method has finished so far
+    partial = records.exists() and (not path.exists() or _records_beyond_table(records, path))
     if partial:
         path = run_dir / "episodes.jsonl"
         df = _episodes_so_far(path)
@@ -613,7 +614,10 @@ def _pick_report(run_dir: Path, methods: set[str], sequences: set) -> dict:
     path = run_dir / "episodes.jsonl"
     if not path.exists():
         return {}
-    results = [EpisodeResult.from_json(r) for r in load_episode_records(path) if "error" not in r]
+    try:
+        results = [EpisodeResult.from_json(r) for r in load_episode_records(path) if "error" not in r]
+    except (ValueError, KeyError, TypeError) as exc:
+        fail(str(exc) if str(exc).startswith(str(path)) else f"{path}: not an episode record ({exc})")
     results = [r for r in results if r.method in methods and r.sequence_id in sequences]
     k = None
     try:
@@ -621,6 +625,22 @@ def _pick_report(run_dir: Path, methods: set[str], sequences: set) -> dict:
     except (OSError, ValueError, KeyError, TypeError):
         pass
     return write_pick_report(results, run_dir, f" (buffer K = {k})" if k else "")
+
+
+def _records_beyond_table(records: Path, table: Path) -> bool:
+    """Whether ``episodes.jsonl`` holds a (method, sequence) result that ``episodes.csv`` lacks."""
+    import pandas as pd
+
+    from packbench.bench.runner import load_episode_records
+
+    try:
+        got = set(pd.read_csv(table, usecols=["method", "sequence_id"]).itertuples(index=False, name=None))
+        recs = load_episode_records(records)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError, ValueError, UnicodeDecodeError):
+        return False  # the table is read (and its fault reported) below
+    if not got:
+        return False  # an empty table is reported as such below
+    return any((r.get("method"), r.get("sequence_id")) not in got for r in recs if "error" not in r)
 
 
 def _episodes_so_far(path: Path):
@@ -631,8 +651,9 @@ def _episodes_so_far(path: Path):
 
     try:
         results = [EpisodeResult.from_json(r) for r in load_episode_records(path) if "error" not in r]
-    except (ValueError, KeyError, TypeError) as exc:
-        fail(f"{path}: not an episode record ({type(exc).__name__}: {exc})")
+    except (ValueError, KeyError, TypeError) as exc:  # a damaged line names itself
+        fail(str(exc) if str(exc).startswith(str(path)) else f"{path}: not an episode record "
+             f"({type(exc).__name__}: {exc})")
     if not results:
         fail(f"{path}: no episode has finished yet")
     return episodes_to_frame(results)

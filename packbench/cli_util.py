@@ -111,7 +111,7 @@ def refuse_inert_split(env: dict, prefix: str = "env.") -> None:
     given = [k for k in ("fraction", "seed") if k in shapes]
     if given:
         fail(f"--set {prefix}shapes.{given[0]}={shapes[given[0]]}: it sets the held-out split, used only with "
-             f"{prefix}shapes.subset seen or unseen (--shapes); this run draws from all shapes")
+             f"{prefix}shapes.subset seen or unseen; this run draws from all shapes")
 
 
 def explicit(ctx, name: str) -> bool:

@@ -162,7 +162,7 @@ def test_cli_prepare__timeout_without_workers_is_refused(tmp_path):
     (["--set", "eval_episodes=0", "--set", "keep_evals=true"], "--set keep_evals=True: not used by this run"),
     (["--init-from", "INIT", "--set", "net.state_dim=64"], "--set net.state_dim=64: not used by this run: the network "
                                                         "keeps the widths of the init_from checkpoint"),
-    (["--backend", "ray", "--workers", "0"], "backend ray needs workers >= 1"),
+    (["--backend", "ray", "--workers", "0"], "--backend ray: not used by this run: workers 0 is the synchronous"),
     (["--set", "env.shapes.seed=1"], "env.shapes.seed=1: it sets the held-out split"),
 ])
 def test_cli_train__settings_the_run_leaves_without_effect_are_refused(blockout_dataset, tmp_path, args, needle):

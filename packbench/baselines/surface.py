@@ -233,9 +233,10 @@ def weights_notes(path: Path, weights: "SurfaceWeights", dataset) -> tuple[str, 
     the dataset (another content hash).
     """
     notes = []
+    shipped = shipped_weights_dir() / path.name
     if path.parent != shipped_weights_dir():
-        notes.append(f"weights {path}, tuned under the data root (they take precedence over the shipped "
-                     f"{shipped_weights_dir() / path.name})")
+        notes.append(f"weights {path}, tuned under the data root" + (
+            f" (they take precedence over the shipped {shipped})" if shipped.exists() else ""))
     tuned_on = (weights.meta or {}).get("dataset_content_hash")
     build = getattr(dataset, "content_hash", None)
     if tuned_on and build and tuned_on != build:

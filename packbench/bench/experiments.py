@@ -177,6 +177,13 @@ def _is_learned(method_id: str) -> bool:
     return "checkpoint" in getattr(methods.spec(method_id).load(), "run_settings", ())
 
 
+def _weights_need_buffer(method_id: str) -> bool:
+    """Whether a learned method reads its weights only with a buffer (``pis-blbf``: π_s picks the object)."""
+    from packbench.registry import methods
+
+    return bool(getattr(methods.spec(method_id).load(), "weights_need_buffer", False))
+
+
 def _shipped() -> list[str]:
     from packbench.learned.policy import shipped_weights
 
@@ -217,7 +224,10 @@ def experiment_cells(cfg: ExperimentConfig) -> list[Cell]:
         methods = tuple(given or (*BUFFER_LEARNED, *BUFFER_HEURISTICS))
         learned = tuple(m for m in methods if _is_learned(m))
         heuristics = tuple(m for m in methods if m not in learned)
-        cells = [Cell("K1", methods, {"K": 1, "order": "-"}, checkpoint=cfg.checkpoint)]
+        # without a buffer pis-blbf is its heuristic and reads no weights: K1 gets the checkpoint
+        # only when one of its methods reads it there
+        reads_at_k1 = any(_is_learned(m) and not _weights_need_buffer(m) for m in methods)
+        cells = [Cell("K1", methods, {"K": 1, "order": "-"}, checkpoint=cfg.checkpoint if reads_at_k1 else None)]
         for k in BUFFER_SIZES[1:]:
             if learned:
                 cells.append(Cell(f"K{k}", learned, {"K": k, "order": "-"}, buffer=k, checkpoint=cfg.checkpoint))

@@ -200,15 +200,14 @@ def load_episode_records(path: Path) -> list[dict]:
     if not path.exists():
         return []
     out = []
-    lines = path.read_text().splitlines()
+    text = path.read_text()
+    lines = text.splitlines()
     for lineno, line in enumerate(lines, 1):
         try:
             out.append(json.loads(line))
         except json.JSONDecodeError as exc:
-            if lineno == len(lines):
-                continue
-            if not line.strip():
-                continue
+            if not line.strip() or (lineno == len(lines) and not text.endswith("\n")):
+                continue  # a blank line, or the torn last line of a write cut short
             raise ValueError(f"{path}:{lineno}: not an episode record ({exc.msg}); the file is damaged (only a "
                              f"torn last line is skipped): repair or remove that line") from None
     return out

@@ -402,7 +402,7 @@ def _kitchen_shapes(sources: list[Path], limit: int | None, seed: int, cfg=None,
     from packbench.types import Shape
 
     rng = np.random.default_rng(seed)
-    if sources:  # the user's bowls (e.g. ShapeNet's), each sized like ours: 8-18 cm across
+    if sources:  # the user's bowls (e.g. ShapeNet's): largest extent 8-18 cm, our bowls' rim diameters
         items = [s for _, got in _read_folders(sources, cfg or PrepareConfig(), None) for s in got]
         across = np.random.default_rng([seed, 1]).uniform(*_BOWL_ACROSS_M, size=len(items))
         bowl_shapes = [s if not isinstance(s, Shape) else _with_category(src.rescale(s, float(d)), "bowl")

@@ -156,9 +156,6 @@ class TrainConfig:
                                   f"this run has {lacks}")
         if self.env_kind not in ("auto", "local", "process") or self.backend not in ("local", "ray"):
             raise ConfigError(f"TrainConfig: env_kind {self.env_kind!r} / backend {self.backend!r} unknown")
-        if self.backend == "ray" and self.workers == 0:
-            raise ConfigError("TrainConfig: backend ray needs workers >= 1 (its actors step the environments); "
-                              "workers 0 is the synchronous in-process mode, which uses no backend")
 
     def inert_settings(self) -> dict[str, str]:
         """Settings this run's other settings leave without effect, each with the reason.
@@ -184,6 +181,9 @@ class TrainConfig:
         if self.workers == 0 or self.backend == "ray":
             inert(("env_kind",), "where the local actor's env workers run, used only with workers >= 1 and the "
                                  "local backend")
+        if self.workers == 0:
+            inert(("backend",), "workers 0 is the synchronous in-process mode, which uses no backend (Ray's "
+                                "actors step environment workers: give --workers N)")
         if self.eval_episodes == 0:
             inert(("eval_every", "eval_sim_mode", "keep_evals"), "it sets the validations, and eval_episodes is 0")
         if self.init_from:

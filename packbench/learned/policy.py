@@ -454,6 +454,8 @@ class LearnedOrderHeuristic:
     #: π_s reads every buffered object's cloud
     needs_points = True
     run_settings = ("checkpoint", "env_config")
+    #: the checkpoint holds π_s, used only with a buffer (at K = 1 the method is its heuristic)
+    weights_need_buffer = True
 
     def __init__(self, placement, order, name: str = "pis-blbf"):
         self.placement, self.order, self.name = placement, order, name

@@ -188,7 +188,7 @@ def _merge_coplanar(hull, cfg: StableConfig) -> np.ndarray:
     normals = np.asarray(hull.face_normals)
     tris = np.asarray(hull.triangles)
     n = len(normals)
-    cos_tol = np.cos(cfg.coplanar_tol_rad)
+    cos_tol = math.cos(cfg.coplanar_tol_rad)
     adj = np.asarray(hull.face_adjacency).reshape(-1, 2)
     # only pairs that could ever merge are walked (most pairs on a curved hull cannot)
     adj = adj[np.einsum("ij,ij->i", normals[adj[:, 0]], normals[adj[:, 1]]) >= cos_tol]

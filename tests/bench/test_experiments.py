@@ -45,6 +45,10 @@ def test_experiment_cells__buffered_sizes_and_orders():
     assert lfss.methods == BUFFER_HEURISTICS and (lfss.buffer, lfss.order) == (5, "lfss")
     only_heur = _cells("buffered", methods=("hm-candidates",))
     assert [c.key for c in only_heur] == ["K1", "K3-lfss", "K3-joint", "K5-lfss", "K5-joint", "K10-lfss", "K10-joint"]
+    # pis-blbf reads its checkpoint (π_s) only with a buffer: the K1 cell does not get it
+    pis = {c.key: c for c in _cells("buffered", methods=("pis-blbf", "hm-candidates"), checkpoint="ck")}
+    assert pis["K1"].checkpoint is None and pis["K3"].checkpoint == "ck"
+    assert {c.key: c for c in _cells("buffered", methods=("ours",), checkpoint="ck")}["K1"].checkpoint == "ck"
 
 
 def test_experiment_cells__unseen_tests_the_checkpoint_on_unseen_and_all(tmp_path):

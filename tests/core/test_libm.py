@@ -28,7 +28,8 @@ from packbench import _libm as L
 rng = np.random.default_rng(0)
 x, y = rng.uniform(-10, 10, 50000), rng.uniform(-10, 10, 50000)
 u, p = rng.uniform(0, 1, 50000), rng.uniform(0.3, 4, 50000)
-pairs = [(np.power, L.power, (u, p)), (np.arctan2, L.arctan2, (x, y)), (np.exp, L.exp, (x,)), (np.log, L.log, (u,)),
+pairs = [(np.power, L.power, (u, p)), (lambda b: b**2.0, lambda b: L.power(b, 2.0), (u,)),
+         (np.arctan2, L.arctan2, (x, y)), (np.exp, L.exp, (x,)), (np.log, L.log, (u,)),
          (np.arccos, L.arccos, (2 * u - 1,)), (np.sin, L.sin, (x,)), (np.cos, L.cos, (x,)), (np.cbrt, L.cbrt, (x,)),
          (np.hypot, L.hypot, (x, y))]
 print(sum(int((a(*args) != b(*args)).sum()) for a, b, args in pairs))
@@ -56,7 +57,14 @@ def test_kitchen_bowls__same_mesh_bits_on_every_cpu():
     assert hashlib.sha256(np.ascontiguousarray(bowl.vertices, np.float64).tobytes()).hexdigest()[:12] == "9ad7f6eefd51"
 
 
-@pytest.mark.parametrize("name", ["sin", "power"])
+@pytest.mark.parametrize("name", ["sin", "arctan2"])
 def test_libm__names_and_docs(name):
     fn = getattr(libm, name)
     assert fn.__name__ == name and f"numpy.{name}" in fn.__doc__
+
+
+@pytest.mark.parametrize("p", [2.0, 0.5, 1.0, -1.0, 0.0])
+def test_libm_power__keeps_the_exact_shortcuts_of_numpys_operator(p):
+    # x ** 2 is a square and x ** 0.5 a square root on every CPU; math.pow differs from both
+    x = np.random.default_rng(1).uniform(0.01, 5.0, 20000)
+    assert np.array_equal(libm.power(x, p), x**p)
