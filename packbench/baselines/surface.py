@@ -226,11 +226,13 @@ def surface_features(H: np.ndarray, maps: Sequence, cands: Candidates, container
     return out
 
 
-def weights_notes(path: Path, weights: "SurfaceWeights", dataset) -> tuple[str, ...]:
+def weights_notes(path: Path, weights: "SurfaceWeights", dataset, env_config=None) -> tuple[str, ...]:
     """What a run should say about the weights it loaded.
 
-    A file under the data root shadowing the shipped one, or weights tuned on another build of
-    the dataset (another content hash).
+    A file under the data root shadowing the shipped one, weights tuned on another build of the
+    dataset (another content hash), or tuned in an environment that differs from the run's
+    ``env_config`` (physics mode and shape subset aside: tuning plays cheap physics on the
+    training shapes by design).
     """
     notes = []
     shipped = shipped_weights_dir() / path.name
@@ -242,6 +244,20 @@ def weights_notes(path: Path, weights: "SurfaceWeights", dataset) -> tuple[str, 
     if tuned_on and build and tuned_on != build:
         notes.append(f"weights tuned on build {tuned_on} of dataset {dataset.name!r}; this build is "
                      f"{build} (same recipe, other geometry digits or settings)")
+    tuned_env = ((weights.meta or {}).get("config") or {}).get("env")
+    if env_config is not None and tuned_env is not None:
+        from packbench.config import to_dict
+        from packbench.env.factory import env_config_for
+
+        def flat(d: dict, pre: str = "") -> dict:
+            return {k2: v2 for k, v in d.items()
+                    for k2, v2 in (flat(v, f"{pre}{k}.").items() if isinstance(v, dict) else [(f"{pre}{k}", v)])}
+
+        then, now = flat(to_dict(env_config_for(dataset, tuned_env))), flat(to_dict(env_config))
+        differ = [k for k in sorted(now) if now[k] != then.get(k) and k != "sim.mode" and not k.startswith("shapes.")]
+        if differ:
+            notes.append("tuned in another environment: " + ", ".join(f"env.{k} {then.get(k)!r} there, {now[k]!r} "
+                                                                       f"here" for k in differ))
     return tuple(notes)
 
 
@@ -256,6 +272,7 @@ class SurfaceEval(ScoredMethod):
 
     name = "surface"
     action_set = "candidates"
+    run_settings = ("order", "env_config")
     #: what the run should say about the loaded weights (set by :meth:`for_dataset`)
     notes: tuple[str, ...] = ()
 
@@ -265,11 +282,12 @@ class SurfaceEval(ScoredMethod):
         self._w = np.asarray(weights.weights, np.float64)
 
     @classmethod
-    def for_dataset(cls, dataset, **kwargs) -> "SurfaceEval":
+    def for_dataset(cls, dataset, env_config=None, **kwargs) -> "SurfaceEval":
         """The method with the tuned weights of ``dataset``.
 
         ``dataset`` is a :class:`~packbench.datasets.store.PreparedDataset`; the weights are found
-        by its manifest name (see :func:`weights_path`).
+        by its manifest name (see :func:`weights_path`). With the run's ``env_config``, the
+        settings it differs in from the tuning environment are named in :attr:`notes`.
 
         Raises:
             ValueError: no weights were tuned for the dataset; the message says how to tune them.
@@ -280,7 +298,7 @@ class SurfaceEval(ScoredMethod):
             raise ValueError(f"surface: no tuned weights for dataset {name!r} (looked for {path}); tune them on "
                              f"its training sequences with `packbench tune --dataset {name}`")
         method = cls(SurfaceWeights.read(path), **kwargs)
-        method.notes = weights_notes(path, method.weights, dataset)
+        method.notes = weights_notes(path, method.weights, dataset, env_config)
         return method
 
     def weights_identity(self) -> str:

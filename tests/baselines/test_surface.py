@@ -120,6 +120,11 @@ def test_cli_tune_then_eval_uses_the_tuned_weights(blockout_dataset, tmp_path):
     assert r.exit_code == 0, r.output
     # the run says which weights it used: the tuned file shadows the shipped one
     assert "surface-candidates-v0: weights " in r.output and "tuned under the data root" in r.output
+    assert "tuned in another environment" not in r.output
+    r = CliRunner().invoke(main, ["eval", "--dataset", str(blockout_dataset.root), "--method", "surface-candidates",
+                                  "-n", "1", "--workers", "0", "--sim-mode", "kinematic", "--set", "env.dg=1",
+                                  "--out", str(tmp_path / "run-dg1"), "--no-progress"])
+    assert r.exit_code == 0 and "tuned in another environment: env.dg 2 there, 1 here" in r.output, r.output
     setup = json.loads((tmp_path / "run" / "setup.json").read_text())
     assert setup["methods"]["surface-candidates-v0"] == SurfaceWeights.read(
         data_root() / "tuned" / "surface-blockout.json").identity()
