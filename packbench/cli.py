@@ -482,8 +482,9 @@ def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, i
 
 def _refuse_inert_train_settings(overrides: dict, cfg) -> None:
     """Refuse a ``--set`` of train that the run's other settings leave without effect."""
-    given = {k: v for k, v in overrides.items() if not isinstance(v, dict)}
-    given.update({f"{k}.{sub}": x for k, v in overrides.items() if isinstance(v, dict) for sub, x in v.items()})
+    from packbench.config import flatten
+
+    given = flatten(overrides)
     for key, why in cfg.inert_settings().items():
         if key in given and not (key == "backend" and given[key] == "local"):  # local: the flag's default
             door = "--backend " if key == "backend" else f"--set {key}="
@@ -608,17 +609,11 @@ def _pick_report(run_dir: Path, methods: set[str], sequences: set) -> dict:
     import json
 
     from packbench.bench.picks import write_pick_report
-    from packbench.bench.runner import load_episode_records
-    from packbench.types import EpisodeResult
 
     path = run_dir / "episodes.jsonl"
     if not path.exists():
         return {}
-    try:
-        results = [EpisodeResult.from_json(r) for r in load_episode_records(path) if "error" not in r]
-    except (ValueError, KeyError, TypeError) as exc:
-        fail(str(exc) if str(exc).startswith(str(path)) else f"{path}: not an episode record ({exc})")
-    results = [r for r in results if r.method in methods and r.sequence_id in sequences]
+    results = [r for r in _episode_results(path) if r.method in methods and r.sequence_id in sequences]
     k = None
     try:
         k = json.loads((run_dir / "setup.json").read_text())["setup"]["env_config"]["buffer_size"]
@@ -643,17 +638,23 @@ def _records_beyond_table(records: Path, table: Path) -> bool:
     return any((r.get("method"), r.get("sequence_id")) not in got for r in recs if "error" not in r)
 
 
-def _episodes_so_far(path: Path):
-    """The per-episode table of a run folder's episode records so far (failure records left out)."""
-    from packbench.bench.metrics import episodes_to_frame
+def _episode_results(path: Path) -> list:
+    """The results in a run folder's ``episodes.jsonl`` (failure records left out); a bad one is one line."""
     from packbench.bench.runner import load_episode_records
     from packbench.types import EpisodeResult
 
     try:
-        results = [EpisodeResult.from_json(r) for r in load_episode_records(path) if "error" not in r]
+        return [EpisodeResult.from_json(r) for r in load_episode_records(path) if "error" not in r]
     except (ValueError, KeyError, TypeError) as exc:  # a damaged line names itself
         fail(str(exc) if str(exc).startswith(str(path)) else f"{path}: not an episode record "
              f"({type(exc).__name__}: {exc})")
+
+
+def _episodes_so_far(path: Path):
+    """The per-episode table of a run folder's episode records so far (failure records left out)."""
+    from packbench.bench.metrics import episodes_to_frame
+
+    results = _episode_results(path)
     if not results:
         fail(f"{path}: no episode has finished yet")
     return episodes_to_frame(results)

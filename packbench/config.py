@@ -679,6 +679,14 @@ def config_hash(cfg: Any, exclude: tuple[str, ...] = ()) -> str:
     return hashlib.sha256(canonical_json(d).encode()).hexdigest()[:16]
 
 
+def flatten(d: dict, prefix: str = "") -> dict:
+    """A nested dict as ``{"a.b.c": value}`` (the dotted paths ``--set`` spells)."""
+    out = {}
+    for k, v in d.items():
+        out.update(flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
 def with_overrides(cfg: Any, overrides: dict) -> Any:
     """Return ``cfg`` with a nested dict of overrides applied (recipe semantics)."""
     merged = _deep_merge(to_dict(cfg), overrides)

@@ -246,14 +246,10 @@ def weights_notes(path: Path, weights: "SurfaceWeights", dataset, env_config=Non
                      f"{build} (same recipe, other geometry digits or settings)")
     tuned_env = ((weights.meta or {}).get("config") or {}).get("env")
     if env_config is not None and tuned_env is not None:
-        from packbench.config import to_dict
+        from packbench.config import flatten, to_dict
         from packbench.env.factory import env_config_for
 
-        def flat(d: dict, pre: str = "") -> dict:
-            return {k2: v2 for k, v in d.items()
-                    for k2, v2 in (flat(v, f"{pre}{k}.").items() if isinstance(v, dict) else [(f"{pre}{k}", v)])}
-
-        then, now = flat(to_dict(env_config_for(dataset, tuned_env))), flat(to_dict(env_config))
+        then, now = flatten(to_dict(env_config_for(dataset, tuned_env))), flatten(to_dict(env_config))
         differ = [k for k in sorted(now) if now[k] != then.get(k) and k != "sim.mode" and not k.startswith("shapes.")]
         if differ:
             notes.append("tuned in another environment: " + ", ".join(f"env.{k} {then.get(k)!r} there, {now[k]!r} "

@@ -357,15 +357,9 @@ def env_config_diffs(saved: dict, current: dict) -> list[str]:
     A field the folder recorded that no longer exists is a difference (its meaning moved: e.g.
     the bounds tolerance left ``sim`` for the environment with another value).
     """
-    from packbench.config import ENV_BEFORE_FIELD, EnvConfig
+    from packbench.config import ENV_BEFORE_FIELD, EnvConfig, flatten
 
-    def flat(d: dict, prefix: str = "") -> dict:
-        out = {}
-        for k, v in d.items():
-            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-        return out
-
-    a, b, default = flat(saved), flat(current), {**flat(to_dict(EnvConfig())), **ENV_BEFORE_FIELD}
+    a, b, default = flatten(saved), flatten(current), {**flatten(to_dict(EnvConfig())), **ENV_BEFORE_FIELD}
     diffs = [f"env.{k}: folder has {a[k]!r}, this run {b[k]!r}" for k in a if k in b and a[k] != b[k]]
     diffs += [f"env.{k}: the folder's episodes ran with it ({a[k]!r}); this packbench has no such setting"
               for k in a if k not in b]
