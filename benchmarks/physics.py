@@ -7,7 +7,8 @@ other, so a shared machine's load drifts over both alike:
   ``merge_parts=False`` (every convex part of the decomposition is a hull of its own),
   ``cone_friction=True`` (Bullet's implicit friction cone) and ``rescan_tol_m=0`` (the heightmap
   is re-cast under every object whose pose changed at all, which in a settling pile is nearly
-  always the whole bin);
+  always the whole bin) and ``sleep=False`` (every object is simulated at every step of every
+  settle);
 * ``current``: :class:`packbench.config.SimConfig`'s defaults.
 
 Per placement it times (CPU seconds of the worker process; PyBullet runs in it) the settle,
@@ -34,7 +35,7 @@ from collections import Counter
 
 import numpy as np
 
-LEGACY = {"merge_parts": False, "cone_friction": True, "rescan_tol_m": 0.0}
+LEGACY = {"merge_parts": False, "cone_friction": True, "rescan_tol_m": 0.0, "sleep": False}
 
 
 def _play(task):

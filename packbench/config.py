@@ -442,6 +442,19 @@ class SimConfig(RangeChecked):
             (BlockOut's unit cubes: about half the cost per step). Off by default because it
             changes outcomes: objects slide over a fused face without catching on the seams
             between cubes, which raised HM by about 0.6 points on BlockOut.
+        sleep: in ``full`` mode, put every body to sleep once a placement has settled (static,
+            as a frozen body in ``partial`` mode) and wake only the sleeping bodies within
+            ``wake_pad_m`` of the new object, of a removed one, or of any simulated body once it
+            has moved more than ``wake_move_m`` during the settle (so a push or a collapse
+            spreads as far as it reaches). Every object can still move; a resting pile far
+            from the action is simply not integrated. About half the settle time of an awake
+            pile on BlockOut and within noise of it in outcomes (see
+            ``benchmarks/results/environment.md``). Off: every object is simulated at every
+            step, as the reference code does.
+        wake_move_m: hull-vertex displacement (metres, since the body joined the settle) beyond
+            which a simulated body wakes the sleeping bodies beside it.
+        wake_pad_m: distance (metres) between collision shapes within which a sleeping body
+            counts as beside another.
         release_clearance_m: gap between the object's bottom and the landing height at release.
         rescan_tol_m: after a placement the heightmap is re-cast only under objects that moved
             more than this (metres of hull-vertex displacement since their last scan) or
@@ -482,6 +495,9 @@ class SimConfig(RangeChecked):
     friction_anchor: bool = True
     cone_friction: bool = False
     merge_parts: bool = False
+    sleep: bool = True
+    wake_move_m: float = bounded(5e-4, 0.0)
+    wake_pad_m: float = bounded(3e-3, 0.0)
     release_clearance_m: float = bounded(0.002, 0.0)
     rescan_tol_m: float = bounded(0.0, 0.0)
     rescan_full_fraction: float = bounded(0.5, 0.0, 1.0)

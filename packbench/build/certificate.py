@@ -30,6 +30,7 @@ that the arrival poses are the certificate's orientations.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -120,6 +121,7 @@ def replay_certificate(ds, pieces: list[dict], sim_cfg, bounds_tol_m: float, dri
 
     if sim_cfg.mode != "full":
         raise ValueError(f"certificate replay needs full physics, got sim mode {sim_cfg.mode!r}")
+    sim_cfg = dataclasses.replace(sim_cfg, sleep=False)  # every piece is simulated throughout
     poses = [np.asarray(p["transform"], np.float64) for p in pieces]
     low = [float((ds.load_mesh(p["object"])[0] @ T[:3, :3].T + T[:3, 3])[:, 2].min()) for p, T in zip(pieces, poses)]
     order = sorted(range(len(pieces)), key=lambda k: (low[k], k))

@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["import_pybullet", "quiet_fds", "mass_properties", "CollisionShape", "build_shape",
+__all__ = ["import_pybullet", "quiet_fds", "mass_properties", "CollisionShape", "build_shape", "load_shape",
            "matrix_from_quat", "quat_from_matrix", "colour"]
 
 Part = tuple[np.ndarray, np.ndarray]
@@ -162,13 +162,19 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
         rot[:, 2] *= -1.0
     body_parts = [(np.asarray(v, dtype=np.float64) @ rot, np.asarray(f)) for v, f in parts]
     write_parts_obj(path, body_parts)
+    shape_id = load_shape(p, cid, path, scale, name)
+    points, faces = concat_parts(body_parts)
+    return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume), faces)
+
+
+def load_shape(p, cid: int, path: Path, scale: float, name: str) -> int:
+    """PyBullet's compound collision shape of a parts OBJ written by :func:`build_shape`."""
     with quiet_fds(1):  # Bullet's OBJ loader may chatter on stdout
         shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=[scale] * 3,
                                           physicsClientId=cid)
     if shape_id < 0:
-        raise RuntimeError(f"{where}: PyBullet rejected the parts file {path}")
-    points, faces = concat_parts(body_parts)
-    return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume), faces)
+        raise RuntimeError(f"PackingSim.add_object({name!r}): PyBullet rejected the parts file {path}")
+    return shape_id
 
 
 def colour(name: str) -> list[float]:

@@ -25,6 +25,11 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
   it. Checked bodies: every dynamic one in ``full`` mode, only the new one in ``partial`` mode
   (which then freezes it: mass 0 and Bullet's static collision group, so frozen pairs are never
   collided), none in ``kinematic`` mode.
+* **Sleeping** (``sleep``, full mode): after a settle every body is made static until a
+  neighbour moves; the next settle wakes the sleeping bodies within ``wake_pad_m`` of the new
+  object (or of a removed one), and during the settle any simulated body that has moved more
+  than ``wake_move_m`` wakes those beside it, at the step it happens. :meth:`PackingSim.reset`
+  builds a new world, so an episode never depends on the episodes before it.
 * **Instability**: a speed above ``unstable_speed``, or a kinetic energy above
   ``unstable_energy_factor`` x (potential energy released since the drop + that of a 5 mm drop
   of the new body), means Bullet is injecting energy (deep initial overlap, solver blow-up).
@@ -36,6 +41,7 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import shutil
@@ -54,6 +60,7 @@ from packbench.env._bullet import (
     build_shape,
     colour,
     import_pybullet,
+    load_shape,
     mass_properties,
     matrix_from_quat,
     quat_from_matrix,
@@ -66,6 +73,7 @@ _GRAVITY = 9.81
 _RAY_CHUNK = 8192  # PyBullet's batch limit is 16384 rays, and a full batch loses one answer
 _MODES = ("full", "partial", "kinematic")
 _STATIC_GROUP, _STATIC_MASK = 2, -1 ^ 2  # Bullet's StaticFilter and AllFilter ^ StaticFilter
+_DYNAMIC_GROUP, _DYNAMIC_MASK = 1, -1  # Bullet's DefaultFilter and AllFilter
 
 
 @dataclass(frozen=True)
@@ -153,16 +161,12 @@ class PackingSim:
         self._scanned: dict[int, tuple[tuple, np.ndarray]] = {}  # poses of the last heightmap scan
         # per object: (hull vertices when rasterised, dh, i0, j0, highest-surface block); see _covered
         self._cover: dict[int, tuple[np.ndarray, float, int, int, np.ndarray]] = {}
-        p.setGravity(0, 0, -_GRAVITY * self._scale, physicsClientId=self._cid)
-        p.setPhysicsEngineParameter(
-            fixedTimeStep=cfg.time_step_s,
-            numSolverIterations=cfg.solver_iterations,
-            contactERP=cfg.contact_erp,
-            deterministicOverlappingPairs=1,
-            enableConeFriction=int(cfg.cone_friction),
-            physicsClientId=self._cid,
-        )
-        self._static = self._build_container(walls)
+        self._asleep: set[int] = set()  # dynamic bodies made static between settles (cfg.sleep)
+        self._pending: set[int] = set()  # asleep bodies to wake at the next settle (a neighbour left)
+        self._walls = walls
+        self._shape_files: dict[str, Path] = {}  # the parts OBJ of each cached shape
+        self._live: set[str] = set()  # cached shapes that exist in the current world
+        self._static = self._build_world()
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -185,16 +189,36 @@ class PackingSim:
             self.close()
 
     def reset(self) -> None:
-        """Remove every object; the container and the cached shapes stay.
+        """Start from an empty bin: a new PyBullet world with the same container and settings.
 
-        The empty bin's all-zero map becomes the reference of :meth:`rescan`.
+        A new world rather than removing the bodies one by one: Bullet's broadphase and its
+        arrays keep the order of what happened before, and with sleeping bodies (``cfg.sleep``)
+        that history changes later contacts in the last digits, so an episode would depend on
+        the episodes played before it in this world. Cached shapes are re-created from their
+        parts files when next used. The empty bin's all-zero map becomes the reference of
+        :meth:`rescan`.
         """
-        for body in list(self._bodies):
-            self.remove_object(body)
-        self._scanned = {}
-        self._cover = {}
+        self._p.resetSimulation(physicsClientId=self._cid)
+        self._bodies, self._live = {}, set()
+        self._asleep, self._pending = set(), set()
+        self._scanned, self._cover = {}, {}
+        self._static = self._build_world()
 
     # ------------------------------------------------------------------ scene
+    def _build_world(self) -> list[int]:
+        """Gravity, engine settings and the container of an empty world; the container's body ids."""
+        p, cid, cfg = self._p, self._cid, self.cfg
+        p.setGravity(0, 0, -_GRAVITY * self._scale, physicsClientId=cid)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=cfg.time_step_s,
+            numSolverIterations=cfg.solver_iterations,
+            contactERP=cfg.contact_erp,
+            deterministicOverlappingPairs=1,
+            enableConeFriction=int(cfg.cone_friction),
+            physicsClientId=cid,
+        )
+        return self._build_container(self._walls)
+
     def _build_container(self, walls: bool) -> list[int]:
         p, cid, s = self._p, self._cid, self._scale
         sx, sy, sz = self.container.size
@@ -225,9 +249,13 @@ class PackingSim:
     def _shape(self, name: str, parts, volume: float) -> CollisionShape:
         """The cached collision shape of ``name``, built on first use."""
         if name not in self._shapes:
-            path = self._tmp / f"shape_{len(self._shapes)}.obj"
+            path = self._shape_files[name] = self._tmp / f"shape_{len(self._shapes)}.obj"
             self._shapes[name] = build_shape(self._p, self._cid, parts, volume, self.cfg.density_kg_m3,
                                              self._scale, path, name, self.cfg.merge_parts)
+        elif name not in self._live:  # built in an earlier world (see reset): load its file again
+            self._shapes[name] = dataclasses.replace(self._shapes[name], shape_id=load_shape(
+                self._p, self._cid, self._shape_files[name], self._scale, name))
+        self._live.add(name)
         return self._shapes[name]
 
     def add_object(
@@ -281,8 +309,12 @@ class PackingSim:
         """Delete a body from the world (its cached shape stays)."""
         if body not in self._bodies:
             raise KeyError(f"PackingSim.remove_object: no object with body id {body}")
+        if self._asleep:  # what rested on or against it must move at the next settle
+            self._pending |= self._neighbours(body)
         self._p.removeBody(body, physicsClientId=self._cid)
         del self._bodies[body]
+        self._asleep.discard(body)
+        self._pending.discard(body)
 
     def freeze(self, body: int) -> None:
         """Make a body static (mass 0): it never moves again (partial simulation)."""
@@ -294,6 +326,44 @@ class PackingSim:
             # still be collided every step (and their stale manifolds reported): regroup it.
             p.setCollisionFilterGroupMask(body, -1, _STATIC_GROUP, _STATIC_MASK, physicsClientId=cid)
             b.dynamic = False
+
+    def _sleeping(self) -> bool:
+        return self.cfg.sleep and self.cfg.mode == "full"
+
+    def _sleep(self, body: int) -> None:
+        """Put a resting dynamic body to sleep: static (as :meth:`freeze`) until woken."""
+        p, cid = self._p, self._cid
+        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+        p.changeDynamics(body, -1, mass=0.0, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=cid)
+        p.setCollisionFilterGroupMask(body, -1, _STATIC_GROUP, _STATIC_MASK, physicsClientId=cid)
+        self._asleep.add(body)
+
+    def _wake(self, body: int) -> None:
+        """Make a sleeping body dynamic again, at rest where it lies."""
+        p, cid, shape = self._p, self._cid, self._bodies[body].shape
+        p.changeDynamics(body, -1, mass=shape.mass, localInertiaDiagonal=(shape.inertia * self._scale**2).tolist(),
+                         activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=cid)
+        p.setCollisionFilterGroupMask(body, -1, _DYNAMIC_GROUP, _DYNAMIC_MASK, physicsClientId=cid)
+        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+        self._asleep.discard(body)
+
+    def _in_order(self, bodies: set[int]) -> list[int]:
+        """``bodies`` in insertion order (body ids are reused in another order after removals)."""
+        return [b for b in self._bodies if b in bodies]
+
+    def _neighbours(self, body: int) -> set[int]:
+        """Sleeping bodies whose collision shape comes within ``cfg.wake_pad_m`` of ``body``'s."""
+        p, cid = self._p, self._cid
+        pad = self.cfg.wake_pad_m * self._scale
+        lo, hi = p.getAABB(body, -1, physicsClientId=cid)
+        hits = p.getOverlappingObjects([v - pad for v in lo], [v + pad for v in hi], physicsClientId=cid) or ()
+        return {b for b, _ in hits if b in self._asleep and b != body
+                and p.getClosestPoints(body, b, pad, physicsClientId=cid)}
+
+    @property
+    def sleeping(self) -> list[int]:
+        """Body ids of the objects asleep now (``cfg.sleep``), in insertion order."""
+        return self._in_order(self._asleep)
 
     @property
     def bodies(self) -> list[int]:
@@ -321,6 +391,14 @@ class PackingSim:
             return SettleResult(0, 0.0, True, False, 0.0)
         dyn = [b for b, o in self._bodies.items() if o.dynamic]
         watch = [new_body] if cfg.mode == "partial" and new_body in dyn else dyn
+        if self._sleeping():
+            woken = set(self._pending)
+            if new_body in self._bodies:
+                woken |= self._neighbours(new_body)
+            for b in self._in_order(woken):
+                self._wake(b)
+            self._pending = set()
+            watch = [b for b in dyn if b not in self._asleep]
         if not watch:
             return SettleResult(0, 0.0, True, False, 0.0)
         try:
@@ -329,21 +407,41 @@ class PackingSim:
             if cfg.mode == "partial":
                 for body in watch:
                     self.freeze(body)
+            elif self._sleeping():
+                for body in watch:  # _settle appended every body it woke
+                    self._sleep(body)
 
     def _settle(self, watch: list[int], new_body: int | None) -> SettleResult:
+        """The settle loop of :meth:`settle`; with ``cfg.sleep`` it appends the bodies it wakes to ``watch``."""
         cfg = self.cfg
-        mass = np.array([self._bodies[b].shape.mass for b in watch])
-        moments = np.array([self._bodies[b].shape.inertia for b in watch])
-        m_new = self._bodies[new_body].shape.mass if new_body in self._bodies else float(mass.min())
-        z0 = self._kinematics(watch)[0][:, 2]
+        shapes = [self._bodies[b].shape for b in watch]
+        m_new = self._bodies[new_body].shape.mass if new_body in self._bodies else min(s.mass for s in shapes)
         energy_floor = m_new * _GRAVITY * 0.005  # a 5 mm drop: sub-millimetre jitter stays below it
         dt = cfg.time_step_s
         max_steps = max(1, int(math.ceil(cfg.max_sim_time_s / dt - 1e-9)))
         min_steps = int(math.ceil(cfg.min_sim_time_s / dt - 1e-9))
         steps, calm, calm_since, vmax = 0, 0, 0, 0.0
+        sleeping = self._sleeping()
+        start = self._hull_points(watch) if sleeping else []  # where each watched body was when it joined
+        z0 = self._kinematics(watch, velocities=False)[0][:, 2]
         while steps < max_steps:
             n = min(cfg.check_every, max_steps - steps)
-            self.step(n)
+            if sleeping:  # a body that moved wakes the sleeping ones beside it, at once
+                for _ in range(n):
+                    self.step(1)
+                    moved = [b for b, pts, ref in zip(watch, self._hull_points(watch), start)
+                             if float(np.abs(pts - ref).max()) > cfg.wake_move_m]
+                    woken = self._in_order(set().union(*(self._neighbours(b) for b in moved))) if moved else []
+                    if woken:
+                        for b in woken:
+                            self._wake(b)
+                        watch += woken
+                        shapes += [self._bodies[b].shape for b in woken]
+                        start += self._hull_points(woken)
+                        z0 = np.append(z0, self._kinematics(woken, velocities=False)[0][:, 2])
+                        calm = -1  # the woken bodies have barely been simulated: this check does not count
+            else:
+                self.step(n)
             steps += n
             pos, rot, lin, ang = self._kinematics(watch)
             if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(lin)) and np.all(np.isfinite(ang))):
@@ -353,17 +451,26 @@ class PackingSim:
             vmax = float(v.max())
             if vmax > cfg.unstable_speed:
                 return SettleResult(steps, steps * dt, False, True, vmax, "speed", steps * dt)
+            mass = np.array([s.mass for s in shapes])
             w_body = np.einsum("nji,nj->ni", rot, ang)  # angular velocity in the principal frame
-            kinetic = 0.5 * float(mass @ v**2 + np.sum(moments * w_body**2))
+            kinetic = 0.5 * float(mass @ v**2 + np.sum(np.array([s.inertia for s in shapes]) * w_body**2))
             released = max(0.0, float(mass @ (z0 - pos[:, 2])) * _GRAVITY)
             if kinetic > cfg.unstable_energy_factor * (released + energy_floor):
                 return SettleResult(steps, steps * dt, False, True, vmax, "energy", steps * dt)
-            calm = calm + 1 if vmax < cfg.linear_speed_tol and float(w.max()) < cfg.angular_speed_tol else 0
+            quiet = vmax < cfg.linear_speed_tol and float(w.max()) < cfg.angular_speed_tol
+            calm = calm + 1 if quiet and calm >= 0 else 0
             calm_since = steps if calm == 1 else calm_since
             if calm >= cfg.rest_checks and steps >= min_steps:
                 return SettleResult(steps, steps * dt, True, False, vmax, "", calm_since * dt)
         at_rest = calm >= cfg.rest_checks
         return SettleResult(steps, steps * dt, at_rest, False, vmax, "", (calm_since if calm else steps) * dt)
+
+    def _hull_points(self, bodies: Sequence[int]) -> list[np.ndarray]:
+        """World hull vertices (n, 3) of each body, metres."""
+        if not bodies:
+            return []
+        pos, rot = self._kinematics(bodies, velocities=False)[:2]
+        return [self._bodies[b].shape.points @ rot[k].T + pos[k] for k, b in enumerate(bodies)]
 
     def _kinematics(self, bodies: Sequence[int], velocities: bool = True) -> tuple[np.ndarray, ...]:
         """Body-frame poses and velocities in real units.
@@ -422,14 +529,7 @@ class PackingSim:
 
     def _aabbs(self, bodies: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
         """Exact world AABBs of several bodies, with one pose query per body."""
-        if not bodies:
-            return []
-        pos, rot = self._kinematics(bodies, velocities=False)[:2]
-        out = []
-        for k, b in enumerate(bodies):
-            pts = self._bodies[b].shape.points @ rot[k].T + pos[k]
-            out.append((pts.min(axis=0), pts.max(axis=0)))
-        return out
+        return [(pts.min(axis=0), pts.max(axis=0)) for pts in self._hull_points(bodies)]
 
     def max_penetration(self) -> float:
         """Deepest contact penetration between any two shapes right now, metres (>= 0)."""

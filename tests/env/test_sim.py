@@ -78,7 +78,7 @@ def test_sim__cube_dropped_on_floor_stays_put():
 
 
 def test_sim__cube_on_cube_comes_to_rest_without_jitter():
-    with sim_with() as sim:
+    with sim_with(sleep=False) as sim:  # asleep, nothing would be integrated at all
         a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
         sim.settle(a)
         b = add_box(sim, (CUBE,) * 3, 0.105, 0.1, 1.5 * CUBE)
@@ -351,7 +351,7 @@ def test_sim__rescan_recasts_only_new_objects_when_nothing_else_moved():
 
 def test_sim__rescan_with_a_tolerance_sees_each_object_within_it():
     tol = 1e-3
-    with sim_with() as sim:
+    with sim_with(sleep=False) as sim:  # awake piles creep by micrometres at every settle
         p, cid = sim._p, sim._cid
         hm = sim.heightmap(0.01)
         total, stale = 0, 0
@@ -441,3 +441,87 @@ def test_sim__cover_follows_an_object_that_moved():
         sim._p.resetBasePositionAndOrientation(body, [x + 0.05, y, z], q, physicsClientId=sim._cid)
         hm, _ = sim.rescan(0.01, hm, 0.0)
         assert hm[1].max() == 0.0 and (hm[2, 11:19] > 0.07).all()
+
+
+def _tilted(x, y, z, angle):
+    """Pose rotated by ``angle`` about the world y axis (the top leans towards +x)."""
+    T = pose(x, y, z)
+    c, s = math.cos(angle), math.sin(angle)
+    T[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    return T
+
+
+def test_sim__resting_bodies_sleep_and_stay_exactly_put_while_a_far_object_settles():
+    with sim_with() as sim:
+        a = add_box(sim, (CUBE,) * 3, 0.05, 0.05, CUBE / 2)
+        sim.settle(a)
+        assert sim.sleeping == [a]
+        T0 = sim.object_states()[0].transform
+        b = add_box(sim, (CUBE,) * 3, 0.26, 0.26, CUBE / 2 + 0.02)
+        assert sim.settle(b).settled
+        assert sim.sleeping == [a, b]
+        np.testing.assert_array_equal(sim.object_states()[0].transform, T0)
+    with sim_with(sleep=False) as sim:
+        sim.settle(add_box(sim, (CUBE,) * 3, 0.05, 0.05, CUBE / 2))
+        assert sim.sleeping == []
+
+
+def test_sim__removing_a_support_wakes_what_rested_on_it():
+    with sim_with() as sim:
+        a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
+        sim.settle(a)
+        sim.settle(add_box(sim, (CUBE,) * 3, 0.1, 0.1, 1.5 * CUBE))
+        sim.remove_object(a)
+        res = sim.settle()
+        (state,) = sim.object_states()
+        assert res.settled and state.position[2] == pytest.approx(CUBE / 2, abs=5e-4)
+
+
+@pytest.mark.parametrize("sleep_kw", [{}, {"wake_move_m": 10.0}], ids=["wake-on-move", "no-wake-on-move"])
+def test_sim__a_moving_body_wakes_what_it_reaches_so_dominoes_fall_as_when_awake(sleep_kw):
+    """Two planks stand asleep; a third released leaning falls on the first, which falls on the second.
+
+    Only the first moved body's own neighbours are woken at the start (none here): the chain
+    needs the wake-on-move rule, and without it (``wake_move_m`` huge) both planks stay put.
+    """
+    size = (0.02, 0.08, 0.20)
+
+    def play(**kw):
+        with sim_with(**kw) as sim:
+            for x in (0.15, 0.24):
+                sim.settle(add_box(sim, size, x, 0.16, 0.10, name="plank"))
+            before = [s.position for s in sim.object_states()]
+            body = sim.add_object([box(size)], float(np.prod(size)), _tilted(0.06, 0.16, 0.101, 0.25), "plank")
+            assert sim.settle(body).settled
+            after = [s.position for s in sim.object_states()]
+            return np.array(after), [float(np.linalg.norm(q - p)) for p, q in zip(before, after)]
+
+    pos, moved = play(**sleep_kw)
+    if sleep_kw:
+        assert moved == [0.0, 0.0]
+    else:
+        awake, _ = play(sleep=False)
+        assert min(moved) > 0.02  # both planks knocked over ...
+        np.testing.assert_allclose(pos, awake, atol=5e-3)  # ... where they fall when every body is awake
+
+
+@pytest.mark.parametrize("sleep", [True, False])
+def test_sim__reset_gives_the_episode_a_fresh_world_identical_to_a_new_sim(sleep):
+    def episode(sim):
+        states = []
+        for _ in _pile(sim, 6):
+            states.append(np.stack([s.transform for s in sim.object_states()]))
+        sim.remove_object(sim.bodies[1])
+        sim.settle()
+        return states + [np.stack([s.transform for s in sim.object_states()])]
+
+    with sim_with(sleep=sleep) as sim:
+        first = episode(sim)
+        sim.reset()
+        assert sim.bodies == [] and sim.sleeping == []
+        again = episode(sim)
+    with sim_with(sleep=sleep) as fresh:
+        new = episode(fresh)
+    for a, b, c in zip(first, again, new):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
