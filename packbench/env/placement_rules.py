@@ -63,25 +63,33 @@ def mtpe_score(com_z: float, cands: Candidates) -> np.ndarray:
     return cands.actions[:, 3].astype(np.float64) + float(com_z)
 
 
+_INCREASE_BATCH = 1 << 20  # elements of one (cells x rows) block of heightmap_increase
+
+
 def heightmap_increase(H: np.ndarray, maps: Sequence, cands: Candidates) -> np.ndarray:
     """Increase of the summed container heightmap (m x cells) for every candidate row.
 
     ``maps`` are the object's :class:`~packbench.env.heightmap.ObjectMaps` by rotation index.
     The map after placement is ``max(H, lz + top)`` over the footprint and H elsewhere; the
     increase of the whole map's sum is therefore the footprint sum of ``max(0, lz + top - H)``.
-    Vectorised per rotation with a loop over footprint cells only. Masked rows get ``inf``.
+    One (footprint cells x rows) array per rotation, summed over the cells in footprint order
+    (numpy reduces the leading axis row by row, so the sum is the same sequential float sum
+    whatever the batch). Masked rows get ``inf``.
     """
     out = np.full(len(cands.mask), np.inf)
     H = H.astype(np.float64)
     for r in np.unique(cands.rot_index[cands.mask]):
         rows = np.flatnonzero(cands.mask & (cands.rot_index == r))
         top = maps[int(r)].top
-        x, y = cands.cell[rows, 0].astype(np.int64), cands.cell[rows, 1].astype(np.int64)
-        lz = cands.actions[rows, 3].astype(np.float64)
-        acc = np.zeros(len(rows))
-        for i, j in zip(*np.nonzero(np.isfinite(top))):
-            acc += np.maximum(0.0, lz + float(top[i, j]) - H[x + i, y + j])
-        out[rows] = acc
+        ii, jj = np.nonzero(np.isfinite(top))
+        tops = top[ii, jj].astype(np.float64)[:, None]
+        step = max(1, _INCREASE_BATCH // max(1, len(ii)))
+        for k in range(0, len(rows), step):  # bounded memory for large footprints
+            part = rows[k:k + step]
+            x, y = cands.cell[part, 0].astype(np.int64), cands.cell[part, 1].astype(np.int64)
+            lz = cands.actions[part, 3].astype(np.float64)
+            rise = (lz[None, :] + tops) - H[x[None, :] + ii[:, None], y[None, :] + jj[:, None]]
+            out[part] = np.add.reduce(np.maximum(0.0, rise), axis=0)
     return out
 
 

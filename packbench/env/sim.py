@@ -76,6 +76,50 @@ _STATIC_GROUP, _STATIC_MASK = 2, -1 ^ 2  # Bullet's StaticFilter and AllFilter ^
 _DYNAMIC_GROUP, _DYNAMIC_MASK = 1, -1  # Bullet's DefaultFilter and AllFilter
 
 
+class _Origins:
+    """Where each body of a settle was when it joined it, to tell which moved more than a distance.
+
+    A body moved when some hull vertex is more than the distance from where it was. The exact
+    test transforms every vertex; a bound on it needs only the pose: no vertex moved more than
+    ``|t - t0| + 2 r |q - q0|`` (r the hull's radius about the centre of mass, q the unit
+    quaternion with the sign nearer q0: a rotation by angle a moves a point at r by
+    ``2 r sin(a / 2)``, and ``|q - q0| >= sin(a / 2)``), and the centre of mass, inside the hull,
+    moved no further than its farthest vertex; only bodies between the two are tested exactly.
+    """
+
+    def __init__(self, sim: "PackingSim", bodies: list[int]):
+        self._sim, self.bodies = sim, []
+        self._pos, self._quat, self._radius, self._points = np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0), []
+        self.add(bodies)
+
+    def add(self, bodies: list[int]) -> None:
+        pos, quat = self._sim._raw_poses(bodies)
+        shapes = [self._sim._bodies[b].shape for b in bodies]
+        self.bodies = self.bodies + list(bodies)
+        self._pos = np.vstack([self._pos, pos])
+        self._quat = np.vstack([self._quat, quat / np.linalg.norm(quat, axis=1, keepdims=True)])
+        self._radius = np.append(self._radius, [float(np.linalg.norm(sh.points, axis=1).max()) for sh in shapes])
+        self._points += self._sim._hull_points(bodies)
+
+    def moved(self, dist: float) -> list[int]:
+        """The bodies with a hull vertex more than ``dist`` metres from where it was."""
+        pos, raw = self._sim._raw_poses(self.bodies)
+        quat = raw / np.sqrt((raw * raw).sum(axis=1))[:, None]
+        dq = np.sqrt(np.minimum(((quat - self._quat) ** 2).sum(axis=1), ((quat + self._quat) ** 2).sum(axis=1)))
+        shift = pos - self._pos
+        bound = np.sqrt((shift * shift).sum(axis=1)) + 2.0 * self._radius * dq
+        # the centre of mass lies in the hull, so a vertex moved at least as far as it did
+        surely = np.abs(shift).max(axis=1) > dist + 1e-9
+        maybe = np.flatnonzero((bound + 1e-9 > dist) & ~surely)
+        out = set(np.flatnonzero(surely).tolist())
+        if len(maybe):
+            for k, R in zip(maybe, matrix_from_quat(raw[maybe])):
+                pts = self._sim._bodies[self.bodies[k]].shape.points @ R.T + pos[k]
+                if float(np.abs(pts - self._points[k]).max()) > dist:
+                    out.add(int(k))
+        return [self.bodies[k] for k in sorted(out)]
+
+
 @dataclass(frozen=True)
 class SettleResult:
     """Outcome of :meth:`PackingSim.settle`.
@@ -422,22 +466,21 @@ class PackingSim:
         min_steps = int(math.ceil(cfg.min_sim_time_s / dt - 1e-9))
         steps, calm, calm_since, vmax = 0, 0, 0, 0.0
         sleeping = self._sleeping()
-        start = self._hull_points(watch) if sleeping else []  # where each watched body was when it joined
+        origin = _Origins(self, watch) if sleeping else None
         z0 = self._kinematics(watch, velocities=False)[0][:, 2]
         while steps < max_steps:
             n = min(cfg.check_every, max_steps - steps)
             if sleeping:  # a body that moved wakes the sleeping ones beside it, at once
                 for _ in range(n):
                     self.step(1)
-                    moved = [b for b, pts, ref in zip(watch, self._hull_points(watch), start)
-                             if float(np.abs(pts - ref).max()) > cfg.wake_move_m]
+                    moved = origin.moved(cfg.wake_move_m)
                     woken = self._in_order(set().union(*(self._neighbours(b) for b in moved))) if moved else []
                     if woken:
                         for b in woken:
                             self._wake(b)
                         watch += woken
                         shapes += [self._bodies[b].shape for b in woken]
-                        start += self._hull_points(woken)
+                        origin.add(woken)
                         z0 = np.append(z0, self._kinematics(woken, velocities=False)[0][:, 2])
                         calm = -1  # the woken bodies have barely been simulated: this check does not count
             else:
@@ -464,6 +507,13 @@ class PackingSim:
                 return SettleResult(steps, steps * dt, True, False, vmax, "", calm_since * dt)
         at_rest = calm >= cfg.rest_checks
         return SettleResult(steps, steps * dt, at_rest, False, vmax, "", (calm_since if calm else steps) * dt)
+
+    def _raw_poses(self, bodies: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Centres of mass (n, 3) in metres and Bullet's quaternions (n, 4) as returned."""
+        p, cid = self._p, self._cid
+        got = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
+        return (np.array([g[0] for g in got]).reshape(-1, 3) / self._scale,
+                np.array([g[1] for g in got]).reshape(-1, 4))
 
     def _hull_points(self, bodies: Sequence[int]) -> list[np.ndarray]:
         """World hull vertices (n, 3) of each body, metres."""
