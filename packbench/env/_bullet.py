@@ -142,7 +142,7 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
             (:func:`packbench.datasets.hulls.merge_convex_parts`).
     """
     from packbench.datasets.hulls import concat_parts, merge_convex_parts
-    from packbench.datasets.meshio import read_parts_obj, write_parts_obj
+    from packbench.datasets.meshio import parts_to_obj_text, read_parts_obj
 
     where = f"PackingSim.add_object({name!r})"
     if isinstance(parts, (str, os.PathLike)):
@@ -161,7 +161,7 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
     if np.linalg.det(rot) < 0:
         rot[:, 2] *= -1.0
     body_parts = [(np.asarray(v, dtype=np.float64) @ rot, np.asarray(f)) for v, f in parts]
-    write_parts_obj(path, body_parts)
+    Path(path).write_text(parts_to_obj_text(body_parts))  # the sim's scratch file: no fsync, no rename
     shape_id = load_shape(p, cid, path, scale, name)
     points, faces = concat_parts(body_parts)
     return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume), faces)
@@ -195,11 +195,12 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     x, y, z, w = q.T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(-1, 3, 3)
+    xx, yy, zz, xy, xz, yz, xw, yw, zw = x * x, y * y, z * z, x * y, x * z, y * z, x * w, y * w, z * w
+    m = np.empty((len(q), 3, 3))
+    m[:, 0, 0], m[:, 0, 1], m[:, 0, 2] = 1 - 2 * (yy + zz), 2 * (xy - zw), 2 * (xz + yw)
+    m[:, 1, 0], m[:, 1, 1], m[:, 1, 2] = 2 * (xy + zw), 1 - 2 * (xx + zz), 2 * (yz - xw)
+    m[:, 2, 0], m[:, 2, 1], m[:, 2, 2] = 2 * (xz - yw), 2 * (yz + xw), 1 - 2 * (xx + yy)
+    return m
 
 
 def quat_from_matrix(m: np.ndarray) -> np.ndarray:

@@ -84,40 +84,47 @@ class _Origins:
     ``|t - t0| + 2 r |q - q0|`` (r the hull's radius about the centre of mass, q the unit
     quaternion with the sign nearer q0: a rotation by angle a moves a point at r by
     ``2 r sin(a / 2)``, and ``|q - q0| >= sin(a / 2)``), and the centre of mass, inside the hull,
-    moved no further than its farthest vertex; only bodies between the two are tested exactly.
+    moved no further than its farthest vertex; only bodies between the two are tested exactly,
+    on the vertices of the convex hull of all their parts (a displacement's largest coordinate
+    is a convex function of the point, so its maximum over the parts' vertices is at one of these).
     """
+
+    _SLACK_M = 1e-7  # covers the rounding of the bounds (Bullet keeps quaternions unit to ~1e-15)
 
     def __init__(self, sim: "PackingSim", bodies: list[int]):
         self._sim, self.bodies = sim, []
-        self._pos, self._quat, self._radius, self._points = np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0), []
+        self._pos, self._quat, self._two_r = np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0)
+        self._local: list[np.ndarray] = []  # body-frame vertices of the parts' convex hull
+        self._points: list[np.ndarray] = []  # the same in the world when the body joined
         self.add(bodies)
 
     def add(self, bodies: list[int]) -> None:
         pos, quat = self._sim._raw_poses(bodies)
-        shapes = [self._sim._bodies[b].shape for b in bodies]
+        local = [self._sim._bodies[b].shape.points[self._sim._extreme(b)] for b in bodies]
         self.bodies = self.bodies + list(bodies)
         self._pos = np.vstack([self._pos, pos])
-        self._quat = np.vstack([self._quat, quat / np.linalg.norm(quat, axis=1, keepdims=True)])
-        self._radius = np.append(self._radius, [float(np.linalg.norm(sh.points, axis=1).max()) for sh in shapes])
-        self._points += self._sim._hull_points(bodies)
+        self._quat = np.vstack([self._quat, quat])
+        self._two_r = np.append(self._two_r, [2.0 * float(np.linalg.norm(v, axis=1).max()) for v in local])
+        self._local += local
+        self._points += [pts[self._sim._extreme(b)] for b, pts in zip(bodies, self._sim._hull_points(bodies))]
 
     def moved(self, dist: float) -> list[int]:
         """The bodies with a hull vertex more than ``dist`` metres from where it was."""
         pos, raw = self._sim._raw_poses(self.bodies)
-        quat = raw / np.sqrt((raw * raw).sum(axis=1))[:, None]
-        dq = np.sqrt(np.minimum(((quat - self._quat) ** 2).sum(axis=1), ((quat + self._quat) ** 2).sum(axis=1)))
         shift = pos - self._pos
-        bound = np.sqrt((shift * shift).sum(axis=1)) + 2.0 * self._radius * dq
-        # the centre of mass lies in the hull, so a vertex moved at least as far as it did
-        surely = np.abs(shift).max(axis=1) > dist + 1e-9
-        maybe = np.flatnonzero((bound + 1e-9 > dist) & ~surely)
-        out = set(np.flatnonzero(surely).tolist())
+        dq2 = np.minimum(((raw - self._quat) ** 2).sum(axis=1), ((raw + self._quat) ** 2).sum(axis=1))
+        bound = np.sqrt((shift * shift).sum(axis=1)) + self._two_r * np.sqrt(dq2)
+        # the centre of mass lies in the hull, so some vertex moved at least as far as it did
+        com = np.abs(shift).max(axis=1)
+        surely = com > dist + self._SLACK_M
+        maybe = np.flatnonzero((bound > dist - self._SLACK_M) & ~surely)
+        out = np.flatnonzero(surely).tolist()
         if len(maybe):
-            for k, R in zip(maybe, matrix_from_quat(raw[maybe])):
-                pts = self._sim._bodies[self.bodies[k]].shape.points @ R.T + pos[k]
-                if float(np.abs(pts - self._points[k]).max()) > dist:
-                    out.add(int(k))
-        return [self.bodies[k] for k in sorted(out)]
+            for k, R in zip(maybe.tolist(), matrix_from_quat(raw[maybe])):
+                if float(np.abs(self._local[k] @ R.T + pos[k] - self._points[k]).max()) > dist:
+                    out.append(k)
+            out.sort()
+        return [self.bodies[k] for k in out]
 
 
 @dataclass(frozen=True)
@@ -209,6 +216,7 @@ class PackingSim:
         self._pending: set[int] = set()  # asleep bodies to wake at the next settle (a neighbour left)
         self._walls = walls
         self._shape_files: dict[str, Path] = {}  # the parts OBJ of each cached shape
+        self._extremes: dict[str, np.ndarray] = {}  # see _extreme
         self._live: set[str] = set()  # cached shapes that exist in the current world
         self._static = self._build_world()
 
@@ -507,6 +515,15 @@ class PackingSim:
                 return SettleResult(steps, steps * dt, True, False, vmax, "", calm_since * dt)
         at_rest = calm >= cfg.rest_checks
         return SettleResult(steps, steps * dt, at_rest, False, vmax, "", (calm_since if calm else steps) * dt)
+
+    def _extreme(self, body: int) -> np.ndarray:
+        """Indices of the body's hull points that are vertices of their convex hull (cached per shape)."""
+        name = self._bodies[body].name
+        if name not in self._extremes:
+            from scipy.spatial import ConvexHull
+
+            self._extremes[name] = np.sort(ConvexHull(self._bodies[body].shape.points).vertices)
+        return self._extremes[name]
 
     def _raw_poses(self, bodies: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
         """Centres of mass (n, 3) in metres and Bullet's quaternions (n, 4) as returned."""
