@@ -22,14 +22,16 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
 * **Settle rule** (:meth:`PackingSim.settle`): step ``check_every`` steps at a time; the scene
   is at rest once every checked body is below ``linear_speed_tol`` and ``angular_speed_tol`` on
   ``rest_checks`` consecutive checks, after at least ``min_sim_time_s``; ``max_sim_time_s`` caps
-  it. Checked bodies: every dynamic one in ``full`` mode, only the new one in ``partial`` mode
-  (which then freezes it: mass 0 and Bullet's static collision group, so frozen pairs are never
-  collided), none in ``kinematic`` mode.
+  it. Checked bodies: every awake one in ``full`` mode (all of them with ``sleep`` off), only
+  the new one in ``partial`` mode (which then freezes it: mass 0 and Bullet's static collision
+  group, so frozen pairs are never collided), none in ``kinematic`` mode.
 * **Sleeping** (``sleep``, full mode): after a settle every body is made static until a
   neighbour moves; the next settle wakes the sleeping bodies within ``wake_pad_m`` of the new
   object (or of a removed one), and during the settle any simulated body that has moved more
-  than ``wake_move_m`` wakes those beside it, at the step it happens. :meth:`PackingSim.reset`
-  builds a new world, so an episode never depends on the episodes before it.
+  than ``wake_move_m`` wakes those beside it, at the step it happens (see :class:`_Origins`
+  for the cheap test). A sleeping body is frozen the same way as in ``partial`` mode, so a
+  resting pile costs neither integration nor contacts. :meth:`PackingSim.reset` builds a new
+  world, so an episode never depends on the episodes before it.
 * **Instability**: a speed above ``unstable_speed``, or a kinetic energy above
   ``unstable_energy_factor`` x (potential energy released since the drop + that of a 5 mm drop
   of the new body), means Bullet is injecting energy (deep initial overlap, solver blow-up).
