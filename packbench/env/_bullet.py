@@ -7,6 +7,7 @@ conversions; render colours. Imported only by modules that are themselves import
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import sys
 from dataclasses import dataclass, field
@@ -16,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 __all__ = ["import_pybullet", "quiet_fds", "mass_properties", "CollisionShape", "build_shape", "load_shape",
-           "matrix_from_quat", "quat_from_matrix", "colour"]
+           "matrix_from_quat", "matrix_from_one_quat", "quat_from_matrix", "colour"]
 
 Part = tuple[np.ndarray, np.ndarray]
 _pybullet = None
@@ -201,6 +202,21 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     m[:, 1, 0], m[:, 1, 1], m[:, 1, 2] = 2 * (xy + zw), 1 - 2 * (xx + zz), 2 * (yz - xw)
     m[:, 2, 0], m[:, 2, 1], m[:, 2, 2] = 2 * (xz - yw), 2 * (yz + xw), 1 - 2 * (xx + yy)
     return m
+
+
+def matrix_from_one_quat(q: Sequence[float]) -> np.ndarray:
+    """One quaternion ``(x, y, z, w)`` -> (3, 3) rotation matrix, in Python floats.
+
+    The same operations in the same order as :func:`matrix_from_quat`, hence the same bits, at a
+    sixth of its cost for one quaternion (the settle loop's per-step test converts one or two).
+    """
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    xx, yy, zz, xy, xz, yz, xw, yw, zw = x * x, y * y, z * z, x * y, x * z, y * z, x * w, y * w, z * w
+    return np.array([[1 - 2 * (yy + zz), 2 * (xy - zw), 2 * (xz + yw)],
+                     [2 * (xy + zw), 1 - 2 * (xx + zz), 2 * (yz - xw)],
+                     [2 * (xz - yw), 2 * (yz + xw), 1 - 2 * (xx + yy)]])
 
 
 def quat_from_matrix(m: np.ndarray) -> np.ndarray:

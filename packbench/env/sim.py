@@ -64,6 +64,7 @@ from packbench.env._bullet import (
     import_pybullet,
     load_shape,
     mass_properties,
+    matrix_from_one_quat,
     matrix_from_quat,
     quat_from_matrix,
 )
@@ -95,7 +96,9 @@ class _Origins:
 
     def __init__(self, sim: "PackingSim", bodies: list[int]):
         self._sim, self.bodies = sim, []
-        self._pos, self._quat, self._two_r = np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0)
+        self._pos: list[tuple[float, ...]] = []  # centre of mass when the body joined, metres
+        self._quat: list[tuple[float, ...]] = []  # Bullet's quaternion then
+        self._two_r: list[float] = []  # twice the hull's radius about the centre of mass
         self._local: list[np.ndarray] = []  # body-frame vertices of the parts' convex hull
         self._points: list[np.ndarray] = []  # the same in the world when the body joined
         self.add(bodies)
@@ -104,29 +107,38 @@ class _Origins:
         pos, quat = self._sim._raw_poses(bodies)
         local = [self._sim._bodies[b].shape.points[self._sim._extreme(b)] for b in bodies]
         self.bodies = self.bodies + list(bodies)
-        self._pos = np.vstack([self._pos, pos])
-        self._quat = np.vstack([self._quat, quat])
-        self._two_r = np.append(self._two_r, [2.0 * float(np.linalg.norm(v, axis=1).max()) for v in local])
+        self._pos += [tuple(x.tolist()) for x in pos]
+        self._quat += [tuple(q.tolist()) for q in quat]
+        self._two_r += [2.0 * float(np.linalg.norm(v, axis=1).max()) for v in local]
         self._local += local
         self._points += [pts[self._sim._extreme(b)] for b, pts in zip(bodies, self._sim._hull_points(bodies))]
 
     def moved(self, dist: float) -> list[int]:
-        """The bodies with a hull vertex more than ``dist`` metres from where it was."""
-        pos, raw = self._sim._raw_poses(self.bodies)
-        shift = pos - self._pos
-        dq2 = np.minimum(((raw - self._quat) ** 2).sum(axis=1), ((raw + self._quat) ** 2).sum(axis=1))
-        bound = np.sqrt((shift * shift).sum(axis=1)) + self._two_r * np.sqrt(dq2)
-        # the centre of mass lies in the hull, so some vertex moved at least as far as it did
-        com = np.abs(shift).max(axis=1)
-        surely = com > dist + self._SLACK_M
-        maybe = np.flatnonzero((bound > dist - self._SLACK_M) & ~surely)
-        out = np.flatnonzero(surely).tolist()
-        if len(maybe):
-            for k, R in zip(maybe.tolist(), matrix_from_quat(raw[maybe])):
-                if float(np.abs(self._local[k] @ R.T + pos[k] - self._points[k]).max()) > dist:
-                    out.append(k)
-            out.sort()
-        return [self.bodies[k] for k in out]
+        """The bodies with a hull vertex more than ``dist`` metres from where it was.
+
+        Plain Python floats per body (a handful of bodies: numpy's per-call cost would dominate);
+        the exact test uses the same operations as :meth:`PackingSim._hull_points`.
+        """
+        p, cid, s = self._sim._p, self._sim._cid, self._sim._scale
+        over, under = dist + self._SLACK_M, dist - self._SLACK_M
+        out = []
+        for k, body in enumerate(self.bodies):
+            xyz, q = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+            x0, y0, z0 = self._pos[k]
+            x, y, z = xyz[0] / s, xyz[1] / s, xyz[2] / s
+            dx, dy, dz = x - x0, y - y0, z - z0
+            if max(abs(dx), abs(dy), abs(dz)) > over:  # the centre of mass alone moved that far
+                out.append(body)
+                continue
+            a, b, c, d = self._quat[k]
+            minus = (q[0] - a) ** 2 + (q[1] - b) ** 2 + (q[2] - c) ** 2 + (q[3] - d) ** 2
+            plus = (q[0] + a) ** 2 + (q[1] + b) ** 2 + (q[2] + c) ** 2 + (q[3] + d) ** 2
+            if math.sqrt(dx * dx + dy * dy + dz * dz) + self._two_r[k] * math.sqrt(min(minus, plus)) <= under:
+                continue
+            pts = self._local[k] @ matrix_from_one_quat(q).T + np.array([x, y, z])
+            if float(np.abs(pts - self._points[k]).max()) > dist:
+                out.append(body)
+        return out
 
 
 @dataclass(frozen=True)
