@@ -21,6 +21,7 @@ Usage::
     python benchmarks/physics.py --dataset blockout --method hm -n 500 --workers 2
     python benchmarks/physics.py --dataset general --method ours -n 500 --workers 2
     python benchmarks/physics.py --dataset blockout -n 20 --set rescan_tol_m=1e-5   # any SimConfig field
+    python benchmarks/physics.py --dataset general --method ours -n 500 --set sleep=true
     python benchmarks/physics.py --dataset general -n 500 --records general-hm.jsonl  # resumable
 """
 

@@ -445,12 +445,14 @@ class SimConfig(RangeChecked):
         sleep: in ``full`` mode, put every body to sleep once a placement has settled (static,
             as a frozen body in ``partial`` mode) and wake only the sleeping bodies within
             ``wake_pad_m`` of the new object, of a removed one, or of any simulated body once it
-            has moved more than ``wake_move_m`` during the settle (so a push or a collapse
-            spreads as far as it reaches). Every object can still move; a resting pile far
-            from the action is simply not integrated. About half the settle time of an awake
-            pile on BlockOut and within noise of it in outcomes (see
-            ``benchmarks/results/environment.md``). Off: every object is simulated at every
-            step, as the reference code does.
+            has moved more than ``wake_move_m`` during the settle (so a push or a topple
+            spreads as far as it reaches). A resting pile far from the action is then not
+            integrated: 0.19-0.47x the settle time and 0.34-0.65x the episode time of the
+            earlier physics. Off by default because it changes outcomes: paired over 500 test
+            sequences, General ``ours`` -0.27 +- 0.21 points against the earlier physics, an
+            interval that excludes zero (BlockOut HM -0.29 +- 0.65, ``ours`` +0.04 +- 0.20,
+            General HM +0.14 +- 0.29; see ``benchmarks/results/environment.md``). Off: every
+            object is simulated at every step, as in the reference code.
         wake_move_m: hull-vertex displacement (metres, since the body joined the settle) beyond
             which a simulated body wakes the sleeping bodies beside it.
         wake_pad_m: distance (metres) between collision shapes within which a sleeping body
@@ -495,7 +497,7 @@ class SimConfig(RangeChecked):
     friction_anchor: bool = True
     cone_friction: bool = False
     merge_parts: bool = False
-    sleep: bool = True
+    sleep: bool = False
     wake_move_m: float = bounded(5e-4, 0.0)
     wake_pad_m: float = bounded(3e-3, 0.0)
     release_clearance_m: float = bounded(0.002, 0.0)

@@ -78,7 +78,7 @@ def test_sim__cube_dropped_on_floor_stays_put():
 
 
 def test_sim__cube_on_cube_comes_to_rest_without_jitter():
-    with sim_with(sleep=False) as sim:  # asleep, nothing would be integrated at all
+    with sim_with() as sim:
         a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
         sim.settle(a)
         b = add_box(sim, (CUBE,) * 3, 0.105, 0.1, 1.5 * CUBE)
@@ -325,8 +325,9 @@ def _pile(sim, n=8):
         yield sim.settle(sim.bodies[-1])
 
 
-def test_sim__rescan_at_zero_tolerance_equals_a_full_rescan_after_settles_and_removals():
-    with sim_with() as sim:
+@pytest.mark.parametrize("sleep", [False, True])
+def test_sim__rescan_at_zero_tolerance_equals_a_full_rescan_after_settles_and_removals(sleep):
+    with sim_with(sleep=sleep) as sim:
         hm = sim.heightmap(0.01)
         for _ in _pile(sim):
             hm, cast = sim.rescan(0.01, hm, 0.0)
@@ -351,7 +352,7 @@ def test_sim__rescan_recasts_only_new_objects_when_nothing_else_moved():
 
 def test_sim__rescan_with_a_tolerance_sees_each_object_within_it():
     tol = 1e-3
-    with sim_with(sleep=False) as sim:  # awake piles creep by micrometres at every settle
+    with sim_with() as sim:
         p, cid = sim._p, sim._cid
         hm = sim.heightmap(0.01)
         total, stale = 0, 0
@@ -452,7 +453,7 @@ def _tilted(x, y, z, angle):
 
 
 def test_sim__resting_bodies_sleep_and_stay_exactly_put_while_a_far_object_settles():
-    with sim_with() as sim:
+    with sim_with(sleep=True) as sim:
         a = add_box(sim, (CUBE,) * 3, 0.05, 0.05, CUBE / 2)
         sim.settle(a)
         assert sim.sleeping == [a]
@@ -467,7 +468,7 @@ def test_sim__resting_bodies_sleep_and_stay_exactly_put_while_a_far_object_settl
 
 
 def test_sim__removing_a_support_wakes_what_rested_on_it():
-    with sim_with() as sim:
+    with sim_with(sleep=True) as sim:
         a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
         sim.settle(a)
         sim.settle(add_box(sim, (CUBE,) * 3, 0.1, 0.1, 1.5 * CUBE))
@@ -477,7 +478,8 @@ def test_sim__removing_a_support_wakes_what_rested_on_it():
         assert res.settled and state.position[2] == pytest.approx(CUBE / 2, abs=5e-4)
 
 
-@pytest.mark.parametrize("sleep_kw", [{}, {"wake_move_m": 10.0}], ids=["wake-on-move", "no-wake-on-move"])
+@pytest.mark.parametrize("sleep_kw", [{"sleep": True}, {"sleep": True, "wake_move_m": 10.0}],
+                         ids=["wake-on-move", "no-wake-on-move"])
 def test_sim__a_moving_body_wakes_what_it_reaches_so_dominoes_fall_as_when_awake(sleep_kw):
     """Two planks stand asleep; a third released leaning falls on the first, which falls on the second.
 
@@ -497,7 +499,7 @@ def test_sim__a_moving_body_wakes_what_it_reaches_so_dominoes_fall_as_when_awake
             return np.array(after), [float(np.linalg.norm(q - p)) for p, q in zip(before, after)]
 
     pos, moved = play(**sleep_kw)
-    if sleep_kw:
+    if "wake_move_m" in sleep_kw:
         assert moved == [0.0, 0.0]
     else:
         awake, _ = play(sleep=False)
