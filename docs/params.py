@@ -163,6 +163,8 @@ UNITS: dict[str, str] = {
     "SimConfig.contact_erp": "fraction",
     "SimConfig.linear_speed_tol": "m/s",
     "SimConfig.angular_speed_tol": "rad/s",
+    "SimConfig.sleep_speed": "m/s",
+    "SimConfig.sleep_spin": "rad/s",
     "SimConfig.check_every": "steps",
     "SimConfig.rest_checks": "checks",
     "SimConfig.rescan_full_fraction": "fraction of the cells",

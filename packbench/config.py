@@ -457,6 +457,12 @@ class SimConfig(RangeChecked):
             which a simulated body wakes the sleeping bodies beside it.
         wake_pad_m: distance (metres) between collision shapes within which a sleeping body
             counts as beside another.
+        sleep_speed: with ``sleep``, a body goes to sleep after a settle only if it is slower
+            than this (m/s) ...
+        sleep_spin: ... and turns slower than this (rad/s); a body still creeping (the rest
+            test allows up to ``linear_speed_tol``) stays awake, simulated and watched, as it
+            would be without sleeping. Freezing such bodies left 0.34 bodies per General
+            placement unmoved that an awake pile moves by more than 1 mm.
         release_clearance_m: gap between the object's bottom and the landing height at release.
         rescan_tol_m: after a placement the heightmap is re-cast only under objects that moved
             more than this (metres of hull-vertex displacement since their last scan) or
@@ -500,6 +506,8 @@ class SimConfig(RangeChecked):
     sleep: bool = False
     wake_move_m: float = bounded(5e-4, 0.0)
     wake_pad_m: float = bounded(3e-3, 0.0)
+    sleep_speed: float = bounded(5e-4, 0.0)
+    sleep_spin: float = bounded(5e-3, 0.0)
     release_clearance_m: float = bounded(0.002, 0.0)
     rescan_tol_m: float = bounded(0.0, 0.0)
     rescan_full_fraction: float = bounded(0.5, 0.0, 1.0)

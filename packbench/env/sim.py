@@ -473,9 +473,13 @@ class PackingSim:
             if cfg.mode == "partial":
                 for body in watch:
                     self.freeze(body)
-            elif self._sleeping():
-                for body in watch:  # _settle appended every body it woke
-                    self._sleep(body)
+            elif self._sleeping():  # _settle appended every body it woke
+                lin, ang = self._kinematics(watch)[2:]
+                calm = ((np.linalg.norm(lin, axis=1) <= cfg.sleep_speed) &
+                        (np.linalg.norm(ang, axis=1) <= cfg.sleep_spin))
+                for body, still in zip(watch, calm):
+                    if still:  # a body still creeping stays awake, simulated and watched
+                        self._sleep(body)
 
     def _settle(self, watch: list[int], new_body: int | None) -> SettleResult:
         """The settle loop of :meth:`settle`; with ``cfg.sleep`` it appends the bodies it wakes to ``watch``."""

@@ -452,8 +452,11 @@ def _tilted(x, y, z, angle):
     return T
 
 
+ASLEEP_AT_ANY_SPEED = dict(sleep=True, sleep_speed=1.0, sleep_spin=10.0)  # every body sleeps after a settle
+
+
 def test_sim__resting_bodies_sleep_and_stay_exactly_put_while_a_far_object_settles():
-    with sim_with(sleep=True) as sim:
+    with sim_with(**ASLEEP_AT_ANY_SPEED) as sim:
         a = add_box(sim, (CUBE,) * 3, 0.05, 0.05, CUBE / 2)
         sim.settle(a)
         assert sim.sleeping == [a]
@@ -468,7 +471,7 @@ def test_sim__resting_bodies_sleep_and_stay_exactly_put_while_a_far_object_settl
 
 
 def test_sim__removing_a_support_wakes_what_rested_on_it():
-    with sim_with(sleep=True) as sim:
+    with sim_with(**ASLEEP_AT_ANY_SPEED) as sim:
         a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
         sim.settle(a)
         sim.settle(add_box(sim, (CUBE,) * 3, 0.1, 0.1, 1.5 * CUBE))
@@ -478,7 +481,7 @@ def test_sim__removing_a_support_wakes_what_rested_on_it():
         assert res.settled and state.position[2] == pytest.approx(CUBE / 2, abs=5e-4)
 
 
-@pytest.mark.parametrize("sleep_kw", [{"sleep": True}, {"sleep": True, "wake_move_m": 10.0}],
+@pytest.mark.parametrize("sleep_kw", [ASLEEP_AT_ANY_SPEED, {**ASLEEP_AT_ANY_SPEED, "wake_move_m": 10.0}],
                          ids=["wake-on-move", "no-wake-on-move"])
 def test_sim__a_moving_body_wakes_what_it_reaches_so_dominoes_fall_as_when_awake(sleep_kw):
     """Two planks stand asleep; a third released leaning falls on the first, which falls on the second.
@@ -527,3 +530,16 @@ def test_sim__reset_gives_the_episode_a_fresh_world_identical_to_a_new_sim(sleep
     for a, b, c in zip(first, again, new):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
+
+
+def test_sim__a_body_still_moving_after_the_settle_stays_awake_and_keeps_falling():
+    """A settle capped mid-fall: the body stays awake (above ``sleep_speed``) and falls at the next settle."""
+    kw = dict(sleep=True, max_sim_time_s=0.05, min_sim_time_s=0.0)
+    with sim_with(**kw) as sim:
+        body = add_box(sim, (CUBE,) * 3, 0.1, 0.1, 0.2)
+        assert not sim.settle(body).settled
+        assert sim.sleeping == []
+        for _ in range(40):
+            sim.settle()
+        assert sim.object_states()[0].position[2] == pytest.approx(CUBE / 2, abs=5e-4)
+        assert sim.sleeping == [body]
