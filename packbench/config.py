@@ -503,7 +503,7 @@ class SimConfig(RangeChecked):
     friction_anchor: bool = True
     cone_friction: bool = False
     merge_parts: bool = False
-    sleep: bool = False
+    sleep: bool = True
     wake_move_m: float = bounded(5e-4, 0.0)
     wake_pad_m: float = bounded(3e-3, 0.0)
     sleep_speed: float = bounded(5e-4, 0.0)

@@ -78,7 +78,7 @@ def test_sim__cube_dropped_on_floor_stays_put():
 
 
 def test_sim__cube_on_cube_comes_to_rest_without_jitter():
-    with sim_with() as sim:
+    with sim_with(sleep=False) as sim:  # asleep, nothing would be integrated at all
         a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
         sim.settle(a)
         b = add_box(sim, (CUBE,) * 3, 0.105, 0.1, 1.5 * CUBE)
@@ -352,7 +352,7 @@ def test_sim__rescan_recasts_only_new_objects_when_nothing_else_moved():
 
 def test_sim__rescan_with_a_tolerance_sees_each_object_within_it():
     tol = 1e-3
-    with sim_with() as sim:
+    with sim_with(sleep=False) as sim:  # awake piles creep by micrometres at every settle
         p, cid = sim._p, sim._cid
         hm = sim.heightmap(0.01)
         total, stale = 0, 0
