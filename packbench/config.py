@@ -442,17 +442,16 @@ class SimConfig(RangeChecked):
             (BlockOut's unit cubes: about half the cost per step). Off by default because it
             changes outcomes: objects slide over a fused face without catching on the seams
             between cubes, which raised HM by about 0.6 points on BlockOut.
-        sleep: in ``full`` mode, put every body to sleep once a placement has settled (static,
-            as a frozen body in ``partial`` mode) and wake only the sleeping bodies within
-            ``wake_pad_m`` of the new object, of a removed one, or of any simulated body once it
-            has moved more than ``wake_move_m`` during the settle (so a push or a topple
-            spreads as far as it reaches). A resting pile far from the action is then not
-            integrated: 0.19-0.47x the settle time and 0.34-0.65x the episode time of the
-            earlier physics. Off by default because it changes outcomes: paired over 500 test
-            sequences, General ``ours`` -0.27 +- 0.21 points against the earlier physics, an
-            interval that excludes zero (BlockOut HM -0.29 +- 0.65, ``ours`` +0.04 +- 0.20,
-            General HM +0.14 +- 0.29; see ``benchmarks/results/environment.md``). Off: every
-            object is simulated at every step, as in the reference code.
+        sleep: in ``full`` mode, put every still body to sleep once a placement has settled
+            (static, as a frozen body in ``partial`` mode; see ``sleep_speed``) and wake only
+            the sleeping bodies within ``wake_pad_m`` of the new object, of a removed one, or of
+            any simulated body once it has moved more than ``wake_move_m`` during the settle (so
+            a push or a topple spreads as far as it reaches). A resting pile far from the action
+            is then not integrated. Paired over 500 test sequences against the earlier physics
+            (every body awake, friction cone, full rescans): BlockOut HM -0.27 +- 0.63 points,
+            ``ours`` +0.02 +- 0.19, General HM +0.11 +- 0.28, ``ours`` -0.13 +- 0.22, at about
+            half the settle time (see ``benchmarks/results/environment.md``). Off: every object
+            is simulated at every step, as in the reference code.
         wake_move_m: hull-vertex displacement (metres, since the body joined the settle) beyond
             which a simulated body wakes the sleeping bodies beside it.
         wake_pad_m: distance (metres) between collision shapes within which a sleeping body
@@ -461,8 +460,9 @@ class SimConfig(RangeChecked):
             than this (m/s) ...
         sleep_spin: ... and turns slower than this (rad/s); a body still creeping (the rest
             test allows up to ``linear_speed_tol``) stays awake, simulated and watched, as it
-            would be without sleeping. Freezing such bodies left 0.34 bodies per General
-            placement unmoved that an awake pile moves by more than 1 mm.
+            would be without sleeping. Freezing such bodies too left, per General placement,
+            0.34 bodies unmoved that an awake pile moves by more than 1 mm, and moved General
+            ``ours`` by -0.27 +- 0.21 points.
         release_clearance_m: gap between the object's bottom and the landing height at release.
         rescan_tol_m: after a placement the heightmap is re-cast only under objects that moved
             more than this (metres of hull-vertex displacement since their last scan) or

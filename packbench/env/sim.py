@@ -25,10 +25,11 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
   it. Checked bodies: every awake one in ``full`` mode (all of them with ``sleep`` off), only
   the new one in ``partial`` mode (which then freezes it: mass 0 and Bullet's static collision
   group, so frozen pairs are never collided), none in ``kinematic`` mode.
-* **Sleeping** (``sleep``, full mode): after a settle every body is made static until a
-  neighbour moves; the next settle wakes the sleeping bodies within ``wake_pad_m`` of the new
-  object (or of a removed one), and during the settle any simulated body that has moved more
-  than ``wake_move_m`` wakes those beside it, at the step it happens (see :class:`_Origins`
+* **Sleeping** (``sleep``, full mode): after a settle every still body (below ``sleep_speed``
+  and ``sleep_spin``) is made static until a neighbour moves, and a body still creeping stays
+  awake; the next settle wakes the sleeping bodies within ``wake_pad_m`` of the new object (or
+  of a removed one), and during the settle any simulated body that has moved more than
+  ``wake_move_m`` wakes those beside it, at the step it happens (see :class:`_Origins`
   for the cheap test). A sleeping body is frozen the same way as in ``partial`` mode, so a
   resting pile costs neither integration nor contacts. :meth:`PackingSim.reset` builds a new
   world, so an episode never depends on the episodes before it.
