@@ -563,6 +563,7 @@ ENV_BEFORE_FIELD: dict[str, Any] = {
     "sim.cone_friction": True,
     "sim.merge_parts": False,
     "sim.rescan_tol_m": 0.0,
+    "sim.sleep": False,
     "object_maps": "mesh",
 }
 
