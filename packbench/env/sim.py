@@ -112,13 +112,13 @@ class _Origins:
         self._quat += [tuple(q.tolist()) for q in quat]
         self._two_r += [2.0 * float(np.linalg.norm(v, axis=1).max()) for v in local]
         self._local += local
-        self._points += [pts[self._sim._extreme(b)] for b, pts in zip(bodies, self._sim._hull_points(bodies))]
+        self._points += [v @ R.T + x for v, R, x in zip(local, matrix_from_quat(quat), pos)]
 
     def moved(self, dist: float) -> list[int]:
         """The bodies with a hull vertex more than ``dist`` metres from where it was.
 
         Plain Python floats per body (a handful of bodies: numpy's per-call cost would dominate);
-        the exact test uses the same operations as :meth:`PackingSim._hull_points`.
+        the exact test repeats the operations that placed the starting vertices (:meth:`add`).
         """
         p, cid, s = self._sim._p, self._sim._cid, self._sim._scale
         over, under = dist + self._SLACK_M, dist - self._SLACK_M
@@ -385,24 +385,25 @@ class PackingSim:
 
     def freeze(self, body: int) -> None:
         """Make a body static (mass 0): it never moves again (partial simulation)."""
-        b, p, cid = self._bodies[body], self._p, self._cid
-        if b.dynamic:
-            p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
-            p.changeDynamics(body, -1, mass=0.0, physicsClientId=cid)
-            # Mass 0 alone keeps the body in the dynamic broadphase group, so frozen pairs would
-            # still be collided every step (and their stale manifolds reported): regroup it.
-            p.setCollisionFilterGroupMask(body, -1, _STATIC_GROUP, _STATIC_MASK, physicsClientId=cid)
-            b.dynamic = False
+        if self._bodies[body].dynamic:
+            self._make_static(body)
+            self._bodies[body].dynamic = False
+
+    def _make_static(self, body: int, **dynamics) -> None:
+        """Mass 0 at rest, in Bullet's static collision group (``dynamics``: more changeDynamics)."""
+        p, cid = self._p, self._cid
+        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+        p.changeDynamics(body, -1, mass=0.0, physicsClientId=cid, **dynamics)
+        # Mass 0 alone keeps the body in the dynamic broadphase group, so static pairs would
+        # still be collided every step (and their stale manifolds reported): regroup it.
+        p.setCollisionFilterGroupMask(body, -1, _STATIC_GROUP, _STATIC_MASK, physicsClientId=cid)
 
     def _sleeping(self) -> bool:
         return self.cfg.sleep and self.cfg.mode == "full"
 
     def _sleep(self, body: int) -> None:
         """Put a resting dynamic body to sleep: static (as :meth:`freeze`) until woken."""
-        p, cid = self._p, self._cid
-        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
-        p.changeDynamics(body, -1, mass=0.0, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=cid)
-        p.setCollisionFilterGroupMask(body, -1, _STATIC_GROUP, _STATIC_MASK, physicsClientId=cid)
+        self._make_static(body, activationState=self._p.ACTIVATION_STATE_SLEEP)
         self._asleep.add(body)
 
     def _wake(self, body: int) -> None:
@@ -485,8 +486,9 @@ class PackingSim:
     def _settle(self, watch: list[int], new_body: int | None) -> SettleResult:
         """The settle loop of :meth:`settle`; with ``cfg.sleep`` it appends the bodies it wakes to ``watch``."""
         cfg = self.cfg
-        shapes = [self._bodies[b].shape for b in watch]
-        m_new = self._bodies[new_body].shape.mass if new_body in self._bodies else min(s.mass for s in shapes)
+        mass = np.array([self._bodies[b].shape.mass for b in watch])
+        moments = np.array([self._bodies[b].shape.inertia for b in watch])
+        m_new = self._bodies[new_body].shape.mass if new_body in self._bodies else float(mass.min())
         energy_floor = m_new * _GRAVITY * 0.005  # a 5 mm drop: sub-millimetre jitter stays below it
         dt = cfg.time_step_s
         max_steps = max(1, int(math.ceil(cfg.max_sim_time_s / dt - 1e-9)))
@@ -506,7 +508,8 @@ class PackingSim:
                         for b in woken:
                             self._wake(b)
                         watch += woken
-                        shapes += [self._bodies[b].shape for b in woken]
+                        mass = np.append(mass, [self._bodies[b].shape.mass for b in woken])
+                        moments = np.vstack([moments, [self._bodies[b].shape.inertia for b in woken]])
                         origin.add(woken)
                         z0 = np.append(z0, self._kinematics(woken, velocities=False)[0][:, 2])
                         calm = -1  # the woken bodies have barely been simulated: this check does not count
@@ -521,9 +524,8 @@ class PackingSim:
             vmax = float(v.max())
             if vmax > cfg.unstable_speed:
                 return SettleResult(steps, steps * dt, False, True, vmax, "speed", steps * dt)
-            mass = np.array([s.mass for s in shapes])
             w_body = np.einsum("nji,nj->ni", rot, ang)  # angular velocity in the principal frame
-            kinetic = 0.5 * float(mass @ v**2 + np.sum(np.array([s.inertia for s in shapes]) * w_body**2))
+            kinetic = 0.5 * float(mass @ v**2 + np.sum(moments * w_body**2))
             released = max(0.0, float(mass @ (z0 - pos[:, 2])) * _GRAVITY)
             if kinetic > cfg.unstable_energy_factor * (released + energy_floor):
                 return SettleResult(steps, steps * dt, False, True, vmax, "energy", steps * dt)
@@ -564,14 +566,10 @@ class PackingSim:
         pos (n,3) m, rot (n,3,3), lin (n,3) m/s, ang (n,3) rad/s (zeros with ``velocities=False``).
         """
         p, cid = self._p, self._cid
-        pos, quat, lin, ang = [], [], [], []
-        for b in bodies:
-            x, q = p.getBasePositionAndOrientation(b, physicsClientId=cid)
-            v, w = p.getBaseVelocity(b, physicsClientId=cid) if velocities else ((0.0,) * 3, (0.0,) * 3)
-            pos.append(x), quat.append(q), lin.append(v), ang.append(w)
-        s = self._scale
-        return (np.array(pos).reshape(-1, 3) / s, matrix_from_quat(np.array(quat).reshape(-1, 4)),
-                np.array(lin).reshape(-1, 3) / s, np.array(ang).reshape(-1, 3))
+        pos, quat = self._raw_poses(bodies)
+        vel = [p.getBaseVelocity(b, physicsClientId=cid) if velocities else ((0.0,) * 3, (0.0,) * 3) for b in bodies]
+        return (pos, matrix_from_quat(quat), np.array([v for v, _ in vel]).reshape(-1, 3) / self._scale,
+                np.array([w for _, w in vel]).reshape(-1, 3))
 
     # ------------------------------------------------------------------ queries
     def object_transform(self, body: int) -> np.ndarray:
