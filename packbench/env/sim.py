@@ -29,8 +29,8 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
   and ``sleep_spin``) is made static until a neighbour moves, and a body still creeping stays
   awake; the next settle wakes the sleeping bodies within ``wake_pad_m`` of the new object (or
   of a removed one), and during the settle any simulated body that has moved more than
-  ``wake_move_m`` wakes those beside it, at the step it happens (see :class:`_Origins`
-  for the cheap test). A sleeping body is frozen the same way as in ``partial`` mode, so a
+  ``wake_move_m`` wakes those beside it, at the step it happens (see :class:`_Watch`
+  for the cheap tests). A sleeping body is frozen the same way as in ``partial`` mode, so a
   resting pile costs neither integration nor contacts. :meth:`PackingSim.reset` builds a new
   world, so an episode never depends on the episodes before it.
 * **Instability**: a speed above ``unstable_speed``, or a kinetic energy above
@@ -80,20 +80,29 @@ _STATIC_GROUP, _STATIC_MASK = 2, -1 ^ 2  # Bullet's StaticFilter and AllFilter ^
 _DYNAMIC_GROUP, _DYNAMIC_MASK = 1, -1  # Bullet's DefaultFilter and AllFilter
 
 
-class _Origins:
-    """Where each body of a settle was when it joined it, to tell which moved more than a distance.
+class _Watch:
+    """The simulated bodies of a settle: which moved more than a distance, and what they reach.
 
-    A body moved when some hull vertex is more than the distance from where it was. The exact
-    test transforms every vertex; a bound on it needs only the pose: no vertex moved more than
-    ``|t - t0| + 2 r |q - q0|`` (r the hull's radius about the centre of mass, q the unit
-    quaternion with the sign nearer q0: a rotation by angle a moves a point at r by
-    ``2 r sin(a / 2)``, and ``|q - q0| >= sin(a / 2)``), and the centre of mass, inside the hull,
-    moved no further than its farthest vertex; only bodies between the two are tested exactly,
-    on the vertices of the convex hull of all their parts (a displacement's largest coordinate
-    is a convex function of the point, so its maximum over the parts' vertices is at one of these).
+    A body moved when some hull vertex is more than the distance from where it was when it
+    joined the settle. The exact test transforms every vertex; a bound on it needs only the
+    pose: no point of the body moved more than ``|t - t0| + 2 r |q - q0|`` (r the hull's radius
+    about the centre of mass, q the unit quaternion with the sign nearer q0: a rotation by angle
+    a moves a point at r by ``2 r sin(a / 2)``, and ``|q - q0| >= sin(a / 2)``), and the centre
+    of mass, inside the hull, moved no further than its farthest vertex; only bodies between the
+    two are tested exactly, on the vertices of the convex hull of all their parts (a
+    displacement's largest coordinate is a convex function of the point, so its maximum over the
+    parts' vertices is at one of these).
+
+    A body that moved wakes the sleeping bodies within ``pad`` of it. Rather than asking Bullet
+    at every step, each query looks ``_REACH_M`` further and keeps the clearance of the nearest
+    sleeper beyond ``pad``: distances change by no more than the body's points move, so until the
+    bound above, taken from the pose of that query, exceeds the clearance, no sleeper can have
+    come within ``pad``. The sleepers woken, and the steps they are woken at, are those of a
+    query at every step.
     """
 
     _SLACK_M = 1e-7  # covers the rounding of the bounds (Bullet keeps quaternions unit to ~1e-15)
+    _REACH_M = 5e-3  # how much further than the pad a neighbour query looks
 
     def __init__(self, sim: "PackingSim", bodies: list[int]):
         self._sim, self.bodies = sim, []
@@ -102,44 +111,63 @@ class _Origins:
         self._two_r: list[float] = []  # twice the hull's radius about the centre of mass
         self._local: list[np.ndarray] = []  # body-frame vertices of the parts' convex hull
         self._points: list[np.ndarray] = []  # the same in the world when the body joined
+        # per body: (x, y, z, quaternion, clearance) at its last neighbour query, or None
+        self._query: list[tuple | None] = []
         self.add(bodies)
 
     def add(self, bodies: list[int]) -> None:
-        pos, quat = self._sim._raw_poses(bodies)
-        local = [self._sim._bodies[b].shape.points[self._sim._extreme(b)] for b in bodies]
+        sim = self._sim
+        pos, quat = sim._raw_poses(bodies)
+        local = [sim._bodies[b].shape.points[sim._extreme(b)] for b in bodies]
         self.bodies = self.bodies + list(bodies)
         self._pos += [tuple(x.tolist()) for x in pos]
         self._quat += [tuple(q.tolist()) for q in quat]
-        self._two_r += [2.0 * float(np.linalg.norm(v, axis=1).max()) for v in local]
+        # the collision surface lies up to the margin beyond the vertices
+        self._two_r += [2.0 * (float(np.linalg.norm(v, axis=1).max()) + sim.cfg.collision_margin_m) for v in local]
         self._local += local
         self._points += [v @ R.T + x for v, R, x in zip(local, matrix_from_quat(quat), pos)]
+        self._query += [None] * len(bodies)
 
-    def moved(self, dist: float) -> list[int]:
-        """The bodies with a hull vertex more than ``dist`` metres from where it was.
+    def reach(self, dist: float, pad: float) -> set[int]:
+        """The sleeping bodies within ``pad`` metres of a body with a hull vertex more than ``dist`` from where it was.
 
         Plain Python floats per body (a handful of bodies: numpy's per-call cost would dominate);
         the exact test repeats the operations that placed the starting vertices (:meth:`add`).
         """
-        p, cid, s = self._sim._p, self._sim._cid, self._sim._scale
+        sim = self._sim
+        p, cid, s = sim._p, sim._cid, sim._scale
         over, under = dist + self._SLACK_M, dist - self._SLACK_M
-        out = []
+        found: set[int] = set()
         for k, body in enumerate(self.bodies):
             xyz, q = p.getBasePositionAndOrientation(body, physicsClientId=cid)
-            x0, y0, z0 = self._pos[k]
             x, y, z = xyz[0] / s, xyz[1] / s, xyz[2] / s
+            last = self._query[k]
+            if last is not None:  # no sleeping body can have come within pad since the last query
+                qx, qy, qz, qq, clearance = last
+                ex, ey, ez = x - qx, y - qy, z - qz
+                if (math.sqrt(ex * ex + ey * ey + ez * ez) + self._two_r[k] * _quat_gap(q, qq)
+                        + self._SLACK_M <= clearance):
+                    continue
+            x0, y0, z0 = self._pos[k]
             dx, dy, dz = x - x0, y - y0, z - z0
-            if max(abs(dx), abs(dy), abs(dz)) > over:  # the centre of mass alone moved that far
-                out.append(body)
-                continue
-            a, b, c, d = self._quat[k]
-            minus = (q[0] - a) ** 2 + (q[1] - b) ** 2 + (q[2] - c) ** 2 + (q[3] - d) ** 2
-            plus = (q[0] + a) ** 2 + (q[1] + b) ** 2 + (q[2] + c) ** 2 + (q[3] + d) ** 2
-            if math.sqrt(dx * dx + dy * dy + dz * dz) + self._two_r[k] * math.sqrt(min(minus, plus)) <= under:
-                continue
-            pts = self._local[k] @ matrix_from_one_quat(q).T + np.array([x, y, z])
-            if float(np.abs(pts - self._points[k]).max()) > dist:
-                out.append(body)
-        return out
+            if max(abs(dx), abs(dy), abs(dz)) <= over:  # else the centre of mass alone moved that far
+                if math.sqrt(dx * dx + dy * dy + dz * dz) + self._two_r[k] * _quat_gap(q, self._quat[k]) <= under:
+                    continue
+                pts = self._local[k] @ matrix_from_one_quat(q).T + np.array([x, y, z])
+                if float(np.abs(pts - self._points[k]).max()) <= dist:
+                    continue
+            near, clearance = sim._near(body, pad, self._REACH_M)
+            found |= near
+            self._query[k] = (x, y, z, q, clearance)
+        return found
+
+
+def _quat_gap(q: Sequence[float], q0: Sequence[float]) -> float:
+    """``|q - q0|`` for the sign of ``q`` nearer ``q0`` (unit quaternions)."""
+    a, b, c, d = q0
+    minus = (q[0] - a) ** 2 + (q[1] - b) ** 2 + (q[2] - c) ** 2 + (q[3] - d) ** 2
+    plus = (q[0] + a) ** 2 + (q[1] + b) ** 2 + (q[2] + c) ** 2 + (q[3] + d) ** 2
+    return math.sqrt(min(minus, plus))
 
 
 @dataclass(frozen=True)
@@ -197,6 +225,9 @@ class _Body:
 _COVER_EDGE_M = 2e-3
 _COVER_RISE_M = 1e-3
 _COVER_MOVE_M = 5e-4
+#: A centre ray that last hit more than this above an object's highest hull vertex hit another
+#: object (the collision margin, 0.1 mm, is the furthest a surface reaches beyond the vertices).
+_HIDDEN_M = 1e-3
 
 
 class PackingSim:
@@ -225,6 +256,8 @@ class PackingSim:
         self._shapes: dict[str, CollisionShape] = {}
         self._bodies: dict[int, _Body] = {}
         self._scanned: dict[int, tuple[tuple, np.ndarray]] = {}  # poses of the last heightmap scan
+        self._seen: dict[int, tuple[tuple, np.ndarray]] = {}  # last computed hull vertices (see _poses)
+        self._boxes: dict[int, tuple[tuple, np.ndarray, np.ndarray]] = {}  # their AABBs (see _aabbs)
         # per object: (hull vertices when rasterised, dh, i0, j0, highest-surface block); see _covered
         self._cover: dict[int, tuple[np.ndarray, float, int, int, np.ndarray]] = {}
         self._asleep: set[int] = set()  # dynamic bodies made static between settles (cfg.sleep)
@@ -232,6 +265,7 @@ class PackingSim:
         self._walls = walls
         self._shape_files: dict[str, Path] = {}  # the parts OBJ of each cached shape
         self._extremes: dict[str, np.ndarray] = {}  # see _extreme
+        self._rays: tuple[float, list, list] | None = None  # see _ray_ends
         self._live: set[str] = set()  # cached shapes that exist in the current world
         self._static = self._build_world()
 
@@ -268,7 +302,7 @@ class PackingSim:
         self._p.resetSimulation(physicsClientId=self._cid)
         self._bodies, self._live = {}, set()
         self._asleep, self._pending = set(), set()
-        self._scanned, self._cover = {}, {}
+        self._scanned, self._cover, self._seen, self._boxes = {}, {}, {}, {}
         self._static = self._build_world()
 
     # ------------------------------------------------------------------ scene
@@ -370,6 +404,8 @@ class PackingSim:
         p.changeDynamics(body, -1, **kw)
         p.changeVisualShape(body, -1, rgbaColor=colour(name), physicsClientId=cid)
         self._bodies[body] = _Body(name, shape, dynamic)
+        self._seen.pop(body, None)  # body ids are reused after removals
+        self._boxes.pop(body, None)
         return body
 
     def remove_object(self, body: int) -> None:
@@ -380,6 +416,8 @@ class PackingSim:
             self._pending |= self._neighbours(body)
         self._p.removeBody(body, physicsClientId=self._cid)
         del self._bodies[body]
+        self._seen.pop(body, None)
+        self._boxes.pop(body, None)
         self._asleep.discard(body)
         self._pending.discard(body)
 
@@ -421,12 +459,29 @@ class PackingSim:
 
     def _neighbours(self, body: int) -> set[int]:
         """Sleeping bodies whose collision shape comes within ``cfg.wake_pad_m`` of ``body``'s."""
-        p, cid = self._p, self._cid
-        pad = self.cfg.wake_pad_m * self._scale
+        return self._near(body, self.cfg.wake_pad_m, 0.0)[0]
+
+    def _near(self, body: int, pad: float, reach: float) -> tuple[set[int], float]:
+        """Sleeping bodies within ``pad`` metres of ``body``, and the clearance of the others.
+
+        Looks ``reach`` metres further: the clearance (at most ``reach``) is how far beyond
+        ``pad`` the nearest other sleeping body lies. A sleeping body is within ``pad`` when
+        Bullet reports a closest point at that distance or less, as a query at ``pad`` would.
+        """
+        p, cid, s = self._p, self._cid, self._scale
+        pad_s, look = pad * s, (pad + reach) * s
         lo, hi = p.getAABB(body, -1, physicsClientId=cid)
-        hits = p.getOverlappingObjects([v - pad for v in lo], [v + pad for v in hi], physicsClientId=cid) or ()
-        return {b for b, _ in hits if b in self._asleep and b != body
-                and p.getClosestPoints(body, b, pad, physicsClientId=cid)}
+        hits = p.getOverlappingObjects([v - look for v in lo], [v + look for v in hi], physicsClientId=cid) or ()
+        near, clearance = set(), reach
+        for b in {b for b, _ in hits if b in self._asleep and b != body}:
+            points = p.getClosestPoints(body, b, look, physicsClientId=cid)
+            if points:
+                d = min(c[8] for c in points)
+                if d <= pad_s:
+                    near.add(b)
+                else:
+                    clearance = min(clearance, (d - pad_s) / s)
+        return near, clearance
 
     @property
     def sleeping(self) -> list[int]:
@@ -495,15 +550,14 @@ class PackingSim:
         min_steps = int(math.ceil(cfg.min_sim_time_s / dt - 1e-9))
         steps, calm, calm_since, vmax = 0, 0, 0, 0.0
         sleeping = self._sleeping()
-        origin = _Origins(self, watch) if sleeping else None
+        origin = _Watch(self, watch) if sleeping else None
         z0 = self._kinematics(watch, velocities=False)[0][:, 2]
         while steps < max_steps:
             n = min(cfg.check_every, max_steps - steps)
             if sleeping:  # a body that moved wakes the sleeping ones beside it, at once
                 for _ in range(n):
                     self.step(1)
-                    moved = origin.moved(cfg.wake_move_m)
-                    woken = self._in_order(set().union(*(self._neighbours(b) for b in moved))) if moved else []
+                    woken = self._in_order(origin.reach(cfg.wake_move_m, cfg.wake_pad_m))
                     if woken:
                         for b in woken:
                             self._wake(b)
@@ -555,10 +609,8 @@ class PackingSim:
 
     def _hull_points(self, bodies: Sequence[int]) -> list[np.ndarray]:
         """World hull vertices (n, 3) of each body, metres."""
-        if not bodies:
-            return []
-        pos, rot = self._kinematics(bodies, velocities=False)[:2]
-        return [self._bodies[b].shape.points @ rot[k].T + pos[k] for k, b in enumerate(bodies)]
+        poses = self._poses(bodies)
+        return [poses[b][1] for b in bodies]
 
     def _kinematics(self, bodies: Sequence[int], velocities: bool = True) -> tuple[np.ndarray, ...]:
         """Body-frame poses and velocities in real units.
@@ -595,7 +647,8 @@ class PackingSim:
 
     def aabb(self, body: int) -> tuple[np.ndarray, np.ndarray]:
         """Exact world AABB ``(lo (3,), hi (3,))`` of a body's hull vertices, metres."""
-        return self._aabbs([body])[0]
+        lo, hi = self._aabbs([body])[0]
+        return lo.copy(), hi.copy()
 
     def out_of_bounds(self, container: Container | None = None, tol: float | None = None) -> list[int]:
         """Bodies whose AABB leaves the bin by more than ``tol`` metres (sides, floor, or top).
@@ -613,7 +666,12 @@ class PackingSim:
 
     def _aabbs(self, bodies: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
         """Exact world AABBs of several bodies, with one pose query per body."""
-        return [(pts.min(axis=0), pts.max(axis=0)) for pts in self._hull_points(bodies)]
+        poses, boxes = self._poses(bodies), self._boxes
+        for b in bodies:
+            raw, pts = poses[b]
+            if b not in boxes or boxes[b][0] is not raw:  # the box of these very vertices is kept
+                boxes[b] = (raw, pts.min(axis=0), pts.max(axis=0))
+        return [boxes[b][1:] for b in bodies]
 
     def max_penetration(self) -> float:
         """Deepest contact penetration between any two shapes right now, metres (>= 0)."""
@@ -690,13 +748,20 @@ class PackingSim:
         nx, ny = self.container.grid_shape(dh)
         if np.shape(base) != (nx, ny):
             raise ValueError(f"PackingSim.rescan: base must have shape {(nx, ny)}, got {np.shape(base)}")
+        base = np.asarray(base)
         now = self._poses()
         cells = np.zeros((nx, ny), bool)
         moved = set()
 
+        rays = self.cfg.heightmap == "rays"
+
         def mark(pts):  # the cover reads a cell's whole area, the rays its centre
-            i0, i1, j0, j1 = self._rect(pts.min(axis=0), pts.max(axis=0), dh, centres=self.cfg.heightmap != "cover")
-            cells[i0:i1, j0:j1] = True
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            i0, i1, j0, j1 = self._rect(lo, hi, dh, centres=rays)
+            if rays:  # a ray that last hit above the object's top hit something else, still there
+                cells[i0:i1, j0:j1] |= base[i0:i1, j0:j1] <= hi[2] + _HIDDEN_M
+            else:
+                cells[i0:i1, j0:j1] = True
 
         for b, (pose, pts) in now.items():
             ref = self._scanned.get(b)
@@ -748,36 +813,53 @@ class PackingSim:
         rays[rise] = cover[rise]
         return rays
 
-    def _poses(self) -> dict[int, tuple[tuple, np.ndarray]]:
-        """Every object's raw pose (Bullet's position + quaternion) and world hull vertices."""
+    def _poses(self, bodies: Sequence[int] | None = None) -> dict[int, tuple[tuple, np.ndarray]]:
+        """Objects' raw poses (Bullet's position + quaternion) and world hull vertices (metres).
+
+        Every object, or those of ``bodies``. The vertices of a body whose raw pose is the one
+        they were last computed for are reused (a resting pile's are the same placement after
+        placement), the same numbers as computing them again.
+        """
         p, cid, s = self._p, self._cid, self._scale
-        poses = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in self._bodies]
-        if not poses:
-            return {}
-        rot = matrix_from_quat(np.array([q for _, q in poses]))
-        pos = np.array([x for x, _ in poses]) / s
-        return {b: (poses[k], o.shape.points @ rot[k].T + pos[k]) for k, (b, o) in enumerate(self._bodies.items())}
+        bodies = list(self._bodies) if bodies is None else list(bodies)
+        raw = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
+        seen = self._seen
+        todo = [k for k, b in enumerate(bodies) if b not in seen or seen[b][0] != raw[k]]
+        if todo:
+            rot = matrix_from_quat(np.array([raw[k][1] for k in todo]))
+            pos = np.array([raw[k][0] for k in todo]) / s
+            for n, k in enumerate(todo):
+                seen[bodies[k]] = (raw[k], self._bodies[bodies[k]].shape.points @ rot[n].T + pos[n])
+        return {b: seen[b] for b in bodies}
 
     def _cast(self, cells: np.ndarray, out: np.ndarray, dh: float) -> np.ndarray:
         """Ray-cast the cells where ``cells`` (nx, ny) is True into ``out`` (modified, returned)."""
-        ii, jj = np.nonzero(cells)
-        if len(ii) == 0:
+        flat = np.flatnonzero(cells)
+        if len(flat) == 0:
             return out
-        xy = np.stack([(ii + 0.5) * dh, (jj + 0.5) * dh], axis=1) * self._scale
-        top, bottom = (2.0 * self.container.sz + 1.0) * self._scale, -0.01 * self._scale
-        heights = np.zeros(len(xy))
+        src, dst = self._ray_ends(dh, cells.shape)
+        heights = np.zeros(len(flat))
         p, cid, floor = self._p, self._cid, self._static[0]
-        for k in range(0, len(xy), _RAY_CHUNK):
-            chunk = xy[k:k + _RAY_CHUNK]
-            src = np.column_stack([chunk, np.full(len(chunk), top)])
-            dst = np.column_stack([chunk, np.full(len(chunk), bottom)])
-            hits = p.rayTestBatch(src.tolist(), dst.tolist(), numThreads=1, physicsClientId=cid)
+        for k in range(0, len(flat), _RAY_CHUNK):
+            chunk = flat[k:k + _RAY_CHUNK].tolist()
+            hits = p.rayTestBatch([src[c] for c in chunk], [dst[c] for c in chunk], numThreads=1,
+                                  physicsClientId=cid)
             if len(hits) != len(chunk):
                 raise RuntimeError(f"PackingSim.heightmap: PyBullet answered {len(hits)} of {len(chunk)} "
                                    "rays")
             heights[k:k + len(chunk)] = [h[3][2] if h[0] not in (-1, floor) else 0.0 for h in hits]
-        out[ii, jj] = np.maximum(heights / self._scale, 0.0)
+        out[np.divmod(flat, cells.shape[1])] = np.maximum(heights / self._scale, 0.0)
         return out
+
+    def _ray_ends(self, dh: float, shape: tuple[int, int]) -> tuple[list, list]:
+        """Start and end points (Bullet units) of the vertical ray through each cell centre, row-major."""
+        if self._rays is None or self._rays[0] != dh:
+            ii, jj = np.indices(shape).reshape(2, -1)
+            xy = np.stack([(ii + 0.5) * dh, (jj + 0.5) * dh], axis=1) * self._scale
+            top, bottom = (2.0 * self.container.sz + 1.0) * self._scale, -0.01 * self._scale
+            self._rays = (dh, np.column_stack([xy, np.full(len(xy), top)]).tolist(),
+                          np.column_stack([xy, np.full(len(xy), bottom)]).tolist())
+        return self._rays[1], self._rays[2]
 
     def render(self, width: int = 320, height: int = 240) -> np.ndarray:
         """Headless RGB image (TinyRenderer) of the bin, looking down from above its front wall.

@@ -543,3 +543,46 @@ def test_sim__a_body_still_moving_after_the_settle_stays_awake_and_keeps_falling
             sim.settle()
         assert sim.object_states()[0].position[2] == pytest.approx(CUBE / 2, abs=5e-4)
         assert sim.sleeping == [body]
+
+
+@pytest.mark.parametrize("kw", [{}, ASLEEP_AT_ANY_SPEED], ids=["defaults", "all-asleep"])
+def test_sim__neighbour_queries_with_a_clearance_wake_what_a_query_at_every_step_wakes(kw, monkeypatch):
+    """The clearance kept by each neighbour query (``_Watch._REACH_M``) skips queries, never a wake.
+
+    With the reach at 0 every moved body asks Bullet at every step, which is the rule itself;
+    the piles, with their sleepers, wakes and pushes, must come out bit-identical.
+    """
+    import packbench.env.sim as sim_module
+
+    def pile():
+        with sim_with(**kw) as sim:
+            states = [np.stack([s.transform for s in sim.object_states()]) for _ in _pile(sim, 10)]
+            sim.remove_object(sim.bodies[3])
+            sim.settle()
+            return states + [np.stack([s.transform for s in sim.object_states()])]
+
+    calls = []
+    near = sim_module.PackingSim._near
+    monkeypatch.setattr(sim_module.PackingSim, "_near", lambda self, *a: calls.append(a) or near(self, *a))
+    cached = pile()
+    n_cached = len(calls)
+    monkeypatch.setattr(sim_module._Watch, "_REACH_M", 0.0)
+    calls.clear()
+    every_step = pile()
+    assert len(calls) > 2 * n_cached  # the clearance did skip queries
+    for a, b in zip(cached, every_step):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_sim__hull_vertices_follow_every_pose_change_and_reused_body_ids():
+    with sim_with("kinematic") as sim:
+        a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
+        lo, hi = sim.aabb(a)
+        np.testing.assert_allclose(lo, (0.07, 0.07, 0.0), atol=1e-12)
+        p, cid, s = sim._p, sim._cid, sim._scale
+        p.resetBasePositionAndOrientation(a, [0.2 * s, 0.1 * s, CUBE / 2 * s], [0, 0, 0, 1], physicsClientId=cid)
+        np.testing.assert_allclose(sim.aabb(a)[0], (0.17, 0.07, 0.0), atol=1e-12)
+        sim.remove_object(a)
+        b = add_box(sim, (0.02, 0.02, 0.02), 0.2, 0.1, 0.01)  # Bullet reuses the freed id
+        assert b == a
+        np.testing.assert_allclose(sim.aabb(b)[0], (0.19, 0.09, 0.0), atol=1e-12)
