@@ -23,6 +23,7 @@ Usage::
     python benchmarks/physics.py --dataset blockout -n 20 --set rescan_tol_m=1e-5   # any SimConfig field
     python benchmarks/physics.py --dataset general --method ours -n 500 --set sleep=true
     python benchmarks/physics.py --dataset general -n 500 --records general-hm.jsonl  # resumable
+    python benchmarks/physics.py --dataset general -n 30 --warm   # times without building shapes and maps
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ LEGACY = {"merge_parts": False, "cone_friction": True, "rescan_tol_m": 0.0, "sle
 
 def _play(task):
     """Play sequences under both physics; return per-episode and per-placement records."""
-    dataset, method_id, ids, seed, current = task
+    dataset, method_id, ids, seed, current, warm = task
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from packbench.bench.runner import make_method
     from packbench.datasets.sequences import generate_sequences
@@ -59,6 +60,10 @@ def _play(task):
         cores[name] = core = PackingCore(ds, cfg)
         methods[name] = make_method(method_id, ds, cfg)
         clocks[name] = _instrument(core.sim)
+    if warm:  # build every shape and map these sequences use, unmeasured
+        for i in ids:
+            for name in ("legacy", "current"):
+                run_episode(cores[name], methods[name], method_id, seqs[i], episode_seed(seed, i))
     out = []
     for i in ids:
         for name in ("legacy", "current"):
@@ -110,6 +115,9 @@ def main() -> None:
     ap.add_argument("--records", help="JSON-lines file of per-episode records: appended as sequences finish, "
                     "and sequences already in it are not played again (resume)")
     ap.add_argument("--chunk", type=int, default=10, help="sequences per task")
+    ap.add_argument("--warm", action="store_true",
+                    help="play each task's sequences once unmeasured first, so the times leave out building "
+                    "collision shapes and object maps (once per shape in a long evaluation)")
     args = ap.parse_args()
     current = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
     rows = []
@@ -120,7 +128,7 @@ def main() -> None:
                                                                              if r["physics"] == "legacy"}
     rows = [r for r in rows if r["sequence_id"] in done]
     todo = [i for i in range(args.n) if i not in done]
-    tasks = [(args.dataset, args.method, todo[k:k + args.chunk], args.seed, current)
+    tasks = [(args.dataset, args.method, todo[k:k + args.chunk], args.seed, current, args.warm)
              for k in range(0, len(todo), args.chunk)]
     t0 = time.perf_counter()
 
@@ -151,7 +159,8 @@ def report(rows: list[dict], args, wall: float, current: dict) -> None:
     ms = lambda a, q: 1e3 * float(np.percentile(a, q)) if len(a) else math.nan  # noqa: E731
     n = len({r["sequence_id"] for r in rows})
     print(f"{args.dataset}, {args.method}, {n} test sequences (seed {args.seed}) per physics, "
-          f"{args.workers} worker(s), {wall:.0f} s wall this run; CPU time per process; current = SimConfig defaults"
+          f"{args.workers} worker(s), {wall:.0f} s wall this run; CPU time per process"
+          + (", shapes and maps built beforehand (--warm)" if args.warm else "") + "; current = SimConfig defaults"
           + (f" with {current}" if current else ""))
     print(f"{'physics':8s} {'settle med ms':>13s} {'p90':>7s} {'steps med':>9s} {'ms/step':>7s} {'rescan med ms':>13s} "
           f"{'episode med s':>13s} {'p90':>6s} {'utility':>8s} {'#objects':>8s}")
