@@ -144,14 +144,12 @@ class _Watch:
             last = self._query[k]
             if last is not None:  # no sleeping body can have come within pad since the last query
                 qx, qy, qz, qq, clearance = last
-                ex, ey, ez = x - qx, y - qy, z - qz
-                if (math.sqrt(ex * ex + ey * ey + ez * ez) + self._two_r[k] * _quat_gap(q, qq)
-                        + self._SLACK_M <= clearance):
+                if _motion_bound(x - qx, y - qy, z - qz, q, qq, self._two_r[k]) + self._SLACK_M <= clearance:
                     continue
             x0, y0, z0 = self._pos[k]
             dx, dy, dz = x - x0, y - y0, z - z0
             if max(abs(dx), abs(dy), abs(dz)) <= over:  # else the centre of mass alone moved that far
-                if math.sqrt(dx * dx + dy * dy + dz * dz) + self._two_r[k] * _quat_gap(q, self._quat[k]) <= under:
+                if _motion_bound(dx, dy, dz, q, self._quat[k], self._two_r[k]) <= under:
                     continue
                 pts = self._local[k] @ matrix_from_one_quat(q).T + np.array([x, y, z])
                 if float(np.abs(pts - self._points[k]).max()) <= dist:
@@ -162,12 +160,16 @@ class _Watch:
         return found
 
 
-def _quat_gap(q: Sequence[float], q0: Sequence[float]) -> float:
-    """``|q - q0|`` for the sign of ``q`` nearer ``q0`` (unit quaternions)."""
+def _motion_bound(dx: float, dy: float, dz: float, q: Sequence[float], q0: Sequence[float], two_r: float) -> float:
+    """Farthest any point within ``two_r / 2`` of the centre of mass can have moved (see :class:`_Watch`).
+
+    ``(dx, dy, dz)``: the centre of mass's displacement; ``q0``, ``q``: the unit quaternions
+    before and after; the rotation term uses ``|q - q0|`` for the sign of ``q`` nearer ``q0``.
+    """
     a, b, c, d = q0
     minus = (q[0] - a) ** 2 + (q[1] - b) ** 2 + (q[2] - c) ** 2 + (q[3] - d) ** 2
     plus = (q[0] + a) ** 2 + (q[1] + b) ** 2 + (q[2] + c) ** 2 + (q[3] + d) ** 2
-    return math.sqrt(min(minus, plus))
+    return math.sqrt(dx * dx + dy * dy + dz * dz) + two_r * math.sqrt(min(minus, plus))
 
 
 @dataclass(frozen=True)
@@ -606,11 +608,6 @@ class PackingSim:
         got = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
         return (np.array([g[0] for g in got]).reshape(-1, 3) / self._scale,
                 np.array([g[1] for g in got]).reshape(-1, 4))
-
-    def _hull_points(self, bodies: Sequence[int]) -> list[np.ndarray]:
-        """World hull vertices (n, 3) of each body, metres."""
-        poses = self._poses(bodies)
-        return [poses[b][1] for b in bodies]
 
     def _kinematics(self, bodies: Sequence[int], velocities: bool = True) -> tuple[np.ndarray, ...]:
         """Body-frame poses and velocities in real units.

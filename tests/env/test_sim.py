@@ -570,6 +570,7 @@ def test_sim__neighbour_queries_with_a_clearance_wake_what_a_query_at_every_step
     calls.clear()
     every_step = pile()
     assert len(calls) > 2 * n_cached  # the clearance did skip queries
+    assert len(cached) == len(every_step)
     for a, b in zip(cached, every_step):
         np.testing.assert_array_equal(a, b)
 
@@ -579,6 +580,7 @@ def test_sim__hull_vertices_follow_every_pose_change_and_reused_body_ids():
         a = add_box(sim, (CUBE,) * 3, 0.1, 0.1, CUBE / 2)
         lo, hi = sim.aabb(a)
         np.testing.assert_allclose(lo, (0.07, 0.07, 0.0), atol=1e-12)
+        np.testing.assert_allclose(hi, (0.13, 0.13, CUBE), atol=1e-12)
         p, cid, s = sim._p, sim._cid, sim._scale
         p.resetBasePositionAndOrientation(a, [0.2 * s, 0.1 * s, CUBE / 2 * s], [0, 0, 0, 1], physicsClientId=cid)
         np.testing.assert_allclose(sim.aabb(a)[0], (0.17, 0.07, 0.0), atol=1e-12)
