@@ -7,9 +7,14 @@ other, so a shared machine's load drifts over both alike:
   ``merge_parts=False`` (every convex part of the decomposition is a hull of its own),
   ``cone_friction=True`` (Bullet's implicit friction cone) and ``rescan_tol_m=0`` (the heightmap
   is re-cast under every object whose pose changed at all, which in a settling pile is nearly
-  always the whole bin) and ``sleep=False`` (every object is simulated at every step of every
-  settle);
+  always the whole bin), ``sleep=False`` (every object is simulated at every step of every
+  settle) and ``rays="bullet"`` (PyBullet answers the heightmap's rays);
 * ``current``: :class:`packbench.config.SimConfig`'s defaults.
+
+``--legacy-from FILE`` pairs with the legacy episodes of an earlier ``--records`` file instead
+of playing them again (legacy is the same code path, bit for bit, whatever the current
+defaults): only the current physics is played, and its times are printed without ratios, as
+they were not measured side by side.
 
 Per placement it times (CPU seconds of the worker process; PyBullet runs in it) the settle,
 the heightmap update and the whole ``commit``; per episode the whole episode (decisions
@@ -24,6 +29,8 @@ Usage::
     python benchmarks/physics.py --dataset general --method ours -n 500 --set sleep=true
     python benchmarks/physics.py --dataset general -n 500 --records general-hm.jsonl  # resumable
     python benchmarks/physics.py --dataset general -n 30 --warm   # times without building shapes and maps
+    python benchmarks/physics.py --dataset general -n 500 --set rays='"exact"' \
+        --records general-hm-exact.jsonl --legacy-from general-hm.jsonl   # pair a variant only
 """
 
 from __future__ import annotations
@@ -37,12 +44,12 @@ from collections import Counter
 
 import numpy as np
 
-LEGACY = {"merge_parts": False, "cone_friction": True, "rescan_tol_m": 0.0, "sleep": False}
+LEGACY = {"merge_parts": False, "cone_friction": True, "rescan_tol_m": 0.0, "sleep": False, "rays": "bullet"}
 
 
 def _play(task):
     """Play sequences under both physics; return per-episode and per-placement records."""
-    dataset, method_id, ids, seed, current, warm = task
+    dataset, method_id, ids, seed, current, warm, names = task
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from packbench.bench.runner import make_method
     from packbench.datasets.sequences import generate_sequences
@@ -56,17 +63,19 @@ def _play(task):
     seqs = generate_sequences(gen, max(ids) + 1, seed, "test")
     cores, methods, clocks = {}, {}, {}
     for name, sim in (("legacy", {**current, **LEGACY}), ("current", current)):
+        if name not in names:
+            continue
         cfg = env_config_for(ds, {"sim": {**sim, "mode": "full"}})
         cores[name] = core = PackingCore(ds, cfg)
         methods[name] = make_method(method_id, ds, cfg)
         clocks[name] = _instrument(core.sim)
     if warm:  # build every shape and map these sequences use, unmeasured
         for i in ids:
-            for name in ("legacy", "current"):
+            for name in names:
                 run_episode(cores[name], methods[name], method_id, seqs[i], episode_seed(seed, i))
     out = []
     for i in ids:
-        for name in ("legacy", "current"):
+        for name in names:
             clock = clocks[name]
             for v in clock.values():
                 v.clear()
@@ -114,6 +123,8 @@ def main() -> None:
                     help="a SimConfig field of the current physics (JSON value)")
     ap.add_argument("--records", help="JSON-lines file of per-episode records: appended as sequences finish, "
                     "and sequences already in it are not played again (resume)")
+    ap.add_argument("--legacy-from", metavar="FILE",
+                    help="a --records file whose legacy episodes are paired with instead of played again")
     ap.add_argument("--chunk", type=int, default=10, help="sequences per task")
     ap.add_argument("--warm", action="store_true",
                     help="play each task's sequences once unmeasured first, so the times leave out building "
@@ -124,17 +135,28 @@ def main() -> None:
     if args.records and os.path.exists(args.records):
         with open(args.records) as f:
             rows = [json.loads(line) for line in f if line.strip()]
-    done = {r["sequence_id"] for r in rows if r["physics"] == "current"} & {r["sequence_id"] for r in rows
-                                                                             if r["physics"] == "legacy"}
-    rows = [r for r in rows if r["sequence_id"] in done]
+    names, legacy = ("legacy", "current"), {}
+    if args.legacy_from:
+        with open(args.legacy_from) as f:
+            legacy = {r["sequence_id"]: r for r in map(json.loads, filter(str.strip, f)) if r["physics"] == "legacy"}
+        missing = [i for i in range(args.n) if i not in legacy]
+        if missing:
+            raise SystemExit(f"{args.legacy_from}: no legacy episode for {len(missing)} of the {args.n} sequences "
+                             f"(first: {missing[0]})")
+        names = ("current",)
+        done = {r["sequence_id"] for r in rows if r["physics"] == "current"}
+    else:
+        done = {r["sequence_id"] for r in rows if r["physics"] == "current"} & {r["sequence_id"] for r in rows
+                                                                                 if r["physics"] == "legacy"}
+    rows = [r for r in rows if r["sequence_id"] in done and r["physics"] in names]
     todo = [i for i in range(args.n) if i not in done]
-    tasks = [(args.dataset, args.method, todo[k:k + args.chunk], args.seed, current, args.warm)
+    tasks = [(args.dataset, args.method, todo[k:k + args.chunk], args.seed, current, args.warm, names)
              for k in range(0, len(todo), args.chunk)]
     t0 = time.perf_counter()
 
     def keep(part: list[dict]) -> None:
         rows.extend(part)
-        if args.records:
+        if args.records:  # only what was played here
             with open(args.records, "a") as f:
                 f.writelines(json.dumps(r) + "\n" for r in part)
 
@@ -148,7 +170,7 @@ def main() -> None:
     else:
         for t in tasks:
             keep(_play(t))
-    rows = [r for r in rows if r["sequence_id"] < args.n]
+    rows = [r for r in rows if r["sequence_id"] < args.n] + [legacy[i] for i in range(args.n) if legacy]
     report(rows, args, time.perf_counter() - t0, current)
 
 
@@ -175,9 +197,12 @@ def report(rows: list[dict], args, wall: float, current: dict) -> None:
               f"{1e3 * settle.sum() / max(1, steps.sum()):7.2f} {ms(rescan, 50):13.2f} {np.median(ep):13.2f} "
               f"{np.percentile(ep, 90):6.2f} {np.mean([r['utility'] for r in rs]):8.4f} "
               f"{np.mean([r['n_packed'] for r in rs]):8.2f}")
-    print(f"current / legacy: settle median {med['current'][0] / med['legacy'][0]:.2f}x, "
-          f"rescan median {med['current'][2] / med['legacy'][2]:.2f}x, episode median "
-          f"{med['current'][1] / med['legacy'][1]:.2f}x")
+    if args.legacy_from:
+        print(f"legacy episodes from {args.legacy_from}: the times were not measured side by side, so no ratios")
+    else:
+        print(f"current / legacy: settle median {med['current'][0] / med['legacy'][0]:.2f}x, "
+              f"rescan median {med['current'][2] / med['legacy'][2]:.2f}x, episode median "
+              f"{med['current'][1] / med['legacy'][1]:.2f}x")
     d = np.array([c["utility"] - o["utility"] for c, o in zip(by["current"], by["legacy"])])
     half = 1.96 * d.std(ddof=1) / math.sqrt(len(d)) if len(d) > 1 else math.nan
     same = int(np.sum(np.abs(d) < 1e-12))

@@ -37,6 +37,7 @@ __all__ = [
     "FALLOUT_RULES",
     "OBJECT_MAP_GEOMETRY",
     "HEIGHTMAP_READS",
+    "RAY_CASTS",
     "ACTION_SPACES",
     "ActionSpace",
     "ENV_BEFORE_FIELD",
@@ -409,6 +410,9 @@ FALLOUT_RULES = ("end", "discard")
 #: how the container heightmap is read (SimConfig.heightmap)
 HeightmapRead = Literal["rays", "cover"]
 HEIGHTMAP_READS: tuple[str, ...] = typing.get_args(HeightmapRead)
+#: Who answers the heightmap's rays (see :class:`SimConfig`).
+RayCast = Literal["bullet", "exact"]
+RAY_CASTS: tuple[str, ...] = typing.get_args(RayCast)
 #: the geometry the object heightmaps are rasterised from (EnvConfig.object_maps)
 ObjectMapGeometry = Literal["parts", "mesh"]
 OBJECT_MAP_GEOMETRY: tuple[str, ...] = typing.get_args(ObjectMapGeometry)
@@ -480,6 +484,16 @@ class SimConfig(RangeChecked):
             conservative at every object's edge as well (an edge reaching over 2 mm into a
             cell claims it, where a ray lets 5 mm pass), so it changes outcomes everywhere;
             ABC's recipe sets it.
+        rays: who answers the heightmap's centre rays: ``bullet`` (PyBullet's ``rayTestBatch``,
+            as the reference code) or ``exact`` (:mod:`packbench.env.rays`: each convex part is
+            the intersection of its face planes pushed out by the collision margin, and a
+            vertical line meets it where every plane allows). Bullet's GJK cast stops once the
+            ray is within 0.001 of its units (0.1 mm at ``world_scale`` 10) of the surface, so it
+            reads a tilted face up to about 0.1 mm / n_z high and reports a hit beside a steep
+            face; on flat faces the two agree to micrometres. ``exact`` costs a fraction of the
+            rays (see ``benchmarks/rays.py``) and leaves BlockOut within noise, but paired over
+            500 General test sequences it moves ``ours`` by -0.25 +- 0.20 points against
+            ``bullet`` (more objects end out of the bin), so ``bullet`` stays the default.
         linear_speed_tol: an object is at rest below this speed (m/s) ...
         angular_speed_tol: ... and below this angular speed (rad/s).
         check_every: test the rest condition every this many steps.
@@ -512,6 +526,7 @@ class SimConfig(RangeChecked):
     rescan_tol_m: float = bounded(0.0, 0.0)
     rescan_full_fraction: float = bounded(0.5, 0.0, 1.0)
     heightmap: HeightmapRead = bounded("rays", choices=HEIGHTMAP_READS)
+    rays: RayCast = bounded("bullet", choices=RAY_CASTS)
     linear_speed_tol: float = bounded(0.01, 0.0, lo_open=True)
     angular_speed_tol: float = bounded(0.2, 0.0, lo_open=True)
     check_every: int = bounded(6, 1)
@@ -563,6 +578,7 @@ ENV_BEFORE_FIELD: dict[str, Any] = {
     "sim.cone_friction": True,
     "sim.merge_parts": False,
     "sim.rescan_tol_m": 0.0,
+    "sim.rays": "bullet",
     "sim.sleep": False,
     "object_maps": "mesh",
 }

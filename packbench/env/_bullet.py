@@ -7,14 +7,18 @@ conversions; render colours. Imported only by modules that are themselves import
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import os
 import sys
+import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from packbench.env.rays import PartPlanes
 
 __all__ = ["import_pybullet", "quiet_fds", "mass_properties", "CollisionShape", "build_shape", "load_shape",
            "matrix_from_quat", "matrix_from_one_quat", "quat_from_matrix", "colour"]
@@ -110,6 +114,9 @@ class CollisionShape:
         points: (n, 3) hull vertices in the body frame, metres (for exact AABBs).
         volume: m^3.
         faces: (k, 3) hull triangles, indices into ``points`` (for the heightmap's cover).
+        planes: the parts' face planes in the body frame, for exact rays
+            (:mod:`packbench.env.rays`); None unless asked for.
+        obj_text: the parts OBJ PyBullet loaded the shape from (see :func:`load_shape`).
     """
 
     shape_id: int
@@ -119,15 +126,17 @@ class CollisionShape:
     points: np.ndarray
     volume: float
     faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    planes: PartPlanes | None = None
+    obj_text: str = ""
 
 
-def build_shape(p, cid: int, parts, volume: float, density: float, scale: float, path: Path,
-                name: str, merge_parts: bool = False) -> CollisionShape:
+def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
+                name: str, merge_parts: bool = False, planes: bool = False) -> CollisionShape:
     """Build a compound collision shape whose frame is the object's principal inertia frame.
 
     The parts are rotated into the principal axes of their uniform-density inertia about the
-    origin (the object's centre of mass) and written to ``path`` as one OBJ with an ``o`` group
-    per hull, which PyBullet loads as a compound of convex hulls (scaled by ``scale``).
+    origin (the object's centre of mass) and written as one OBJ with an ``o`` group per hull,
+    which PyBullet loads as a compound of convex hulls (scaled by ``scale``; see :func:`load_shape`).
 
     Args:
         p: the pybullet module.
@@ -136,14 +145,14 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
         volume: object volume, m^3; mass = density * volume (the parts only shape the inertia).
         density: kg/m^3.
         scale: world scale, Bullet units per metre.
-        path: where to write the rotated parts; must be unique per shape, as PyBullet caches
-            meshes by file name.
         name: object id, for error messages.
         merge_parts: fuse parts whose union is convex first
             (:func:`packbench.datasets.hulls.merge_convex_parts`).
+        planes: also keep the parts' face planes (:func:`packbench.env.rays.part_planes`).
     """
     from packbench.datasets.hulls import concat_parts, merge_convex_parts
     from packbench.datasets.meshio import parts_to_obj_text, read_parts_obj
+    from packbench.env.rays import part_planes
 
     where = f"PackingSim.add_object({name!r})"
     if isinstance(parts, (str, os.PathLike)):
@@ -162,19 +171,34 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
     if np.linalg.det(rot) < 0:
         rot[:, 2] *= -1.0
     body_parts = [(np.asarray(v, dtype=np.float64) @ rot, np.asarray(f)) for v, f in parts]
-    Path(path).write_text(parts_to_obj_text(body_parts))  # the sim's scratch file: no fsync, no rename
-    shape_id = load_shape(p, cid, path, scale, name)
+    text = parts_to_obj_text(body_parts)
+    shape_id = load_shape(p, cid, text, scale, name)
     points, faces = concat_parts(body_parts)
-    return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume), faces)
+    return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume), faces,
+                          part_planes(body_parts) if planes else None, text)
 
 
-def load_shape(p, cid: int, path: Path, scale: float, name: str) -> int:
-    """PyBullet's compound collision shape of a parts OBJ written by :func:`build_shape`."""
-    with quiet_fds(1):  # Bullet's OBJ loader may chatter on stdout
-        shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=[scale] * 3,
-                                          physicsClientId=cid)
+_loads = itertools.count()
+
+
+def load_shape(p, cid: int, obj_text: str, scale: float, name: str) -> int:
+    """PyBullet's compound collision shape of a parts OBJ (one ``o`` group per convex hull).
+
+    PyBullet reads meshes only from files: the text goes to a scratch file that is removed as
+    soon as PyBullet has read it, so nothing is left behind however the process ends. Its name
+    is new to this process at every load (PyBullet caches meshes by file name).
+    """
+    fd, path = tempfile.mkstemp(prefix=f"packbench_{os.getpid()}_{next(_loads)}_", suffix=".obj")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(obj_text)
+        with quiet_fds(1):  # Bullet's OBJ loader may chatter on stdout
+            shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=path, meshScale=[scale] * 3,
+                                              physicsClientId=cid)
+    finally:
+        os.unlink(path)
     if shape_id < 0:
-        raise RuntimeError(f"PackingSim.add_object({name!r}): PyBullet rejected the parts file {path}")
+        raise RuntimeError(f"PackingSim.add_object({name!r}): PyBullet rejected its convex parts")
     return shape_id
 
 

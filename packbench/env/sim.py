@@ -47,11 +47,7 @@ import contextlib
 import dataclasses
 import math
 import os
-import shutil
-import tempfile
-import weakref
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -252,20 +248,17 @@ class PackingSim:
         self._cid = p.connect(p.DIRECT)
         if self._cid < 0:
             raise RuntimeError("PackingSim: cannot open a PyBullet DIRECT client")
-        self._tmp = Path(tempfile.mkdtemp(prefix="packbench_sim_"))
-        # Removed even when the object is never closed (at interpreter exit __del__ may not run).
-        self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
         self._shapes: dict[str, CollisionShape] = {}
         self._bodies: dict[int, _Body] = {}
         self._scanned: dict[int, tuple[tuple, np.ndarray]] = {}  # poses of the last heightmap scan
         self._seen: dict[int, tuple[tuple, np.ndarray]] = {}  # last computed hull vertices (see _poses)
         self._boxes: dict[int, tuple[tuple, np.ndarray, np.ndarray]] = {}  # their AABBs (see _aabbs)
+        self._tops: dict[int, tuple] = {}  # per object: (raw pose, dh, i0, j0, exact ray tops); see _exact
         # per object: (hull vertices when rasterised, dh, i0, j0, highest-surface block); see _covered
         self._cover: dict[int, tuple[np.ndarray, float, int, int, np.ndarray]] = {}
         self._asleep: set[int] = set()  # dynamic bodies made static between settles (cfg.sleep)
         self._pending: set[int] = set()  # asleep bodies to wake at the next settle (a neighbour left)
         self._walls = walls
-        self._shape_files: dict[str, Path] = {}  # the parts OBJ of each cached shape
         self._extremes: dict[str, np.ndarray] = {}  # see _extreme
         self._rays: tuple[float, list, list] | None = None  # see _ray_ends
         self._live: set[str] = set()  # cached shapes that exist in the current world
@@ -273,13 +266,12 @@ class PackingSim:
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
-        """Disconnect the client and delete the temporary shape files (idempotent)."""
+        """Disconnect the client (idempotent)."""
         if self._cid >= 0:
             try:
                 self._p.disconnect(physicsClientId=self._cid)
             finally:
                 self._cid = -1
-                self._cleanup()
 
     def __enter__(self) -> "PackingSim":
         return self
@@ -298,13 +290,13 @@ class PackingSim:
         arrays keep the order of what happened before, and with sleeping bodies (``cfg.sleep``)
         that history changes later contacts in the last digits, so an episode would depend on
         the episodes played before it in this world. Cached shapes are re-created from their
-        parts files when next used. The empty bin's all-zero map becomes the reference of
+        parts when next used. The empty bin's all-zero map becomes the reference of
         :meth:`rescan`.
         """
         self._p.resetSimulation(physicsClientId=self._cid)
         self._bodies, self._live = {}, set()
         self._asleep, self._pending = set(), set()
-        self._scanned, self._cover, self._seen, self._boxes = {}, {}, {}, {}
+        self._scanned, self._cover, self._seen, self._boxes, self._tops = {}, {}, {}, {}, {}
         self._static = self._build_world()
 
     # ------------------------------------------------------------------ scene
@@ -352,12 +344,13 @@ class PackingSim:
     def _shape(self, name: str, parts, volume: float) -> CollisionShape:
         """The cached collision shape of ``name``, built on first use."""
         if name not in self._shapes:
-            path = self._shape_files[name] = self._tmp / f"shape_{len(self._shapes)}.obj"
             self._shapes[name] = build_shape(self._p, self._cid, parts, volume, self.cfg.density_kg_m3,
-                                             self._scale, path, name, self.cfg.merge_parts)
-        elif name not in self._live:  # built in an earlier world (see reset): load its file again
-            self._shapes[name] = dataclasses.replace(self._shapes[name], shape_id=load_shape(
-                self._p, self._cid, self._shape_files[name], self._scale, name))
+                                             self._scale, name, self.cfg.merge_parts,
+                                             planes=self.cfg.rays == "exact")
+        elif name not in self._live:  # built in an earlier world (see reset): load its parts again
+            shape = self._shapes[name]
+            self._shapes[name] = dataclasses.replace(shape, shape_id=load_shape(
+                self._p, self._cid, shape.obj_text, self._scale, name))
         self._live.add(name)
         return self._shapes[name]
 
@@ -408,6 +401,7 @@ class PackingSim:
         self._bodies[body] = _Body(name, shape, dynamic)
         self._seen.pop(body, None)  # body ids are reused after removals
         self._boxes.pop(body, None)
+        self._tops.pop(body, None)
         return body
 
     def remove_object(self, body: int) -> None:
@@ -420,6 +414,7 @@ class PackingSim:
         del self._bodies[body]
         self._seen.pop(body, None)
         self._boxes.pop(body, None)
+        self._tops.pop(body, None)
         self._asleep.discard(body)
         self._pending.discard(body)
 
@@ -834,6 +829,9 @@ class PackingSim:
         flat = np.flatnonzero(cells)
         if len(flat) == 0:
             return out
+        if self.cfg.rays == "exact":
+            out[cells] = self._exact(dh, cells.shape)[cells]
+            return out
         src, dst = self._ray_ends(dh, cells.shape)
         heights = np.zeros(len(flat))
         p, cid, floor = self._p, self._cid, self._static[0]
@@ -847,6 +845,28 @@ class PackingSim:
             heights[k:k + len(chunk)] = [h[3][2] if h[0] not in (-1, floor) else 0.0 for h in hits]
         out[np.divmod(flat, cells.shape[1])] = np.maximum(heights / self._scale, 0.0)
         return out
+
+    def _exact(self, dh: float, shape: tuple[int, int]) -> np.ndarray:
+        """The whole map from exact rays (``cfg.rays == "exact"``, :func:`packbench.env.rays.ray_tops`).
+
+        Each object's tops over the cells near its parts are kept and recomputed only when
+        its raw pose changed; a cell reads the highest of them, and 0 where no object is over
+        it (the floor), as Bullet's rays do.
+        """
+        from packbench.env.rays import ray_tops
+
+        heights, tops = np.zeros(shape), self._tops
+        for b, (raw, _) in self._poses().items():
+            got = tops.get(b)
+            if got is None or got[0] != raw or got[1] != dh:
+                rot, pos = matrix_from_one_quat(raw[1]), np.asarray(raw[0]) / self._scale
+                got = tops[b] = (raw, dh, *ray_tops(self._bodies[b].shape.planes, rot, pos,
+                                                    self.cfg.collision_margin_m, dh, shape))
+            _, _, i0, j0, block = got
+            if block.size:
+                view = heights[i0:i0 + block.shape[0], j0:j0 + block.shape[1]]
+                np.maximum(view, block, out=view)
+        return heights
 
     def _ray_ends(self, dh: float, shape: tuple[int, int]) -> tuple[list, list]:
         """Start and end points (Bullet units) of the vertical ray through each cell centre, row-major."""

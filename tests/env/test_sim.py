@@ -2,6 +2,7 @@
 
 import itertools
 import math
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -230,6 +231,27 @@ def test_sim__import_prints_nothing():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout == "" and out.stderr == ""
 
+
+
+def test_sim__leaves_no_scratch_files_even_when_its_process_is_killed(tmp_path):
+    # shapes are loaded from scratch OBJ files that are removed at once, so a worker killed
+    # mid-evaluation (a time limit, SIGKILL) leaves nothing in the temporary directory
+    code = (
+        "import itertools, os, signal, numpy as np\n"
+        "from scipy.spatial import ConvexHull\n"
+        "from packbench.env.sim import PackingSim\n"
+        "v = np.array(list(itertools.product((-0.03, 0.03), repeat=3)))\n"
+        "sim = PackingSim()\n"
+        "T = np.eye(4); T[:3, 3] = (0.1, 0.1, 0.03)\n"
+        "sim.add_object([(v, ConvexHull(v).simplices)], 0.06 ** 3, T, 'cube')\n"
+        "sim.reset(); sim.add_object([(v, None)], 0.06 ** 3, T, 'cube')\n"
+        "assert len(sim.bodies) == 1\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == -9, out.stderr
+    assert list(tmp_path.iterdir()) == []
 
 def _speck_block(tmp_path, drop_detached: bool):
     """Prepare a random_urdfs-like object: a 6 x 6 x 4 cm block whose source also ships a 2 mm
