@@ -78,17 +78,19 @@ def heightmap_increase(H: np.ndarray, maps: Sequence, cands: Candidates) -> np.n
     """
     out = np.full(len(cands.mask), np.inf)
     H = H.astype(np.float64)
+    flat, ny = H.ravel(), H.shape[1]
     for r in np.unique(cands.rot_index[cands.mask]):
         rows = np.flatnonzero(cands.mask & (cands.rot_index == r))
         top = maps[int(r)].top
         ii, jj = np.nonzero(np.isfinite(top))
         tops = top[ii, jj].astype(np.float64)[:, None]
+        cells = (ii * ny + jj)[:, None]  # the footprint's flat offsets from its FLB cell
         step = max(1, _INCREASE_BATCH // max(1, len(ii)))
         for k in range(0, len(rows), step):  # bounded memory for large footprints
             part = rows[k:k + step]
-            x, y = cands.cell[part, 0].astype(np.int64), cands.cell[part, 1].astype(np.int64)
+            corner = cands.cell[part, 0].astype(np.int64) * ny + cands.cell[part, 1].astype(np.int64)
             lz = cands.actions[part, 3].astype(np.float64)
-            rise = (lz[None, :] + tops) - H[x[None, :] + ii[:, None], y[None, :] + jj[:, None]]
+            rise = (lz[None, :] + tops) - flat.take(cells + corner[None, :])
             out[part] = np.add.reduce(np.maximum(0.0, rise), axis=0)
     return out
 
