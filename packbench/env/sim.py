@@ -37,7 +37,8 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
   ``unstable_energy_factor`` x (potential energy released since the drop + that of a 5 mm drop
   of the new body), means Bullet is injecting energy (deep initial overlap, solver blow-up).
 * **Heightmap** by top-down ``rayTestBatch`` through the cell centres, in chunks of 8192 rays
-  (a batch of exactly 16384 loses one answer). :meth:`PackingSim.rescan` re-casts only the cells
+  (a batch of exactly 16384 loses one answer), or, with ``rays = "exact"``, from the objects'
+  face planes (:mod:`packbench.env.rays`). :meth:`PackingSim.rescan` re-casts only the cells
   under objects that arrived, left or moved more than ``rescan_tol_m`` since their last scan.
 """
 
