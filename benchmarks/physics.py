@@ -44,7 +44,8 @@ from collections import Counter
 
 import numpy as np
 
-LEGACY = {"merge_parts": False, "cone_friction": True, "rescan_tol_m": 0.0, "sleep": False, "rays": "bullet"}
+LEGACY = {"merge_parts": False, "cone_friction": True, "rescan_tol_m": 0.0, "sleep": False, "rays": "bullet",
+          "ray_radius_m": 0.0}
 
 
 def _play(task):

@@ -15,6 +15,7 @@ Usage::
 
     python benchmarks/rays.py --dataset general --method hm -n 10
     python benchmarks/rays.py --dataset blockout --method hm -n 20
+    python benchmarks/rays.py --dataset general --method hm -n 10 --radius 1e-4   # rays of 0.1 mm radius
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ def main() -> None:
     ap.add_argument("--method", default="hm")
     ap.add_argument("-n", type=int, default=10, help="test sequences")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--radius", type=float, default=0.0, help="env.sim.ray_radius_m of the exact rays, metres")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from packbench.bench.runner import make_method
@@ -45,11 +47,11 @@ def main() -> None:
     ds = load_dataset(args.dataset)
     gen, _ = make_generator(ds)
     seqs = generate_sequences(gen, args.n, args.seed, "test")
-    cfg = env_config_for(ds, {"sim": {"mode": "full", "rays": "exact"}})
+    cfg = env_config_for(ds, {"sim": {"mode": "full", "rays": "exact", "ray_radius_m": args.radius}})
     core = PackingCore(ds, cfg)
     method = make_method(args.method, ds, cfg)
     sim = core.sim
-    exact_cfg, bullet_cfg = sim.cfg, dataclasses.replace(sim.cfg, rays="bullet")
+    exact_cfg, bullet_cfg = sim.cfg, dataclasses.replace(sim.cfg, rays="bullet", ray_radius_m=0.0)
     cast = sim._cast
     times = {"exact": [], "bullet": []}
     diffs, cells = [], []
@@ -80,7 +82,8 @@ def main() -> None:
     core.close()
     d = np.concatenate(diffs)
     tb, te = np.array(times["bullet"]), np.array(times["exact"])
-    print(f"{args.dataset}, {args.method}, {args.n} test sequences (seed {args.seed}), full physics with exact rays; "
+    print(f"{args.dataset}, {args.method}, {args.n} test sequences (seed {args.seed}), full physics with exact rays "
+          f"(radius {args.radius:g} m); "
           f"{len(tb)} heightmap updates, {np.mean(cells):.0f} due cells per update; CPU time of one process")
     print(f"{'rays':7s} {'ms/update med':>13s} {'mean':>7s} {'µs/due cell':>11s}")
     for name, t in (("bullet", tb), ("exact", te)):

@@ -494,6 +494,12 @@ class SimConfig(RangeChecked):
             rays (see ``benchmarks/rays.py``) and leaves BlockOut within noise, but paired over
             500 General test sequences it moves ``ours`` by -0.25 +- 0.20 points against
             ``bullet`` (more objects end out of the bin), so ``bullet`` stays the default.
+        ray_radius_m: with ``rays = "exact"``, the rays' radius (metres): a ray hits whatever
+            passes within this distance of its line, measured across it (each face plane is
+            pushed out by this times the horizontal part of its normal: flat tops read the
+            same, a wall this close beside the centre is hit); at most 1 mm, the reach of the
+            rescan around a moved object. 0 (the default): lines. Bullet's cast has a
+            tolerance of 0.001 of its units, ``1e-3 / world_scale`` metres.
         linear_speed_tol: an object is at rest below this speed (m/s) ...
         angular_speed_tol: ... and below this angular speed (rad/s).
         check_every: test the rest condition every this many steps.
@@ -527,6 +533,7 @@ class SimConfig(RangeChecked):
     rescan_full_fraction: float = bounded(0.5, 0.0, 1.0)
     heightmap: HeightmapRead = bounded("rays", choices=HEIGHTMAP_READS)
     rays: RayCast = bounded("bullet", choices=RAY_CASTS)
+    ray_radius_m: float = bounded(0.0, 0.0, 1e-3)
     linear_speed_tol: float = bounded(0.01, 0.0, lo_open=True)
     angular_speed_tol: float = bounded(0.2, 0.0, lo_open=True)
     check_every: int = bounded(6, 1)
@@ -535,6 +542,12 @@ class SimConfig(RangeChecked):
     max_sim_time_s: float = bounded(2.0, 0.0, lo_open=True)
     unstable_speed: float = bounded(5.0, 0.0, lo_open=True)
     unstable_energy_factor: float = bounded(3.0, 0.0, lo_open=True)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.ray_radius_m > 0 and self.rays != "exact":
+            raise ConfigError(f"SimConfig.ray_radius_m: {self.ray_radius_m!r} needs rays=exact (Bullet's rays "
+                              f"have their own tolerance), got rays={self.rays!r}")
 
 
 #: Subsets of a dataset's shapes that sequences may draw from (see :class:`ShapeSplitConfig`).
@@ -579,6 +592,7 @@ ENV_BEFORE_FIELD: dict[str, Any] = {
     "sim.merge_parts": False,
     "sim.rescan_tol_m": 0.0,
     "sim.rays": "bullet",
+    "sim.ray_radius_m": 0.0,
     "sim.sleep": False,
     "object_maps": "mesh",
 }

@@ -80,7 +80,7 @@ def part_planes(parts: Sequence[tuple[np.ndarray, np.ndarray]]) -> PartPlanes:
 
 
 def ray_tops(planes: PartPlanes, rot: np.ndarray, pos: np.ndarray, margin: float, dh: float,
-             shape: tuple[int, int], pad: float = 1e-3) -> tuple[int, int, np.ndarray]:
+             shape: tuple[int, int], pad: float = 1e-3, radius: float = 0.0) -> tuple[int, int, np.ndarray]:
     """Where the vertical lines through cell centres first meet a posed compound, from above.
 
     Only the cells whose centre lies within ``pad`` of a part's AABB are tested (a surface
@@ -94,7 +94,11 @@ def ray_tops(planes: PartPlanes, rot: np.ndarray, pos: np.ndarray, margin: float
         margin: how far every plane is pushed out (the collision margin), metres.
         dh: cell size, metres; cell ``(i, j)`` has its centre at ``((i + 0.5) dh, (j + 0.5) dh)``.
         shape: (nx, ny) cells of the grid.
-        pad: metres around each part's AABB whose cell centres are tested.
+        pad: metres around each part's AABB whose cell centres are tested (at least
+            ``radius``).
+        radius: the rays' radius, metres: each plane is pushed out further by this times the
+            horizontal part of its (world) normal, so a line hits what passes within about
+            ``radius`` of it across, while a flat top reads the same.
 
     Returns:
         ``(i0, j0, tops)``: the block of cells from ``(i0, j0)`` that holds every tested cell,
@@ -103,6 +107,7 @@ def ray_tops(planes: PartPlanes, rot: np.ndarray, pos: np.ndarray, margin: float
         an empty block when no cell centre is near the compound.
     """
     rot, pos = np.asarray(rot, dtype=np.float64), np.asarray(pos, dtype=np.float64)
+    pad = max(pad, radius)
     world = planes.corners @ rot.T + pos  # (P, V, 3)
     lo, hi = world.min(axis=1), world.max(axis=1)
     i0 = np.maximum(0, np.ceil((lo[:, 0] - pad) / dh - 0.5)).astype(np.int64)
@@ -120,6 +125,8 @@ def ray_tops(planes: PartPlanes, rot: np.ndarray, pos: np.ndarray, margin: float
     jj = np.repeat(j0[live], count) + local % np.repeat(w, count)
     normals = planes.normals @ rot.T  # (P, F, 3) in the world
     offsets = planes.offsets + margin * (np.abs(planes.normals).sum(axis=2) > 0) + normals @ pos
+    if radius > 0:
+        offsets = offsets + radius * np.hypot(normals[..., 0], normals[..., 1])
     n = normals[part]  # (R, F, 3): each tested cell against its part's planes
     room = offsets[part] - n[..., 0] * ((ii + 0.5) * dh)[:, None] - n[..., 1] * ((jj + 0.5) * dh)[:, None]
     nz = n[..., 2]

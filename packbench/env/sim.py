@@ -862,7 +862,8 @@ class PackingSim:
             if got is None or got[0] != raw or got[1] != dh:
                 rot, pos = matrix_from_one_quat(raw[1]), np.asarray(raw[0]) / self._scale
                 got = tops[b] = (raw, dh, *ray_tops(self._bodies[b].shape.planes, rot, pos,
-                                                    self.cfg.collision_margin_m, dh, shape))
+                                                    self.cfg.collision_margin_m, dh, shape,
+                                                    radius=self.cfg.ray_radius_m))
             _, _, i0, j0, block = got
             if block.size:
                 view = heights[i0:i0 + block.shape[0], j0:j0 + block.shape[1]]

@@ -139,10 +139,10 @@ def test_rays__exact_and_bullet_rays_agree_on_tops_and_bullet_reads_higher_only_
             assert gaps.min() > 0 and gaps.min() <= 1.01e-4
 
 
-@pytest.mark.parametrize("mode", ["full", "partial"])
-def test_rays__exact_rescan_equals_a_full_exact_scan_after_settles_and_removals(mode):
+@pytest.mark.parametrize("mode, radius", [("full", 0.0), ("partial", 0.0), ("full", 1e-3)])
+def test_rays__exact_rescan_equals_a_full_exact_scan_after_settles_and_removals(mode, radius):
     rng = np.random.default_rng(3)
-    with PackingSim(Container(), replace(SimConfig(), mode=mode, rays="exact")) as sim:
+    with PackingSim(Container(), replace(SimConfig(), mode=mode, rays="exact", ray_radius_m=radius)) as sim:
         hm = sim.heightmap(0.01)
         for k in range(8):
             size = tuple(rng.uniform(0.04, 0.09, 3))
@@ -167,3 +167,33 @@ def test_part_planes__a_flat_part_still_has_planes_and_an_empty_list_is_refused(
     assert planes.normals.shape[0] == 1 and planes.normals.shape[1] >= 4
     with pytest.raises(ValueError, match="no parts"):
         part_planes([])
+
+
+@pytest.mark.parametrize("gap_mm, hit", [(0.05, True), (0.09, True), (0.11, False)])
+def test_rays__a_ray_radius_hits_a_wall_that_close_across_and_reads_flat_tops_the_same(gap_mm, hit):
+    with PackingSim(Container(), replace(SimConfig(), mode="kinematic", rays="exact", ray_radius_m=1e-4)) as sim:
+        face = 0.025 + MARGIN + gap_mm * 1e-3
+        T = np.eye(4)
+        T[:3, 3] = (face + 0.0075, 0.15, 0.04)
+        sim.add_object([box((0.015, 0.1, 0.08))], 0.015 * 0.1 * 0.08, T, "plate")
+        hm = sim.heightmap(0.01)
+        assert bool(np.all(hm[2, 11:19] > 0.07)) is hit and bool(np.any(hm[2, 11:19] > 0)) is hit
+        np.testing.assert_allclose(hm[3, 11:19], 0.08 + MARGIN, atol=2e-7)
+    # a tilted face rises by radius x tan(tilt); a flat one not at all
+    planes = part_planes([box((0.08, 0.08, 0.02))])
+    a, centre = 0.3, np.array([0.16, 0.16, 0.08])
+    _, _, line = ray_tops(planes, rot_x(a), centre, 0.0, 0.01, (32, 32))
+    _, _, thick = ray_tops(planes, rot_x(a), centre, 0.0, 0.01, (32, 32), radius=1e-4)
+    inner = (slice(4, -4), slice(4, -4))
+    np.testing.assert_allclose(thick[inner] - line[inner], 1e-4 * math.tan(a), atol=1e-12)
+    _, _, flat = ray_tops(planes, np.eye(3), centre, 0.0, 0.01, (32, 32), radius=1e-4)
+    assert np.all(flat[np.isfinite(flat)] == pytest.approx(0.09, abs=1e-15))
+
+
+def test_rays__a_ray_radius_is_refused_for_bullets_rays_and_beyond_1_mm():
+    from packbench.config import ConfigError
+
+    with pytest.raises(ConfigError, match="needs rays=exact"):
+        SimConfig(ray_radius_m=1e-4)
+    with pytest.raises(ConfigError, match="ray_radius_m"):
+        SimConfig(rays="exact", ray_radius_m=2e-3)
