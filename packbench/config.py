@@ -484,22 +484,25 @@ class SimConfig(RangeChecked):
             conservative at every object's edge as well (an edge reaching over 2 mm into a
             cell claims it, where a ray lets 5 mm pass), so it changes outcomes everywhere;
             ABC's recipe sets it.
-        rays: who answers the heightmap's centre rays: ``bullet`` (PyBullet's ``rayTestBatch``,
-            as the reference code) or ``exact`` (:mod:`packbench.env.rays`: each convex part is
-            the intersection of its face planes pushed out by the collision margin, and a
-            vertical line meets it where every plane allows). Bullet's GJK cast stops once the
-            ray is within 0.001 of its units (0.1 mm at ``world_scale`` 10) of the surface, so it
-            reads a tilted face up to about 0.1 mm / n_z high and reports a hit beside a steep
-            face; on flat faces the two agree to micrometres. ``exact`` costs a fraction of the
-            rays (see ``benchmarks/rays.py``) and leaves BlockOut within noise, but paired over
-            500 General test sequences it moves ``ours`` by -0.25 +- 0.20 points against
-            ``bullet`` (more objects end out of the bin), so ``bullet`` stays the default.
-        ray_radius_m: with ``rays = "exact"``, the rays' radius (metres): a ray hits whatever
-            passes within this distance of its line, measured across it (each face plane is
-            pushed out by this times the horizontal part of its normal: flat tops read the
-            same, a wall this close beside the centre is hit); at most 1 mm, the reach of the
-            rescan around a moved object. 0 (the default): lines. Bullet's cast has a
-            tolerance of 0.001 of its units, ``1e-3 / world_scale`` metres.
+        rays: who answers the heightmap's centre rays: ``exact`` (the default;
+            :mod:`packbench.env.rays`: each convex part is the intersection of its face planes
+            pushed out by the collision margin, and a vertical ray of radius ``ray_radius_m``
+            meets it where every plane allows) or ``bullet`` (PyBullet's ``rayTestBatch``, as
+            the reference code; with ``ray_radius_m`` 0). Bullet's GJK cast stops once the ray
+            is within 0.001 of its units (0.1 mm at ``world_scale`` 10) of a surface: it hits
+            what passes that close beside it, somewhere down a steep face, and reads tilted
+            faces a little high. Exact rays of that radius cost 0.25x (General) to 0.5x
+            (BlockOut) of Bullet's (``benchmarks/rays.py``). Paired against the earlier physics
+            (Bullet's rays, every body awake, friction cone, full rescans): BlockOut HM
+            -0.14 +- 0.32 points over 2000 test sequences, ``ours`` -0.03 +- 0.18, General HM
+            +0.23 +- 0.28, ``ours`` -0.20 +- 0.23 (500 each). Lines (radius 0) moved General
+            ``ours`` by -0.25 +- 0.20 against Bullet's rays, with more objects out of the bin.
+        ray_radius_m: the exact rays' radius (metres): a ray hits whatever passes within this
+            distance of its line, measured across it (each face plane is pushed out by this
+            times the horizontal part of its normal: flat tops read the same, a wall this close
+            beside the centre is hit); at most 1 mm, the reach of the rescan around a moved
+            object. The default, 1e-4, is Bullet's own tolerance at ``world_scale`` 10 (0.001
+            units); 0 gives lines; ``rays = "bullet"`` needs 0.
         linear_speed_tol: an object is at rest below this speed (m/s) ...
         angular_speed_tol: ... and below this angular speed (rad/s).
         check_every: test the rest condition every this many steps.
@@ -532,8 +535,8 @@ class SimConfig(RangeChecked):
     rescan_tol_m: float = bounded(0.0, 0.0)
     rescan_full_fraction: float = bounded(0.5, 0.0, 1.0)
     heightmap: HeightmapRead = bounded("rays", choices=HEIGHTMAP_READS)
-    rays: RayCast = bounded("bullet", choices=RAY_CASTS)
-    ray_radius_m: float = bounded(0.0, 0.0, 1e-3)
+    rays: RayCast = bounded("exact", choices=RAY_CASTS)
+    ray_radius_m: float = bounded(1e-4, 0.0, 1e-3)
     linear_speed_tol: float = bounded(0.01, 0.0, lo_open=True)
     angular_speed_tol: float = bounded(0.2, 0.0, lo_open=True)
     check_every: int = bounded(6, 1)
@@ -547,7 +550,7 @@ class SimConfig(RangeChecked):
         super().__post_init__()
         if self.ray_radius_m > 0 and self.rays != "exact":
             raise ConfigError(f"SimConfig.ray_radius_m: {self.ray_radius_m!r} needs rays=exact (Bullet's rays "
-                              f"have their own tolerance), got rays={self.rays!r}")
+                              f"have their own tolerance); with rays={self.rays!r} set ray_radius_m=0")
 
 
 #: Subsets of a dataset's shapes that sequences may draw from (see :class:`ShapeSplitConfig`).

@@ -86,7 +86,7 @@ def test_ray_tops__a_compound_reads_its_highest_part_and_a_rotation_moves_the_fo
 def test_rays__bullet_hits_a_wall_a_ray_passes_within_0_1_mm_of_and_exact_rays_do_not(gap_mm, bullet_hits):
     # a 15 mm plate whose collision surface (face + margin) lies gap_mm beside the centres of cells 2
     for rays in ("bullet", "exact"):
-        with PackingSim(Container(), replace(SimConfig(), mode="kinematic", rays=rays)) as sim:
+        with PackingSim(Container(), replace(SimConfig(), mode="kinematic", rays=rays, ray_radius_m=0.0)) as sim:
             face = 0.025 + MARGIN + gap_mm * 1e-3
             T = np.eye(4)
             T[:3, 3] = (face + 0.0075, 0.15, 0.04)
@@ -122,10 +122,10 @@ def _violations(sim, point):
 
 
 def test_rays__exact_and_bullet_rays_agree_on_tops_and_bullet_reads_higher_only_beside_a_surface():
-    with PackingSim(Container(), replace(SimConfig(), mode="kinematic", rays="exact")) as sim:
+    with PackingSim(Container(), replace(SimConfig(), mode="kinematic", rays="exact", ray_radius_m=0.0)) as sim:
         _scene(sim, np.random.default_rng(5))
         exact = sim.heightmap(0.005).astype(np.float64)  # 64 x 64 rays
-        sim.cfg = replace(sim.cfg, rays="bullet")
+        sim.cfg = replace(sim.cfg, rays="bullet", ray_radius_m=0.0)
         bullet = sim.heightmap(0.005).astype(np.float64)
         assert np.count_nonzero(exact) > 1000
         diff = exact - bullet
@@ -190,10 +190,13 @@ def test_rays__a_ray_radius_hits_a_wall_that_close_across_and_reads_flat_tops_th
     assert np.all(flat[np.isfinite(flat)] == pytest.approx(0.09, abs=1e-15))
 
 
-def test_rays__a_ray_radius_is_refused_for_bullets_rays_and_beyond_1_mm():
+def test_rays__the_default_radius_is_bullets_tolerance_and_bullets_rays_take_none():
     from packbench.config import ConfigError
 
-    with pytest.raises(ConfigError, match="needs rays=exact"):
-        SimConfig(ray_radius_m=1e-4)
+    cfg = SimConfig()
+    assert cfg.rays == "exact" and cfg.ray_radius_m == pytest.approx(1e-3 / cfg.world_scale)
+    with pytest.raises(ConfigError, match="needs rays=exact.*set ray_radius_m=0"):
+        SimConfig(rays="bullet")
+    assert SimConfig(rays="bullet", ray_radius_m=0.0).rays == "bullet"
     with pytest.raises(ConfigError, match="ray_radius_m"):
         SimConfig(rays="exact", ray_radius_m=2e-3)
