@@ -227,6 +227,9 @@ _COVER_MOVE_M = 5e-4
 #: A centre ray that last hit more than this above an object's highest hull vertex hit another
 #: object (the collision margin, 0.1 mm, is the furthest a surface reaches beyond the vertices).
 _HIDDEN_M = 1e-3
+#: How far beyond an object's AABB its cells are taken: the rescan's cells around it, and the
+#: cells its exact rays are computed over (so a full and an incremental map agree).
+_CELL_PAD_M = 1e-3
 
 
 class PackingSim:
@@ -400,9 +403,7 @@ class PackingSim:
         p.changeDynamics(body, -1, **kw)
         p.changeVisualShape(body, -1, rgbaColor=colour(name), physicsClientId=cid)
         self._bodies[body] = _Body(name, shape, dynamic)
-        self._seen.pop(body, None)  # body ids are reused after removals
-        self._boxes.pop(body, None)
-        self._tops.pop(body, None)
+        self._forget(body)  # body ids are reused after removals
         return body
 
     def remove_object(self, body: int) -> None:
@@ -413,11 +414,14 @@ class PackingSim:
             self._pending |= self._neighbours(body)
         self._p.removeBody(body, physicsClientId=self._cid)
         del self._bodies[body]
-        self._seen.pop(body, None)
-        self._boxes.pop(body, None)
-        self._tops.pop(body, None)
+        self._forget(body)
         self._asleep.discard(body)
         self._pending.discard(body)
+
+    def _forget(self, body: int) -> None:
+        """Drop what is cached of a body id's geometry (vertices, AABB, exact ray tops)."""
+        for cache in (self._seen, self._boxes, self._tops):
+            cache.pop(body, None)
 
     def freeze(self, body: int) -> None:
         """Make a body static (mass 0): it never moves again (partial simulation)."""
@@ -671,14 +675,14 @@ class PackingSim:
         contacts = self._p.getContactPoints(physicsClientId=self._cid)
         return max([0.0] + [-c[8] / self._scale for c in contacts])
 
-    def cell_rect(self, body: int, dh: float, pad_m: float = 1e-3) -> tuple[int, int, int, int]:
+    def cell_rect(self, body: int, dh: float, pad_m: float = _CELL_PAD_M) -> tuple[int, int, int, int]:
         """Heightmap cells ``(i0, i1, j0, j1)`` under a body's AABB grown by ``pad_m`` metres.
 
         Half-open, clipped to the bin: the only cells whose rays the body can intercept.
         """
         return self._rect(*self.aabb(body), dh, pad_m)
 
-    def _rect(self, lo: np.ndarray, hi: np.ndarray, dh: float, pad_m: float = 1e-3,
+    def _rect(self, lo: np.ndarray, hi: np.ndarray, dh: float, pad_m: float = _CELL_PAD_M,
               centres: bool = True) -> tuple[int, int, int, int]:
         """Cells whose centre (``centres``; else any of whose area) lies in the AABB grown by ``pad_m``."""
         nx, ny = self.container.grid_shape(dh)
@@ -862,8 +866,8 @@ class PackingSim:
             if got is None or got[0] != raw or got[1] != dh:
                 rot, pos = matrix_from_one_quat(raw[1]), np.asarray(raw[0]) / self._scale
                 got = tops[b] = (raw, dh, *ray_tops(self._bodies[b].shape.planes, rot, pos,
-                                                    self.cfg.collision_margin_m, dh, shape,
-                                                    radius=self.cfg.ray_radius_m))
+                                                    self.cfg.collision_margin_m, dh, shape, _CELL_PAD_M,
+                                                    self.cfg.ray_radius_m))
             _, _, i0, j0, block = got
             if block.size:
                 view = heights[i0:i0 + block.shape[0], j0:j0 + block.shape[1]]

@@ -82,18 +82,23 @@ def test_ray_tops__a_compound_reads_its_highest_part_and_a_rotation_moves_the_fo
     np.testing.assert_allclose(turned, got.T[::-1, :], atol=1e-12)
 
 
+def _plate_map(gap_mm, **sim_cfg):
+    """The 1 cm map of a 15 mm plate, 8 cm tall, whose collision surface (face + margin) lies
+    ``gap_mm`` beside the centres of cells 2 (its top covers the centres of cells 3)."""
+    with PackingSim(Container(), replace(SimConfig(), mode="kinematic", **sim_cfg)) as sim:
+        face = 0.025 + MARGIN + gap_mm * 1e-3
+        T = np.eye(4)
+        T[:3, 3] = (face + 0.0075, 0.15, 0.04)
+        sim.add_object([box((0.015, 0.1, 0.08))], 0.015 * 0.1 * 0.08, T, "plate")
+        return sim.heightmap(0.01)
+
+
 @pytest.mark.parametrize("gap_mm, bullet_hits", [(0.02, True), (0.05, True), (0.15, False), (0.3, False)])
 def test_rays__bullet_hits_a_wall_a_ray_passes_within_0_1_mm_of_and_exact_rays_do_not(gap_mm, bullet_hits):
-    # a 15 mm plate whose collision surface (face + margin) lies gap_mm beside the centres of cells 2
     for rays in ("bullet", "exact"):
-        with PackingSim(Container(), replace(SimConfig(), mode="kinematic", rays=rays, ray_radius_m=0.0)) as sim:
-            face = 0.025 + MARGIN + gap_mm * 1e-3
-            T = np.eye(4)
-            T[:3, 3] = (face + 0.0075, 0.15, 0.04)
-            sim.add_object([box((0.015, 0.1, 0.08))], 0.015 * 0.1 * 0.08, T, "plate")
-            hm = sim.heightmap(0.01)
-            assert bool(np.all(hm[2, 11:19] > 0.07)) is (bullet_hits and rays == "bullet")
-            np.testing.assert_allclose(hm[3, 11:19], 0.08 + MARGIN, atol=2e-7)  # both read the top
+        hm = _plate_map(gap_mm, rays=rays, ray_radius_m=0.0)
+        assert bool(np.all(hm[2, 11:19] > 0.07)) is (bullet_hits and rays == "bullet")
+        np.testing.assert_allclose(hm[3, 11:19], 0.08 + MARGIN, atol=2e-7)  # both read the top
 
 
 def _scene(sim, rng, n=10):
@@ -171,14 +176,9 @@ def test_part_planes__a_flat_part_still_has_planes_and_an_empty_list_is_refused(
 
 @pytest.mark.parametrize("gap_mm, hit", [(0.05, True), (0.09, True), (0.11, False)])
 def test_rays__a_ray_radius_hits_a_wall_that_close_across_and_reads_flat_tops_the_same(gap_mm, hit):
-    with PackingSim(Container(), replace(SimConfig(), mode="kinematic", rays="exact", ray_radius_m=1e-4)) as sim:
-        face = 0.025 + MARGIN + gap_mm * 1e-3
-        T = np.eye(4)
-        T[:3, 3] = (face + 0.0075, 0.15, 0.04)
-        sim.add_object([box((0.015, 0.1, 0.08))], 0.015 * 0.1 * 0.08, T, "plate")
-        hm = sim.heightmap(0.01)
-        assert bool(np.all(hm[2, 11:19] > 0.07)) is hit and bool(np.any(hm[2, 11:19] > 0)) is hit
-        np.testing.assert_allclose(hm[3, 11:19], 0.08 + MARGIN, atol=2e-7)
+    hm = _plate_map(gap_mm, rays="exact", ray_radius_m=1e-4)
+    assert bool(np.all(hm[2, 11:19] > 0.07)) is hit and bool(np.any(hm[2, 11:19] > 0)) is hit
+    np.testing.assert_allclose(hm[3, 11:19], 0.08 + MARGIN, atol=2e-7)
     # a tilted face rises by radius x tan(tilt); a flat one not at all
     planes = part_planes([box((0.08, 0.08, 0.02))])
     a, centre = 0.3, np.array([0.16, 0.16, 0.08])

@@ -232,7 +232,6 @@ def test_sim__import_prints_nothing():
     assert out.stdout == "" and out.stderr == ""
 
 
-
 def test_sim__leaves_no_scratch_files_even_when_its_process_is_killed(tmp_path):
     # shapes are loaded from scratch OBJ files that are removed at once, so a worker killed
     # mid-evaluation (a time limit, SIGKILL) leaves nothing in the temporary directory
@@ -252,6 +251,7 @@ def test_sim__leaves_no_scratch_files_even_when_its_process_is_killed(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.returncode == -9, out.stderr
     assert list(tmp_path.iterdir()) == []
+
 
 def _speck_block(tmp_path, drop_detached: bool):
     """Prepare a random_urdfs-like object: a 6 x 6 x 4 cm block whose source also ships a 2 mm
