@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from packbench.env.rays import PartPlanes
 
 __all__ = ["import_pybullet", "quiet_fds", "mass_properties", "CollisionShape", "build_shape", "load_shape",
-           "matrix_from_quat", "matrix_from_one_quat", "quat_from_matrix", "colour"]
+           "matrix_from_quat", "matrix_from_one_quat", "matrices_from_quats", "quat_from_matrix", "colour"]
 
 Part = tuple[np.ndarray, np.ndarray]
 _pybullet = None
@@ -228,19 +228,29 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     return m
 
 
+def _rows_from_quat(q: Sequence[float]) -> list[list[float]]:
+    """The rows of :func:`matrix_from_quat` for one quaternion, in Python floats (same operations, same order)."""
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    xx, yy, zz, xy, xz, yz, xw, yw, zw = x * x, y * y, z * z, x * y, x * z, y * z, x * w, y * w, z * w
+    return [[1 - 2 * (yy + zz), 2 * (xy - zw), 2 * (xz + yw)],
+            [2 * (xy + zw), 1 - 2 * (xx + zz), 2 * (yz - xw)],
+            [2 * (xz - yw), 2 * (yz + xw), 1 - 2 * (xx + yy)]]
+
+
 def matrix_from_one_quat(q: Sequence[float]) -> np.ndarray:
     """One quaternion ``(x, y, z, w)`` -> (3, 3) rotation matrix, in Python floats.
 
     The same operations in the same order as :func:`matrix_from_quat`, hence the same bits, at a
     sixth of its cost for one quaternion (the settle loop's per-step test converts one or two).
     """
-    x, y, z, w = q
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
-    xx, yy, zz, xy, xz, yz, xw, yw, zw = x * x, y * y, z * z, x * y, x * z, y * z, x * w, y * w, z * w
-    return np.array([[1 - 2 * (yy + zz), 2 * (xy - zw), 2 * (xz + yw)],
-                     [2 * (xy + zw), 1 - 2 * (xx + zz), 2 * (yz - xw)],
-                     [2 * (xz - yw), 2 * (yz + xw), 1 - 2 * (xx + yy)]])
+    return np.array(_rows_from_quat(q))
+
+
+def matrices_from_quats(quats: Sequence[Sequence[float]]) -> np.ndarray:
+    """A few quaternions -> (n, 3, 3), the bits of :func:`matrix_from_quat` at about a third of its cost for ten."""
+    return np.array([_rows_from_quat(q) for q in quats], dtype=np.float64).reshape(-1, 3, 3)
 
 
 def quat_from_matrix(m: np.ndarray) -> np.ndarray:

@@ -62,6 +62,7 @@ from packbench.env._bullet import (
     import_pybullet,
     load_shape,
     mass_properties,
+    matrices_from_quats,
     matrix_from_one_quat,
     matrix_from_quat,
     quat_from_matrix,
@@ -103,24 +104,29 @@ class _Watch:
 
     def __init__(self, sim: "PackingSim", bodies: list[int]):
         self._sim, self.bodies = sim, []
-        self._pos: list[tuple[float, ...]] = []  # centre of mass when the body joined, metres
+        self._raw: list[tuple[float, ...]] = []  # centre of mass when the body joined, Bullet's units
+        self._pos: list[tuple[float, ...]] = []  # the same in metres
         self._quat: list[tuple[float, ...]] = []  # Bullet's quaternion then
-        self._two_r: list[float] = []  # twice the hull's radius about the centre of mass
+        self._two_r: list[float] = []  # twice the hull's radius about the centre of mass, Bullet's units
         self._local: list[np.ndarray] = []  # body-frame vertices of the parts' convex hull
         self._points: list[np.ndarray] = []  # the same in the world when the body joined
-        # per body: (x, y, z, quaternion, clearance) at its last neighbour query, or None
+        # per body: (centre of mass, quaternion, clearance less the slack) at its last neighbour
+        # query, in Bullet's units, or None
         self._query: list[tuple | None] = []
         self.add(bodies)
 
     def add(self, bodies: list[int]) -> None:
         sim = self._sim
+        s = sim._scale
         pos, quat = sim._raw_poses(bodies)
         local = [sim._bodies[b].shape.points[sim._extreme(b)] for b in bodies]
         self.bodies = self.bodies + list(bodies)
+        self._raw += [tuple((x * s).tolist()) for x in pos]
         self._pos += [tuple(x.tolist()) for x in pos]
         self._quat += [tuple(q.tolist()) for q in quat]
         # the collision surface lies up to the margin beyond the vertices
-        self._two_r += [2.0 * (float(np.linalg.norm(v, axis=1).max()) + sim.cfg.collision_margin_m) for v in local]
+        self._two_r += [2.0 * s * (float(np.linalg.norm(v, axis=1).max()) + sim.cfg.collision_margin_m)
+                        for v in local]
         self._local += local
         self._points += [v @ R.T + x for v, R, x in zip(local, matrix_from_quat(quat), pos)]
         self._query += [None] * len(bodies)
@@ -128,45 +134,46 @@ class _Watch:
     def reach(self, dist: float, pad: float) -> set[int]:
         """The sleeping bodies within ``pad`` metres of a body with a hull vertex more than ``dist`` from where it was.
 
-        Plain Python floats per body (a handful of bodies: numpy's per-call cost would dominate);
-        the exact test repeats the operations that placed the starting vertices (:meth:`add`).
+        Plain Python floats per body (a handful of bodies: numpy's per-call cost would dominate).
+        The bounds are taken in Bullet's units, each with ``_SLACK_M`` to spare; the exact test
+        repeats, in metres, the operations that placed the starting vertices (:meth:`add`).
         """
         sim = self._sim
         p, cid, s = sim._p, sim._cid, sim._scale
-        over, under = dist + self._SLACK_M, dist - self._SLACK_M
+        get = p.getBasePositionAndOrientation
+        over, under = (dist + self._SLACK_M) * s, (dist - self._SLACK_M) * s
         found: set[int] = set()
         for k, body in enumerate(self.bodies):
-            xyz, q = p.getBasePositionAndOrientation(body, physicsClientId=cid)
-            x, y, z = xyz[0] / s, xyz[1] / s, xyz[2] / s
+            xyz, q = get(body, physicsClientId=cid)
             last = self._query[k]
-            if last is not None:  # no sleeping body can have come within pad since the last query
-                qx, qy, qz, qq, clearance = last
-                if _motion_bound(x - qx, y - qy, z - qz, q, qq, self._two_r[k]) + self._SLACK_M <= clearance:
+            # no sleeping body can have come within pad since the last query
+            if last is not None and _motion_bound(xyz, last[0], q, last[1], self._two_r[k]) <= last[2]:
+                continue
+            x0, y0, z0 = self._raw[k]
+            if max(abs(xyz[0] - x0), abs(xyz[1] - y0), abs(xyz[2] - z0)) <= over:  # else the centre of
+                if _motion_bound(xyz, self._raw[k], q, self._quat[k], self._two_r[k]) <= under:  # mass moved
                     continue
-            x0, y0, z0 = self._pos[k]
-            dx, dy, dz = x - x0, y - y0, z - z0
-            if max(abs(dx), abs(dy), abs(dz)) <= over:  # else the centre of mass alone moved that far
-                if _motion_bound(dx, dy, dz, q, self._quat[k], self._two_r[k]) <= under:
-                    continue
-                pts = self._local[k] @ matrix_from_one_quat(q).T + np.array([x, y, z])
+                x = np.array([xyz[0] / s, xyz[1] / s, xyz[2] / s])
+                pts = self._local[k] @ matrix_from_one_quat(q).T + x
                 if float(np.abs(pts - self._points[k]).max()) <= dist:
                     continue
             near, clearance = sim._near(body, pad, self._REACH_M)
             found |= near
-            self._query[k] = (x, y, z, q, clearance)
+            self._query[k] = (xyz, q, (clearance - self._SLACK_M) * s)
         return found
 
 
-def _motion_bound(dx: float, dy: float, dz: float, q: Sequence[float], q0: Sequence[float], two_r: float) -> float:
+def _motion_bound(x: Sequence[float], x0: Sequence[float], q: Sequence[float], q0: Sequence[float],
+                  two_r: float) -> float:
     """Farthest any point within ``two_r / 2`` of the centre of mass can have moved (see :class:`_Watch`).
 
-    ``(dx, dy, dz)``: the centre of mass's displacement; ``q0``, ``q``: the unit quaternions
-    before and after; the rotation term uses ``|q - q0|`` for the sign of ``q`` nearer ``q0``.
+    ``x0``, ``x``: the centre of mass before and after (in the unit of ``two_r``); ``q0``, ``q``:
+    the unit quaternions then, the rotation term using ``|q - q0|`` for the sign of ``q`` nearer
+    ``q0``, i.e. ``sqrt(2 - 2 |q . q0|)`` (its rounding, about 1e-8 of ``two_r``, lies well within
+    ``_Watch._SLACK_M``).
     """
-    a, b, c, d = q0
-    minus = (q[0] - a) ** 2 + (q[1] - b) ** 2 + (q[2] - c) ** 2 + (q[3] - d) ** 2
-    plus = (q[0] + a) ** 2 + (q[1] + b) ** 2 + (q[2] + c) ** 2 + (q[3] + d) ** 2
-    return math.sqrt(dx * dx + dy * dy + dz * dz) + two_r * math.sqrt(min(minus, plus))
+    dot = abs(q[0] * q0[0] + q[1] * q0[1] + q[2] * q0[2] + q[3] * q0[3])
+    return math.dist(x, x0) + two_r * math.sqrt(max(0.0, 2.0 - 2.0 * dot))
 
 
 @dataclass(frozen=True)
@@ -615,10 +622,11 @@ class PackingSim:
         pos (n,3) m, rot (n,3,3), lin (n,3) m/s, ang (n,3) rad/s (zeros with ``velocities=False``).
         """
         p, cid = self._p, self._cid
-        pos, quat = self._raw_poses(bodies)
+        got = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
         vel = [p.getBaseVelocity(b, physicsClientId=cid) if velocities else ((0.0,) * 3, (0.0,) * 3) for b in bodies]
-        return (pos, matrix_from_quat(quat), np.array([v for v, _ in vel]).reshape(-1, 3) / self._scale,
-                np.array([w for _, w in vel]).reshape(-1, 3))
+        s = self._scale
+        return (np.array([g[0] for g in got]).reshape(-1, 3) / s, matrices_from_quats([g[1] for g in got]),
+                np.array([v for v, _ in vel]).reshape(-1, 3) / s, np.array([w for _, w in vel]).reshape(-1, 3))
 
     # ------------------------------------------------------------------ queries
     def object_transform(self, body: int) -> np.ndarray:

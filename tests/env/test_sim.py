@@ -66,6 +66,19 @@ def test_mass_properties__pyramid_centroid_is_a_quarter_up_not_the_vertex_mean()
     np.testing.assert_allclose(com, (0.03, 0.03, h / 4), atol=1e-12)  # vertex mean: h / 5
 
 
+def test_quaternion_matrices__python_float_paths_give_the_bits_of_the_numpy_one():
+    from packbench.env._bullet import matrices_from_quats, matrix_from_one_quat, matrix_from_quat
+
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(200, 4)) * rng.uniform(0.5, 2.0, size=(200, 1))  # not unit: both normalise
+    q[:5] = [[0, 0, 0, 1], [1, 0, 0, 0], [0.5, 0.5, 0.5, 0.5], [0, 0, 0.7071067811865476, 0.7071067811865476],
+             [1e-9, -1e-9, 1e-9, 1.0]]
+    want = matrix_from_quat(q)
+    assert np.array_equal(matrices_from_quats([tuple(x) for x in q.tolist()]), want)
+    assert all(np.array_equal(matrix_from_one_quat(tuple(x)), m) for x, m in zip(q.tolist(), want))
+    assert matrices_from_quats([]).shape == (0, 3, 3)
+
+
 def test_sim__cube_dropped_on_floor_stays_put():
     with sim_with() as sim:
         body = add_box(sim, (CUBE,) * 3, 0.10, 0.12, CUBE / 2)
