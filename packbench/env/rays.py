@@ -18,6 +18,7 @@ posed body over the cell centres near it.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -45,6 +46,11 @@ class PartPlanes:
     normals: np.ndarray
     offsets: np.ndarray
     corners: np.ndarray
+
+    @functools.cached_property
+    def real(self) -> np.ndarray:
+        """(P, F) 1.0 for a face plane, 0.0 for padding (a plane pushed out by the margin is a face)."""
+        return (np.abs(self.normals).sum(axis=2) > 0).astype(np.float64)
 
 
 def part_planes(parts: Sequence[tuple[np.ndarray, np.ndarray]]) -> PartPlanes:
@@ -110,33 +116,34 @@ def ray_tops(planes: PartPlanes, rot: np.ndarray, pos: np.ndarray, margin: float
     pad = max(pad, radius)
     world = planes.corners @ rot.T + pos  # (P, V, 3)
     lo, hi = world.min(axis=1), world.max(axis=1)
-    i0 = np.maximum(0, np.ceil((lo[:, 0] - pad) / dh - 0.5)).astype(np.int64)
-    i1 = np.minimum(shape[0], np.floor((hi[:, 0] + pad) / dh - 0.5).astype(np.int64) + 1)
-    j0 = np.maximum(0, np.ceil((lo[:, 1] - pad) / dh - 0.5)).astype(np.int64)
-    j1 = np.minimum(shape[1], np.floor((hi[:, 1] + pad) / dh - 0.5).astype(np.int64) + 1)
-    live = np.flatnonzero((i1 > i0) & (j1 > j0))
+    first = np.maximum(0, np.ceil((lo[:, :2] - pad) / dh - 0.5)).astype(np.int64)  # (P, 2): i0, j0
+    last = np.minimum(shape, np.floor((hi[:, :2] + pad) / dh - 0.5).astype(np.int64) + 1)  # i1, j1
+    span = last - first
+    live = np.flatnonzero((span > 0).all(axis=1))
     if len(live) == 0:
         return 0, 0, np.zeros((0, 0))
-    w = j1[live] - j0[live]
-    count = (i1[live] - i0[live]) * w
-    part = np.repeat(live, count)  # each tested cell, part by part
-    local = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
-    ii = np.repeat(i0[live], count) + local // np.repeat(w, count)
-    jj = np.repeat(j0[live], count) + local % np.repeat(w, count)
+    if len(live) < len(span):
+        first, last, span = first[live], last[live], span[live]
+    count = span[:, 0] * span[:, 1]
+    starts = np.cumsum(count) - count
+    part, i0, j0, w, start = np.repeat(np.column_stack([live, first, span[:, 1], starts]), count, axis=0).T
+    row, col = np.divmod(np.arange(int(count.sum())) - start, w)  # each tested cell, part by part
+    ii, jj = i0 + row, j0 + col
     normals = planes.normals @ rot.T  # (P, F, 3) in the world
-    offsets = planes.offsets + margin * (np.abs(planes.normals).sum(axis=2) > 0) + normals @ pos
+    offsets = planes.offsets + margin * planes.real + normals @ pos
     if radius > 0:
         offsets = offsets + radius * np.hypot(normals[..., 0], normals[..., 1])
     n = normals[part]  # (R, F, 3): each tested cell against its part's planes
     room = offsets[part] - n[..., 0] * ((ii + 0.5) * dh)[:, None] - n[..., 1] * ((jj + 0.5) * dh)[:, None]
     nz = n[..., 2]
     up, down = nz > _FLAT_NZ, nz < -_FLAT_NZ
+    slanted = up | down
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = room / np.where(up | down, nz, 1.0)  # the height at which the line crosses each plane
+        z = room / np.where(slanted, nz, 1.0)  # the height at which the line crosses each plane
     top = np.where(up, z, np.inf).min(axis=1)
     bottom = np.where(down, z, -np.inf).max(axis=1)
-    inside = np.where(up | down, True, room >= 0.0).all(axis=1) & (top >= bottom)
-    bi, bj = int(i0[live].min()), int(j0[live].min())
-    tops = np.full((int(i1[live].max()) - bi, int(j1[live].max()) - bj), -np.inf)
+    inside = (slanted | (room >= 0.0)).all(axis=1) & (top >= bottom)
+    (bi, bj), (ei, ej) = first.min(axis=0).tolist(), last.max(axis=0).tolist()
+    tops = np.full((ei - bi, ej - bj), -np.inf)
     np.maximum.at(tops, (ii[inside] - bi, jj[inside] - bj), np.minimum(top[inside], float(hi[:, 2].max()) + margin))
     return bi, bj, tops

@@ -117,18 +117,17 @@ class _Watch:
 
     def add(self, bodies: list[int]) -> None:
         sim = self._sim
-        s = sim._scale
-        pos, quat = sim._raw_poses(bodies)
-        local = [sim._bodies[b].shape.points[sim._extreme(b)] for b in bodies]
+        p, cid = sim._p, sim._cid
+        got = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
+        pos = np.array([g[0] for g in got]).reshape(-1, 3) / sim._scale  # as PackingSim._raw_poses
+        hulls = [sim._extreme(b) for b in bodies]
         self.bodies = self.bodies + list(bodies)
-        self._raw += [tuple((x * s).tolist()) for x in pos]
+        self._raw += [tuple(g[0]) for g in got]
         self._pos += [tuple(x.tolist()) for x in pos]
-        self._quat += [tuple(q.tolist()) for q in quat]
-        # the collision surface lies up to the margin beyond the vertices
-        self._two_r += [2.0 * s * (float(np.linalg.norm(v, axis=1).max()) + sim.cfg.collision_margin_m)
-                        for v in local]
-        self._local += local
-        self._points += [v @ R.T + x for v, R, x in zip(local, matrix_from_quat(quat), pos)]
+        self._quat += [tuple(g[1]) for g in got]
+        self._two_r += [two_r for _, two_r in hulls]
+        self._local += [local for local, _ in hulls]
+        self._points += [v @ R.T + x for (v, _), R, x in zip(hulls, matrices_from_quats([g[1] for g in got]), pos)]
         self._query += [None] * len(bodies)
 
     def reach(self, dist: float, pad: float) -> set[int]:
@@ -270,7 +269,7 @@ class PackingSim:
         self._asleep: set[int] = set()  # dynamic bodies made static between settles (cfg.sleep)
         self._pending: set[int] = set()  # asleep bodies to wake at the next settle (a neighbour left)
         self._walls = walls
-        self._extremes: dict[str, np.ndarray] = {}  # see _extreme
+        self._extremes: dict[str, tuple[np.ndarray, float]] = {}  # see _extreme
         self._rays: tuple[float, list, list] | None = None  # see _ray_ends
         self._live: set[str] = set()  # cached shapes that exist in the current world
         self._static = self._build_world()
@@ -600,13 +599,20 @@ class PackingSim:
         at_rest = calm >= cfg.rest_checks
         return SettleResult(steps, steps * dt, at_rest, False, vmax, "", (calm_since if calm else steps) * dt)
 
-    def _extreme(self, body: int) -> np.ndarray:
-        """Indices of the body's hull points that are vertices of their convex hull (cached per shape)."""
+    def _extreme(self, body: int) -> tuple[np.ndarray, float]:
+        """The body-frame vertices of the convex hull of all its parts, and twice their reach (cached per shape).
+
+        The reach is the farthest vertex from the centre of mass plus the collision margin (the
+        collision surface lies up to the margin beyond the vertices), in Bullet's units.
+        """
         name = self._bodies[body].name
         if name not in self._extremes:
             from scipy.spatial import ConvexHull
 
-            self._extremes[name] = np.sort(ConvexHull(self._bodies[body].shape.points).vertices)
+            points = self._bodies[body].shape.points
+            local = points[np.sort(ConvexHull(points).vertices)]
+            two_r = 2.0 * self._scale * (float(np.linalg.norm(local, axis=1).max()) + self.cfg.collision_margin_m)
+            self._extremes[name] = (local, two_r)
         return self._extremes[name]
 
     def _raw_poses(self, bodies: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -666,8 +672,12 @@ class PackingSim:
         tol = 0.0 if tol is None else tol
         lo_ok, hi_ok = np.full(3, -tol), np.array(c.size) + tol
         bodies = list(self._bodies)
+        if not bodies:
+            return []
         boxes = self._aabbs(bodies)
-        return [b for b, (lo, hi) in zip(bodies, boxes) if np.any(lo < lo_ok) or np.any(hi > hi_ok)]
+        lo, hi = np.array([b[0] for b in boxes]), np.array([b[1] for b in boxes])
+        out = np.any(lo < lo_ok, axis=1) | np.any(hi > hi_ok, axis=1)
+        return [b for b, o in zip(bodies, out.tolist()) if o]
 
     def _aabbs(self, bodies: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
         """Exact world AABBs of several bodies, with one pose query per body."""
