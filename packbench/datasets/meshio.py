@@ -27,7 +27,7 @@ Part = tuple[np.ndarray, np.ndarray]
 
 
 def _fmt_vertices(v: np.ndarray) -> list[str]:
-    return [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(v, dtype=np.float64)]
+    return [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(v, dtype=np.float64).reshape(-1, 3).tolist()]
 
 
 def parts_to_obj_text(parts: list[Part] | tuple[Part, ...]) -> str:
@@ -56,17 +56,20 @@ def read_parts_obj(path: str | Path) -> list[Part]:
         ValueError: naming the file, when it holds no part or a face indexes a missing vertex.
     """
     path = Path(path)
-    verts: list[list[float]] = []
+    verts: list[str] = []  # the coordinates' text, parsed at once below
     groups: list[tuple[int, list[list[int]]]] = []  # (first vertex index of group, faces)
     for line in path.read_text().splitlines():
-        if line.startswith("o "):
-            groups.append((len(verts), []))
-        elif line.startswith("v "):
-            verts.append([float(t) for t in line.split()[1:4]])
+        if line.startswith("v "):
+            xyz = line.split()[1:4]
+            if len(xyz) != 3:
+                raise ValueError(f"{path}: a vertex line has {len(xyz)} coordinates, not 3: {line[:80]!r}")
+            verts.extend(xyz)
         elif line.startswith("f "):
             if not groups:
                 groups.append((0, []))
             groups[-1][1].append([int(t.split("/")[0]) - 1 for t in line.split()[1:4]])
+        elif line.startswith("o "):
+            groups.append((len(verts) // 3, []))
     all_v = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
     parts: list[Part] = []
     for gi, (start, faces) in enumerate(groups):

@@ -1,4 +1,4 @@
-"""Mesh file formats: the source OFF reader."""
+"""Mesh file formats: the source OFF reader and the parts OBJ."""
 
 import numpy as np
 import pytest
@@ -23,3 +23,20 @@ def test_read_off__malformed_files_name_the_problem():
         read_off(b"OFF\n3 1 0\n0 0 0\n", "x.off")
     with pytest.raises(ValueError, match="binary OFF"):
         read_off(b"OFF BINARY\n", "x.off")
+
+
+def test_read_parts_obj__round_trips_parts_and_names_a_bad_vertex_line(tmp_path):
+    from packbench.datasets.meshio import read_parts_obj, write_parts_obj
+
+    rng = np.random.default_rng(0)
+    tet = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    parts = [(rng.normal(size=(4, 3)), tet), (rng.normal(size=(4, 3)) + 5, tet)]
+    path = write_parts_obj(tmp_path / "p.obj", parts)
+    back = read_parts_obj(path)
+    assert len(back) == 2
+    for (v, f), (w, g) in zip(parts, back):
+        np.testing.assert_allclose(w, v, rtol=1e-8)  # written with 9 significant digits
+        np.testing.assert_array_equal(g, f)
+    path.write_text(path.read_text().replace("\nv ", "\nv 0.5 0.25\nv ", 1))
+    with pytest.raises(ValueError, match=r"p.obj: a vertex line has 2 coordinates, not 3"):
+        read_parts_obj(path)
