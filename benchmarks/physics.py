@@ -91,9 +91,13 @@ def _play(task):
 
 
 def _instrument(sim) -> dict[str, list]:
-    """Wrap ``sim.settle`` and ``sim.rescan`` to record CPU time per call (benchmark only)."""
+    """Wrap ``sim.settle`` and ``sim.rescan`` to record CPU time per call (benchmark only).
+
+    Code from before :meth:`~packbench.env.sim.PackingSim.rescan` existed (``benchmarks/versus.py``
+    runs it) has only its settle timed.
+    """
     clock: dict[str, list] = {"settle": [], "rescan": [], "steps": [], "bodies": []}
-    settle, rescan = sim.settle, sim.rescan
+    settle, rescan = sim.settle, getattr(sim, "rescan", None)
 
     def timed_settle(*a, **k):
         t = time.process_time()
@@ -109,7 +113,9 @@ def _instrument(sim) -> dict[str, list]:
         clock["rescan"].append(time.process_time() - t)
         return res
 
-    sim.settle, sim.rescan = timed_settle, timed_rescan
+    sim.settle = timed_settle
+    if rescan is not None:
+        sim.rescan = timed_rescan
     return clock
 
 

@@ -52,6 +52,8 @@ def _child(args) -> None:
     got = Path(packbench.__file__).resolve().parent.parent
     if got != want:
         raise SystemExit(f"versus.py: imported packbench from {got}, expected {want}")
+    from physics import _instrument  # benchmarks/physics.py, beside this script
+
     from packbench.bench.runner import make_method
     from packbench.datasets.sequences import generate_sequences
     from packbench.datasets.store import load_dataset
@@ -68,30 +70,19 @@ def _child(args) -> None:
         method = make_method(args.method, ds, cfg)
     else:  # the signature of December 2026's early code: (method_id, order, checkpoint, env_cfg, dataset name)
         method = make_method(args.method, None, None, cfg, ds.name)
-    settles: list[float] = []
-    steps: list[int] = []
-    settle = core.sim.settle
-
-    def timed(*a, **k):
-        t = time.process_time()
-        res = settle(*a, **k)
-        settles.append(time.process_time() - t)
-        steps.append(int(res.steps))
-        return res
-
-    core.sim.settle = timed
+    clock = _instrument(core.sim)
     print(_MARK + "ready", flush=True)
     for line in sys.stdin:
         out = []
         for i in json.loads(line):
             if args.warm:
                 run_episode(core, method, args.method, seqs[i], episode_seed(args.seed, i))
-            settles.clear()
-            steps.clear()
+            for v in clock.values():
+                v.clear()
             t0 = time.process_time()
             res = run_episode(core, method, args.method, seqs[i], episode_seed(args.seed, i))
-            out.append({"sequence_id": i, "episode_cpu_s": time.process_time() - t0, "settle_s": list(settles),
-                        "steps": list(steps), "utility": res.utility, "n_packed": res.n_packed,
+            out.append({"sequence_id": i, "episode_cpu_s": time.process_time() - t0, "settle_s": list(clock["settle"]),
+                        "steps": list(clock["steps"]), "utility": res.utility, "n_packed": res.n_packed,
                         "termination": res.termination})
         print(_MARK + json.dumps(out), flush=True)
     core.close()

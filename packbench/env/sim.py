@@ -105,7 +105,6 @@ class _Watch:
     def __init__(self, sim: "PackingSim", bodies: list[int]):
         self._sim, self.bodies = sim, []
         self._raw: list[tuple[float, ...]] = []  # centre of mass when the body joined, Bullet's units
-        self._pos: list[tuple[float, ...]] = []  # the same in metres
         self._quat: list[tuple[float, ...]] = []  # Bullet's quaternion then
         self._two_r: list[float] = []  # twice the hull's radius about the centre of mass, Bullet's units
         self._local: list[np.ndarray] = []  # body-frame vertices of the parts' convex hull
@@ -117,13 +116,10 @@ class _Watch:
 
     def add(self, bodies: list[int]) -> None:
         sim = self._sim
-        p, cid = sim._p, sim._cid
-        got = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
-        pos = np.array([g[0] for g in got]).reshape(-1, 3) / sim._scale  # as PackingSim._raw_poses
+        got, pos = sim._raw_poses(bodies)
         hulls = [sim._extreme(b) for b in bodies]
         self.bodies = self.bodies + list(bodies)
         self._raw += [tuple(g[0]) for g in got]
-        self._pos += [tuple(x.tolist()) for x in pos]
         self._quat += [tuple(g[1]) for g in got]
         self._two_r += [two_r for _, two_r in hulls]
         self._local += [local for local, _ in hulls]
@@ -615,12 +611,11 @@ class PackingSim:
             self._extremes[name] = (local, two_r)
         return self._extremes[name]
 
-    def _raw_poses(self, bodies: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        """Centres of mass (n, 3) in metres and Bullet's quaternions (n, 4) as returned."""
+    def _raw_poses(self, bodies: Sequence[int]) -> tuple[list, np.ndarray]:
+        """Bullet's ``(position, quaternion)`` of each body as returned, and the centres of mass (n, 3) in metres."""
         p, cid = self._p, self._cid
         got = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
-        return (np.array([g[0] for g in got]).reshape(-1, 3) / self._scale,
-                np.array([g[1] for g in got]).reshape(-1, 4))
+        return got, np.array([g[0] for g in got]).reshape(-1, 3) / self._scale
 
     def _kinematics(self, bodies: Sequence[int], velocities: bool = True) -> tuple[np.ndarray, ...]:
         """Body-frame poses and velocities in real units.
@@ -628,11 +623,10 @@ class PackingSim:
         pos (n,3) m, rot (n,3,3), lin (n,3) m/s, ang (n,3) rad/s (zeros with ``velocities=False``).
         """
         p, cid = self._p, self._cid
-        got = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
+        got, pos = self._raw_poses(bodies)
         vel = [p.getBaseVelocity(b, physicsClientId=cid) if velocities else ((0.0,) * 3, (0.0,) * 3) for b in bodies]
-        s = self._scale
-        return (np.array([g[0] for g in got]).reshape(-1, 3) / s, matrices_from_quats([g[1] for g in got]),
-                np.array([v for v, _ in vel]).reshape(-1, 3) / s, np.array([w for _, w in vel]).reshape(-1, 3))
+        lin = np.array([v for v, _ in vel]).reshape(-1, 3) / self._scale
+        return pos, matrices_from_quats([g[1] for g in got]), lin, np.array([w for _, w in vel]).reshape(-1, 3)
 
     # ------------------------------------------------------------------ queries
     def object_transform(self, body: int) -> np.ndarray:
