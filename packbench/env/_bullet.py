@@ -7,11 +7,13 @@ conversions; render colours. Imported only by modules that are themselves import
 from __future__ import annotations
 
 import contextlib
+import io
 import itertools
 import math
 import os
 import sys
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Sequence
 
@@ -117,6 +119,7 @@ class CollisionShape:
         planes: the parts' face planes in the body frame, for exact rays
             (:mod:`packbench.env.rays`); None unless asked for.
         obj_text: the parts OBJ PyBullet loaded the shape from (see :func:`load_shape`).
+        hull: sorted indices into ``points`` of the vertices of their convex hull.
     """
 
     shape_id: int
@@ -128,15 +131,27 @@ class CollisionShape:
     faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
     planes: PartPlanes | None = None
     obj_text: str = ""
+    hull: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+#: The layout of the shape files :func:`build_shape` keeps under its ``cache_dir``; in their names.
+_SHAPE_FORMAT = "s2"
 
 
 def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
-                name: str, merge_parts: bool = False, planes: bool = False) -> CollisionShape:
+                name: str, merge_parts: bool = False, planes: bool = False,
+                cache_dir: str | os.PathLike | None = None) -> CollisionShape:
     """Build a compound collision shape whose frame is the object's principal inertia frame.
 
     The parts are rotated into the principal axes of their uniform-density inertia about the
     origin (the object's centre of mass) and written as one OBJ with an ``o`` group per hull,
     which PyBullet loads as a compound of convex hulls (scaled by ``scale``; see :func:`load_shape`).
+
+    Everything but the PyBullet shape is a function of the parts file's bytes, ``volume``,
+    ``density`` and ``merge_parts``; with ``cache_dir`` and a parts file, it is computed once
+    (about 6 ms for a General object: its hulls, inertia and face planes, the OBJ text) and kept
+    there in a file named by those inputs, from which later builds, in any process, read the
+    same bits (about 0.5 ms).
 
     Args:
         p: the pybullet module.
@@ -149,18 +164,32 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
         merge_parts: fuse parts whose union is convex first
             (:func:`packbench.datasets.hulls.merge_convex_parts`).
         planes: also keep the parts' face planes (:func:`packbench.env.rays.part_planes`).
+        cache_dir: the folder of the shape files (None: compute every time).
     """
+    where = f"PackingSim.add_object({name!r})"
+    if not volume > 0:
+        raise ValueError(f"{where}: volume must be > 0 m^3, got {volume}")
+    if cache_dir is not None and isinstance(parts, (str, os.PathLike)):
+        fields = _cached_fields(parts, volume, density, where, merge_parts, cache_dir)
+        if not planes:
+            fields["planes"] = None
+    else:
+        fields = _shape_fields(parts, volume, density, where, merge_parts, planes)
+    return CollisionShape(load_shape(p, cid, fields["obj_text"], scale, name), volume=float(volume), **fields)
+
+
+def _shape_fields(parts, volume: float, density: float, where: str, merge_parts: bool, planes: bool) -> dict:
+    """:class:`CollisionShape`'s fields but ``shape_id`` and ``volume``, computed (see :func:`build_shape`)."""
+    from scipy.spatial import ConvexHull
+
     from packbench.datasets.hulls import concat_parts, merge_convex_parts
     from packbench.datasets.meshio import parts_to_obj_text, read_parts_obj
     from packbench.env.rays import part_planes
 
-    where = f"PackingSim.add_object({name!r})"
     if isinstance(parts, (str, os.PathLike)):
         parts = read_parts_obj(parts)
     if len(parts) == 0:
         raise ValueError(f"{where}: no convex parts given")
-    if not volume > 0:
-        raise ValueError(f"{where}: volume must be > 0 m^3, got {volume}")
     if merge_parts:
         parts = merge_convex_parts(parts)
     part_volume, _, inertia = mass_properties(parts)  # the origin is the centre of mass by contract
@@ -171,11 +200,46 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
     if np.linalg.det(rot) < 0:
         rot[:, 2] *= -1.0
     body_parts = [(np.asarray(v, dtype=np.float64) @ rot, np.asarray(f)) for v, f in parts]
-    text = parts_to_obj_text(body_parts)
-    shape_id = load_shape(p, cid, text, scale, name)
     points, faces = concat_parts(body_parts)
-    return CollisionShape(shape_id, mass, np.maximum(moments, 1e-12), rot, points, float(volume), faces,
-                          part_planes(body_parts) if planes else None, text)
+    return dict(mass=mass, inertia=np.maximum(moments, 1e-12), rot=rot, points=points, faces=faces,
+                planes=part_planes(body_parts) if planes else None, obj_text=parts_to_obj_text(body_parts),
+                hull=np.sort(ConvexHull(points).vertices).astype(np.int64))
+
+
+def _cached_fields(path, volume: float, density: float, where: str, merge_parts: bool, cache_dir) -> dict:
+    """:func:`_shape_fields` with ``planes``, read from ``cache_dir`` or computed and written there.
+
+    Seven uncompressed arrays per file: an ``.npz`` costs mostly per array and decompression
+    (1.6 ms compressed with a field per array, 0.44 ms so, for General's objects).
+    """
+    import hashlib
+    from pathlib import Path
+
+    from packbench._io import atomic_write_bytes
+    from packbench.env.rays import PartPlanes
+
+    key = hashlib.sha256(Path(path).read_bytes())
+    key.update(repr((float(volume), float(density), bool(merge_parts))).encode())
+    file = Path(cache_dir) / f"{key.hexdigest()[:24]}.{_SHAPE_FORMAT}.npz"
+    try:
+        with np.load(file, allow_pickle=False) as z:
+            frame, planes, obj = z["frame"], z["planes"], z["obj"]
+            fields = dict(mass=float(frame[0]), inertia=frame[1:4], rot=frame[4:13].reshape(3, 3),
+                          points=z["points"], faces=z["faces"], hull=z["hull"], obj_text=obj.tobytes().decode(),
+                          planes=PartPlanes(np.ascontiguousarray(planes[..., :3]),
+                                            np.ascontiguousarray(planes[..., 3]), z["corners"]))
+        if len(frame) == 13 and planes.shape[-1] == 4:
+            return fields
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        pass  # absent, torn or from another layout: computed and written again below
+    fields = _shape_fields(path, volume, density, where, merge_parts, True)
+    pl, buf = fields["planes"], io.BytesIO()
+    np.savez(buf, frame=np.concatenate([[fields["mass"]], fields["inertia"], fields["rot"].ravel()]),
+             points=fields["points"], faces=fields["faces"], hull=fields["hull"],
+             planes=np.concatenate([pl.normals, pl.offsets[..., None]], axis=2), corners=pl.corners,
+             obj=np.frombuffer(fields["obj_text"].encode(), np.uint8))
+    atomic_write_bytes(file, buf.getvalue())
+    return fields
 
 
 _loads = itertools.count()

@@ -36,6 +36,8 @@ from packbench.types import Candidates, Item, ItemInfo, ItemSequence, Observatio
 
 __all__ = ["PackingCore", "StepOutcome"]
 
+_MAPS_FORMAT = "m2"  # the object-maps file layout (see _save_maps); in each file's name
+
 
 @dataclass
 class StepOutcome:
@@ -177,7 +179,7 @@ class PackingCore:
         if self.cfg.object_maps != "mesh":
             grid += f"-{self.cfg.object_maps}"
         h = hashlib.sha256(np.round(T, 9).tobytes() + self.thetas.tobytes()).hexdigest()[:16]
-        return cache_root() / "maps" / grid / f"{item.object}__{item.pose}__{h}.npz"
+        return cache_root() / "maps" / grid / f"{item.object}__{item.pose}__{h}.{_MAPS_FORMAT}.npz"
 
     def com_height(self, item: Item) -> float:
         """Centre-of-mass height above the AABB bottom in the arrival pose, metres."""
@@ -351,19 +353,35 @@ def _empty_candidates(n: int) -> Candidates:
 
 
 def _save_maps(path, maps: list) -> None:
+    """One object's maps in one file: each field of all rotations in one array (see :func:`_load_maps`)."""
     from packbench._io import atomic_save_npz
 
-    arrays = {}
-    for k, m in enumerate(maps):
-        arrays.update({f"bottom{k}": m.bottom, f"top{k}": m.top, f"offset{k}": m.offset,
-                       f"transform{k}": m.transform, f"size{k}": m.size,
-                       f"scalars{k}": np.array([m.height, m.theta], np.float64)})
-    atomic_save_npz(path, n=np.array(len(maps)), **arrays)
+    atomic_save_npz(path, shape=np.array([m.bottom.shape for m in maps], np.int64).reshape(-1, 2),
+                    bottom=np.concatenate([m.bottom.ravel() for m in maps]),
+                    top=np.concatenate([m.top.ravel() for m in maps]),
+                    offset=np.stack([m.offset for m in maps]), transform=np.stack([m.transform for m in maps]),
+                    size=np.stack([m.size for m in maps]),
+                    scalars=np.array([[m.height, m.theta] for m in maps], np.float64))
 
 
 def _load_maps(path, dh: float) -> list:
+    """The maps :func:`_save_maps` wrote, bit for bit.
+
+    Seven arrays per file whatever the number of rotations: reading an ``.npz`` costs mostly per
+    array (about 3 ms for General's 8 rotations stored a field per rotation, 0.5 ms packed).
+    """
     from packbench.env.heightmap import ObjectMaps
 
     with np.load(path, allow_pickle=False) as z:
-        return [ObjectMaps(z[f"bottom{k}"], z[f"top{k}"], float(z[f"scalars{k}"][0]), float(z[f"scalars{k}"][1]),
-                           z[f"offset{k}"], z[f"transform{k}"], z[f"size{k}"], dh) for k in range(int(z["n"]))]
+        shape, bottom, top, offset = z["shape"], z["bottom"], z["top"], z["offset"]
+        transform, size, scalars = z["transform"], z["size"], z["scalars"]
+    ends = np.cumsum(shape[:, 0] * shape[:, 1]).tolist()
+    if not len(shape) == len(offset) == len(transform) == len(size) == len(scalars) or ends[-1:] != [len(bottom)] \
+            or len(top) != len(bottom):
+        raise ValueError(f"{path}: the object maps' arrays do not agree in length")
+    out, start = [], 0
+    for k, ((w, l), end) in enumerate(zip(shape.tolist(), ends)):
+        out.append(ObjectMaps(bottom[start:end].reshape(w, l), top[start:end].reshape(w, l), float(scalars[k, 0]),
+                              float(scalars[k, 1]), offset[k], transform[k], size[k], dh))
+        start = end
+    return out

@@ -19,6 +19,8 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
   compound of the object's convex parts, written as one OBJ with an ``o`` group per hull
   (PyBullet takes no in-memory vertex lists for a compound) and cached per object name; parts
   whose union is convex can be fused first (``merge_parts``): the same solid, fewer contacts.
+  What a shape's build computes from a parts file (inertia, hulls, face planes, the OBJ) is
+  also kept under ``<data root>/cache/shapes/``, so other processes and runs read it back.
 * **Settle rule** (:meth:`PackingSim.settle`): step ``check_every`` steps at a time; the scene
   is at rest once every checked body is below ``linear_speed_tol`` and ``angular_speed_tol`` on
   ``rest_checks`` consecutive checks, after at least ``min_sim_time_s``; ``max_sim_time_s`` caps
@@ -67,6 +69,7 @@ from packbench.env._bullet import (
     matrix_from_quat,
     quat_from_matrix,
 )
+from packbench.paths import cache_root
 from packbench.types import Container
 
 __all__ = ["PackingSim", "SettleResult", "ObjectState", "import_pybullet", "mass_properties"]
@@ -352,7 +355,7 @@ class PackingSim:
         if name not in self._shapes:
             self._shapes[name] = build_shape(self._p, self._cid, parts, volume, self.cfg.density_kg_m3,
                                              self._scale, name, self.cfg.merge_parts,
-                                             planes=self.cfg.rays == "exact")
+                                             planes=self.cfg.rays == "exact", cache_dir=cache_root() / "shapes")
         elif name not in self._live:  # built in an earlier world (see reset): load its parts again
             shape = self._shapes[name]
             self._shapes[name] = dataclasses.replace(shape, shape_id=load_shape(
@@ -603,10 +606,8 @@ class PackingSim:
         """
         name = self._bodies[body].name
         if name not in self._extremes:
-            from scipy.spatial import ConvexHull
-
-            points = self._bodies[body].shape.points
-            local = points[np.sort(ConvexHull(points).vertices)]
+            shape = self._bodies[body].shape
+            local = shape.points[shape.hull]
             two_r = 2.0 * self._scale * (float(np.linalg.norm(local, axis=1).max()) + self.cfg.collision_margin_m)
             self._extremes[name] = (local, two_r)
         return self._extremes[name]

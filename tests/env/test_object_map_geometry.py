@@ -77,3 +77,31 @@ def test_object_maps__blockout_parts_and_mesh_give_identical_maps(blockout_datas
 def test_object_maps__unknown_geometry_refused():
     with pytest.raises(ConfigError, match="object_maps"):
         with_overrides(EnvConfig(), {"object_maps": "hull"})
+
+
+def test_object_maps__the_disk_cache_gives_them_back_bit_for_bit(cup):
+    from packbench.env.core import _load_maps
+
+    cfg = EnvConfig(container=cup.container)
+    item = Item("cup", 0)
+    fresh = PackingCore(cup, cfg).maps.precompute("cup", 0, PackingCore(cup, cfg).thetas)
+    core = PackingCore(cup, cfg)
+    core.object_maps(item)  # written on first use, or read if an earlier test wrote it
+    path = core._map_path(item)
+    assert path.exists()
+    loaded = _load_maps(path, cfg.dh)
+    assert len(loaded) == len(fresh) == len(core.thetas)
+    for a, b in zip(fresh, loaded):
+        for f in ("bottom", "top", "offset", "transform", "size"):
+            x, y = getattr(a, f), getattr(b, f)
+            assert x.dtype == y.dtype and np.array_equal(x, y), f
+        assert (a.height, a.theta, a.dh) == (b.height, b.theta, b.dh)
+    # a file whose arrays disagree is not trusted: the maps are computed again and rewritten
+    with np.load(path) as z:
+        arrays = dict(z)
+    np.savez_compressed(path, **{**arrays, "top": arrays["top"][:-1]})
+    with pytest.raises(ValueError, match="do not agree"):
+        _load_maps(path, cfg.dh)
+    again = PackingCore(cup, cfg).object_maps(item)
+    assert all(np.array_equal(a.top, b.top) for a, b in zip(fresh, again))
+    assert len(_load_maps(path, cfg.dh)) == len(fresh)

@@ -199,6 +199,40 @@ def test_sim__compound_parts_collide_as_separate_hulls(tmp_path):
         assert sim.object_states()[1].position[2] == pytest.approx(0.025, abs=1e-3)
 
 
+def test_sim__a_parts_file_shape_is_built_once_and_read_back_bit_for_bit(tmp_path):
+    from packbench.env._bullet import import_pybullet
+    from packbench.env.sim import build_shape
+
+    parts = [box((0.12, 0.06, 0.06), (0.06, 0.03, 0.03)), box((0.06, 0.06, 0.06), (0.03, 0.09, 0.03))]
+    path = write_parts_obj(tmp_path / "L.obj", parts)
+    p = import_pybullet()
+    cid = p.connect(p.DIRECT)
+    try:
+        def build(cache, planes=True):
+            return build_shape(p, cid, path, 0.18 * 0.06 * 0.06, 500.0, 10.0, "L", planes=planes, cache_dir=cache)
+
+        computed, written = build(None), build(tmp_path / "shapes")
+        (file,) = (tmp_path / "shapes").iterdir()
+        read = build(tmp_path / "shapes")
+        for shape in (written, read):
+            for f in ("inertia", "rot", "points", "faces", "hull"):
+                a, b = getattr(computed, f), getattr(shape, f)
+                assert a.dtype == b.dtype and np.array_equal(a, b), f
+            for f in ("normals", "offsets", "corners"):
+                assert np.array_equal(getattr(computed.planes, f), getattr(shape.planes, f)), f
+                assert getattr(shape.planes, f).flags.c_contiguous
+            assert (shape.mass, shape.volume, shape.obj_text) == (computed.mass, computed.volume, computed.obj_text)
+        assert build(tmp_path / "shapes", planes=False).planes is None
+        file.write_bytes(file.read_bytes()[:100])  # a torn file is computed and written again
+        assert np.array_equal(build(tmp_path / "shapes").rot, computed.rot)
+        assert np.array_equal(build(tmp_path / "shapes").points, computed.points)
+        # another volume or density is another file
+        build_shape(p, cid, path, 0.18 * 0.06 * 0.06, 600.0, 10.0, "L", cache_dir=tmp_path / "shapes")
+        assert len(list((tmp_path / "shapes").iterdir())) == 2
+    finally:
+        p.disconnect(cid)
+
+
 def test_sim__coincident_bodies_are_reported_unstable():
     with sim_with() as sim:
         add_box(sim, (CUBE,) * 3, 0.16, 0.16, CUBE / 2, clearance_m=0.0)
