@@ -11,6 +11,10 @@ other, so a shared machine's load drifts over both alike:
   settle) and ``rays="bullet"`` (PyBullet answers the heightmap's rays);
 * ``current``: :class:`packbench.config.SimConfig`'s defaults.
 
+``--set KEY=VALUE`` changes a field of the current physics (and of legacy, where ``LEGACY``
+does not fix it). ``--baseline defaults`` plays the defaults instead of legacy as the other
+side: a lever (``--set``) against the physics it would replace, its cost and its outcomes.
+
 ``--legacy-from FILE`` pairs with the legacy episodes of an earlier ``--records`` file instead
 of playing them again (legacy is the same code path, bit for bit, whatever the current
 defaults): only the current physics is played, and its times are printed without ratios, as
@@ -27,6 +31,7 @@ Usage::
     python benchmarks/physics.py --dataset general --method ours -n 500 --workers 2
     python benchmarks/physics.py --dataset blockout -n 20 --set rescan_tol_m=1e-5   # any SimConfig field
     python benchmarks/physics.py --dataset general --method ours -n 500 --set sleep=true
+    python benchmarks/physics.py --dataset blockout -n 60 --baseline defaults --set solver_iterations=30
     python benchmarks/physics.py --dataset general -n 500 --records general-hm.jsonl  # resumable
     python benchmarks/physics.py --dataset general -n 30 --warm   # times without building shapes and maps
     python benchmarks/physics.py --dataset general -n 500 --set rays='"exact"' \
@@ -50,7 +55,7 @@ LEGACY = {"merge_parts": False, "cone_friction": True, "rescan_tol_m": 0.0, "sle
 
 def _play(task):
     """Play sequences under both physics; return per-episode and per-placement records."""
-    dataset, method_id, ids, seed, current, warm, names = task
+    dataset, method_id, ids, seed, current, warm, names, base = task
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from packbench.bench.runner import make_method
     from packbench.datasets.sequences import generate_sequences
@@ -63,7 +68,7 @@ def _play(task):
     gen, _ = make_generator(ds)
     seqs = generate_sequences(gen, max(ids) + 1, seed, "test")
     cores, methods, clocks = {}, {}, {}
-    for name, sim in (("legacy", {**current, **LEGACY}), ("current", current)):
+    for name, sim in ((base, {**current, **LEGACY} if base == "legacy" else {}), ("current", current)):
         if name not in names:
             continue
         cfg = env_config_for(ds, {"sim": {**sim, "mode": "full"}})
@@ -132,6 +137,8 @@ def main() -> None:
                     "and sequences already in it are not played again (resume)")
     ap.add_argument("--legacy-from", metavar="FILE",
                     help="a --records file whose legacy episodes are paired with instead of played again")
+    ap.add_argument("--baseline", choices=("legacy", "defaults"), default="legacy",
+                    help="the other side: the earlier physics (default) or SimConfig's defaults")
     ap.add_argument("--chunk", type=int, default=10, help="sequences per task")
     ap.add_argument("--warm", action="store_true",
                     help="play each task's sequences once unmeasured first, so the times leave out building "
@@ -142,7 +149,10 @@ def main() -> None:
     if args.records and os.path.exists(args.records):
         with open(args.records) as f:
             rows = [json.loads(line) for line in f if line.strip()]
-    names, legacy = ("legacy", "current"), {}
+    base = args.baseline
+    names, legacy = (base, "current"), {}
+    if args.legacy_from and base != "legacy":
+        raise SystemExit("--legacy-from pairs with legacy episodes: it takes no --baseline defaults")
     if args.legacy_from:
         with open(args.legacy_from) as f:
             legacy = {r["sequence_id"]: r for r in map(json.loads, filter(str.strip, f)) if r["physics"] == "legacy"}
@@ -154,10 +164,10 @@ def main() -> None:
         done = {r["sequence_id"] for r in rows if r["physics"] == "current"}
     else:
         done = {r["sequence_id"] for r in rows if r["physics"] == "current"} & {r["sequence_id"] for r in rows
-                                                                                 if r["physics"] == "legacy"}
+                                                                                 if r["physics"] == base}
     rows = [r for r in rows if r["sequence_id"] in done and r["physics"] in names]
     todo = [i for i in range(args.n) if i not in done]
-    tasks = [(args.dataset, args.method, todo[k:k + args.chunk], args.seed, current, args.warm, names)
+    tasks = [(args.dataset, args.method, todo[k:k + args.chunk], args.seed, current, args.warm, names, base)
              for k in range(0, len(todo), args.chunk)]
     t0 = time.perf_counter()
 
@@ -183,8 +193,9 @@ def main() -> None:
 
 def report(rows: list[dict], args, wall: float, current: dict) -> None:
     """Print the side-by-side table and the paired equality figures."""
+    base = args.baseline
     by = {name: sorted((r for r in rows if r["physics"] == name), key=lambda r: r["sequence_id"])
-          for name in ("legacy", "current")}
+          for name in (base, "current")}
     ms = lambda a, q: 1e3 * float(np.percentile(a, q)) if len(a) else math.nan  # noqa: E731
     n = len({r["sequence_id"] for r in rows})
     print(f"{args.dataset}, {args.method}, {n} test sequences (seed {args.seed}) per physics, "
@@ -207,13 +218,13 @@ def report(rows: list[dict], args, wall: float, current: dict) -> None:
     if args.legacy_from:
         print(f"legacy episodes from {args.legacy_from}: the times were not measured side by side, so no ratios")
     else:
-        print(f"current / legacy: settle median {med['current'][0] / med['legacy'][0]:.2f}x, "
-              f"rescan median {med['current'][2] / med['legacy'][2]:.2f}x, episode median "
-              f"{med['current'][1] / med['legacy'][1]:.2f}x")
-    d = np.array([c["utility"] - o["utility"] for c, o in zip(by["current"], by["legacy"])])
+        print(f"current / {base}: settle median {med['current'][0] / med[base][0]:.2f}x, "
+              f"rescan median {med['current'][2] / med[base][2]:.2f}x, episode median "
+              f"{med['current'][1] / med[base][1]:.2f}x")
+    d = np.array([c["utility"] - o["utility"] for c, o in zip(by["current"], by[base])])
     half = 1.96 * d.std(ddof=1) / math.sqrt(len(d)) if len(d) > 1 else math.nan
     same = int(np.sum(np.abs(d) < 1e-12))
-    print(f"utility current - legacy: {100 * d.mean():+.2f} points, 95% CI ±{100 * half:.2f}; identical episodes "
+    print(f"utility current - {base}: {100 * d.mean():+.2f} points, 95% CI ±{100 * half:.2f}; identical episodes "
           f"{same}/{len(d)}; better/equal/worse {int(np.sum(d > 1e-12))}/{same}/{int(np.sum(d < -1e-12))}")
     for name, rs in by.items():
         print(f"terminations {name:8s}", dict(sorted(Counter(r["termination"] for r in rs).items())))
