@@ -8,7 +8,12 @@ dataset (their first pose), side by side in one process:
   principal frame, the face planes of the exact rays, the body-frame OBJ text) against the same
   shape read back from ``<data root>/cache/shapes/`` (both then loaded by PyBullet);
 * the maps file as written today (each field of every rotation in one array) against the
-  earlier layout (six arrays per rotation), both read with ``np.load``.
+  earlier layout (six arrays per rotation), both read with ``np.load``;
+* loading one shape's OBJ into PyBullet again and again, in a new world every 100 loads, as the
+  episodes of a long evaluation do: from its file in the cache (named by its text's hash), and
+  from a scratch file of a new name at every load, the way before. PyBullet keeps every file it
+  has parsed, by name, for the rest of the process: the memory the process grows by is printed
+  (its resident set, from ``/proc/self/statm``).
 
 The shapes read back are checked bit for bit against the computed ones. A scratch cache folder
 is used, so the data root is left as it was.
@@ -21,6 +26,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -44,6 +50,11 @@ def _read_old(path: Path) -> list:
                 for k in range(int(z["n"]))]
 
 
+def _resident_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
 def _same(a, b) -> bool:
     return all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("inertia", "rot", "points", "faces", "hull")) \
         and a.mass == b.mass and a.obj_text == b.obj_text \
@@ -58,7 +69,7 @@ def main() -> None:
 
     from packbench.config import EnvConfig
     from packbench.datasets.store import load_dataset
-    from packbench.env._bullet import build_shape, import_pybullet
+    from packbench.env._bullet import build_shape, import_pybullet, load_shape
     from packbench.env.core import PackingCore, _load_maps, _save_maps
     from packbench.env.factory import env_config_for
 
@@ -73,6 +84,21 @@ def main() -> None:
     same, rotations = 0, 0
     with tempfile.TemporaryDirectory() as tmp:
         shapes = Path(tmp) / "shapes"
+        # first, while the process's heap is fresh: PyBullet's kept parses grow it
+        first = objs[0]
+        text = build_shape(p, cid, ds.path(first.parts_file), first.volume, sim.density_kg_m3, sim.world_scale,
+                           first.name, sim.merge_parts).obj_text
+        loads, folder, grown = 2000, Path(tmp) / "obj", {}
+        for how in ("warm-up", "cached file", "scratch files"):
+            rss0 = _resident_mb()
+            t0 = time.perf_counter()
+            for k in range(loads):
+                if k % 100 == 0:
+                    p.resetSimulation(physicsClientId=cid)
+                load_shape(p, cid, text, sim.world_scale, "x", None if how == "scratch files" else folder)
+            grown[how] = ((time.perf_counter() - t0) / loads * 1e3, _resident_mb() - rss0)
+        del grown["warm-up"]  # the worlds' own allocations settle in it
+        p.resetSimulation(physicsClientId=cid)
         for k, obj in enumerate(objs):
             parts = ds.path(obj.parts_file)
 
@@ -112,6 +138,8 @@ def main() -> None:
     print(f"{'object maps file (6 per rotation / 7)':<36}{t['old maps'] / n * 1e3:>10.2f}{t['maps'] / n * 1e3:>10.2f}"
           f"{t['maps'] / t['old maps']:>8.2f}")
     print(f"shapes read back bit for bit: {same} of {n}")
+    print(f"{loads} loads of one shape's OBJ ({len(text) / 1e3:.1f} kB), a new world every 100: "
+          + "; ".join(f"{how} {ms:.2f} ms per load, the process grew {mb:.1f} MB" for how, (ms, mb) in grown.items()))
 
 
 if __name__ == "__main__":

@@ -175,7 +175,8 @@ def build_shape(p, cid: int, parts, volume: float, density: float, scale: float,
             fields["planes"] = None
     else:
         fields = _shape_fields(parts, volume, density, where, merge_parts, planes)
-    return CollisionShape(load_shape(p, cid, fields["obj_text"], scale, name), volume=float(volume), **fields)
+    shape_id = load_shape(p, cid, fields["obj_text"], scale, name, cache_dir)
+    return CollisionShape(shape_id, volume=float(volume), **fields)
 
 
 def _shape_fields(parts, volume: float, density: float, where: str, merge_parts: bool, planes: bool) -> dict:
@@ -245,22 +246,42 @@ def _cached_fields(path, volume: float, density: float, where: str, merge_parts:
 _loads = itertools.count()
 
 
-def load_shape(p, cid: int, obj_text: str, scale: float, name: str) -> int:
+def load_shape(p, cid: int, obj_text: str, scale: float, name: str,
+               folder: str | os.PathLike | None = None) -> int:
     """PyBullet's compound collision shape of a parts OBJ (one ``o`` group per convex hull).
 
-    PyBullet reads meshes only from files: the text goes to a scratch file that is removed as
-    soon as PyBullet has read it, so nothing is left behind however the process ends. Its name
-    is new to this process at every load (PyBullet caches meshes by file name).
+    PyBullet reads meshes only from files, and keeps every file it has parsed for the rest of the
+    process, keyed by the file's name. With ``folder`` the text is written there once, named by
+    its hash, so a name always means the same text: later loads, in any world of this process,
+    reuse PyBullet's parse (about half the cost of a load) and the kept parses are one per text.
+    Without it the text goes to a scratch file that is removed as soon as PyBullet has read it,
+    so nothing is left behind however the process ends; its name is new at every load (so a
+    name never means two texts), and PyBullet keeps a parse per load (about 12 kB for a General
+    object): for a few shapes only.
     """
-    fd, path = tempfile.mkstemp(prefix=f"packbench_{os.getpid()}_{next(_loads)}_", suffix=".obj")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(obj_text)
+    if folder is not None:
+        import hashlib
+        from pathlib import Path
+
+        from packbench._io import atomic_write_bytes
+
+        data = obj_text.encode()
+        path = Path(folder) / f"{hashlib.sha256(data).hexdigest()[:24]}.obj"
+        if not path.exists():
+            atomic_write_bytes(path, data)
         with quiet_fds(1):  # Bullet's OBJ loader may chatter on stdout
-            shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=path, meshScale=[scale] * 3,
+            shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=[scale] * 3,
                                               physicsClientId=cid)
-    finally:
-        os.unlink(path)
+    else:
+        fd, tmp = tempfile.mkstemp(prefix=f"packbench_{os.getpid()}_{next(_loads)}_", suffix=".obj")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(obj_text)
+            with quiet_fds(1):
+                shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=tmp, meshScale=[scale] * 3,
+                                                  physicsClientId=cid)
+        finally:
+            os.unlink(tmp)
     if shape_id < 0:
         raise RuntimeError(f"PackingSim.add_object({name!r}): PyBullet rejected its convex parts")
     return shape_id

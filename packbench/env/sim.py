@@ -20,7 +20,9 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
   (PyBullet takes no in-memory vertex lists for a compound) and cached per object name; parts
   whose union is convex can be fused first (``merge_parts``): the same solid, fewer contacts.
   What a shape's build computes from a parts file (inertia, hulls, face planes, the OBJ) is
-  also kept under ``<data root>/cache/shapes/``, so other processes and runs read it back.
+  also kept under ``<data root>/cache/shapes/``, so other processes and runs read it back;
+  the OBJ PyBullet reads is a file there named by its text's hash, which PyBullet parses once
+  per process however many worlds load it.
 * **Settle rule** (:meth:`PackingSim.settle`): step ``check_every`` steps at a time; the scene
   is at rest once every checked body is below ``linear_speed_tol`` and ``angular_speed_tol`` on
   ``rest_checks`` consecutive checks, after at least ``min_sim_time_s``; ``max_sim_time_s`` caps
@@ -359,7 +361,7 @@ class PackingSim:
         elif name not in self._live:  # built in an earlier world (see reset): load its parts again
             shape = self._shapes[name]
             self._shapes[name] = dataclasses.replace(shape, shape_id=load_shape(
-                self._p, self._cid, shape.obj_text, self._scale, name))
+                self._p, self._cid, shape.obj_text, self._scale, name, cache_root() / "shapes"))
         self._live.add(name)
         return self._shapes[name]
 

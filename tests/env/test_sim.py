@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -212,7 +213,7 @@ def test_sim__a_parts_file_shape_is_built_once_and_read_back_bit_for_bit(tmp_pat
             return build_shape(p, cid, path, 0.18 * 0.06 * 0.06, 500.0, 10.0, "L", planes=planes, cache_dir=cache)
 
         computed, written = build(None), build(tmp_path / "shapes")
-        (file,) = (tmp_path / "shapes").iterdir()
+        (file,) = (tmp_path / "shapes").glob("*.npz")
         read = build(tmp_path / "shapes")
         for shape in (written, read):
             for f in ("inertia", "rot", "points", "faces", "hull"):
@@ -228,7 +229,31 @@ def test_sim__a_parts_file_shape_is_built_once_and_read_back_bit_for_bit(tmp_pat
         assert np.array_equal(build(tmp_path / "shapes").points, computed.points)
         # another volume or density is another file
         build_shape(p, cid, path, 0.18 * 0.06 * 0.06, 600.0, 10.0, "L", cache_dir=tmp_path / "shapes")
-        assert len(list((tmp_path / "shapes").iterdir())) == 2
+        assert len(list((tmp_path / "shapes").glob("*.npz"))) == 2
+    finally:
+        p.disconnect(cid)
+
+
+def test_sim__a_shape_loaded_in_many_worlds_is_one_file_named_by_its_text(tmp_path):
+    # PyBullet keeps every file it parses, by name, for the life of the process: one name per
+    # text keeps that to one parse per shape and never gives a name two texts
+    from packbench.datasets.meshio import parts_to_obj_text
+    from packbench.env._bullet import import_pybullet, load_shape
+
+    texts = [parts_to_obj_text([box((0.06, 0.06, 0.06))]), parts_to_obj_text([box((0.02, 0.06, 0.06))])]
+    p = import_pybullet()
+    cid = p.connect(p.DIRECT)
+    try:
+        boxes = []
+        for _ in range(3):
+            p.resetSimulation(physicsClientId=cid)
+            ids = [p.createMultiBody(0, load_shape(p, cid, t, 10.0, "b", tmp_path), physicsClientId=cid) for t in texts]
+            boxes.append([p.getAABB(b, physicsClientId=cid) for b in ids])
+        assert len(list(tmp_path.glob("*.obj"))) == 2
+        assert boxes[0] == boxes[1] == boxes[2]
+        (lo0, hi0), (lo1, hi1) = boxes[0]
+        # Bullet units (10 per metre), with the default margins
+        assert hi0[0] - lo0[0] == pytest.approx(0.6, abs=0.01) and hi1[0] - lo1[0] == pytest.approx(0.2, abs=0.01)
     finally:
         p.disconnect(cid)
 
@@ -280,8 +305,8 @@ def test_sim__import_prints_nothing():
 
 
 def test_sim__leaves_no_scratch_files_even_when_its_process_is_killed(tmp_path):
-    # shapes are loaded from scratch OBJ files that are removed at once, so a worker killed
-    # mid-evaluation (a time limit, SIGKILL) leaves nothing in the temporary directory
+    # shapes are loaded from OBJ files in the data root's cache, named by their text, so a worker
+    # killed mid-evaluation (a time limit, SIGKILL) leaves nothing in the temporary directory
     code = (
         "import itertools, os, signal, numpy as np\n"
         "from scipy.spatial import ConvexHull\n"
@@ -294,10 +319,13 @@ def test_sim__leaves_no_scratch_files_even_when_its_process_is_killed(tmp_path):
         "assert len(sim.bodies) == 1\n"
         "os.kill(os.getpid(), signal.SIGKILL)\n"
     )
-    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmp)}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.returncode == -9, out.stderr
-    assert list(tmp_path.iterdir()) == []
+    assert list(tmp.iterdir()) == []
+    assert len(list((Path(os.environ["PACKBENCH_HOME"]) / "cache" / "shapes").glob("*.obj"))) == 1
 
 
 def _speck_block(tmp_path, drop_detached: bool):
