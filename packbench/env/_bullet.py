@@ -256,7 +256,7 @@ def load_shape(p, cid: int, obj_text: str, scale: float, name: str,
     reuse PyBullet's parse (about half the cost of a load) and the kept parses are one per text.
     Without it the text goes to a scratch file that is removed as soon as PyBullet has read it,
     so nothing is left behind however the process ends; its name is new at every load (so a
-    name never means two texts), and PyBullet keeps a parse per load (about 12 kB for a General
+    name never means two texts), and PyBullet keeps a parse per load (about 20 kB for a General
     object): for a few shapes only.
     """
     if folder is not None:
