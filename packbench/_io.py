@@ -84,8 +84,11 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2)
     return atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=False, default=_json_default) + "\n")
 
 
-def atomic_save_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
-    """Write ``arrays`` as a compressed ``.npz`` to ``path`` atomically (built in memory first)."""
+def atomic_save_npz(path: str | os.PathLike, *, compress: bool = True, **arrays: np.ndarray) -> Path:
+    """Write ``arrays`` as an ``.npz`` to ``path`` atomically (built in memory first).
+
+    ``compress=False`` stores them as they are: larger, and faster to read back.
+    """
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    (np.savez_compressed if compress else np.savez)(buf, **arrays)
     return atomic_write_bytes(path, buf.getvalue())

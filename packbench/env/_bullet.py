@@ -7,7 +7,6 @@ conversions; render colours. Imported only by modules that are themselves import
 from __future__ import annotations
 
 import contextlib
-import io
 import itertools
 import math
 import os
@@ -216,7 +215,7 @@ def _cached_fields(path, volume: float, density: float, where: str, merge_parts:
     import hashlib
     from pathlib import Path
 
-    from packbench._io import atomic_write_bytes
+    from packbench._io import atomic_save_npz
     from packbench.env.rays import PartPlanes
 
     key = hashlib.sha256(Path(path).read_bytes())
@@ -234,12 +233,12 @@ def _cached_fields(path, volume: float, density: float, where: str, merge_parts:
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
         pass  # absent, torn or from another layout: computed and written again below
     fields = _shape_fields(path, volume, density, where, merge_parts, True)
-    pl, buf = fields["planes"], io.BytesIO()
-    np.savez(buf, frame=np.concatenate([[fields["mass"]], fields["inertia"], fields["rot"].ravel()]),
-             points=fields["points"], faces=fields["faces"], hull=fields["hull"],
-             planes=np.concatenate([pl.normals, pl.offsets[..., None]], axis=2), corners=pl.corners,
-             obj=np.frombuffer(fields["obj_text"].encode(), np.uint8))
-    atomic_write_bytes(file, buf.getvalue())
+    pl = fields["planes"]
+    atomic_save_npz(file, compress=False,
+                    frame=np.concatenate([[fields["mass"]], fields["inertia"], fields["rot"].ravel()]),
+                    points=fields["points"], faces=fields["faces"], hull=fields["hull"],
+                    planes=np.concatenate([pl.normals, pl.offsets[..., None]], axis=2), corners=pl.corners,
+                    obj=np.frombuffer(fields["obj_text"].encode(), np.uint8))
     return fields
 
 
