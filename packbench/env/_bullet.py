@@ -337,10 +337,25 @@ def matrices_from_quats(quats: Sequence[Sequence[float]]) -> np.ndarray:
     return np.array([_rows_from_quat(q) for q in quats], dtype=np.float64).reshape(-1, 3, 3)
 
 
-def quat_from_matrix(m: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation (nearest one, if not exactly orthonormal) -> quaternion ``(x, y, z, w)``."""
-    from scipy.spatial.transform import Rotation
+_QUATS: dict[bytes, np.ndarray] = {}  # quat_from_matrix's answers by the bytes of the matrix
+_QUATS_MAX = 4096
 
-    if np.linalg.det(m) <= 0:
-        raise ValueError("PackingSim: a pose's rotation block is singular or a reflection (det <= 0)")
-    return Rotation.from_matrix(m).as_quat()
+
+def quat_from_matrix(m: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation (nearest one, if not exactly orthonormal) -> quaternion ``(x, y, z, w)``.
+
+    Answers are kept by the matrix's bits (up to a few thousand): placements reuse a few
+    rotations (a pose times a yaw of the grid), and scipy's conversion costs ~50 µs a call.
+    """
+    m = np.ascontiguousarray(m, dtype=np.float64)
+    key = m.tobytes()
+    got = _QUATS.get(key)
+    if got is None:
+        from scipy.spatial.transform import Rotation
+
+        if m.shape != (3, 3) or np.linalg.det(m) <= 0:
+            raise ValueError("PackingSim: a pose's rotation block is singular or a reflection (det <= 0)")
+        if len(_QUATS) >= _QUATS_MAX:
+            _QUATS.clear()
+        got = _QUATS[key] = Rotation.from_matrix(m).as_quat()
+    return got.copy()

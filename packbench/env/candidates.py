@@ -278,9 +278,14 @@ def _pack(rows: np.ndarray, rot: np.ndarray, cell: np.ndarray, n_rows: int | Non
                       n_generated=len(rows))
 
 
-def _rows(keys: np.ndarray, L: np.ndarray, XS: np.ndarray, YS: np.ndarray, thetas: np.ndarray, dh: float):
-    """Sort unique flat (r, i, j) keys by lz (ties: r, x, y) and build action rows."""
-    keys = np.unique(keys)  # ascending key = ascending (r, i, j) = ascending (r, x, y)
+def _rows(keys: np.ndarray, L: np.ndarray, XS: np.ndarray, YS: np.ndarray, thetas: np.ndarray, dh: float,
+          distinct: bool = False):
+    """Sort unique flat (r, i, j) keys by lz (ties: r, x, y) and build action rows.
+
+    ``distinct``: the keys are already unique and ascending (else they are made so).
+    """
+    if not distinct:
+        keys = np.unique(keys)  # ascending key = ascending (r, i, j) = ascending (r, x, y)
     lz = L.ravel()[keys]
     keys = keys[np.argsort(lz, kind="stable")]
     r, i, j = np.unravel_index(keys, L.shape)
@@ -336,6 +341,6 @@ def resolution_complete(H: np.ndarray, maps: list[ObjectMaps], thetas: np.ndarra
     _check_inputs(H, maps, thetas, cfg)
     fine = dataclasses.replace(cfg, dg=1)
     L, XS, YS = _rotation_grids(H, maps, fine)
-    keys = np.flatnonzero(np.isfinite(L.ravel()))
-    rows, rot, cell = _rows(keys, L, XS, YS, thetas, cfg.dh)
+    keys = np.flatnonzero(np.isfinite(L.ravel()))  # unique and ascending
+    rows, rot, cell = _rows(keys, L, XS, YS, thetas, cfg.dh, distinct=True)
     return _pack(rows, rot, cell, None)

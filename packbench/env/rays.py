@@ -24,7 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["PartPlanes", "part_planes", "ray_tops"]
+__all__ = ["PartPlanes", "part_planes", "ray_tops", "ray_tops_many"]
 
 #: A plane whose normal's vertical component is below this is vertical: it bounds where a
 #: vertical line may pass, not the height at which it meets the part.
@@ -112,29 +112,65 @@ def ray_tops(planes: PartPlanes, rot: np.ndarray, pos: np.ndarray, margin: float
         at the highest vertex plus the margin, and ``-inf`` where a line misses every part;
         an empty block when no cell centre is near the compound.
     """
-    rot, pos = np.asarray(rot, dtype=np.float64), np.asarray(pos, dtype=np.float64)
+    return ray_tops_many([(planes, rot, pos)], margin, dh, shape, pad, radius)[0]
+
+
+def ray_tops_many(posed: Sequence[tuple[PartPlanes, np.ndarray, np.ndarray]], margin: float, dh: float,
+                  shape: tuple[int, int], pad: float = 1e-3,
+                  radius: float = 0.0) -> list[tuple[int, int, np.ndarray]]:
+    """:func:`ray_tops` of several posed compounds ``(planes, rot, pos)`` at once, one result each.
+
+    The cells of all of them are tested in one batch of array operations (a rescan re-casts
+    every object that moved, and per object the fixed cost of the operations dominates). Each
+    compound's numbers are those :func:`ray_tops` gives it alone: the operations are per cell
+    and plane, and a compound with fewer planes than the batch is padded with planes every
+    point satisfies.
+    """
     pad = max(pad, radius)
-    world = planes.corners @ rot.T + pos  # (P, V, 3)
-    lo, hi = world.min(axis=1), world.max(axis=1)
-    first = np.maximum(0, np.ceil((lo[:, :2] - pad) / dh - 0.5)).astype(np.int64)  # (P, 2): i0, j0
-    last = np.minimum(shape, np.floor((hi[:, :2] + pad) / dh - 0.5).astype(np.int64) + 1)  # i1, j1
+    width = max(planes.normals.shape[1] for planes, _, _ in posed)
+    normals, offsets, firsts, lasts, caps, owner = [], [], [], [], [], []
+    for k, (planes, rot, pos) in enumerate(posed):
+        rot, pos = np.asarray(rot, dtype=np.float64), np.asarray(pos, dtype=np.float64)
+        world = planes.corners @ rot.T + pos  # (P, V, 3)
+        lo, hi = world.min(axis=1), world.max(axis=1)
+        n = planes.normals @ rot.T  # (P, F, 3) in the world
+        c = planes.offsets + margin * planes.real + n @ pos
+        if radius > 0:
+            c = c + radius * np.hypot(n[..., 0], n[..., 1])
+        if n.shape[1] < width:  # padding planes: zero normal, offset 1, as part_planes pads
+            n = np.concatenate([n, np.zeros((n.shape[0], width - n.shape[1], 3))], axis=1)
+            c = np.concatenate([c, np.ones((c.shape[0], width - c.shape[1]))], axis=1)
+        normals.append(n)
+        offsets.append(c)
+        firsts.append(np.maximum(0, np.ceil((lo[:, :2] - pad) / dh - 0.5)).astype(np.int64))  # (P, 2): i0, j0
+        lasts.append(np.minimum(shape, np.floor((hi[:, :2] + pad) / dh - 0.5).astype(np.int64) + 1))  # i1, j1
+        caps.append(float(hi[:, 2].max()) + margin)
+        owner.append(np.full(len(lo), k))
+    first, last, owner = np.concatenate(firsts), np.concatenate(lasts), np.concatenate(owner)
     span = last - first
     live = np.flatnonzero((span > 0).all(axis=1))
+    out: list[tuple[int, int, np.ndarray]] = [(0, 0, np.zeros((0, 0)))] * len(posed)
     if len(live) == 0:
-        return 0, 0, np.zeros((0, 0))
-    if len(live) < len(span):
-        first, last, span = first[live], last[live], span[live]
+        return out
+    blocks, size = {}, 0  # per compound with a live part: its block's corner, shape and offset in one buffer
+    for k in np.unique(owner[live]).tolist():
+        mine = live[owner[live] == k]
+        (bi, bj), (ei, ej) = first[mine].min(axis=0).tolist(), last[mine].max(axis=0).tolist()
+        blocks[k] = (bi, bj, ei - bi, ej - bj, size)
+        size += (ei - bi) * (ej - bj)
+    corner = np.array([blocks[k][:2] for k in owner[live].tolist()]).reshape(-1, 2)
+    stride = np.array([blocks[k][3] for k in owner[live].tolist()])
+    base = np.array([blocks[k][4] for k in owner[live].tolist()])
+    first, span = first[live], span[live]
     count = span[:, 0] * span[:, 1]
     starts = np.cumsum(count) - count
-    part, i0, j0, w, start = np.repeat(np.column_stack([live, first, span[:, 1], starts]), count, axis=0).T
+    part, i0, j0, w, start, di, dj, row_w, at = np.repeat(
+        np.column_stack([live, first, span[:, 1], starts, first - corner, stride, base]), count, axis=0).T
     row, col = np.divmod(np.arange(int(count.sum())) - start, w)  # each tested cell, part by part
     ii, jj = i0 + row, j0 + col
-    normals = planes.normals @ rot.T  # (P, F, 3) in the world
-    offsets = planes.offsets + margin * planes.real + normals @ pos
-    if radius > 0:
-        offsets = offsets + radius * np.hypot(normals[..., 0], normals[..., 1])
-    n = normals[part]  # (R, F, 3): each tested cell against its part's planes
-    room = offsets[part] - n[..., 0] * ((ii + 0.5) * dh)[:, None] - n[..., 1] * ((jj + 0.5) * dh)[:, None]
+    n = np.concatenate(normals)[part]  # (R, F, 3): each tested cell against its part's planes
+    x, y = ((ii + 0.5) * dh)[:, None], ((jj + 0.5) * dh)[:, None]
+    room = np.concatenate(offsets)[part] - n[..., 0] * x - n[..., 1] * y
     nz = n[..., 2]
     up, down = nz > _FLAT_NZ, nz < -_FLAT_NZ
     slanted = up | down
@@ -143,7 +179,9 @@ def ray_tops(planes: PartPlanes, rot: np.ndarray, pos: np.ndarray, margin: float
     top = np.where(up, z, np.inf).min(axis=1)
     bottom = np.where(down, z, -np.inf).max(axis=1)
     inside = (slanted | (room >= 0.0)).all(axis=1) & (top >= bottom)
-    (bi, bj), (ei, ej) = first.min(axis=0).tolist(), last.max(axis=0).tolist()
-    tops = np.full((ei - bi, ej - bj), -np.inf)
-    np.maximum.at(tops, (ii[inside] - bi, jj[inside] - bj), np.minimum(top[inside], float(hi[:, 2].max()) + margin))
-    return bi, bj, tops
+    buf = np.full(size, -np.inf)
+    cap = np.array(caps)[owner[part]]
+    np.maximum.at(buf, (at + (di + row) * row_w + dj + col)[inside], np.minimum(top[inside], cap[inside]))
+    for k, (bi, bj, h, w_, off) in blocks.items():
+        out[k] = (bi, bj, buf[off:off + h * w_].reshape(h, w_))
+    return out

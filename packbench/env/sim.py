@@ -724,8 +724,8 @@ class PackingSim:
         nx, ny = self.container.grid_shape(dh)
         if rect is None:
             self._scanned = self._poses()
-            return self._covered(self._cast(np.ones((nx, ny), bool), np.zeros((nx, ny), np.float32), dh), dh,
-                                 self._scanned)
+            return self._covered(self._cast(np.ones((nx, ny), bool), np.zeros((nx, ny), np.float32), dh,
+                                            self._scanned), dh, self._scanned)
         if base is None or np.shape(base) != (nx, ny):
             raise ValueError(f"PackingSim.heightmap: rect needs a base map of shape {(nx, ny)}")
         i0, i1, j0, j1 = rect
@@ -790,7 +790,7 @@ class PackingSim:
         if cells.mean() > full_fraction:
             return self.heightmap(dh), nx * ny
         self._scanned = {b: now[b] if b in moved else self._scanned[b] for b in now}
-        return self._covered(self._cast(cells, np.array(base, dtype=np.float32), dh), dh, now), int(cells.sum())
+        return self._covered(self._cast(cells, np.array(base, dtype=np.float32), dh, now), dh, now), int(cells.sum())
 
     def _covered(self, rays: np.ndarray, dh: float, now: dict | None = None) -> np.ndarray:
         """``rays`` raised to the objects' highest collision surface where a centre ray missed it.
@@ -844,13 +844,16 @@ class PackingSim:
                 seen[bodies[k]] = (raw[k], self._bodies[bodies[k]].shape.points @ rot[n].T + pos[n])
         return {b: seen[b] for b in bodies}
 
-    def _cast(self, cells: np.ndarray, out: np.ndarray, dh: float) -> np.ndarray:
-        """Ray-cast the cells where ``cells`` (nx, ny) is True into ``out`` (modified, returned)."""
+    def _cast(self, cells: np.ndarray, out: np.ndarray, dh: float, now: dict | None = None) -> np.ndarray:
+        """Ray-cast the cells where ``cells`` (nx, ny) is True into ``out`` (modified, returned).
+
+        ``now``: the objects' :meth:`_poses`, if the caller has them (exact rays).
+        """
         flat = np.flatnonzero(cells)
         if len(flat) == 0:
             return out
         if self.cfg.rays == "exact":
-            out[cells] = self._exact(dh, cells.shape)[cells]
+            out[cells] = self._exact(dh, cells.shape, now)[cells]
             return out
         src, dst = self._ray_ends(dh, cells.shape)
         heights = np.zeros(len(flat))
@@ -866,24 +869,27 @@ class PackingSim:
         out[np.divmod(flat, cells.shape[1])] = np.maximum(heights / self._scale, 0.0)
         return out
 
-    def _exact(self, dh: float, shape: tuple[int, int]) -> np.ndarray:
-        """The whole map from exact rays (``cfg.rays == "exact"``, :func:`packbench.env.rays.ray_tops`).
+    def _exact(self, dh: float, shape: tuple[int, int], now: dict | None = None) -> np.ndarray:
+        """The whole map from exact rays (``cfg.rays == "exact"``, :func:`packbench.env.rays.ray_tops_many`).
 
         Each object's tops over the cells near its parts are kept and recomputed only when
-        its raw pose changed; a cell reads the highest of them, and 0 where no object is over
-        it (the floor), as Bullet's rays do.
+        its raw pose changed (those of all such objects in one batch); a cell reads the highest
+        of them, and 0 where no object is over it (the floor), as Bullet's rays do. ``now``:
+        the objects' :meth:`_poses`, if the caller has them.
         """
-        from packbench.env.rays import ray_tops
+        from packbench.env.rays import ray_tops_many
 
         heights, tops = np.zeros(shape), self._tops
-        for b, (raw, _) in self._poses().items():
-            got = tops.get(b)
-            if got is None or got[0] != raw or got[1] != dh:
-                rot, pos = matrix_from_one_quat(raw[1]), np.asarray(raw[0]) / self._scale
-                got = tops[b] = (raw, dh, *ray_tops(self._bodies[b].shape.planes, rot, pos,
-                                                    self.cfg.collision_margin_m, dh, shape, _CELL_PAD_M,
-                                                    self.cfg.ray_radius_m))
-            _, _, i0, j0, block = got
+        now = self._poses() if now is None else now
+        todo = [b for b, (raw, _) in now.items() if (got := tops.get(b)) is None or got[0] != raw or got[1] != dh]
+        if todo:
+            posed = [(self._bodies[b].shape.planes, matrix_from_one_quat(now[b][0][1]),
+                      np.asarray(now[b][0][0]) / self._scale) for b in todo]
+            for b, block in zip(todo, ray_tops_many(posed, self.cfg.collision_margin_m, dh, shape, _CELL_PAD_M,
+                                                    self.cfg.ray_radius_m)):
+                tops[b] = (now[b][0], dh, *block)
+        for b in now:
+            _, _, i0, j0, block = tops[b]
             if block.size:
                 view = heights[i0:i0 + block.shape[0], j0:j0 + block.shape[1]]
                 np.maximum(view, block, out=view)

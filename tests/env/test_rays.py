@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from packbench.config import SimConfig
-from packbench.env.rays import part_planes, ray_tops
+from packbench.env.rays import part_planes, ray_tops, ray_tops_many
 from packbench.env.sim import PackingSim
 from packbench.types import Container
 
@@ -200,3 +200,28 @@ def test_rays__the_default_radius_is_bullets_tolerance_and_bullets_rays_take_non
     assert SimConfig(rays="bullet", ray_radius_m=0.0).rays == "bullet"
     with pytest.raises(ConfigError, match="ray_radius_m"):
         SimConfig(rays="exact", ray_radius_m=2e-3)
+
+
+def test_ray_tops_many__each_compound_of_a_batch_reads_what_it_reads_alone_bit_for_bit():
+    # compounds of 1, 2 and 3 parts with 6 to 8+ planes, one tilted, one partly and one wholly off the grid
+    rng = np.random.default_rng(3)
+    wedge = np.array([[0, 0, 0], [0.04, 0, 0], [0, 0.05, 0], [0.04, 0.05, 0], [0, 0, 0.03], [0.02, 0, 0.03]], float)
+    compounds = [
+        part_planes([box((0.06, 0.04, 0.03))]),
+        part_planes([box((0.05, 0.05, 0.02)), (wedge, None)]),
+        part_planes([box((0.03, 0.03, 0.03), (0.02, 0, 0)), box((0.02, 0.06, 0.01)),
+                     (rng.random((12, 3)) * 0.04, None)]),
+    ]
+    posed = [(compounds[0], np.eye(3), np.array([0.10, 0.13, 0.015])),
+             (compounds[1], rot_x(0.4) @ rot_z(0.7), np.array([0.21, 0.08, 0.05])),
+             (compounds[2], rot_z(1.1), np.array([0.30, 0.31, 0.04])),  # over the +x/+y edge
+             (compounds[0], np.eye(3), np.array([0.9, 0.9, 0.1])),  # beside the grid: no cell
+             (compounds[2], rot_x(-0.3), np.array([0.05, 0.25, 0.06]))]
+    for radius in (0.0, 1e-4):
+        batch = ray_tops_many(posed, MARGIN, 0.01, (32, 32), radius=radius)
+        assert len(batch) == len(posed)
+        for (planes, rot, pos), (i0, j0, block) in zip(posed, batch):
+            a0, b0, alone = ray_tops(planes, rot, pos, MARGIN, 0.01, (32, 32), radius=radius)
+            assert (i0, j0) == (a0, b0) and block.shape == alone.shape
+            assert block.tobytes() == alone.tobytes()
+        assert batch[3][2].size == 0 and np.isfinite(batch[2][2]).any()
