@@ -120,47 +120,66 @@ def ray_tops_many(posed: Sequence[tuple[PartPlanes, np.ndarray, np.ndarray]], ma
                   radius: float = 0.0) -> list[tuple[int, int, np.ndarray]]:
     """:func:`ray_tops` of several posed compounds ``(planes, rot, pos)`` at once, one result each.
 
-    The cells of all of them are tested in one batch of array operations (a rescan re-casts
-    every object that moved, and per object the fixed cost of the operations dominates). Each
-    compound's numbers are those :func:`ray_tops` gives it alone: the operations are per cell
-    and plane, and a compound with fewer planes than the batch is padded with planes every
-    point satisfies.
+    The compounds with as many planes per part are tested in one batch of array operations (a
+    rescan re-casts every object that moved; for small compounds such as BlockOut's the fixed
+    cost of the operations dominates, while padding large ones to a common width would cost more
+    than it saves). Each compound's numbers are those :func:`ray_tops` gives it alone: the
+    operations are per cell and plane.
     """
+    out: list[tuple[int, int, np.ndarray]] = [(0, 0, np.zeros((0, 0)))] * len(posed)
+    groups: dict[int, list[int]] = {}
+    for k, (planes, _, _) in enumerate(posed):
+        groups.setdefault(planes.normals.shape[1], []).append(k)
+    for ks in groups.values():
+        for k, got in zip(ks, _ray_tops_batch([posed[k] for k in ks], margin, dh, shape, pad, radius)):
+            out[k] = got
+    return out
+
+
+def _ray_tops_batch(posed: Sequence[tuple[PartPlanes, np.ndarray, np.ndarray]], margin: float, dh: float,
+                    shape: tuple[int, int], pad: float, radius: float) -> list[tuple[int, int, np.ndarray]]:
+    """:func:`ray_tops_many` of compounds with parts of one plane width, in one batch."""
     pad = max(pad, radius)
-    width = max(planes.normals.shape[1] for planes, _, _ in posed)
-    normals, offsets, firsts, lasts, caps, owner = [], [], [], [], [], []
-    for k, (planes, rot, pos) in enumerate(posed):
-        rot, pos = np.asarray(rot, dtype=np.float64), np.asarray(pos, dtype=np.float64)
-        world = planes.corners @ rot.T + pos  # (P, V, 3)
-        lo, hi = world.min(axis=1), world.max(axis=1)
-        n = planes.normals @ rot.T  # (P, F, 3) in the world
-        c = planes.offsets + margin * planes.real + n @ pos
-        if radius > 0:
-            c = c + radius * np.hypot(n[..., 0], n[..., 1])
-        if n.shape[1] < width:  # padding planes: zero normal, offset 1, as part_planes pads
-            n = np.concatenate([n, np.zeros((n.shape[0], width - n.shape[1], 3))], axis=1)
-            c = np.concatenate([c, np.ones((c.shape[0], width - c.shape[1]))], axis=1)
-        normals.append(n)
-        offsets.append(c)
-        firsts.append(np.maximum(0, np.ceil((lo[:, :2] - pad) / dh - 0.5)).astype(np.int64))  # (P, 2): i0, j0
-        lasts.append(np.minimum(shape, np.floor((hi[:, :2] + pad) / dh - 0.5).astype(np.int64) + 1))  # i1, j1
-        caps.append(float(hi[:, 2].max()) + margin)
-        owner.append(np.full(len(lo), k))
-    first, last, owner = np.concatenate(firsts), np.concatenate(lasts), np.concatenate(owner)
+    parts = [planes.normals.shape[0] for planes, _, _ in posed]
+    count_v = max(planes.corners.shape[1] for planes, _, _ in posed)
+    total, ends = sum(parts), np.cumsum(parts)
+    # every part of every compound in one stack, the corners padded as part_planes pads them
+    # within a compound (the first one repeated)
+    corners = np.empty((total, count_v, 3))
+    for (planes, _, _), e, n in zip(posed, ends.tolist(), parts):
+        v = planes.corners.shape[1]
+        corners[e - n:e, :v] = planes.corners
+        corners[e - n:e, v:] = planes.corners[:, :1]
+    normals = np.concatenate([planes.normals for planes, _, _ in posed])
+    offsets = np.concatenate([planes.offsets + margin * planes.real for planes, _, _ in posed])
+    owner = np.repeat(np.arange(len(posed)), parts)
+    rot = np.asarray([r for _, r, _ in posed], dtype=np.float64).reshape(-1, 3, 3)[owner].transpose(0, 2, 1)
+    pos = np.asarray([t for _, _, t in posed], dtype=np.float64).reshape(-1, 3)[owner]
+    world = corners @ rot + pos[:, None, :]  # (P, V, 3): each part's corners in the world
+    lo, hi = world.min(axis=1), world.max(axis=1)
+    normals = normals @ rot  # (P, F, 3) in the world
+    offsets = offsets + (normals @ pos[:, :, None])[..., 0]
+    if radius > 0:
+        offsets = offsets + radius * np.hypot(normals[..., 0], normals[..., 1])
+    caps = np.maximum.reduceat(hi[:, 2], ends - parts) + margin
+    first = np.maximum(0, np.ceil((lo[:, :2] - pad) / dh - 0.5)).astype(np.int64)  # (P, 2): i0, j0
+    last = np.minimum(shape, np.floor((hi[:, :2] + pad) / dh - 0.5).astype(np.int64) + 1)  # i1, j1
     span = last - first
     live = np.flatnonzero((span > 0).all(axis=1))
     out: list[tuple[int, int, np.ndarray]] = [(0, 0, np.zeros((0, 0)))] * len(posed)
     if len(live) == 0:
         return out
-    blocks, size = {}, 0  # per compound with a live part: its block's corner, shape and offset in one buffer
-    for k in np.unique(owner[live]).tolist():
-        mine = live[owner[live] == k]
-        (bi, bj), (ei, ej) = first[mine].min(axis=0).tolist(), last[mine].max(axis=0).tolist()
-        blocks[k] = (bi, bj, ei - bi, ej - bj, size)
-        size += (ei - bi) * (ej - bj)
-    corner = np.array([blocks[k][:2] for k in owner[live].tolist()]).reshape(-1, 2)
-    stride = np.array([blocks[k][3] for k in owner[live].tolist()])
-    base = np.array([blocks[k][4] for k in owner[live].tolist()])
+    # per compound with a live part: its block's corner and size, and where it starts in one buffer
+    if len(posed) == 1:
+        seen = at_first = np.zeros(1, np.int64)
+    else:
+        seen, at_first = np.unique(owner[live], return_index=True)  # live is ascending, so by compound
+    b_lo, b_hi = np.minimum.reduceat(first[live], at_first), np.maximum.reduceat(last[live], at_first)
+    b_size = b_hi - b_lo
+    b_start = np.cumsum(b_size[:, 0] * b_size[:, 1]) - b_size[:, 0] * b_size[:, 1]
+    which = np.searchsorted(seen, owner[live]) if len(posed) > 1 else np.zeros(len(live), np.int64)
+    corner, stride, base = b_lo[which], b_size[which, 1], b_start[which]
+    size = int(b_start[-1] + b_size[-1, 0] * b_size[-1, 1])
     first, span = first[live], span[live]
     count = span[:, 0] * span[:, 1]
     starts = np.cumsum(count) - count
@@ -168,9 +187,9 @@ def ray_tops_many(posed: Sequence[tuple[PartPlanes, np.ndarray, np.ndarray]], ma
         np.column_stack([live, first, span[:, 1], starts, first - corner, stride, base]), count, axis=0).T
     row, col = np.divmod(np.arange(int(count.sum())) - start, w)  # each tested cell, part by part
     ii, jj = i0 + row, j0 + col
-    n = np.concatenate(normals)[part]  # (R, F, 3): each tested cell against its part's planes
+    n = normals[part]  # (R, F, 3): each tested cell against its part's planes
     x, y = ((ii + 0.5) * dh)[:, None], ((jj + 0.5) * dh)[:, None]
-    room = np.concatenate(offsets)[part] - n[..., 0] * x - n[..., 1] * y
+    room = offsets[part] - n[..., 0] * x - n[..., 1] * y
     nz = n[..., 2]
     up, down = nz > _FLAT_NZ, nz < -_FLAT_NZ
     slanted = up | down
@@ -180,8 +199,8 @@ def ray_tops_many(posed: Sequence[tuple[PartPlanes, np.ndarray, np.ndarray]], ma
     bottom = np.where(down, z, -np.inf).max(axis=1)
     inside = (slanted | (room >= 0.0)).all(axis=1) & (top >= bottom)
     buf = np.full(size, -np.inf)
-    cap = np.array(caps)[owner[part]]
+    cap = caps[owner[part]]
     np.maximum.at(buf, (at + (di + row) * row_w + dj + col)[inside], np.minimum(top[inside], cap[inside]))
-    for k, (bi, bj, h, w_, off) in blocks.items():
+    for k, (bi, bj), (h, w_), off in zip(seen.tolist(), b_lo.tolist(), b_size.tolist(), b_start.tolist()):
         out[k] = (bi, bj, buf[off:off + h * w_].reshape(h, w_))
     return out
