@@ -566,8 +566,9 @@ class PackingSim:
             if sleeping:  # a body that moved wakes the sleeping ones beside it, at once
                 for _ in range(n):
                     self.step(1)
-                    woken = self._in_order(origin.reach(cfg.wake_move_m, cfg.wake_pad_m))
-                    if woken:
+                    near = origin.reach(cfg.wake_move_m, cfg.wake_pad_m)
+                    if near:
+                        woken = self._in_order(near)
                         for b in woken:
                             self._wake(b)
                         watch += woken
