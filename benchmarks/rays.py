@@ -56,16 +56,16 @@ def main() -> None:
     times = {"exact": [], "bullet": []}
     diffs, cells = [], []
 
-    def both(mask, out, dh):
+    def both(mask, out, dh, now=None):
         """The due cells cast both ways (timed); the exact answer goes on."""
         base = out.copy()
         sim.cfg = bullet_cfg
         t = time.process_time()
-        cast(mask, base, dh)
+        cast(mask, base, dh, now)
         times["bullet"].append(time.process_time() - t)
         sim.cfg = exact_cfg
         t = time.process_time()
-        res = cast(mask, out, dh)
+        res = cast(mask, out, dh, now)
         times["exact"].append(time.process_time() - t)
         whole = np.ones_like(mask)
         sim.cfg = bullet_cfg

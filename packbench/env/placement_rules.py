@@ -34,6 +34,10 @@ def lexsort_argmin(keys: list[np.ndarray], valid: np.ndarray) -> int:
     idx = np.flatnonzero(valid)
     if len(idx) == 0:
         return -1
+    first = np.asarray(keys[0])[idx]
+    tied = idx[first == first.min()]  # the rows of the smallest primary key (none if it is NaN)
+    if len(tied):  # the order of the other keys decides among them alone
+        idx = tied
     order = np.lexsort([np.asarray(k)[idx] for k in reversed(keys)])
     return int(idx[order[0]])
 
