@@ -37,11 +37,6 @@ measurements behind the defaults are in ``benchmarks/results/environment.md``.
   for the cheap tests). A sleeping body is frozen the same way as in ``partial`` mode, so a
   resting pile costs neither integration nor contacts. :meth:`PackingSim.reset` builds a new
   world, so an episode never depends on the episodes before it.
-* **The world** is a rigid multibody world (``resetSimulation`` with
-  ``RESET_USE_DISCRETE_DYNAMICS_WORLD``, which PyBullet's build answers with a
-  ``btMultiBodyDynamicsWorld``) rather than PyBullet's default soft-body world: the same bodies,
-  contacts and solver, the same numbers bit for bit, without the soft-body passes of every step
-  (about 15% of a BlockOut episode).
 * **Instability**: a speed above ``unstable_speed``, or a kinetic energy above
   ``unstable_energy_factor`` x (potential energy released since the drop + that of a 5 mm drop
   of the new body), means Bullet is injecting energy (deep initial overlap, solver blow-up).
@@ -264,7 +259,6 @@ class PackingSim:
         self._cid = p.connect(p.DIRECT)
         if self._cid < 0:
             raise RuntimeError("PackingSim: cannot open a PyBullet DIRECT client")
-        self._new_world()
         self._shapes: dict[str, CollisionShape] = {}
         self._bodies: dict[int, _Body] = {}
         self._scanned: dict[int, tuple[tuple, np.ndarray]] = {}  # poses of the last heightmap scan
@@ -310,21 +304,13 @@ class PackingSim:
         parts when next used. The empty bin's all-zero map becomes the reference of
         :meth:`rescan`.
         """
-        self._new_world()
+        self._p.resetSimulation(physicsClientId=self._cid)
         self._bodies, self._live = {}, set()
         self._asleep, self._pending = set(), set()
         self._scanned, self._cover, self._seen, self._boxes, self._tops = {}, {}, {}, {}, {}
         self._static = self._build_world()
 
     # ------------------------------------------------------------------ scene
-    #: PyBullet's default soft-body world instead of the rigid multibody world (tests compare the two)
-    _soft_world = False
-
-    def _new_world(self) -> None:
-        """Empty the client into a new world of the kind the module docstring names."""
-        p = self._p
-        p.resetSimulation(0 if self._soft_world else p.RESET_USE_DISCRETE_DYNAMICS_WORLD, physicsClientId=self._cid)
-
     def _build_world(self) -> list[int]:
         """Gravity, engine settings and the container of an empty world; the container's body ids."""
         p, cid, cfg = self._p, self._cid, self.cfg

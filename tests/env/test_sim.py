@@ -277,20 +277,6 @@ def test_sim__same_inputs_give_identical_states():
     np.testing.assert_array_equal(run(), run())
 
 
-@pytest.mark.parametrize("sleep", [False, True])
-def test_sim__the_rigid_world_plays_a_pile_as_pybullets_default_soft_world_does_bit_for_bit(sleep):
-    def run(soft):
-        with sim_with(sleep=sleep) as sim:
-            sim._soft_world = soft
-            sim.reset()
-            steps = [res.steps for res in _pile(sim)]
-            return steps, np.stack([s.transform for s in sim.object_states()]), sim.heightmap(0.01)
-
-    (steps, poses, hm), (soft_steps, soft_poses, soft_hm) = run(False), run(True)
-    assert steps == soft_steps and max(steps) > 0
-    assert poses.tobytes() == soft_poses.tobytes() and hm.tobytes() == soft_hm.tobytes()
-
-
 def test_sim__render_returns_an_rgb_image_showing_the_objects():
     with sim_with("kinematic") as sim:
         empty = sim.render(64, 48)
