@@ -491,8 +491,8 @@ class SimConfig(RangeChecked):
             the reference code; with ``ray_radius_m`` 0). Bullet's GJK cast stops once the ray
             is within 0.001 of its units (0.1 mm at ``world_scale`` 10) of a surface: it hits
             what passes that close beside it, somewhere down a steep face, and reads tilted
-            faces a little high. Exact rays of that radius cost 0.25x (General) to 0.5x
-            (BlockOut) of Bullet's (``benchmarks/rays.py``). Paired against the earlier physics
+            faces a little high. Exact rays of that radius cost about 0.3x of Bullet's (General
+            0.29x, BlockOut 0.34x; ``benchmarks/rays.py``). Paired against the earlier physics
             (Bullet's rays, every body awake, friction cone, full rescans): BlockOut HM
             -0.14 +- 0.32 points over 2000 test sequences, ``ours`` -0.03 +- 0.18, General HM
             +0.23 +- 0.28, ``ours`` -0.20 +- 0.23 (500 each). Lines (radius 0) moved General
