@@ -258,6 +258,10 @@ def load_shape(p, cid: int, obj_text: str, scale: float, name: str,
     name never means two texts), and PyBullet keeps a parse per load (about 20 kB for a General
     object): for a few shapes only.
     """
+    def create(file: str) -> int:
+        with quiet_fds(1):  # Bullet's OBJ loader may chatter on stdout
+            return p.createCollisionShape(p.GEOM_MESH, fileName=file, meshScale=[scale] * 3, physicsClientId=cid)
+
     if folder is not None:
         import hashlib
         from pathlib import Path
@@ -268,17 +272,13 @@ def load_shape(p, cid: int, obj_text: str, scale: float, name: str,
         path = Path(folder) / f"{hashlib.sha256(data).hexdigest()[:24]}.obj"
         if not path.exists():
             atomic_write_bytes(path, data)
-        with quiet_fds(1):  # Bullet's OBJ loader may chatter on stdout
-            shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=[scale] * 3,
-                                              physicsClientId=cid)
+        shape_id = create(str(path))
     else:
         fd, tmp = tempfile.mkstemp(prefix=f"packbench_{os.getpid()}_{next(_loads)}_", suffix=".obj")
         try:
             with os.fdopen(fd, "w") as f:
                 f.write(obj_text)
-            with quiet_fds(1):
-                shape_id = p.createCollisionShape(p.GEOM_MESH, fileName=tmp, meshScale=[scale] * 3,
-                                                  physicsClientId=cid)
+            shape_id = create(tmp)
         finally:
             os.unlink(tmp)
     if shape_id < 0:
@@ -348,12 +348,14 @@ def quat_from_matrix(m: np.ndarray) -> np.ndarray:
     rotations (a pose times a yaw of the grid), and scipy's conversion costs ~50 µs a call.
     """
     m = np.ascontiguousarray(m, dtype=np.float64)
+    if m.shape != (3, 3):  # before the lookup: the key is the bytes alone
+        raise ValueError(f"PackingSim: a pose's rotation block must be 3x3, got shape {m.shape}")
     key = m.tobytes()
     got = _QUATS.get(key)
     if got is None:
         from scipy.spatial.transform import Rotation
 
-        if m.shape != (3, 3) or np.linalg.det(m) <= 0:
+        if np.linalg.det(m) <= 0:
             raise ValueError("PackingSim: a pose's rotation block is singular or a reflection (det <= 0)")
         if len(_QUATS) >= _QUATS_MAX:
             _QUATS.clear()

@@ -170,14 +170,15 @@ def _ray_tops_batch(posed: Sequence[tuple[PartPlanes, np.ndarray, np.ndarray]], 
     if len(live) == 0:
         return out
     # per compound with a live part: its block's corner and size, and where it starts in one buffer
-    if len(posed) == 1:
+    if len(posed) == 1:  # (the lone compound of a rescan on General: no grouping to do)
         seen = at_first = np.zeros(1, np.int64)
+        which = np.zeros(len(live), np.int64)
     else:
         seen, at_first = np.unique(owner[live], return_index=True)  # live is ascending, so by compound
+        which = np.searchsorted(seen, owner[live])
     b_lo, b_hi = np.minimum.reduceat(first[live], at_first), np.maximum.reduceat(last[live], at_first)
     b_size = b_hi - b_lo
     b_start = np.cumsum(b_size[:, 0] * b_size[:, 1]) - b_size[:, 0] * b_size[:, 1]
-    which = np.searchsorted(seen, owner[live]) if len(posed) > 1 else np.zeros(len(live), np.int64)
     corner, stride, base = b_lo[which], b_size[which, 1], b_start[which]
     size = int(b_start[-1] + b_size[-1, 0] * b_size[-1, 1])
     first, span = first[live], span[live]
