@@ -24,6 +24,7 @@ from packbench.cli_util import (
     refuse_inert_split,
 )
 from packbench.cli_util import checkpoint_arg as _checkpoint_arg
+from packbench.config import SIM_MODES
 
 _POS_INT = click.IntRange(min=1)
 _NONNEG_INT = click.IntRange(min=0)
@@ -270,7 +271,7 @@ def sequences(name_or_path, n, seed, split, generator, shapes, shape_fraction, s
 @click.option("--shapes", type=click.Choice(["all", "seen", "unseen"]), default=None,
               help="Test on all shapes, or the seen / unseen ones of the seeded split (default all); the same as "
                    "--set env.shapes.subset=...; fraction and seed: --set env.shapes.fraction=0.2 / .seed=0.")
-@click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default=None,
+@click.option("--sim-mode", type=click.Choice(SIM_MODES), default=None,
               help="Physics mode (default full, the test protocol); the same as --set env.sim.mode=MODE.")
 @click.option("--episode-timeout", type=_POS_SECONDS, default=600.0, show_default=True, help="Seconds per episode.")
 @click.option("--retries", type=_NONNEG_INT, default=2, show_default=True,
@@ -361,7 +362,7 @@ _EXPERIMENT_FLAGS = (("methods", "--method"), ("checkpoint", "--checkpoint"), ("
               help="Method id (repeatable), replacing the experiment's default list (transfer: the reference "
                    "heuristics; ablation default: ours, ours-complete, ours-inline, ours-orientation, "
                    "ours-heuristics).")
-@click.option("--sim-mode", type=click.Choice(["full", "partial", "kinematic"]), default=None,
+@click.option("--sim-mode", type=click.Choice(SIM_MODES), default=None,
               help="Physics of every cell (default full, the test protocol).")
 @click.option("--checkpoint", callback=_checkpoint_arg, default=None, metavar="PATH",
               help="Weights of the learned methods (unseen: required, the policy trained on the seen shapes; "
@@ -429,8 +430,9 @@ def experiment(ctx, name, dataset, n, seed, workers, methods, sim_mode, checkpoi
 @click.option("--workers", type=_NONNEG_INT, default=2, show_default=True,
               help="Simulation workers stepped by the actor (0 = synchronous, single process).")
 @click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True)
-@click.option("--sim-mode", type=click.Choice(["partial", "kinematic", "full"]), default=None,
-              help="Training physics (default partial; validation always uses full); the same as --set sim_mode=MODE.")
+@click.option("--sim-mode", type=click.Choice(SIM_MODES), default=None,
+              help="Training physics (default partial; validation uses eval_sim_mode, default full); the same as "
+                   "--set env.sim.mode=MODE.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Run folder (default: <data root>/runs/<dataset>).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out after an interruption.")
@@ -450,7 +452,13 @@ def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, i
     from packbench.learned.train import train as run_training
 
     flags = {"dataset": "dataset", "hours": "hours", "steps": "steps", "workers": "workers", "backend": "backend",
-             "sim_mode": "sim_mode", "resume": "resume", "init_from": "init_from", "seed": "seed"}
+             "resume": "resume", "init_from": "init_from", "seed": "seed"}
+    overrides = parse_sets(sets)
+    if "sim_mode" in overrides:
+        fail(f"--set sim_mode={overrides['sim_mode']}: the training physics is spelt env.sim.mode, as in eval and "
+             f"tune (--set env.sim.mode=MODE or --sim-mode MODE)")
+    if sim_mode is not None:
+        one_door(overrides.setdefault("env", {}), "sim.mode", sim_mode, "--sim-mode", prefix="env.")
     try:
         if resume:
             # the run's own config, with what this command line gives (changes of a key a resume
@@ -462,11 +470,10 @@ def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, i
             typed = (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)
             explicit = {name: key for name, key in flags.items()
                         if name != "resume" and ctx.get_parameter_source(name) in typed}
-            given = merge_flags(ctx, parse_sets(sets), explicit)
+            given = merge_flags(ctx, overrides, explicit)
             out = out if out is not None else default_run_dir(given.get("dataset", dataset))
             cfg = load_run_config(out, **given)
         else:
-            overrides = parse_sets(sets)
             if isinstance(overrides.get("env"), dict):
                 refuse_inert_split(overrides["env"])
             cfg = TrainConfig.from_dict(merge_flags(ctx, overrides, flags))
@@ -498,8 +505,9 @@ def _refuse_inert_train_settings(overrides: dict, cfg) -> None:
 @click.option("--iterations", type=_POS_INT, default=10, show_default=True, help="Cross-entropy iterations.")
 @click.option("--episodes", type=_POS_INT, default=12, show_default=True,
               help="Training sequences each weight vector plays per iteration.")
-@click.option("--sim-mode", type=click.Choice(["kinematic", "partial", "full"]), default="kinematic", show_default=True,
-              help="Physics of the tuning episodes (kinematic where it matches full physics, as on BlockOut).")
+@click.option("--sim-mode", type=click.Choice(SIM_MODES), default=None,
+              help="Physics of the tuning episodes (default kinematic, where it matches full physics, as on BlockOut); "
+                   "the same as --set env.sim.mode=MODE.")
 @click.option("--workers", type=_NONNEG_INT, default=2, show_default=True, help="Worker processes (0 = in-process).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--set", "sets", multiple=True, metavar="env.KEY=VALUE",
@@ -518,15 +526,11 @@ def tune(ctx, dataset, population, iterations, episodes, sim_mode, workers, seed
 
     env = env_sets(sets)
     refuse_inert_split(env)
-    # --sim-mode and --set env.sim.mode are one parameter: TuneConfig.sim_mode overrides env.sim.mode,
-    # so a --set value is passed on as sim_mode instead of being overridden by the flag's default.
-    sim_mode = one_door(env, "sim.mode", sim_mode if explicit(ctx, "sim_mode") else None, "--sim-mode", pop=True,
-                        prefix="env.") or sim_mode
-    if env.get("sim") == {}:  # only the mode was set there: leave no empty group behind
-        env.pop("sim")
+    if sim_mode is not None:
+        one_door(env, "sim.mode", sim_mode, "--sim-mode", prefix="env.")
     try:
         cfg = TuneConfig(dataset=dataset, population=population, iterations=iterations, episodes=episodes,
-                         sim_mode=sim_mode, workers=workers, seed=seed, env=env)
+                         workers=workers, seed=seed, env=env)
         result = tune_surface(cfg, out)
     except (ConfigError, DatasetError, ValueError) as exc:
         fail(str(exc))

@@ -28,8 +28,13 @@ def parse_sets(sets: tuple[str, ...] | list[str]) -> dict:
         key, _, raw = item.partition("=")
         node = out
         parts = key.strip().split(".")
-        for p in parts[:-1]:
+        for i, p in enumerate(parts[:-1]):
             node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                fail(f"--set {key}: {'.'.join(parts[:i + 1])} was given a value ({node!r}); it is a group of "
+                     f"settings, set its keys ({'.'.join(parts[:i + 1])}.KEY=VALUE)")
+        if isinstance(node.get(parts[-1]), dict):
+            fail(f"--set {item}: {key} is a group of settings (set its keys, {key}.KEY=VALUE), not a value")
         node[parts[-1]] = yaml.safe_load(raw)
     return out
 
@@ -72,13 +77,25 @@ def one_door(overrides: dict, path: str, value: Any, flag: str, pop: bool = Fals
                  f"settings (e.g. --set {prefix}{path}=...), not a value")
         node = child
     if value is not None and key in node and node[key] != value:
-        fail(f"{flag} {value} contradicts --set {prefix}{path}={node[key]}; they set the same parameter, give one")
+        fail(f"{flag} {value} contradicts --set {prefix}{path}={_shown(node[key])}; they set the same parameter, "
+             f"give one")
     if value is not None:
         node[key] = value
     result = node.get(key)
     if pop:
         node.pop(key, None)
     return result
+
+
+def _shown(value: Any) -> str:
+    """A ``--set`` value as the user would retype it: a string that reads as another type is quoted."""
+    if not isinstance(value, str):
+        return str(value)
+    try:
+        plain = yaml.safe_load(value) == value
+    except yaml.YAMLError:
+        plain = False
+    return value if plain else repr(value)
 
 
 def env_sets(sets: tuple[str, ...] | list[str]) -> dict:
@@ -135,8 +152,8 @@ def merge_flags(ctx, overrides: dict, flags: dict[str, str]) -> dict:
         explicit = ctx.get_parameter_source(name) in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)
         if key in overrides:
             if explicit and overrides[key] != value:
-                fail(f"--{name.replace('_', '-')} {value} contradicts --set {key}={overrides[key]}; they set the "
-                     "same parameter, give one")
+                fail(f"--{name.replace('_', '-')} {value} contradicts --set {key}={_shown(overrides[key])}; they "
+                     "set the same parameter, give one")
         elif value is not None:
             overrides[key] = value
     return overrides

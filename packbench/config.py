@@ -33,7 +33,9 @@ __all__ = [
     "ShapeSplitConfig",
     "SHAPE_SUBSETS",
     "EnvConfig",
+    "SimMode",
     "SIM_MODES",
+    "FalloutRule",
     "FALLOUT_RULES",
     "OBJECT_MAP_GEOMETRY",
     "HEIGHTMAP_READS",
@@ -43,10 +45,13 @@ __all__ = [
     "ENV_BEFORE_FIELD",
     "RangeChecked",
     "bounded",
+    "literal_choices",
     "to_dict",
     "from_dict",
     "config_hash",
     "with_overrides",
+    "deep_merge",
+    "flatten",
     "load_yaml",
     "ConfigError",
 ]
@@ -56,33 +61,57 @@ class ConfigError(ValueError):
     """A configuration value or recipe key is invalid."""
 
 
-def bounded(default: Any, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
-           choices: tuple | None = None) -> Any:
+def bounded(default: Any, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False) -> Any:
     """A dataclass field whose value :class:`RangeChecked` range-checks on construction.
 
-    ``lo`` / ``hi`` bound the value (``lo`` exclusive with ``lo_open``); ``choices`` lists the
-    allowed values of a mode string.
+    ``lo`` / ``hi`` bound the value (``lo`` exclusive with ``lo_open``). A mode string needs no
+    such field: annotated with a ``Literal``, it is checked against the ``Literal``'s values.
     """
-    return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices})
+    return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open})
+
+
+_CHOICES: dict[type, dict[str, tuple]] = {}
+
+
+def literal_choices(cls: type) -> dict[str, tuple]:
+    """``{field: allowed values}`` for the fields of dataclass ``cls`` annotated with a ``Literal``.
+
+    ``X | None`` of a ``Literal`` allows None as well. Cached per class.
+    """
+    if cls not in _CHOICES:
+        out = {}
+        for name, hint in typing.get_type_hints(cls).items():
+            args = typing.get_args(hint)
+            if typing.get_origin(hint) is Literal:
+                out[name] = args
+            elif type(None) in args and any(typing.get_origin(a) is Literal for a in args):
+                values = (v for a in args if typing.get_origin(a) is Literal for v in typing.get_args(a))
+                out[name] = (*values, None)
+        _CHOICES[cls] = out
+    return _CHOICES[cls]
 
 
 class RangeChecked:
-    """Mixin: every field declared with :func:`_range` is checked when the config is built.
+    """Mixin: every ``Literal`` field and every field declared with :func:`bounded` is checked on construction.
 
-    An impossible value (``dg=0``, ``buffer_size=-2``) is thus refused where it enters, whether
-    from the CLI, a recipe or Python, instead of producing a meaningless number later.
+    An impossible value (``dg=0``, ``buffer_size=-2``, ``mode="fulll"``) is thus refused where it
+    enters, whether from the CLI, a recipe or Python, instead of producing a meaningless number
+    later; this is the one place a mode is validated.
     """
 
     def __post_init__(self) -> None:
+        choices = literal_choices(type(self))
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            meta = f.metadata
-            if not meta:
-                continue
             value = getattr(self, f.name)
             where = f"{type(self).__name__}.{f.name}"
-            if meta.get("choices") is not None:
-                if value not in meta["choices"]:
-                    raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(str, meta['choices']))}")
+            if f.name in choices:
+                allowed = choices[f.name]
+                if value not in allowed or isinstance(value, bool):
+                    shown = ", ".join("null" if v is None else str(v) for v in allowed)
+                    raise ConfigError(f"{where}: {value!r} is not one of {shown}")
+                continue
+            meta = f.metadata
+            if not meta or "lo" not in meta:
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ConfigError(f"{where}: expected a finite number, got {value!r}")
@@ -174,7 +203,7 @@ class DedupConfig(RangeChecked):
 
 
 @dataclass(frozen=True)
-class DecomposeConfig:
+class DecomposeConfig(RangeChecked):
     """Convex decomposition with CoACD (docs/method/data-preparation.md#convex-decomposition).
 
     Attributes:
@@ -196,12 +225,12 @@ class DecomposeConfig:
             made before this field existed, for comparisons only.
     """
 
-    preset: str = "default"
+    preset: Literal["fast", "default", "fine"] = "default"
     max_hulls: int = 16
     max_hull_vertices: int = 64
     convex_tol: float = 0.01
     timeout_s: float = 120.0
-    preprocess: str = "off"
+    preprocess: Literal["off", "on", "auto"] = "off"
     seed: int = 0
     drop_detached_parts: bool = True
 
@@ -230,7 +259,7 @@ class WatertightConfig(RangeChecked):
         qa_samples: surface points sampled for the QA distances.
     """
 
-    backend: str = bounded("auto", choices=("auto", "tsdf", "voxel"))
+    backend: Literal["auto", "tsdf", "voxel"] = "auto"
     resolution: int = bounded(96, 8)
     n_views: int = bounded(48, 1)
     face_budget: int = bounded(4000, 4)
@@ -248,7 +277,7 @@ ScaleMode = Literal["auto", "per_object", "folder", "none"]
 
 
 @dataclass(frozen=True)
-class ScaleConfig:
+class ScaleConfig(RangeChecked):
     """How the recipes size a source's objects for the bin (the README's "Scale rule").
 
     Attributes:
@@ -273,6 +302,7 @@ class ScaleConfig:
     min_extent_m: float = 0.01
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if not self.max_spread >= 1.0:
             raise ConfigError(f"scale.max_spread: must be >= 1, got {self.max_spread}")
         if not 0.0 < self.draw_low <= self.draw_high:
@@ -319,7 +349,8 @@ class BlockoutConfig(RangeChecked):
 
 
 #: how the pieces of a known-optimum instance arrive (CutConfig.arrival)
-CUT_ARRIVALS = ("stable", "cut")
+CutArrival = Literal["stable", "cut"]
+CUT_ARRIVALS: tuple[str, ...] = typing.get_args(CutArrival)
 
 
 @dataclass(frozen=True)
@@ -350,7 +381,7 @@ class CutConfig(RangeChecked):
             0 up to the candidate grid.
     """
 
-    mode: str = bounded("voronoi", choices=("planar", "voronoi", "jigsaw"))
+    mode: Literal["planar", "voronoi", "jigsaw"] = "voronoi"
     n_pieces: int = bounded(8, 1, 256)
     n_instances: int = bounded(3, 1, 100_000)
     fill: float = bounded(0.85, 0.0, 1.0, lo_open=True)
@@ -361,7 +392,7 @@ class CutConfig(RangeChecked):
     gap_m: float = bounded(0.0005, 0.0, 0.01)
     replay_drift_m: float = bounded(0.005, 0.0)
     replay_rotation_rad: float = bounded(0.05, 0.0)
-    arrival: str = bounded("stable", choices=CUT_ARRIVALS)
+    arrival: CutArrival = "stable"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -404,9 +435,11 @@ class PrepareConfig(RangeChecked):
 
 # --------------------------------------------------------------------------- environment
 #: physics modes: ``full`` is the test protocol; ``partial`` and ``kinematic`` are for training
-SIM_MODES = ("full", "partial", "kinematic")
+SimMode = Literal["full", "partial", "kinematic"]
+SIM_MODES: tuple[str, ...] = typing.get_args(SimMode)
 #: what an object that leaves the bin does (EnvConfig.fallout)
-FALLOUT_RULES = ("end", "discard")
+FalloutRule = Literal["end", "discard"]
+FALLOUT_RULES: tuple[str, ...] = typing.get_args(FalloutRule)
 #: how the container heightmap is read (SimConfig.heightmap)
 HeightmapRead = Literal["rays", "cover"]
 HEIGHTMAP_READS: tuple[str, ...] = typing.get_args(HeightmapRead)
@@ -514,7 +547,7 @@ class SimConfig(RangeChecked):
             released since the drop (plus a small floor) marks the simulation unstable.
     """
 
-    mode: str = bounded("full", choices=SIM_MODES)
+    mode: SimMode = "full"
     time_step_s: float = bounded(1.0 / 240.0, 0.0, lo_open=True)
     friction: float = bounded(0.7, 0.0)
     restitution: float = bounded(0.0, 0.0, 1.0)
@@ -534,8 +567,8 @@ class SimConfig(RangeChecked):
     release_clearance_m: float = bounded(0.002, 0.0)
     rescan_tol_m: float = bounded(0.0, 0.0)
     rescan_full_fraction: float = bounded(0.5, 0.0, 1.0)
-    heightmap: HeightmapRead = bounded("rays", choices=HEIGHTMAP_READS)
-    rays: RayCast = bounded("exact", choices=RAY_CASTS)
+    heightmap: HeightmapRead = "rays"
+    rays: RayCast = "exact"
     ray_radius_m: float = bounded(1e-4, 0.0, 1e-3)
     linear_speed_tol: float = bounded(0.01, 0.0, lo_open=True)
     angular_speed_tol: float = bounded(0.2, 0.0, lo_open=True)
@@ -554,7 +587,8 @@ class SimConfig(RangeChecked):
 
 
 #: Subsets of a dataset's shapes that sequences may draw from (see :class:`ShapeSplitConfig`).
-SHAPE_SUBSETS = ("all", "seen", "unseen")
+ShapeSubset = Literal["all", "seen", "unseen"]
+SHAPE_SUBSETS: tuple[str, ...] = typing.get_args(ShapeSubset)
 
 
 @dataclass(frozen=True)
@@ -575,7 +609,7 @@ class ShapeSplitConfig(RangeChecked):
         seed: seed of the split (independent of the sequences' seed).
     """
 
-    subset: str = bounded("all", choices=SHAPE_SUBSETS)
+    subset: ShapeSubset = "all"
     fraction: float = bounded(0.2, 0.0, 1.0, lo_open=True)
     seed: int = bounded(0, 0)
 
@@ -656,9 +690,9 @@ class EnvConfig(RangeChecked):
     buffer_size: int = bounded(1, 1)
     reward_scale: float = bounded(10.0, 0.0, lo_open=True)
     bounds_tol_m: float = bounded(0.005, 0.0)
-    fallout: str = bounded("end", choices=FALLOUT_RULES)
-    object_maps: ObjectMapGeometry = bounded("parts", choices=OBJECT_MAP_GEOMETRY)
-    action_space: ActionSpace = bounded("candidates", choices=ACTION_SPACES)
+    fallout: FalloutRule = "end"
+    object_maps: ObjectMapGeometry = "parts"
+    action_space: ActionSpace = "candidates"
     shapes: ShapeSplitConfig = field(default_factory=ShapeSplitConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
@@ -705,9 +739,7 @@ def from_dict(cls: type, data: Any, where: str = "") -> Any:
 
 def _coerce(hint: Any, value: Any, where: str) -> Any:
     args = typing.get_args(hint)
-    if typing.get_origin(hint) is Literal:
-        if value not in args or isinstance(value, bool):
-            raise ConfigError(f"{where}: expected one of {', '.join(map(str, args))}, got {value!r}")
+    if typing.get_origin(hint) is Literal:  # checked once, by the config's construction (RangeChecked)
         return value
     if value is None and type(None) in args:
         return None
@@ -749,15 +781,16 @@ def flatten(d: dict, prefix: str = "") -> dict:
 
 def with_overrides(cfg: Any, overrides: dict) -> Any:
     """Return ``cfg`` with a nested dict of overrides applied (recipe semantics)."""
-    merged = _deep_merge(to_dict(cfg), overrides)
+    merged = deep_merge(to_dict(cfg), overrides)
     return from_dict(type(cfg), merged)
 
 
-def _deep_merge(base: dict, over: dict) -> dict:
+def deep_merge(base: dict, over: dict) -> dict:
+    """``base`` with ``over`` on top, merging nested dicts key by key (neither is modified)."""
     out = dict(base)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _deep_merge(out[k], v)
+            out[k] = deep_merge(out[k], v)
         else:
             out[k] = v
     return out

@@ -58,8 +58,16 @@ def test_cli__train_and_sequences_ranges_are_checked(blockout_dataset, tmp_path)
     _one_error(_run(["sequences", str(blockout_dataset.root), "--n", "0", "--out", str(tmp_path / "s.jsonl")]),
                "--n")
     _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "0"]), "--steps")
-    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--set", "env.sim.mode=full"]),
-               "not a third door")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--set", "sim_mode=full"]),
+               "the training physics is spelt env.sim.mode, as in eval and tune")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--sim-mode", "partial", "--set",
+                     "env.sim.mode=full"]), "--sim-mode partial contradicts --set env.sim.mode=full")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "1", "--set", "net.dh=0.02"]),
+               "TrainConfig.net.dh: the network takes it from env.dh")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "1", "--set", "env.sim=full"]),
+               "TrainConfig.env.sim: expected a group of settings")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "1", "--set", "env=3", "--set",
+                     "env.dg=1"]), "--set env.dg: env was given a value (3)")
     _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "10", "--set", "steps=20"]),
                "--steps 10 contradicts --set steps=20")
     _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--set", "rainbow.lr=1e-3"]),
@@ -143,7 +151,9 @@ def test_cli_tune__set_env_sim_mode_is_honoured_not_overridden_by_the_flag_defau
 
     monkeypatch.setattr(tune, "tune_surface", fake)
     _one_error(_run(["tune", "--set", "env.sim.mode=full"]), "stop here")
-    assert seen["cfg"].sim_mode == "full" and not (seen["cfg"].env or {}).get("sim")
+    assert seen["cfg"].sim_mode == "full" and seen["cfg"].env == {"sim": {"mode": "full"}}
+    _one_error(_run(["tune", "--sim-mode", "partial", "--set", "env.sim.mode=full"]),
+               "--sim-mode partial contradicts --set env.sim.mode=full")
     _one_error(_run(["tune", "--sim-mode", "partial", "--set", "env.sim.mode=full"]), "contradicts --set env.sim.mode")
 
 

@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from packbench._io import atomic_write_json, atomic_write_text
-from packbench.config import ConfigError, config_hash, to_dict
+from packbench.config import ConfigError, RangeChecked, SimMode, config_hash, to_dict
 
 __all__ = ["EXPERIMENTS", "HEURISTICS", "BUFFER_HEURISTICS", "ABLATION_METHODS", "NOISE_SIGMAS", "BUFFER_SIZES",
            "Cell", "ExperimentConfig", "ExperimentIncomplete", "experiment_cells", "run_experiment",
@@ -94,7 +94,7 @@ OPTIONS_USED = {
 
 
 @dataclass(frozen=True)
-class ExperimentConfig:
+class ExperimentConfig(RangeChecked):
     """One experiment run.
 
     Attributes:
@@ -121,7 +121,7 @@ class ExperimentConfig:
     seed: int = 0
     workers: int = 2
     methods: tuple[str, ...] | None = None
-    sim_mode: str | None = None
+    sim_mode: SimMode | None = None
     checkpoint: str | None = None
     weights: tuple[str, ...] | None = None
     shape_fraction: float | None = None
@@ -130,6 +130,7 @@ class ExperimentConfig:
     episode_timeout_s: float = 600.0
 
     def __post_init__(self) -> None:
+        super().__post_init__()  # sim_mode
         if self.name not in EXPERIMENTS:
             raise ConfigError(f"experiment {self.name!r}: unknown; known: {', '.join(EXPERIMENTS)}")
         used = OPTIONS_USED[self.name]

@@ -35,11 +35,12 @@ import weakref
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import packbench
 from packbench._io import atomic_write_json, atomic_write_text
 from packbench._progress import progress_bar
-from packbench.config import ConfigError, config_hash, to_dict
+from packbench.config import ConfigError, RangeChecked, config_hash, to_dict
 from packbench.env.episode import episode_seed, run_episode
 from packbench.types import EpisodeResult, ItemSequence
 
@@ -48,14 +49,17 @@ __all__ = ["EvalConfig", "IncompleteRunError", "run_episode", "evaluate", "episo
 
 
 @dataclass(frozen=True)
-class EvalConfig:
+class EvalConfig(RangeChecked):
     """One benchmark run.
 
     Attributes:
         dataset: prepared dataset name or folder.
         methods: method ids (``blbf``, ``random-candidate``, ``ours``, ...).
-        order: buffer ordering for heuristics (``lfss``, ``random``, ``joint``; None = joint).
-        buffer: K (1 = strictly online).
+        order: buffer ordering for heuristics (``lfss``, ``random``, ``joint``; None = joint),
+            checked on construction.
+        buffer: K (1 = strictly online). None: ``env.buffer_size`` if given, else 1. The config
+            keeps K here only: an ``env.buffer_size`` moves into this field (refused when both
+            are given and differ).
         n: number of test sequences (ignored with ``sequences``); None: 2000 generated ones, or
             every instance of a known-optimum dataset (one with ``certificates.json``: its
             instances are the default test set, and an ``n`` above their count is refused).
@@ -63,7 +67,7 @@ class EvalConfig:
         sequences: a JSON-lines test set to use instead of generating one.
         generator: ``uniform`` / ``category`` (default by dataset).
         workers: worker processes (0 = in-process).
-        backend: ``local`` or ``ray``.
+        backend: ``local`` or ``ray`` (checked on construction).
         ray_address: Ray cluster address (None = a local Ray instance).
         episode_timeout_s: wall-clock limit per episode.
         env: EnvConfig overrides (nested dict).
@@ -78,13 +82,13 @@ class EvalConfig:
     dataset: str = "blockout"
     methods: tuple[str, ...] = ("blbf",)
     order: str | None = None
-    buffer: int = 1
+    buffer: int | None = None
     n: int | None = None
     seed: int = 0
     sequences: str | None = None
     generator: str | None = None
     workers: int = 2
-    backend: str = "local"
+    backend: Literal["local", "ray"] = "local"
     ray_address: str | None = None
     episode_timeout_s: float = 600.0
     env: dict = field(default_factory=dict)
@@ -93,6 +97,21 @@ class EvalConfig:
     retries: int = 2
 
     def __post_init__(self) -> None:
+        super().__post_init__()  # backend
+        if not isinstance(self.env, dict):
+            raise ConfigError(f"EvalConfig.env: expected a mapping of EnvConfig settings, got {self.env!r}")
+        env = dict(self.env)
+        k_env = env.pop("buffer_size", None)
+        if self.buffer is not None and k_env is not None and k_env != self.buffer:
+            raise ConfigError(f"EvalConfig: env.buffer_size {k_env!r} contradicts buffer {self.buffer!r}; they are "
+                              "one parameter (K): set one of them")
+        object.__setattr__(self, "buffer", self.buffer if self.buffer is not None else 1 if k_env is None else k_env)
+        object.__setattr__(self, "env", env)
+        if self.order is not None:
+            from packbench.baselines.ordering import ORDER_NAMES
+
+            if self.order not in ORDER_NAMES:
+                raise ConfigError(f"EvalConfig.order: {self.order!r} is not one of {', '.join(ORDER_NAMES)}")
         for name, value, lo in (("n", 1 if self.n is None else self.n, 1), ("buffer", self.buffer, 1),
                                 ("workers", self.workers, 0), ("retries", self.retries, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < lo:
@@ -481,16 +500,13 @@ def build_methods(cfg: EvalConfig, ds, log=None):
         {method id: method object})``.
 
     Raises:
-        ConfigError: a checkpoint or weights that no method takes, or a buffer contradiction.
+        ConfigError: a checkpoint or weights that no method takes.
         CheckpointError, RegistryError, ValueError: from the methods' construction.
     """
     from packbench.env.factory import env_config_for
     from packbench.registry import methods as registry
 
     log = log or (lambda m: print(m, file=sys.stderr))
-    if "buffer_size" in cfg.env and cfg.env["buffer_size"] != cfg.buffer:
-        raise ConfigError(f"env.buffer_size {cfg.env['buffer_size']!r} contradicts buffer {cfg.buffer}; "
-                          "they are one parameter (K): set one of them")
     env_overrides = {**cfg.env, "buffer_size": cfg.buffer}
     method_ids = [registry.spec(m).id for m in cfg.methods]
     checkpoint, transfer = cfg.checkpoint, None

@@ -24,9 +24,13 @@ from typing import Callable
 import numpy as np
 
 from packbench._io import atomic_write_json
-from packbench.config import ConfigError, RangeChecked, bounded, config_hash, to_dict
+from packbench.config import ConfigError, EnvConfig, RangeChecked, bounded, config_hash, from_dict, to_dict
 
 __all__ = ["TuneConfig", "tune_surface", "smallest_footprint_cells"]
+
+
+#: Physics of the tuning episodes when ``env.sim.mode`` is not given.
+TUNE_SIM_MODE = "kinematic"
 
 
 @dataclass(frozen=True)
@@ -40,10 +44,10 @@ class TuneConfig(RangeChecked):
         elite: fraction of the population the Gaussian is refitted to.
         noise: extra standard deviation added after each refit, decaying linearly to 0.
         init_std: initial standard deviation of every search coordinate.
-        sim_mode: physics of the tuning episodes (``kinematic`` where it matches full physics).
         seed: master seed (sampling and sequences).
         workers: worker processes (0 = in-process).
-        env: EnvConfig overrides.
+        env: EnvConfig overrides. Its ``sim.mode`` is the physics of the tuning episodes,
+            ``kinematic`` when not given (where it matches full physics, as on BlockOut).
     """
 
     dataset: str = "blockout"
@@ -53,10 +57,24 @@ class TuneConfig(RangeChecked):
     elite: float = bounded(0.25, 0.0, 1.0, lo_open=True)
     noise: float = bounded(0.1, 0.0)
     init_std: float = bounded(1.0, 0.0, lo_open=True)
-    sim_mode: str = bounded("kinematic", choices=("full", "partial", "kinematic"))
     seed: int = 0
     workers: int = bounded(2, 0)
     env: dict | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        env = {} if self.env is None else self.env
+        if not isinstance(env, dict) or not isinstance(env.get("sim", {}), dict):
+            raise ConfigError(f"TuneConfig.env: expected a mapping of EnvConfig settings, got {self.env!r}")
+        if "mode" not in env.get("sim", {}):  # recorded in the state's key, so a resume keeps the physics
+            env = {**env, "sim": {**env.get("sim", {}), "mode": TUNE_SIM_MODE}}
+        object.__setattr__(self, "env", env)
+        from_dict(EnvConfig, env, "TuneConfig.env")  # every env key and value checked here, before any work
+
+    @property
+    def sim_mode(self) -> str:
+        """The tuning episodes' physics, ``env.sim.mode``."""
+        return self.env["sim"]["mode"]
 
 
 # --------------------------------------------------------------------------- worker side
@@ -154,7 +172,7 @@ def tune_surface(cfg: TuneConfig, out: str | Path | None = None, log: Callable[[
     log = log or (lambda m: print(m, file=sys.stderr))
     ds = load_dataset(cfg.dataset)
     out = Path(out) if out is not None else data_root() / "tuned" / f"surface-{ds.name}.json"
-    env = {**(cfg.env or {}), "sim": {**((cfg.env or {}).get("sim") or {}), "mode": cfg.sim_mode}}
+    env = cfg.env
     env_cfg = env_config_for(ds, env)
     reach = smallest_footprint_cells(ds, env_cfg.dh)
     gen, _ = make_generator(ds, shapes=env_cfg.shapes)

@@ -53,7 +53,6 @@ PRESETS: dict[str, dict] = {
     "default": dict(threshold=0.05, resolution=2000, mcts_nodes=20, mcts_iterations=150, mcts_max_depth=3),
     "fine": dict(threshold=0.03, resolution=3000, mcts_nodes=25, mcts_iterations=250, mcts_max_depth=4),
 }
-_PREPROCESS = ("off", "on", "auto")
 # Bump when post-processing changes, so stale cache files are not reused.
 _CACHE_FORMAT = 1
 # Start-up (interpreter + numpy + coacd import) is not CoACD time; it gets its own, generous cap
@@ -261,10 +260,6 @@ def detached_parts(parts, body: Part, name: str = "") -> np.ndarray:
 
 def _check_mesh(vertices, faces, cfg: DecomposeConfig, name: str) -> tuple[np.ndarray, np.ndarray, float]:
     """Validate settings and input arrays; return (vertices, faces, volume m^3) ready for CoACD."""
-    if cfg.preset not in PRESETS:
-        raise DecompositionError(name, f"unknown preset {cfg.preset!r}; known: {', '.join(PRESETS)}")
-    if cfg.preprocess not in _PREPROCESS:
-        raise DecompositionError(name, f"unknown preprocess {cfg.preprocess!r}; known: {', '.join(_PREPROCESS)}")
     if cfg.max_hulls < 1 or cfg.max_hull_vertices < 4:
         raise DecompositionError(name, "max_hulls must be >= 1 and max_hull_vertices >= 4")
     v, f = _as_arrays(vertices, faces, "mesh", name)

@@ -27,7 +27,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from packbench.config import EnvConfig
+from packbench.config import EnvConfig, with_overrides
 from packbench.datasets.sequences import SequenceGenerator
 from packbench.datasets.store import PreparedDataset, load_dataset
 from packbench.env.core import PackingCore
@@ -42,7 +42,8 @@ class PackingEnv(gym.Env):
 
     Args:
         dataset: a :class:`PreparedDataset`, a dataset folder, or a prepared dataset's name.
-        config: environment config (default: the dataset's container and Δθ hint).
+        config: environment config (default: the dataset's container and Δθ hint); ``overrides``
+            apply on top of it.
         generator: sequence generator used when ``reset`` gets no ``options["sequence"]``.
         render_mode: None or ``"rgb_array"``.
         **overrides: EnvConfig fields to override (e.g. ``buffer_size=3``, ``sim={"mode": "partial"}``).
@@ -59,7 +60,9 @@ class PackingEnv(gym.Env):
         **overrides: Any,
     ):
         self.dataset = dataset if isinstance(dataset, PreparedDataset) else load_dataset(dataset)
-        self.config = config or env_config_for(self.dataset, overrides)
+        # overrides apply on top of a given config as on top of the dataset's defaults
+        self.config = with_overrides(config, overrides) if config is not None else env_config_for(self.dataset,
+                                                                                                   overrides)
         self.core = PackingCore(self.dataset, self.config)
         self.generator = generator or make_generator(self.dataset, shapes=self.config.shapes)[0]
         self.render_mode = render_mode

@@ -78,7 +78,6 @@ __all__ = ["PackingSim", "SettleResult", "ObjectState", "import_pybullet", "mass
 
 _GRAVITY = 9.81
 _RAY_CHUNK = 8192  # PyBullet's batch limit is 16384 rays, and a full batch loses one answer
-_MODES = ("full", "partial", "kinematic")
 _STATIC_GROUP, _STATIC_MASK = 2, -1 ^ 2  # Bullet's StaticFilter and AllFilter ^ StaticFilter
 _DYNAMIC_GROUP, _DYNAMIC_MASK = 1, -1  # Bullet's DefaultFilter and AllFilter
 
@@ -249,11 +248,7 @@ class PackingSim:
     """
 
     def __init__(self, container: Container = Container(), cfg: SimConfig = SimConfig(), walls: bool = True):
-        if cfg.mode not in _MODES:
-            raise ValueError(f"SimConfig.mode: unknown mode {cfg.mode!r}; known: {', '.join(_MODES)}")
         self._cid = -1
-        if not (cfg.world_scale > 0 and cfg.time_step_s > 0):
-            raise ValueError("SimConfig: world_scale and time_step_s must be > 0")
         self.container, self.cfg, self._scale = container, cfg, float(cfg.world_scale)
         self._p = p = import_pybullet()
         self._cid = p.connect(p.DIRECT)

@@ -8,10 +8,11 @@ saves and a resume restores.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import Literal
 
-from packbench.config import ConfigError, from_dict
+from packbench.config import ConfigError, EnvConfig, RangeChecked, SimMode, from_dict
 
-__all__ = ["TrainConfig", "TrainCounters", "RESUMABLE", "PLACEMENT", "ORDER"]
+__all__ = ["TrainConfig", "TrainCounters", "RESUMABLE", "PLACEMENT", "ORDER", "TRAIN_SIM_MODE", "upgrade_record"]
 
 #: Name of the placement network π: its learner entry, its replay memory and its actor rows.
 PLACEMENT = "place"
@@ -24,8 +25,18 @@ RESUMABLE = ("steps", "hours", "workers", "sync_envs", "env_kind", "backend", "r
              "log_every_s", "checkpoint_every_s", "eval_every", "torch_threads")
 
 
+#: Training physics when ``env.sim.mode`` is not given (evaluation's default is ``full``).
+TRAIN_SIM_MODE = "partial"
+#: NetConfig / OrderNetConfig fields that the environment or the run sets: not a second door.
+_NET_FROM = {"container": "env.container", "dh": "env.dh", "n_points": "env.n_points",
+             "n_candidates": "env.n_candidates", "seed": "seed"}
+_ORDER_NET_FROM = {"container": "env.container", "dh": "env.dh", "n_points": "env.n_points",
+                   "buffer_size": "env.buffer_size", "seed": "seed", "atoms": "net.atoms", "v_min": "net.v_min",
+                   "v_max": "net.v_max"}
+
+
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(RangeChecked):
     """One training run (defaults: what worked best on a 2-core machine; benchmarks/results/training.md).
 
     Attributes:
@@ -38,8 +49,12 @@ class TrainConfig:
             2 cores), ``process`` (one process each), ``auto`` (process when > 4 CPUs).
         backend: ``local`` or ``ray`` (env workers as Ray actors; ``pip install packbench[ray]``).
         seed: master seed (network init, train sequences, replay sampling).
-        sim_mode: training physics, ``partial`` / ``kinematic`` / ``full``.
         env / net / rainbow: overrides of EnvConfig / NetConfig / RainbowConfig (nested dicts).
+            ``env.sim.mode`` is the training physics (``partial`` when not given; ``full`` or
+            ``kinematic``), spelt as in ``eval`` and ``tune``. The network's container, Δh, N,
+            P and seed are the environment's and the run's (``env.container``, ``env.dh``,
+            ``env.n_candidates``, ``env.n_points``, ``seed``), as are π_s's and its K
+            (``env.buffer_size``): ``net`` / ``order_net`` refuse them.
             ``env.buffer_size`` K > 1 trains the ordering network π_s jointly with π (its own
             replay, the same updates; its weights are saved beside π's as ``<stem>-order``).
         order_net: overrides of OrderNetConfig, the ordering network π_s trained with a buffer
@@ -81,10 +96,9 @@ class TrainConfig:
     hours: float | None = None
     workers: int = 2
     sync_envs: int = 4
-    env_kind: str = "auto"
-    backend: str = "local"
+    env_kind: Literal["auto", "local", "process"] = "auto"
+    backend: Literal["local", "ray"] = "local"
     seed: int = 0
-    sim_mode: str = "partial"
     env: dict = field(default_factory=dict)
     net: dict = field(default_factory=dict)
     order_net: dict = field(default_factory=dict)
@@ -111,7 +125,7 @@ class TrainConfig:
     publish_every: int = 25
     eval_every: int = 1000
     eval_episodes: int = 32
-    eval_sim_mode: str = "full"
+    eval_sim_mode: SimMode = "full"
     keep_evals: bool = False
     checkpoint_every_s: float = 600.0
     log_every_s: float = 30.0
@@ -121,6 +135,24 @@ class TrainConfig:
     torch_threads: int = 1
 
     def __post_init__(self):
+        super().__post_init__()  # the Literal fields (eval_sim_mode, env_kind, backend)
+        for key in ("env", "net", "order_net", "rainbow"):
+            if not isinstance(getattr(self, key), dict):
+                raise ConfigError(f"TrainConfig.{key}: expected a mapping of settings (--set {key}.KEY=VALUE), "
+                                  f"got {getattr(self, key)!r}")
+        for key in ("sim", "shapes"):
+            if key in self.env and not isinstance(self.env[key], dict):
+                raise ConfigError(f"TrainConfig.env.{key}: expected a group of settings (--set env.{key}.KEY=VALUE), "
+                                  f"got {self.env[key]!r}")
+        sim = self.env.get("sim", {})
+        if "mode" not in sim:  # recorded, so config.json says which physics the run trained in
+            object.__setattr__(self, "env", {**self.env, "sim": {**sim, "mode": TRAIN_SIM_MODE}})
+        from_dict(EnvConfig, self.env, "TrainConfig.env")  # every env key and value checked here, before any work
+        for group, taken in (("net", _NET_FROM), ("order_net", _ORDER_NET_FROM)):
+            doubled = sorted(set(getattr(self, group)) & set(taken))
+            if doubled:
+                raise ConfigError(f"TrainConfig.{group}.{doubled[0]}: the network takes it from {taken[doubled[0]]} "
+                                  f"(--set {taken[doubled[0]]}=...); {group}.{doubled[0]} is not a second door")
         doubled = sorted(set(self.rainbow) & {"lr", "batch_size", "n_step", "target_update"})
         if doubled:
             raise ConfigError(f"TrainConfig.rainbow.{doubled[0]}: set it as TrainConfig.{doubled[0]} "
@@ -131,19 +163,10 @@ class TrainConfig:
             raise ConfigError("TrainConfig: need workers >= 0, sync_envs >= 1 and replay_ratio > 0")
         if self.demo_anneal < 0:
             raise ConfigError(f"TrainConfig.demo_anneal: updates must be >= 0, got {self.demo_anneal}")
-        for key in ("sim_mode", "eval_sim_mode"):
-            if getattr(self, key) not in ("full", "partial", "kinematic"):
-                raise ConfigError(
-                    f"TrainConfig.{key}: unknown mode {getattr(self, key)!r}; known: full, partial, kinematic")
-        if isinstance(self.env.get("sim"), dict) and "mode" in self.env["sim"]:
-            raise ConfigError("TrainConfig.env.sim.mode: the training physics is set by sim_mode (--sim-mode) and "
-                              "the validation physics by eval_sim_mode; env.sim.mode is not a third door")
         if self.order_net and self.env.get("buffer_size", 1) == 1:
             raise ConfigError(f"TrainConfig.order_net: the ordering network is trained only with a buffer "
                               f"(env.buffer_size > 1); got order_net {self.order_net!r} with buffer_size 1")
         k = self.env.get("buffer_size", 1)
-        if not isinstance(k, int) or isinstance(k, bool) or k < 1:
-            raise ConfigError(f"TrainConfig.env.buffer_size: need an integer >= 1, got {k!r}")
         if self.teacher_order is not None:
             from packbench.baselines.ordering import ORDER_NAMES
 
@@ -154,8 +177,6 @@ class TrainConfig:
                 lacks = "no teacher" if not self.teacher else "no buffer (env.buffer_size 1)"
                 raise ConfigError(f"TrainConfig.teacher_order: {self.teacher_order!r} orders a teacher's buffer; "
                                   f"this run has {lacks}")
-        if self.env_kind not in ("auto", "local", "process") or self.backend not in ("local", "ray"):
-            raise ConfigError(f"TrainConfig: env_kind {self.env_kind!r} / backend {self.backend!r} unknown")
 
     def inert_settings(self) -> dict[str, str]:
         """Settings this run's other settings leave without effect, each with the reason.
@@ -191,10 +212,40 @@ class TrainConfig:
                   "the network keeps the widths of the init_from checkpoint (only net.footprint_features applies)")
         return out
 
+    @property
+    def sim_mode(self) -> str:
+        """The training physics, ``env.sim.mode``."""
+        return self.env["sim"]["mode"]
+
     @classmethod
     def from_dict(cls, data: dict) -> "TrainConfig":
-        """Build from a (possibly partial) dict, e.g. a run's ``config.json``; unknown keys are an error."""
-        return from_dict(cls, data, "TrainConfig")
+        """Build from a (possibly partial) dict, e.g. a run's ``config.json``; unknown keys are an error.
+
+        A record written before the training physics moved to ``env.sim.mode`` (its
+        ``sim_mode`` key) is read as that.
+        """
+        return from_dict(cls, upgrade_record(data), "TrainConfig")
+
+
+def upgrade_record(data: dict) -> dict:
+    """A TrainConfig record with an older layout in today's: ``sim_mode`` becomes ``env.sim.mode``.
+
+    Raises:
+        ConfigError: the record gives both, and they differ.
+    """
+    if not isinstance(data, dict) or "sim_mode" not in data:
+        return data
+    data = dict(data)
+    mode = data.pop("sim_mode")
+    env = data.get("env") if isinstance(data.get("env"), dict) else {}
+    sim = env.get("sim") if isinstance(env.get("sim"), dict) else {}
+    if sim.get("mode", mode) != mode:
+        raise ConfigError(f"TrainConfig: sim_mode {mode!r} contradicts env.sim.mode {sim['mode']!r}; the training "
+                          f"physics is env.sim.mode (--set env.sim.mode=...), give one")
+    if "env" in data and not isinstance(data["env"], dict):
+        return data  # refused by the construction, naming the key
+    data["env"] = {**env, "sim": {**sim, "mode": mode}}
+    return data
 
 
 @dataclass

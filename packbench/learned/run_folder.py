@@ -28,7 +28,7 @@ from typing import Any, Callable
 import numpy as np
 
 from packbench.config import ConfigError, to_dict
-from packbench.learned.config import PLACEMENT, RESUMABLE, TrainConfig, TrainCounters
+from packbench.learned.config import PLACEMENT, RESUMABLE, TrainConfig, TrainCounters, upgrade_record
 
 __all__ = ["RunFolder", "MetricsLog", "Progress", "recorded_config", "local_paths", "PATH_FIELDS", "fmt"]
 
@@ -110,7 +110,7 @@ class RunFolder:
                 raise ConfigError(f"{self.path}: already holds a training run; resume it (--resume) "
                                   "or use another --out")
             # a key the run's record lacks (added to TrainConfig later) ran at its default
-            saved = {**recorded_config(type(self.cfg)()), **json.loads(path.read_text())}
+            saved = {**recorded_config(type(self.cfg)()), **upgrade_record(json.loads(path.read_text()))}
             mine = {k: v for k, v in record.items() if k not in RESUMABLE}
             diffs = config_differences({k: v for k, v in saved.items() if k not in RESUMABLE}, mine)
             given = to_dict(self.cfg)  # a folder written before records were portable holds paths as given

@@ -115,10 +115,9 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
     torch.set_num_threads(max(1, cfg.torch_threads))
 
     # ================================================================ set up
-    # Dataset and training environment (the training physics is cfg.sim_mode).
+    # Dataset and training environment (the training physics is cfg.env's sim.mode).
     ds = load_dataset(cfg.dataset)
-    env_overrides = {**cfg.env, "sim": {**cfg.env.get("sim", {}), "mode": cfg.sim_mode}}
-    env_cfg = env_config_for(ds, env_overrides)
+    env_cfg = env_config_for(ds, cfg.env)
     expected = policy_config(env_cfg)  # what every checkpoint this run reads must match
     path = Path(out_dir if out_dir is not None else default_run_dir(cfg.dataset)).expanduser().resolve()
     resuming = cfg.resume and RunFolder.has_last(path)
@@ -175,12 +174,12 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike | None = None,
 
     log(f"[train] {ds.name} ({_shapes_line(run.facts(counters, learner.updates)['shapes'], len(ds.objects))}) "
         f"-> {run.path}: {schedule.describe()}")
-    validator = Validator(ds, env_overrides, cfg)
+    validator = Validator(ds, cfg.env, cfg)
     metrics = MetricsLog(run.path, log)
     progress = Progress(counters, learner.updates, schedule)  # this start's clock and throughput marks
     source = None
     try:
-        source = start_source(cfg, str(ds.root), env_overrides, to_dict(net_cfg), learner,
+        source = start_source(cfg, str(ds.root), cfg.env, to_dict(net_cfg), learner,
                               counters.next_stream, counters.next_index, counters.env_steps,
                               None if order_cfg is None else to_dict(order_cfg))
         if cfg.teacher and counters.val_teacher is None and cfg.eval_episodes > 0:
@@ -399,23 +398,26 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
     """
     import json
 
+    from packbench.config import deep_merge, flatten, to_dict
+    from packbench.learned.config import upgrade_record
     from packbench.learned.run_folder import local_paths, recorded_config
 
     path = Path(run_dir).expanduser() / "config.json"
     if not path.exists():
         raise ConfigError(f"{path}: no training run to resume here")
-    saved = json.loads(path.read_text())
+    saved = upgrade_record(json.loads(path.read_text()))
     here = local_paths(saved)
-    defaults = TrainConfig().__dict__
-    bad = sorted(k for k in set(overrides) - (set(RESUMABLE) - {"init_from"}) - {"dataset"}
-                 if overrides[k] != here.get(k, defaults.get(k)))
+    # compared key by dotted key: a repeated --set env.dg=1 agrees with a run whose env has more
+    recorded = flatten({**to_dict(TrainConfig()), **here})
+    kept = {k: v for k, v in overrides.items() if k not in set(RESUMABLE) - {"init_from"} and k != "dataset"}
+    bad = sorted(k for k, v in flatten(kept).items() if v != recorded.get(k))
     if bad:
         hint = (" (a resumed run continues from its checkpoints/last; --init-from starts a new run)"
                 if "init_from" in bad else "")
         changeable = ", ".join(k for k in RESUMABLE if k not in ("init_from", "resume"))
         raise ConfigError(f"{path}: a resumed run keeps its config; cannot change {', '.join(bad)}{hint} "
                           f"(changeable: {changeable})")
-    cfg = TrainConfig.from_dict({**here, **overrides, "resume": True})
+    cfg = TrainConfig.from_dict({**deep_merge(here, overrides), "resume": True})
     if "dataset" in overrides and recorded_config(cfg)["dataset"] != saved["dataset"]:
         raise ConfigError(f"{path}: the run was trained on dataset {saved['dataset']!r}, not {overrides['dataset']!r}")
     return cfg

@@ -148,10 +148,10 @@ def test_scale_config__mode_is_a_checked_choice():
     from packbench.config import ConfigError, PrepareConfig, with_overrides
 
     assert with_overrides(PrepareConfig(), {"scale": {"mode": "per_object"}}).scale.mode == "per_object"
-    with pytest.raises(ConfigError, match="scale.mode: expected one of auto, per_object, folder, none, got 'flat'"):
+    with pytest.raises(ConfigError, match="ScaleConfig.mode: 'flat' is not one of auto, per_object, folder, none"):
         with_overrides(PrepareConfig(), {"scale": {"mode": "flat"}})
     r = CliRunner().invoke(main, ["prepare", "general", "--set", "scale.mode=flat"])
-    assert r.exit_code == 2 and r.output.strip().startswith("error: scale.mode: expected one of")
+    assert r.exit_code == 2 and r.output.strip().startswith("error: ScaleConfig.mode: 'flat' is not one of")
     with pytest.raises(ConfigError, match="draw_low"):
         with_overrides(PrepareConfig(), {"scale": {"draw_low": 2.0}})
 

@@ -22,7 +22,7 @@ from packbench.build.decompose import (
     use_source_parts,
     validate_convex_parts,
 )
-from packbench.config import DecomposeConfig
+from packbench.config import ConfigError, DecomposeConfig
 from packbench.datasets.meshio import read_parts_obj
 
 FAST = DecomposeConfig(preset="fast")
@@ -184,8 +184,8 @@ def test_decompose__bad_meshes_raise_naming_the_object():
     v, f = _l_shape()
     with pytest.raises(DecompositionError, match="L: mesh is not watertight"):
         decompose(v, f[1:], FAST, name="L")
-    with pytest.raises(DecompositionError, match="unknown preset 'turbo'"):
-        decompose(v, f, dataclasses.replace(FAST, preset="turbo"), name="L")
+    with pytest.raises(ConfigError, match="DecomposeConfig.preset: 'turbo' is not one of fast, default, fine"):
+        dataclasses.replace(FAST, preset="turbo")
 
 
 def test_decompose__same_input_twice_gives_identical_parts():

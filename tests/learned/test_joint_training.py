@@ -23,10 +23,10 @@ K = 3
 #: π_s small enough that a joint run of a few hundred steps takes seconds
 TINY_ORDER = dict(cnn_channels=[4, 4, 4], map_dim=8, point_channels=[8, 8], node_dim=8, heads=2, gat_layers=1,
                   head_hidden=8)
-JOINT = dict(workers=0, sync_envs=2, sim_mode="kinematic", replay_capacity=2000, demo_capacity=500,
+JOINT = dict(workers=0, sync_envs=2, replay_capacity=2000, demo_capacity=500,
              demo_steps=60, pretrain_updates=5, batch_size=8, learner_points=32, eval_episodes=1, eval_every=10_000,
              eval_sim_mode="kinematic", log_every_s=3600.0, checkpoint_every_s=3600.0, save_replay=True,
-             env={"buffer_size": K}, order_net=TINY_ORDER,
+             env={"buffer_size": K, "sim": {"mode": "kinematic"}}, order_net=TINY_ORDER,
              net=dict(cnn_channels=[4, 4, 4], point_channels=[8, 8], state_dim=16, cand_dim=8, head_hidden=16))
 
 
@@ -155,7 +155,7 @@ def test_train__joint_run_resumes_with_pi_s_restored_and_exports_it(joint_run, t
     # a resume that leaves the buffer out would drop π_s: refused
     from packbench.config import ConfigError
 
-    no_buffer = {**JOINT, "env": {}, "order_net": {}}
+    no_buffer = {**JOINT, "env": {"sim": {"mode": "kinematic"}}, "order_net": {}}
     with pytest.raises(ConfigError, match="env.buffer_size: run has 3, asked 1"):
         train(TrainConfig(dataset=dataset, steps=summary["env_steps"] + 40, resume=True, **no_buffer), out,
               log=lambda m: None)
@@ -250,7 +250,8 @@ def test_train__joint_run_learns_an_ordering_that_beats_random_ordering(tmp_path
     k = 5
     # π_s learns from the teacher's picks (largest first) and its own rewards; π alongside
     cfg = TrainConfig(dataset=str(ds.root), steps=450, **{
-        **JOINT, "env": {"buffer_size": k}, "teacher": "blbf-candidates", "teacher_order": "lfss",
+        **JOINT, "env": {"buffer_size": k, "sim": {"mode": "kinematic"}}, "teacher": "blbf-candidates",
+        "teacher_order": "lfss",
         "demo_steps": 300, "pretrain_updates": 200, "eval_episodes": 0, "save_replay": False})
     train(cfg, tmp_path / "run", log=lambda m: None)
 

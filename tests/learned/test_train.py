@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_policy import make_box_dataset  # noqa: E402
 
 #: Small everything: a run of a few hundred steps takes seconds on one core.
-QUICK = dict(workers=0, sync_envs=2, sim_mode="kinematic", replay_capacity=3000, demo_capacity=1000,
+QUICK = dict(workers=0, sync_envs=2, replay_capacity=3000, demo_capacity=1000,
              demo_steps=150, pretrain_updates=10, batch_size=16, learner_points=64, eval_episodes=0,
              log_every_s=3600.0, checkpoint_every_s=3600.0, save_replay=True)
 
@@ -37,7 +37,9 @@ def boxes(tmp_path_factory):
 
 
 def quick(ds, **over) -> TrainConfig:
-    return TrainConfig(dataset=str(ds.root), **{**QUICK, **over})
+    """A tiny run in kinematic physics (``env`` overrides are merged into that)."""
+    env = {**over.pop("env", {}), "sim": {"mode": "kinematic"}}
+    return TrainConfig(dataset=str(ds.root), env=env, **{**QUICK, **over})
 
 
 # --------------------------------------------------------------------------- pieces

@@ -27,8 +27,9 @@ def test_train_config__takes_a_buffer_for_joint_training_and_refuses_a_bad_size(
     from packbench.learned.config import TrainConfig
 
     assert TrainConfig(env={"buffer_size": 3}, order_net={"heads": 2}).env["buffer_size"] == 3
-    for bad in (0, 2.5, True):
-        with pytest.raises(ConfigError, match="env.buffer_size: need an integer >= 1"):
+    for bad, why in ((0, "EnvConfig.buffer_size: 0 must be >= 1"), (2.5, "env.buffer_size: expected int"),
+                     (True, "env.buffer_size: expected an integer")):
+        with pytest.raises(ConfigError, match=why):
             TrainConfig(env={"buffer_size": bad})
 
 
