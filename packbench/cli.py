@@ -12,6 +12,7 @@ from pathlib import Path
 
 import click
 
+from packbench._modes import SIM_MODES  # numpy-free: --help stays fast
 from packbench.cli_util import (
     SafeGroup,
     env_sets,
@@ -24,7 +25,6 @@ from packbench.cli_util import (
     refuse_inert_split,
 )
 from packbench.cli_util import checkpoint_arg as _checkpoint_arg
-from packbench.config import SIM_MODES
 
 _POS_INT = click.IntRange(min=1)
 _NONNEG_INT = click.IntRange(min=0)
@@ -458,7 +458,7 @@ def train(ctx, dataset, hours, steps, workers, backend, sim_mode, out, resume, i
         fail(f"--set sim_mode={overrides['sim_mode']}: the training physics is spelt env.sim.mode, as in eval and "
              f"tune (--set env.sim.mode=MODE or --sim-mode MODE)")
     if sim_mode is not None:
-        one_door(overrides.setdefault("env", {}), "sim.mode", sim_mode, "--sim-mode", prefix="env.")
+        one_door(overrides, "env.sim.mode", sim_mode, "--sim-mode")
     try:
         if resume:
             # the run's own config, with what this command line gives (changes of a key a resume

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from packbench._io import canonical_json
+from packbench._modes import SIM_MODES, SimMode
 from packbench.types import Container
 
 __all__ = [
@@ -434,9 +435,6 @@ class PrepareConfig(RangeChecked):
 
 
 # --------------------------------------------------------------------------- environment
-#: physics modes: ``full`` is the test protocol; ``partial`` and ``kinematic`` are for training
-SimMode = Literal["full", "partial", "kinematic"]
-SIM_MODES: tuple[str, ...] = typing.get_args(SimMode)
 #: what an object that leaves the bin does (EnvConfig.fallout)
 FalloutRule = Literal["end", "discard"]
 FALLOUT_RULES: tuple[str, ...] = typing.get_args(FalloutRule)

@@ -20,7 +20,7 @@ def test_cli__help_lists_commands_and_is_fast():
                          text=True)
     imported = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if "|" in line}
     assert "packbench.cli" in imported
-    heavy = [m for m in ("torch", "pybullet", "coacd", "trimesh", "pandas") if m in imported]
+    heavy = [m for m in ("torch", "pybullet", "coacd", "trimesh", "pandas", "numpy") if m in imported]
     assert heavy == []
 
 

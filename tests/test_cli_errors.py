@@ -68,6 +68,8 @@ def test_cli__train_and_sequences_ranges_are_checked(blockout_dataset, tmp_path)
                "TrainConfig.env.sim: expected a group of settings")
     _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "1", "--set", "env=3", "--set",
                      "env.dg=1"]), "--set env.dg: env was given a value (3)")
+    _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "1", "--sim-mode", "full", "--set",
+                     "env=5"]), "--set env=5: expected a group of settings")
     _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--steps", "10", "--set", "steps=20"]),
                "--steps 10 contradicts --set steps=20")
     _one_error(_run(["train", "--dataset", str(blockout_dataset.root), "--set", "rainbow.lr=1e-3"]),

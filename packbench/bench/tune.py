@@ -178,7 +178,7 @@ def tune_surface(cfg: TuneConfig, out: str | Path | None = None, log: Callable[[
     gen, _ = make_generator(ds, shapes=env_cfg.shapes)
     rng_seq = np.random.SeedSequence(cfg.seed)
     state_path = out.with_name(out.name + ".state.json")
-    key = config_hash({"cfg": to_dict(cfg), "content": ds.content_hash})
+    key = config_hash({"cfg": _keyed(cfg), "content": ds.content_hash})
     state = _load_state(state_path, key)
     dim = len(FEATURES)
     if state is None:  # feature spreads from HM's candidates on two training sequences
@@ -221,6 +221,21 @@ def tune_surface(cfg: TuneConfig, out: str | Path | None = None, log: Callable[[
     weights = SurfaceWeights(tuple(float(x) for x in w), int(state["reach"]), ds.name, meta)
     atomic_write_json(out, weights.to_json())
     return {**weights.to_json(), "path": str(out)}
+
+
+def _keyed(cfg: TuneConfig) -> dict:
+    """``cfg`` as the resumable state's key records it: the mode as a field beside ``env``.
+
+    That is the layout before the mode moved into ``env.sim.mode``, so a tuning run interrupted
+    under it resumes.
+    """
+    d = to_dict(cfg)
+    env = {**d["env"], "sim": dict(d["env"]["sim"])}
+    d["sim_mode"] = env["sim"].pop("mode")
+    if not env["sim"]:
+        env.pop("sim")
+    d["env"] = env
+    return d
 
 
 def _load_state(path: Path, key: str) -> dict | None:

@@ -142,6 +142,9 @@ def test_load_run_config__an_older_run_folder_resumes_and_a_repeated_set_agrees(
         load_run_config(tmp_path, env={"sim": {"mode": "full"}})
     with pytest.raises(ConfigError, match="cannot change env.dg"):
         load_run_config(tmp_path, env={"dg": 2})
+    assert load_run_config(tmp_path, sim_mode="kinematic").sim_mode == "kinematic"  # the old spelling, same value
+    with pytest.raises(ConfigError, match="cannot change env.sim.mode"):
+        load_run_config(tmp_path, sim_mode="full")
 
 
 # --------------------------------------------------------------------------- tune, eval, env
@@ -153,6 +156,17 @@ def test_tune_config__the_physics_is_env_sim_mode_default_kinematic():
         tune.TuneConfig(sim_mode="full")
     with pytest.raises(ConfigError, match="SimConfig.mode: 'fast' is not one of"):
         tune.TuneConfig(env={"sim": {"mode": "fast"}})
+
+
+def test_tune_state_key__keeps_the_layout_before_the_mode_moved_so_an_interrupted_tuning_resumes():
+    from packbench.config import config_hash
+
+    base = dict(dataset="blockout", population=20, iterations=10, episodes=12, elite=0.25, noise=0.1, init_std=1.0,
+                seed=0, workers=2)
+    assert config_hash(tune._keyed(tune.TuneConfig())) == config_hash({**base, "sim_mode": "kinematic", "env": {}})
+    cfg = tune.TuneConfig(env={"dg": 1, "sim": {"mode": "full", "solver_iterations": 30}})
+    assert tune._keyed(cfg)["env"] == {"dg": 1, "sim": {"solver_iterations": 30}}
+    assert tune._keyed(cfg)["sim_mode"] == "full" and cfg.env["sim"]["mode"] == "full"  # cfg left as it is
 
 
 def test_eval_config__k_has_one_field_and_env_buffer_size_moves_into_it():
