@@ -51,6 +51,7 @@ __all__ = [
     "from_dict",
     "config_hash",
     "with_overrides",
+    "checked_env",
     "deep_merge",
     "flatten",
     "load_yaml",
@@ -696,6 +697,34 @@ class EnvConfig(RangeChecked):
 
 
 # --------------------------------------------------------------------------- helpers
+def checked_env(env: Any, where: str, mode: str | None = None) -> dict:
+    """A command's EnvConfig overrides, checked before any work: every key and value valid.
+
+    Args:
+        env: the overrides (a nested dict).
+        where: the owner's name in errors (``TrainConfig.env``).
+        mode: the command's default physics: filled in as ``sim.mode`` when not given, so the
+            command's record says which physics ran.
+
+    Returns:
+        ``env``, with ``sim.mode`` filled in (a new dict when it was).
+
+    Raises:
+        ConfigError: ``env`` or its ``sim`` / ``shapes`` group is not a mapping, or a key or
+            value EnvConfig refuses.
+    """
+    if not isinstance(env, dict):
+        raise ConfigError(f"{where}: expected a mapping of settings (--set env.KEY=VALUE), got {env!r}")
+    for key in ("sim", "shapes"):
+        if key in env and not isinstance(env[key], dict):
+            raise ConfigError(f"{where}.{key}: expected a group of settings (--set env.{key}.KEY=VALUE), "
+                              f"got {env[key]!r}")
+    if mode is not None and "mode" not in env.get("sim", {}):
+        env = {**env, "sim": {**env.get("sim", {}), "mode": mode}}
+    from_dict(EnvConfig, env, where)
+    return env
+
+
 def to_dict(cfg: Any) -> Any:
     """Recursively convert a config dataclass into plain JSON-able data."""
     if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):

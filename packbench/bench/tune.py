@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from packbench._io import atomic_write_json
-from packbench.config import ConfigError, EnvConfig, RangeChecked, bounded, config_hash, from_dict, to_dict
+from packbench.config import ConfigError, RangeChecked, bounded, checked_env, config_hash, to_dict
 
 __all__ = ["TuneConfig", "tune_surface", "smallest_footprint_cells"]
 
@@ -64,12 +64,7 @@ class TuneConfig(RangeChecked):
     def __post_init__(self) -> None:
         super().__post_init__()
         env = {} if self.env is None else self.env
-        if not isinstance(env, dict) or not isinstance(env.get("sim", {}), dict):
-            raise ConfigError(f"TuneConfig.env: expected a mapping of EnvConfig settings, got {self.env!r}")
-        if "mode" not in env.get("sim", {}):  # recorded in the state's key, so a resume keeps the physics
-            env = {**env, "sim": {**env.get("sim", {}), "mode": TUNE_SIM_MODE}}
-        object.__setattr__(self, "env", env)
-        from_dict(EnvConfig, env, "TuneConfig.env")  # every env key and value checked here, before any work
+        object.__setattr__(self, "env", checked_env(env, "TuneConfig.env", TUNE_SIM_MODE))
 
     @property
     def sim_mode(self) -> str:

@@ -60,9 +60,11 @@ class PackingEnv(gym.Env):
         **overrides: Any,
     ):
         self.dataset = dataset if isinstance(dataset, PreparedDataset) else load_dataset(dataset)
-        # overrides apply on top of a given config as on top of the dataset's defaults
-        self.config = with_overrides(config, overrides) if config is not None else env_config_for(self.dataset,
-                                                                                                   overrides)
+        if config is None:
+            config = env_config_for(self.dataset, overrides)
+        elif overrides:  # on top of a given config, as on top of the dataset's defaults
+            config = with_overrides(config, overrides)
+        self.config = config
         self.core = PackingCore(self.dataset, self.config)
         self.generator = generator or make_generator(self.dataset, shapes=self.config.shapes)[0]
         self.render_mode = render_mode

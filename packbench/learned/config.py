@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
-from packbench.config import ConfigError, EnvConfig, RangeChecked, SimMode, from_dict
+from packbench.config import ConfigError, RangeChecked, SimMode, checked_env, from_dict
 
 __all__ = ["TrainConfig", "TrainCounters", "RESUMABLE", "PLACEMENT", "ORDER", "TRAIN_SIM_MODE", "upgrade_record"]
 
@@ -136,18 +136,11 @@ class TrainConfig(RangeChecked):
 
     def __post_init__(self):
         super().__post_init__()  # the Literal fields (eval_sim_mode, env_kind, backend)
-        for key in ("env", "net", "order_net", "rainbow"):
+        for key in ("net", "order_net", "rainbow"):
             if not isinstance(getattr(self, key), dict):
                 raise ConfigError(f"TrainConfig.{key}: expected a mapping of settings (--set {key}.KEY=VALUE), "
                                   f"got {getattr(self, key)!r}")
-        for key in ("sim", "shapes"):
-            if key in self.env and not isinstance(self.env[key], dict):
-                raise ConfigError(f"TrainConfig.env.{key}: expected a group of settings (--set env.{key}.KEY=VALUE), "
-                                  f"got {self.env[key]!r}")
-        sim = self.env.get("sim", {})
-        if "mode" not in sim:  # recorded, so config.json says which physics the run trained in
-            object.__setattr__(self, "env", {**self.env, "sim": {**sim, "mode": TRAIN_SIM_MODE}})
-        from_dict(EnvConfig, self.env, "TrainConfig.env")  # every env key and value checked here, before any work
+        object.__setattr__(self, "env", checked_env(self.env, "TrainConfig.env", TRAIN_SIM_MODE))
         for group, taken in (("net", _NET_FROM), ("order_net", _ORDER_NET_FROM)):
             doubled = sorted(set(getattr(self, group)) & set(taken))
             if doubled:

@@ -406,11 +406,11 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
     if not path.exists():
         raise ConfigError(f"{path}: no training run to resume here")
     saved = upgrade_record(json.loads(path.read_text()))
+    overrides = upgrade_record(overrides)
     here = local_paths(saved)
     # compared key by dotted key: a repeated --set env.dg=1 agrees with a run whose env has more
     recorded = flatten({**to_dict(TrainConfig()), **here})
-    kept = upgrade_record({k: v for k, v in overrides.items()
-                           if k not in set(RESUMABLE) - {"init_from"} and k != "dataset"})
+    kept = {k: v for k, v in overrides.items() if k not in set(RESUMABLE) - {"init_from"} and k != "dataset"}
     bad = sorted(k for k, v in flatten(kept).items() if v != recorded.get(k))
     if bad:
         hint = (" (a resumed run continues from its checkpoints/last; --init-from starts a new run)"
@@ -418,7 +418,7 @@ def load_run_config(run_dir: str | os.PathLike, **overrides: Any) -> TrainConfig
         changeable = ", ".join(k for k in RESUMABLE if k not in ("init_from", "resume"))
         raise ConfigError(f"{path}: a resumed run keeps its config; cannot change {', '.join(bad)}{hint} "
                           f"(changeable: {changeable})")
-    cfg = TrainConfig.from_dict({**deep_merge(here, upgrade_record(overrides)), "resume": True})
+    cfg = TrainConfig.from_dict({**deep_merge(here, overrides), "resume": True})
     if "dataset" in overrides and recorded_config(cfg)["dataset"] != saved["dataset"]:
         raise ConfigError(f"{path}: the run was trained on dataset {saved['dataset']!r}, not {overrides['dataset']!r}")
     return cfg
